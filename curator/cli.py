@@ -1,0 +1,122 @@
+"""The ``curator`` command line. Thin: parse arguments, call the pipeline, print.
+
+Bad input never produces a traceback: a :class:`storage.errors.DataError` is printed as one line
+on stderr and the command exits with code 2.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from storage.errors import DataError
+
+app = typer.Typer(
+    name="curator",
+    help="Uncertainty-driven data curation for trajectory prediction (evidential HiVT).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _progress_bar(total: int, desc: str):
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, unit="scn", file=sys.stderr, dynamic_ncols=True)
+
+    def update(done: int) -> None:
+        bar.update(done - bar.n)
+
+    return bar, update
+
+
+def _print_json(obj) -> None:
+    typer.echo(json.dumps(obj, indent=2, sort_keys=False, default=str))
+
+
+@app.command()
+def generate(
+    out: Path = typer.Option(..., "--out", help="Corpus directory to write."),
+    scenarios: int = typer.Option(2000, "--scenarios", help="Number of scenarios."),
+    shards: int = typer.Option(4, "--shards", help="Number of shards."),
+    seed: int = typer.Option(0, "--seed", help="Seed; same seed and sizes give byte-identical shards."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Processes (default: min(2, shards))."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output directory."),
+) -> None:
+    """Generate the synthetic long-tail driving corpus (Argoverse-2 style, 50+60 steps at 10 Hz)."""
+    from curator.corpus import generate_corpus
+
+    t0 = time.perf_counter()
+    bar, update = _progress_bar(scenarios, "generate")
+    with bar:
+        man = generate_corpus(out, scenarios, shards, seed, workers=workers, force=force, progress=update)
+    summary = man.to_dict()["totals"]
+    summary["seconds"] = round(time.perf_counter() - t0, 2)
+    summary["out"] = str(out)
+    _print_json(summary)
+
+
+@app.command()
+def ingest(
+    fmt: str = typer.Option(..., "--format", help="Source format: av2 or eth-ucy."),
+    src: Path = typer.Option(..., "--src", help="Argoverse 2 split folder, or ETH/UCY folder/file."),
+    out: Path = typer.Option(..., "--out", help="Corpus directory to write."),
+    shard_size: int = typer.Option(1000, "--shard-size", help="Scenarios per shard."),
+    workers: int = typer.Option(2, "--workers", help="Parser processes (av2)."),
+    min_agents: int = typer.Option(1, "--min-agents",
+                                   help="ETH/UCY: drop windows with fewer fully present agents (2 = Social-GAN)."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output directory."),
+) -> None:
+    """Convert real data (Argoverse 2 or ETH/UCY) to curator shards."""
+    from curator.corpus import ingest_corpus
+
+    t0 = time.perf_counter()
+    bar, update = _progress_bar(0, f"ingest {fmt}")
+    with bar:
+        man = ingest_corpus(fmt, src, out, shard_size=shard_size, workers=workers, min_agents=min_agents,
+                            force=force, progress=update)
+    summary = man.to_dict()["totals"]
+    summary["seconds"] = round(time.perf_counter() - t0, 2)
+    summary["out"] = str(out)
+    _print_json(summary)
+
+
+@app.command()
+def inspect(path: Path = typer.Argument(..., help="A shard (*.tracks.parquet) or a corpus directory.")) -> None:
+    """Print a JSON summary of a shard or corpus (scenarios, agents, steps, bytes, behaviour mix)."""
+    from curator.corpus import inspect_path
+
+    _print_json(inspect_path(path))
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("demo_out"), "--out", help="Where the demo writes its corpus and report."),
+    scenarios: int = typer.Option(1000, "--scenarios", help="Synthetic scenarios to generate."),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """The main job: build the synthetic corpus, ingest the real samples if present, summarise."""
+    from curator.demo import run_demo
+
+    run_demo(out, scenarios=scenarios, seed=seed)
+
+
+def main() -> None:
+    try:
+        app()
+    except DataError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

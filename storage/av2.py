@@ -1,0 +1,490 @@
+"""Argoverse 2 motion-forecasting reader: scenario Parquet + log map JSON -> :class:`Scenario`.
+
+Layout (exactly as the downloaded dataset)::
+
+    <split>/<scenario_id>/scenario_<scenario_id>.parquet
+    <split>/<scenario_id>/log_map_archive_<scenario_id>.json      (optional here)
+
+Why not the ``av2`` package: its ``load_argoverse_scenario_parquet`` builds one Python
+``ObjectState`` per agent per time step (~6k objects per scenario, ~1.5 billion for the train
+split) and pulls in heavy dependencies (av2 -> pyproj, opencv, rich, ...). This module reads the
+Parquet columns with pyarrow and scatters them into dense ``[N, T]`` numpy arrays with index
+arithmetic only -- no per-row Python loops -- so a single core reads hundreds of scenarios per
+second, and :func:`iter_av2_scenarios` spreads folders over a process pool.
+
+Only the per-row state columns are required (``track_id, object_type, object_category, timestep,
+position_x, position_y, heading, velocity_x, velocity_y``). ``scenario_id``, ``city``,
+``num_timestamps`` and ``observed`` are used when present (fallbacks: folder name, ``""``,
+``max(timestep) + 1``) and type-checked; the remaining metadata columns are not read.
+
+Every problem with the input raises a :class:`storage.errors.DataError` subclass whose message
+starts with the offending file's path.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+from collections import deque
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from storage import errors as _errors
+from storage.errors import CorruptFileError, DataError, EmptyInputError, NotFoundError, SchemaError
+from storage.errors import ValueRangeError
+from storage.scenario import AGENT_TYPE_CODE, LANE_TYPE_BY_NAME, AgentType, LaneType, Scenario, VectorMap
+
+__all__ = [
+    "AV2_NUM_OBSERVED",
+    "AV2_SAMPLE_RATE_HZ",
+    "iter_av2_scenarios",
+    "list_av2_scenarios",
+    "parse_av2_map",
+    "read_av2_scenario",
+]
+
+AV2_NUM_OBSERVED = 50  # 5 s observed at 10 Hz
+AV2_SAMPLE_RATE_HZ = 10.0
+
+_UNKNOWN_CODE = AGENT_TYPE_CODE[AgentType.UNKNOWN.value]
+
+_FLOAT_COLS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+_INT_COLS = ("object_category", "timestep")
+_STR_COLS = ("track_id", "object_type")
+_REQUIRED = _STR_COLS + _INT_COLS + _FLOAT_COLS
+_OPTIONAL = ("scenario_id", "city", "num_timestamps", "observed")
+
+
+# ------------------------------------------------------------------------------------------------
+# Scenario Parquet
+# ------------------------------------------------------------------------------------------------
+def _is_str(t: pa.DataType) -> bool:
+    if pa.types.is_dictionary(t):
+        t = t.value_type
+    is_view = getattr(pa.types, "is_string_view", lambda _t: False)
+    return pa.types.is_string(t) or pa.types.is_large_string(t) or is_view(t)
+
+
+def _is_num(t: pa.DataType) -> bool:
+    return pa.types.is_floating(t) or pa.types.is_integer(t)
+
+
+def _check_schema(path: Path, schema: pa.Schema) -> list[str]:
+    names = set(schema.names)
+    for col in _REQUIRED:
+        if col not in names:
+            raise SchemaError(path, f"missing column {col!r} (columns: {', '.join(schema.names)})", col)
+    for col in _OPTIONAL + _REQUIRED:
+        if col not in names:
+            continue
+        t = schema.field(col).type
+        if col in _FLOAT_COLS:
+            ok = _is_num(t)
+            want = "a numeric type"
+        elif col in _INT_COLS or col == "num_timestamps":
+            ok = pa.types.is_integer(t)
+            want = "an integer type"
+        elif col == "track_id":
+            ok = _is_str(t) or pa.types.is_integer(t)
+            want = "string (or integer)"
+        elif col == "observed":
+            ok = pa.types.is_boolean(t)
+            want = "bool"
+        else:
+            ok = _is_str(t)
+            want = "string"
+        if not ok:
+            raise SchemaError(path, f"column {col!r} has type {t}, expected {want}", col)
+    return [c for c in _REQUIRED + _OPTIONAL if c in names]
+
+
+def _find_parquet(scenario_dir: Path) -> Path:
+    exact = scenario_dir / f"scenario_{scenario_dir.name}.parquet"
+    if exact.is_file():
+        return exact
+    cands = sorted(scenario_dir.glob("scenario_*.parquet"))
+    if len(cands) == 1:
+        return cands[0]
+    if not cands:
+        raise NotFoundError(scenario_dir, "no scenario_<id>.parquet in this folder")
+    raise SchemaError(scenario_dir, f"{len(cands)} scenario_*.parquet files in one folder, expected 1")
+
+
+def _find_map(scenario_dir: Path) -> Path | None:
+    exact = scenario_dir / f"log_map_archive_{scenario_dir.name}.json"
+    if exact.is_file():
+        return exact
+    cands = sorted(scenario_dir.glob("log_map_archive_*.json"))
+    return cands[0] if cands else None
+
+
+def _read_table(path: Path, columns_of: Callable[[pa.Schema], list[str]]) -> pa.Table:
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise NotFoundError(path, f"cannot stat file: {e.strerror or e}") from None
+    if size == 0:
+        raise EmptyInputError(path, "file is empty (0 bytes)")
+    try:
+        pf = pq.ParquetFile(path)
+    except (pa.ArrowException, OSError, ValueError) as e:
+        raise CorruptFileError(path, f"not a readable Parquet file ({type(e).__name__}: {e})") from None
+    cols = columns_of(pf.schema_arrow)
+    try:
+        return pf.read(columns=cols, use_threads=False)
+    except (pa.ArrowException, OSError, ValueError) as e:
+        raise CorruptFileError(path, f"cannot decode Parquet data ({type(e).__name__}: {e})") from None
+
+
+def _np(col: pa.ChunkedArray, path: Path, name: str, dtype) -> np.ndarray:
+    if col.null_count:
+        raise ValueRangeError(path, f"{col.null_count} null value(s) in column {name!r}", name)
+    return col.to_numpy().astype(dtype, copy=False)
+
+
+def _single_str(table: pa.Table, name: str, path: Path, default: str) -> str:
+    if name not in table.column_names:
+        return default
+    col = table.column(name)
+    if col.null_count == len(col):
+        return default
+    uniq = pc.unique(col.combine_chunks().cast(pa.string()) if pa.types.is_dictionary(col.type) else col)
+    uniq = [u for u in uniq.to_pylist() if u is not None]
+    if len(uniq) > 1:
+        raise ValueRangeError(path, f"column {name!r} holds {len(uniq)} different values in one scenario "
+                                    f"({uniq[:3]}...)", name)
+    return str(uniq[0]) if uniq else default
+
+
+def read_av2_scenario(scenario_dir: Path, *, with_map: bool = True) -> Scenario:
+    """Read one Argoverse 2 scenario folder (``<id>/scenario_<id>.parquet`` + optional map JSON).
+
+    Returns a validated :class:`Scenario` with dense ``[N, T]`` arrays (T = ``num_timestamps``,
+    110 for AV2), ``num_observed=50`` and ``sample_rate_hz=10``. Tracks keep the order in which
+    they first appear in the Parquet file. ``map`` is ``None`` when the folder has no
+    ``log_map_archive_*.json`` (or ``with_map=False``).
+    """
+    scenario_dir = Path(scenario_dir)
+    if not scenario_dir.exists():
+        raise NotFoundError(scenario_dir, "scenario folder does not exist")
+    if scenario_dir.is_file():  # tolerate being handed the parquet itself
+        path, scenario_dir = scenario_dir, scenario_dir.parent
+    else:
+        path = _find_parquet(scenario_dir)
+
+    table = _read_table(path, lambda s: _check_schema(path, s))
+    n_rows = table.num_rows
+    if n_rows == 0:
+        raise EmptyInputError(path, "Parquet file has no rows")
+
+    # -- tracks: dictionary-encode in first-appearance order (C++, no Python loop) -------------
+    tid_col = table.column("track_id")
+    if tid_col.null_count:
+        raise ValueRangeError(path, f"{tid_col.null_count} null value(s) in column 'track_id'", "track_id")
+    tid_arr = tid_col.combine_chunks()
+    if pa.types.is_dictionary(tid_arr.type):
+        tid_arr = tid_arr.cast(tid_arr.type.value_type)
+    if pa.types.is_integer(tid_arr.type):
+        tid_arr = tid_arr.cast(pa.string())
+    enc = pc.dictionary_encode(tid_arr)
+    track_code = enc.indices.to_numpy().astype(np.int64)
+    track_ids = np.array(enc.dictionary.to_pylist(), dtype=object)
+    n = len(track_ids)
+
+    # -- time ---------------------------------------------------------------------------------
+    ts = _np(table.column("timestep"), path, "timestep", np.int64)
+    ts_max, ts_min = int(ts.max()), int(ts.min())
+    if ts_min < 0:
+        raise ValueRangeError(path, f"negative timestep {ts_min}", "timestep")
+    t = ts_max + 1
+    if "num_timestamps" in table.column_names:
+        nt = _np(table.column("num_timestamps"), path, "num_timestamps", np.int64)
+        nt_max = int(nt.max())
+        if int(nt.min()) != nt_max:
+            raise ValueRangeError(path, "num_timestamps is not constant", "num_timestamps")
+        if nt_max < t:
+            raise ValueRangeError(path, f"timestep {ts_max} >= num_timestamps {nt_max}", "timestep")
+        t = nt_max
+    if t > 100_000:
+        raise ValueRangeError(path, f"implausible number of time steps {t}", "timestep")
+
+    # -- scatter rows into [N, T] --------------------------------------------------------------
+    flat = track_code * t + ts
+    counts = np.bincount(flat, minlength=n * t)
+    if counts.max() > 1:
+        bad = int(np.flatnonzero(counts > 1)[0])
+        raise ValueRangeError(
+            path,
+            f"{int((counts > 1).sum())} duplicated (track_id, timestep) pair(s), first: "
+            f"track {track_ids[bad // t]!r} timestep {bad % t}",
+            "track_id,timestep",
+        )
+    valid = (counts == 1).reshape(n, t)
+
+    vals = {}
+    for name in _FLOAT_COLS:
+        v = _np(table.column(name), path, name, np.float64)
+        finite = np.isfinite(v)
+        if not finite.all():
+            i = int(np.flatnonzero(~finite)[0])
+            raise ValueRangeError(
+                path,
+                f"{int((~finite).sum())} NaN/inf value(s) in {name!r}, first: track "
+                f"{track_ids[track_code[i]]!r} timestep {int(ts[i])}",
+                name,
+            )
+        vals[name] = v
+
+    positions = np.zeros((n * t, 2), np.float64)
+    positions[flat, 0] = vals["position_x"]
+    positions[flat, 1] = vals["position_y"]
+    velocities = np.zeros((n * t, 2), np.float64)
+    velocities[flat, 0] = vals["velocity_x"]
+    velocities[flat, 1] = vals["velocity_y"]
+    headings = np.zeros(n * t, np.float64)
+    headings[flat] = vals["heading"]
+
+    # -- per-track attributes (first row of each track; must be constant per track) -----------
+    first_row = np.full(n, n_rows, np.int64)
+    np.minimum.at(first_row, track_code, np.arange(n_rows, dtype=np.int64))
+
+    cat_rows = _np(table.column("object_category"), path, "object_category", np.int64)
+    if cat_rows.min() < 0 or cat_rows.max() > 3:
+        raise ValueRangeError(path, f"object_category outside 0..3 (min {cat_rows.min()}, max "
+                                    f"{cat_rows.max()})", "object_category")
+    category = cat_rows[first_row]
+    if not np.array_equal(category[track_code], cat_rows):
+        raise ValueRangeError(path, "object_category changes within a track", "object_category")
+
+    ot_col = table.column("object_type")
+    if ot_col.null_count:
+        raise ValueRangeError(path, f"{ot_col.null_count} null value(s) in column 'object_type'",
+                              "object_type")
+    ot_arr = ot_col.combine_chunks()
+    ot_enc = ot_arr if pa.types.is_dictionary(ot_arr.type) else pc.dictionary_encode(ot_arr)
+    lut = np.array([AGENT_TYPE_CODE.get(str(s).lower(), _UNKNOWN_CODE)
+                    for s in ot_enc.dictionary.to_pylist()] or [_UNKNOWN_CODE], np.int64)
+    type_rows = lut[ot_enc.indices.to_numpy().astype(np.int64)]
+    agent_type = type_rows[first_row]
+    if not np.array_equal(agent_type[track_code], type_rows):
+        raise ValueRangeError(path, "object_type changes within a track", "object_type")
+
+    folder_id = scenario_dir.name
+    scenario_id = _single_str(table, "scenario_id", path, folder_id)
+    city = _single_str(table, "city", path, "")
+
+    vmap = None
+    if with_map:
+        map_path = _find_map(scenario_dir)
+        if map_path is not None:
+            vmap = parse_av2_map(map_path)
+
+    scen = Scenario(
+        scenario_id=scenario_id,
+        track_ids=track_ids,
+        agent_type=agent_type.astype(np.int8),
+        category=category.astype(np.int8),
+        positions=positions.reshape(n, t, 2),
+        valid=valid,
+        num_observed=AV2_NUM_OBSERVED,
+        sample_rate_hz=AV2_SAMPLE_RATE_HZ,
+        headings=headings.reshape(n, t),
+        velocities=velocities.reshape(n, t, 2),
+        map=vmap,
+        source="av2",
+        city=city,
+    )
+    try:
+        return scen.validate(where=str(path))
+    except DataError:
+        raise
+    except Exception as e:  # pragma: no cover - validate only raises DataError today
+        raise ValueRangeError(path, f"invalid scenario ({type(e).__name__}: {e})") from None
+
+
+# ------------------------------------------------------------------------------------------------
+# Map JSON
+# ------------------------------------------------------------------------------------------------
+def _points(path: Path, pts, what: str) -> np.ndarray:
+    if not isinstance(pts, list) or not pts:
+        raise SchemaError(path, f"{what} must be a non-empty list of {{x, y, z}} points", what)
+    try:
+        arr = np.array([(p["x"], p["y"]) for p in pts], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as e:
+        raise SchemaError(path, f"{what}: points need numeric 'x' and 'y' ({type(e).__name__}: {e})",
+                          what) from None
+    if not np.isfinite(arr).all():
+        raise ValueRangeError(path, f"{what}: NaN/inf coordinates", what)
+    return arr
+
+
+def _records(path: Path, obj, key: str) -> list[tuple[int, dict]]:
+    if isinstance(obj, dict):
+        items = list(obj.items())
+    elif isinstance(obj, list):
+        items = [(None, v) for v in obj]
+    else:
+        raise SchemaError(path, f"{key!r} must be an object keyed by id (or a list)", key)
+    out = []
+    for k, rec in items:
+        if not isinstance(rec, dict):
+            raise SchemaError(path, f"{key}[{k}] is not an object", key)
+        rid = rec.get("id", k)
+        try:
+            rid = int(rid)
+        except (TypeError, ValueError):
+            raise SchemaError(path, f"{key}[{k}] has no integer 'id'", f"{key}.id") from None
+        out.append((rid, rec))
+    out.sort(key=lambda kv: kv[0])
+    return out
+
+
+def parse_av2_map(json_path: Path) -> VectorMap:
+    """Parse an Argoverse 2 ``log_map_archive_*.json`` into a :class:`VectorMap`.
+
+    Lanes: ``lane_segments[*].centerline`` (x, y; z dropped), sorted by lane id, with
+    ``is_intersection`` and ``lane_type`` (VEHICLE / BIKE / BUS; anything else -> UNKNOWN).
+    Pedestrian crossings: the polygon ``edge1 + reversed(edge2)``, sorted by id.
+    """
+    json_path = Path(json_path)
+    try:
+        with open(json_path, "rb") as f:
+            raw = f.read()
+    except FileNotFoundError:
+        raise NotFoundError(json_path, "map file does not exist") from None
+    except OSError as e:
+        raise CorruptFileError(json_path, f"cannot read map file: {e.strerror or e}") from None
+    if not raw.strip():
+        raise EmptyInputError(json_path, "map file is empty")
+    try:
+        doc = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CorruptFileError(json_path, f"map is not valid JSON ({e})") from None
+    if not isinstance(doc, dict):
+        raise SchemaError(json_path, "map JSON must be an object with 'lane_segments'", "lane_segments")
+    if "lane_segments" not in doc:
+        raise SchemaError(json_path, "map JSON has no 'lane_segments'", "lane_segments")
+
+    lanes, lane_ids, inter, ltype = [], [], [], []
+    for lid, rec in _records(json_path, doc["lane_segments"], "lane_segments"):
+        if "centerline" not in rec:
+            raise SchemaError(json_path, f"lane segment {lid} has no 'centerline'", "centerline")
+        lanes.append(_points(json_path, rec["centerline"], f"lane_segments[{lid}].centerline"))
+        lane_ids.append(lid)
+        inter.append(bool(rec.get("is_intersection", False)))
+        lt = LANE_TYPE_BY_NAME.get(str(rec.get("lane_type", "")).upper(), LaneType.UNKNOWN)
+        if lt not in (LaneType.VEHICLE, LaneType.BIKE, LaneType.BUS):
+            lt = LaneType.UNKNOWN
+        ltype.append(int(lt))
+
+    crossings, crossing_ids = [], []
+    pcs = doc.get("pedestrian_crossings") or {}
+    for cid, rec in _records(json_path, pcs, "pedestrian_crossings"):
+        if "edge1" not in rec or "edge2" not in rec:
+            raise SchemaError(json_path, f"pedestrian crossing {cid} needs 'edge1' and 'edge2'",
+                              "pedestrian_crossings")
+        e1 = _points(json_path, rec["edge1"], f"pedestrian_crossings[{cid}].edge1")
+        e2 = _points(json_path, rec["edge2"], f"pedestrian_crossings[{cid}].edge2")
+        crossings.append(np.concatenate([e1, e2[::-1]], axis=0))
+        crossing_ids.append(cid)
+
+    return VectorMap.from_polylines(
+        lanes,
+        lane_ids=np.array(lane_ids, np.int64),
+        is_intersection=np.array(inter, bool),
+        lane_type=np.array(ltype, np.int8),
+        crossings=crossings,
+        crossing_ids=np.array(crossing_ids, np.int64),
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Splits
+# ------------------------------------------------------------------------------------------------
+def _has_parquet(d: str, name: str) -> bool:
+    if os.path.isfile(os.path.join(d, f"scenario_{name}.parquet")):
+        return True
+    try:
+        with os.scandir(d) as it:
+            return any(e.name.startswith("scenario_") and e.name.endswith(".parquet") for e in it)
+    except OSError:
+        return False
+
+
+def list_av2_scenarios(src: Path) -> list[Path]:
+    """Scenario folders under ``src`` (a split folder ``<split>/<id>/...`` or one scenario folder),
+    sorted by folder name. Subfolders without a ``scenario_*.parquet`` are ignored."""
+    src = Path(src)
+    if not src.exists():
+        raise NotFoundError(src, "path does not exist")
+    if src.is_file():
+        if src.suffix == ".parquet":
+            return [src.parent]
+        raise EmptyInputError(src, "not an Argoverse 2 scenario folder or split folder")
+    if _has_parquet(str(src), src.name):
+        return [src]
+    with os.scandir(src) as it:
+        subdirs = sorted(e.name for e in it if e.is_dir() and not e.name.startswith("."))
+    out = [src / name for name in subdirs if _has_parquet(os.path.join(src, name), name)]
+    if not out:
+        raise EmptyInputError(src, "no Argoverse 2 scenario folders (<id>/scenario_<id>.parquet) found")
+    return out
+
+
+# DataError subclasses do not survive pickling (their __init__ takes (path, problem, field) but
+# Exception pickles self.args = (message,)), so workers ship them back as plain tuples.
+def _read_chunk(paths: list[str]) -> tuple[list[Scenario], tuple | None]:
+    out: list[Scenario] = []
+    for p in paths:
+        try:
+            out.append(read_av2_scenario(Path(p)))
+        except DataError as e:
+            return out, (type(e).__name__, e.path, e.problem, e.field)
+    return out, None
+
+
+def _reraise(err: tuple) -> None:
+    cls_name, path, problem, field = err
+    cls = getattr(_errors, cls_name, DataError)
+    if not (isinstance(cls, type) and issubclass(cls, DataError)):
+        cls = DataError
+    raise cls(path, problem, field)
+
+
+def _iter_parallel(paths: list[Path], workers: int, chunksize: int | None) -> Iterator[Scenario]:
+    if chunksize is None:
+        chunksize = max(1, min(32, math.ceil(len(paths) / (workers * 8))))
+    chunks = [[str(p) for p in paths[i : i + chunksize]] for i in range(0, len(paths), chunksize)]
+    ctx = multiprocessing.get_context("spawn")
+    max_in_flight = 2 * workers  # bounded: a slow consumer never lets results pile up in memory
+    with ctx.Pool(processes=workers) as pool:
+        pending: deque = deque()
+        nxt = 0
+        while nxt < len(chunks) or pending:
+            while nxt < len(chunks) and len(pending) < max_in_flight:
+                pending.append(pool.apply_async(_read_chunk, (chunks[nxt],)))
+                nxt += 1
+            scens, err = pending.popleft().get()
+            yield from scens
+            if err is not None:
+                _reraise(err)
+
+
+def iter_av2_scenarios(src: Path, workers: int = 1, chunksize: int | None = None) -> Iterator[Scenario]:
+    """Stream the scenarios under ``src`` in sorted folder order.
+
+    ``workers > 1`` reads in a spawn-context process pool, ``chunksize`` folders per task, with at
+    most ``2 * workers`` tasks in flight (results are handed over in order and never accumulate
+    beyond that window). The folder list is built eagerly, so a bad ``src`` raises at call time.
+    """
+    paths = list_av2_scenarios(src)
+    if workers is None or workers <= 1 or len(paths) == 1:
+        return (read_av2_scenario(p) for p in paths)
+    return _iter_parallel(paths, int(workers), chunksize)
