@@ -96,6 +96,58 @@ def inspect(path: Path = typer.Argument(..., help="A shard (*.tracks.parquet) or
 
 
 @app.command()
+def train(
+    data: list[Path] = typer.Option(..., "--data", help="Corpus directory (repeatable)."),
+    head: str = typer.Option("evidential", "--head", help="laplace, evidential-reg or evidential."),
+    out: Path = typer.Option(..., "--out", help="Run directory (model.pt, last.pt, config.json, history.json)."),
+    epochs: int = typer.Option(64, "--epochs"),
+    batch_size: int = typer.Option(32, "--batch-size"),
+    lr: float = typer.Option(5e-4, "--lr"),
+    embed_dim: int = typer.Option(64, "--embed-dim"),
+    modes: int = typer.Option(6, "--modes", help="K trajectories per agent."),
+    seed: int = typer.Option(0, "--seed"),
+    patience: int = typer.Option(10, "--patience", help="Early stopping patience (epochs)."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint's weights."),
+    subset: Optional[Path] = typer.Option(None, "--subset", help="Scenario ids to train on (Parquet/JSON/text)."),
+    val: Optional[list[Path]] = typer.Option(None, "--val", help="Validation corpus (default: seeded 10% of --data)."),
+    ensemble: int = typer.Option(0, "--ensemble", help="Train N differently seeded members."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run from last.pt."),
+    lambda1: Optional[float] = typer.Option(None, "--lambda1", help="NIG evidence-regulariser weight."),
+    lambda3: Optional[float] = typer.Option(None, "--lambda3", help="Dirichlet KL weight."),
+) -> None:
+    """Train a predictor; prints the run summary as JSON."""
+    from curator.train import LossConfig, TrainConfig, read_subset, train as run_train, train_ensemble
+
+    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, patience=patience)
+    loss_kw = {k: v for k, v in (("lambda1", lambda1), ("lambda3", lambda3)) if v is not None}
+    kw = dict(head=head, config=cfg, model_overrides={"embed_dim": embed_dim, "num_modes": modes},
+              loss_config=LossConfig(**loss_kw), init=init, subset=read_subset(subset) if subset else None,
+              val=val or None)
+    data_arg = data[0] if len(data) == 1 else data
+    if ensemble > 0:
+        res = train_ensemble(ensemble, data_arg, out, **kw)
+    else:
+        res = run_train(data_arg, out, resume=resume, **kw)
+    typer.echo(f"parameters: {res.parameters}", err=True)
+    _print_json({"run_dir": str(res.run_dir), "model": str(res.model_path), "parameters": res.parameters,
+                 "num_train": res.num_train, "num_val": res.num_val, "best": res.best,
+                 "epochs_run": len(res.history), "members": [str(m) for m in res.members]})
+
+
+@app.command()
+def predict(
+    model: Path = typer.Option(..., "--model", help="Checkpoint (model.pt) or run directory."),
+    data: Path = typer.Option(..., "--data", help="Corpus directory or shard."),
+    out: Path = typer.Option(..., "--out", help="Parquet file to write."),
+    batch_size: int = typer.Option(32, "--batch-size"),
+) -> None:
+    """Write per-agent predictions (K world-frame modes, probabilities) and uncertainties to Parquet."""
+    from curator.predict import predict as run_predict
+
+    _print_json(run_predict(model, data, out, batch_size=batch_size))
+
+
+@app.command()
 def demo(
     out: Path = typer.Option(Path("demo_out"), "--out", help="Where the demo writes its corpus and report."),
     scenarios: int = typer.Option(1000, "--scenarios", help="Synthetic scenarios to generate."),

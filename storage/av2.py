@@ -138,7 +138,9 @@ def _read_table(path: Path, columns_of: Callable[[pa.Schema], list[str]]) -> pa.
         raise CorruptFileError(path, f"not a readable Parquet file ({type(e).__name__}: {e})") from None
     cols = columns_of(pf.schema_arrow)
     try:
-        return pf.read(columns=cols, use_threads=False)
+        table = pf.read(columns=cols, use_threads=False)
+        table.validate(full=True)  # e.g. invalid UTF-8 in string columns (not checked on read)
+        return table
     except (pa.ArrowException, OSError, ValueError) as e:
         raise CorruptFileError(path, f"cannot decode Parquet data ({type(e).__name__}: {e})") from None
 
@@ -325,6 +327,21 @@ def _points(path: Path, pts, what: str) -> np.ndarray:
     return arr
 
 
+_CENTERLINE_PTS = 10  # av2.geometry.interpolate.NUM_CENTERLINE_INTERP_PTS
+
+
+def _resample(line: np.ndarray, k: int) -> np.ndarray:
+    """Resample a polyline to k points equally spaced in arc length."""
+    if len(line) == 1:
+        return np.repeat(line, k, axis=0)
+    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return np.repeat(line[:1], k, axis=0)
+    q = np.linspace(0.0, s[-1], k)
+    return np.stack([np.interp(q, s, line[:, 0]), np.interp(q, s, line[:, 1])], axis=1)
+
+
 def _records(path: Path, obj, key: str) -> list[tuple[int, dict]]:
     if isinstance(obj, dict):
         items = list(obj.items())
@@ -374,9 +391,18 @@ def parse_av2_map(json_path: Path) -> VectorMap:
 
     lanes, lane_ids, inter, ltype = [], [], [], []
     for lid, rec in _records(json_path, doc["lane_segments"], "lane_segments"):
-        if "centerline" not in rec:
-            raise SchemaError(json_path, f"lane segment {lid} has no 'centerline'", "centerline")
-        lanes.append(_points(json_path, rec["centerline"], f"lane_segments[{lid}].centerline"))
+        if "centerline" in rec:
+            lanes.append(_points(json_path, rec["centerline"], f"lane_segments[{lid}].centerline"))
+        elif "left_lane_boundary" in rec and "right_lane_boundary" in rec:
+            # Older static-map archives store only the boundaries; the av2 map API then derives the
+            # centerline as the midpoint of both boundaries resampled to 10 points. Do the same.
+            left = _points(json_path, rec["left_lane_boundary"], f"lane_segments[{lid}].left_lane_boundary")
+            right = _points(json_path, rec["right_lane_boundary"],
+                            f"lane_segments[{lid}].right_lane_boundary")
+            lanes.append(0.5 * (_resample(left, _CENTERLINE_PTS) + _resample(right, _CENTERLINE_PTS)))
+        else:
+            raise SchemaError(json_path, f"lane segment {lid} has no 'centerline' (nor lane boundaries)",
+                              "centerline")
         lane_ids.append(lid)
         inter.append(bool(rec.get("is_intersection", False)))
         lt = LANE_TYPE_BY_NAME.get(str(rec.get("lane_type", "")).upper(), LaneType.UNKNOWN)

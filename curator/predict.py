@@ -1,0 +1,126 @@
+"""Inference: scenarios -> per-agent predictions and uncertainties as Arrow tables.
+
+The same row builder is used by ``curator predict`` and (later) by the scoring pipeline, so a
+prediction file and a score file describe agents identically.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from model.checkpoint import LoadedModel, load_model
+from model.features import build_features, collate, to_world
+from model.metrics import agent_metrics
+from model.uncertainty import compute_uncertainty
+from storage.errors import DataError, EmptyInputError
+from storage.scenario import Scenario
+from storage.shards import iter_corpus
+
+
+def _chunks(it: Iterable[Scenario], n: int) -> Iterator[list[Scenario]]:
+    buf: list[Scenario] = []
+    for s in it:
+        buf.append(s)
+        if len(buf) == n:
+            yield buf
+            buf = []
+    if buf:
+        yield buf
+
+
+def check_horizon(lm: LoadedModel, scn: Scenario, where=None) -> None:
+    mc = lm.model_config
+    if (scn.num_observed, scn.num_future) != (mc.num_observed, mc.num_future):
+        raise DataError(where or scn.shard or scn.scenario_id,
+                        f"model {lm.path} expects {mc.num_observed}+{mc.num_future} steps, scenario "
+                        f"{scn.scenario_id} has {scn.num_observed}+{scn.num_future}")
+
+
+@torch.no_grad()
+def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: int = 32,
+                   include_modes: bool = True, scored_only: bool = False) -> Iterator[pa.Table]:
+    """One Arrow table per batch of scenes: one row per agent present at the last observed step."""
+    model = lm.model
+    k = lm.model_config.num_modes
+    for chunk in _chunks(scenarios, batch_size):
+        for s in chunk:
+            check_horizon(lm, s)
+        feats = [build_features(s, lm.feature_config) for s in chunk]
+        b = collate(feats)
+        out = model(b)
+        unc = compute_uncertainty(out)
+        present = b.obs_valid[:, -1]
+        keep = present & (b.scored if scored_only else torch.ones_like(present))
+        idx = torch.nonzero(keep).squeeze(-1)
+        if idx.numel() == 0:
+            continue
+        scn_of = b.batch[idx].numpy()
+        agent_idx = b.agent_index[idx].numpy()
+        sids = np.asarray(b.scenario_ids, dtype=object)[scn_of]
+        track_ids = np.array([chunk[s].track_ids[a] for s, a in zip(scn_of, agent_idx)], dtype=object).astype(str)
+        behaviour = np.array([(chunk[s].behaviour[a] if chunk[s].behaviour is not None else "")
+                              for s, a in zip(scn_of, agent_idx)], dtype=object).astype(str)
+        cols: dict[str, pa.Array] = {
+            "scenario_id": pa.array(sids.astype(str)),
+            "track_id": pa.array(track_ids),
+            "agent_index": pa.array(agent_idx.astype(np.int32)),
+            "shard": pa.array([chunk[s].shard for s in scn_of]),
+            "scored": pa.array(b.scored[idx].numpy()),
+            "focal": pa.array(b.focal[idx].numpy()),
+            "agent_type": pa.array(b.agent_type[idx].numpy().astype(np.int8)),
+            "behaviour": pa.array(behaviour),
+            "u_agent": pa.array(unc.u_agent[idx].numpy().astype(np.float64)),
+            "u_agent_prob": pa.array(unc.u_agent_prob[idx].numpy().astype(np.float64)),
+            "aleatoric": pa.array(unc.aleatoric_mean[idx].numpy().astype(np.float64)),
+            "epistemic": pa.array(unc.epistemic_mean[idx].numpy().astype(np.float64)),
+            "u_cls": pa.array(unc.u_cls[idx].numpy().astype(np.float64)),
+            "mode_probs": pa.FixedSizeListArray.from_arrays(pa.array(out.pi[idx].numpy().astype(np.float32).ravel()), k),
+        }
+        yv = b.y_valid[idx]
+        has_gt = yv.any(-1)
+        m = agent_metrics(out.loc[idx], b.y[idx], yv, out.pi[idx])
+        for name in ("minADE", "minFDE", "wADE", "wFDE"):
+            vals = np.where(has_gt.numpy(), m[name], np.nan)
+            cols[name] = pa.array(vals, mask=~has_gt.numpy())
+        if include_modes:
+            world = to_world(out.loc, b)[idx.numpy()].astype(np.float32)  # [n, K, T, 2]
+            t = world.shape[2]
+            cols["modes_world"] = pa.FixedSizeListArray.from_arrays(pa.array(world.ravel()), k * t * 2)
+        yield pa.table(cols)
+
+
+def predict(model_path: Path, data: Path, out_file: Path, batch_size: int = 32) -> dict:
+    """``curator predict``: write predictions + uncertainties for every agent of a corpus (Parquet)."""
+    lm = load_model(model_path)
+    out_file = Path(out_file)
+    out_file.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out_file.name}.", suffix=".tmp", dir=out_file.parent)
+    os.close(fd)
+    rows = 0
+    writer = None
+    try:
+        for table in predict_tables(lm, iter_corpus(data), batch_size=batch_size):
+            if writer is None:
+                md = {b"curator.model": str(lm.path).encode(),
+                      b"curator.modes_shape": f"K={lm.model_config.num_modes},T={lm.model_config.num_future},2".encode()}
+                writer = pq.ParquetWriter(tmp, table.schema.with_metadata(md), compression="zstd")
+            writer.write_table(table.replace_schema_metadata(writer.schema.metadata))
+            rows += table.num_rows
+        if writer is None:
+            raise EmptyInputError(data, "no agents to predict")
+        writer.close()
+        os.replace(tmp, out_file)
+    except BaseException:
+        if writer is not None:
+            writer.close()
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return {"out": str(out_file), "agents": rows, "model": str(lm.path), "head": lm.head}

@@ -1,0 +1,393 @@
+"""Training: AdamW with HiVT's weight-decay groups, cosine schedule, early stopping, checkpoints,
+resume, warm start from another checkpoint, subsets by scenario id, ensembles.
+
+A run directory holds ``model.pt`` (best weights + full config + history; what everything else
+loads), ``last.pt`` (weights + optimizer/scheduler/RNG state, for ``--resume``), ``config.json``
+and ``history.json`` (human-readable).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import random
+import sys
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import torch
+from torch import nn
+
+from model.checkpoint import load_model, read_checkpoint, save_checkpoint
+from model.decoder import HEADS
+from model.features import Batch, FeatureConfig, SceneFeatures, build_features, collate
+from model.hivt import HiVT, ModelConfig
+from model.losses import LossConfig, TrajectoryLoss
+from model.metrics import agent_metrics
+from storage.errors import DataError, EmptyInputError, SchemaError
+from storage.shards import atomic_write_json, iter_corpus
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 64
+    batch_size: int = 32
+    lr: float = 5e-4
+    weight_decay: float = 1e-4
+    patience: int = 10  # early stopping: epochs without improvement ...
+    min_delta: float = 1e-3  # ... of at least this much in the monitored metric
+    monitor: str = "minFDE"  # validation metric (lower is better)
+    grad_clip: float = 10.0  # safety net for the evidential losses; HiVT itself does not clip
+    seed: int = 0
+    val_fraction: float = 0.1
+    threads: int = 2
+    eval_batch_size: int = 64
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    model_path: Path
+    history: list[dict]
+    best: dict
+    num_train: int
+    num_val: int
+    parameters: int
+    members: list[Path] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------------------------
+# data
+# ---------------------------------------------------------------------------------------------
+def read_subset(path: Path) -> list[str]:
+    """Scenario ids from a Parquet id list (``scenario_id`` column), a JSON list / manifest, or text."""
+    path = Path(path)
+    if not path.exists():
+        raise DataError(path, "subset file does not exist")
+    if path.suffix == ".parquet":
+        try:
+            t = pq.read_table(path, columns=["scenario_id"])
+        except Exception as exc:
+            raise SchemaError(path, f"expected a Parquet file with a scenario_id column ({exc})", "scenario_id")
+        return [str(x) for x in t.column("scenario_id").to_pylist()]
+    text = path.read_text()
+    if path.suffix == ".json":
+        try:
+            obj = json.loads(text)
+        except ValueError as exc:
+            raise DataError(path, f"subset JSON does not parse ({exc})") from None
+        if isinstance(obj, dict):
+            obj = obj.get("selected_ids", obj.get("ids", obj.get("scenario_ids")))
+        if not isinstance(obj, list):
+            raise SchemaError(path, "expected a list of scenario ids (or an object with selected_ids)")
+        return [str(x) for x in obj]
+    return [line.strip() for line in text.splitlines() if line.strip()]
+
+
+def load_scene_features(data: Path | Iterable[Path], cfg: FeatureConfig, ids: set[str] | None = None,
+                        progress: bool = False) -> list[SceneFeatures]:
+    """Build features for every scenario of one or more corpora (optionally only ``ids``)."""
+    paths = [data] if isinstance(data, (str, Path)) else list(data)
+    out: list[SceneFeatures] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(desc="features", unit="scn", file=sys.stderr, dynamic_ncols=True)
+    for p in paths:
+        for scn in iter_corpus(Path(p)):
+            if ids is not None and scn.scenario_id not in ids:
+                continue
+            out.append(build_features(scn, cfg))
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    return out
+
+
+def split_train_val(items: list[SceneFeatures], fraction: float, seed: int) -> tuple[list, list]:
+    """Seeded hold-out by scenario (a permutation of the sorted ids, so order of reading is irrelevant)."""
+    order = sorted(range(len(items)), key=lambda i: items[i].scenario_id)
+    rng = np.random.default_rng(seed)
+    perm = [order[i] for i in rng.permutation(len(order))]
+    n_val = max(1, int(round(fraction * len(items)))) if len(items) > 1 else 0
+    val_idx = set(perm[:n_val])
+    train = [items[i] for i in order if i not in val_idx]
+    val = [items[i] for i in order if i in val_idx]
+    return train, val
+
+
+def data_hash(items: list[SceneFeatures]) -> str:
+    h = hashlib.sha256()
+    for sid in sorted(it.scenario_id for it in items):
+        h.update(sid.encode() + b"\n")
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# optimisation
+# ---------------------------------------------------------------------------------------------
+def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
+    """HiVT's grouping: decay Linear/attention/conv weights; no decay on biases, norms, embeddings
+    and free tokens (nn.Parameters owned directly by a module, e.g. BOS/CLS/padding tokens)."""
+    decay, no_decay = [], []
+    whitelist = (nn.Linear, nn.MultiheadAttention, nn.Conv1d, nn.GRU, nn.LSTM)
+    for mod in model.modules():
+        for name, p in mod.named_parameters(recurse=False):
+            if not p.requires_grad:
+                continue
+            if "bias" in name:
+                no_decay.append(p)
+            elif isinstance(mod, whitelist) and "weight" in name:
+                decay.append(p)
+            else:
+                no_decay.append(p)
+    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+def batches(items: list, batch_size: int, generator: torch.Generator | None = None) -> Iterable[list]:
+    idx = torch.randperm(len(items), generator=generator).tolist() if generator is not None else range(len(items))
+    idx = list(idx)
+    for i in range(0, len(idx), batch_size):
+        yield [items[j] for j in idx[i : i + batch_size]]
+
+
+@torch.no_grad()
+def evaluate_features(model: HiVT, items: list[SceneFeatures], batch_size: int = 64,
+                      scored_only: bool = True) -> dict[str, float]:
+    """minADE/minFDE/MR/wADE of the scored agents (or all agents with a full future)."""
+    model.eval()
+    acc: dict[str, list[np.ndarray]] = {}
+    for chunk in batches(items, batch_size):
+        b = collate(chunk)
+        out = model(b)
+        mask = b.y_valid.all(-1) & (b.scored if scored_only else torch.ones_like(b.scored))
+        if not mask.any():
+            continue
+        m = agent_metrics(out.loc[mask], b.y[mask], b.y_valid[mask], out.pi[mask])
+        for k in ("minADE", "minFDE", "wADE", "wFDE", "miss"):
+            acc.setdefault(k, []).append(m[k])
+    if not acc:
+        return {}
+    res = {k: float(np.concatenate(v).mean()) for k, v in acc.items()}
+    res["MR"] = res.pop("miss")
+    res["agents"] = int(sum(len(v) for v in acc["minADE"]))
+    return res
+
+
+# ---------------------------------------------------------------------------------------------
+# the training loop
+# ---------------------------------------------------------------------------------------------
+def _rng_state() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def _set_rng_state(s: dict) -> None:
+    torch.set_rng_state(s["torch"])
+    np.random.set_state(s["numpy"])
+    random.setstate(s["python"])
+
+
+def train(
+    data: Path | list[Path],
+    out: Path,
+    head: str = "evidential",
+    config: TrainConfig | None = None,
+    model_overrides: dict | None = None,
+    loss_config: LossConfig | None = None,
+    feature_config: FeatureConfig | None = None,
+    init: Path | None = None,
+    subset: list[str] | None = None,
+    val: Path | list[Path] | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    on_epoch: Callable[[dict], None] | None = None,
+    train_items: list[SceneFeatures] | None = None,
+    val_items: list[SceneFeatures] | None = None,
+    parent: str | None = None,
+) -> TrainResult:
+    """Train one model into run directory ``out``; see the module docstring for what it writes.
+
+    ``train_items``/``val_items`` let callers that already hold features (the experiment) skip
+    re-reading the corpus. ``on_epoch`` receives each epoch's history row (job progress, cancel).
+    """
+    cfg = config or TrainConfig()
+    if head not in HEADS:
+        raise DataError(None, f"unknown head {head!r}; choose one of {', '.join(HEADS)}", "head")
+    torch.set_num_threads(cfg.threads)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    init_payload = read_checkpoint(init) if init else None
+    fcfg = feature_config or (FeatureConfig(**init_payload["feature_config"]) if init_payload else FeatureConfig())
+
+    # -- data
+    ids = set(subset) if subset is not None else None
+    if train_items is None:
+        items = load_scene_features(data, fcfg, ids, progress=progress)
+        if ids is not None:
+            found = {it.scenario_id for it in items}
+            missing = ids - found
+            if missing:
+                raise DataError(data if isinstance(data, Path) else None,
+                                f"{len(missing)} subset ids not found in the data, e.g. {sorted(missing)[:3]}")
+        if val is not None:
+            train_items, val_items = items, load_scene_features(val, fcfg)
+        else:
+            train_items, val_items = split_train_val(items, cfg.val_fraction, cfg.seed)
+    elif val_items is None:
+        train_items, val_items = split_train_val(train_items, cfg.val_fraction, cfg.seed)
+    train_items = [it for it in train_items if it.y_valid.any()]
+    if not train_items:
+        raise EmptyInputError(data if isinstance(data, Path) else None, "no scenario with a supervised agent to train on")
+    t_obs, t_fut = train_items[0].num_observed, train_items[0].num_future
+
+    # -- model
+    seed_everything(cfg.seed)
+    if init_payload:
+        mcfg = ModelConfig.from_dict(init_payload["model_config"])
+        if (mcfg.num_observed, mcfg.num_future) != (t_obs, t_fut):
+            raise DataError(init, f"checkpoint horizon {mcfg.num_observed}+{mcfg.num_future} does not match the data "
+                                  f"({t_obs}+{t_fut})")
+        if mcfg.head != head:
+            raise DataError(init, f"checkpoint head {mcfg.head!r} differs from --head {head!r}")
+    else:
+        mcfg = ModelConfig(head=head, num_observed=t_obs, num_future=t_fut, **(model_overrides or {}))
+    model = HiVT(mcfg)
+    if init_payload:
+        model.load_state_dict(init_payload["state_dict"])
+    n_params = sum(p.numel() for p in model.parameters())
+    loss_fn = TrajectoryLoss(head, loss_config or LossConfig())
+    opt = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1), eta_min=0.0)
+    history: list[dict] = []
+    best = {"epoch": -1, cfg.monitor: math.inf}
+    bad_epochs = 0
+    start_epoch = 0
+    gen = torch.Generator().manual_seed(cfg.seed)
+    last_path, model_path = out / "last.pt", out / "model.pt"
+    meta_base = {
+        "train_config": cfg.to_dict(),
+        "loss_config": asdict(loss_fn.config),
+        "data": [str(p) for p in ([data] if isinstance(data, (str, Path)) else (data or []))],
+        "data_hash": data_hash(train_items),
+        "num_train": len(train_items),
+        "num_val": len(val_items),
+        "parent": parent or (str(init) if init else None),
+        "subset_size": len(subset) if subset is not None else None,
+        "parameters": n_params,
+    }
+    if resume and last_path.exists():
+        st = read_checkpoint(last_path)
+        ts = st["training_state"]
+        if ts.get("data_hash") != meta_base["data_hash"]:
+            raise DataError(last_path, "cannot resume: the training data differ from the interrupted run")
+        model.load_state_dict(st["state_dict"])
+        opt.load_state_dict(ts["optimizer"])
+        sched.load_state_dict(ts["scheduler"])
+        gen.set_state(ts["generator"])
+        _set_rng_state(ts["rng"])
+        history, best, bad_epochs, start_epoch = ts["history"], ts["best"], ts["bad_epochs"], ts["epoch"] + 1
+    atomic_write_json(out / "config.json", {"model": mcfg.to_dict(), "features": asdict(fcfg), **meta_base})
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        steps_per_epoch = math.ceil(len(train_items) / cfg.batch_size)
+        bar = tqdm(total=(cfg.epochs - start_epoch) * steps_per_epoch, desc=f"train {head}", unit="batch",
+                   file=sys.stderr, dynamic_ncols=True)
+    for epoch in range(start_epoch, cfg.epochs):
+        if bad_epochs >= cfg.patience:
+            break
+        model.train()
+        t0 = time.perf_counter()
+        sums: dict[str, float] = {}
+        n_batches = 0
+        for chunk in batches(train_items, cfg.batch_size, gen):
+            b: Batch = collate(chunk)
+            outp = model(b)
+            losses = loss_fn(outp, b.y, b.y_valid, epoch=epoch)
+            loss = losses["loss"]
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite loss at epoch {epoch}: {({k: float(v) for k, v in losses.items()})}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip:
+                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            for k in ("loss", "reg", "cls"):
+                sums[k] = sums.get(k, 0.0) + float(losses[k])
+            n_batches += 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(epoch=epoch, loss=f"{float(loss):.3f}")
+        sched.step()
+        train_time = time.perf_counter() - t0
+        row = {"epoch": epoch, **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()},
+               "lr": opt.param_groups[0]["lr"], "seconds": round(train_time, 3),
+               "train_scenes_per_s": round(len(train_items) / max(train_time, 1e-9), 2)}
+        val_metrics = evaluate_features(model, val_items, cfg.eval_batch_size) if val_items else {}
+        row.update({f"val_{k}": v for k, v in val_metrics.items()})
+        score = val_metrics.get(cfg.monitor, row["train_loss"])
+        improved = score < best[cfg.monitor] - cfg.min_delta
+        if improved:
+            best = {"epoch": epoch, cfg.monitor: score, **{f"val_{k}": v for k, v in val_metrics.items()}}
+            bad_epochs = 0
+        else:
+            bad_epochs += 1
+        row["best_epoch"] = best["epoch"]
+        history.append(row)
+        meta = {**meta_base, "history": history, "best": best}
+        if improved:
+            save_checkpoint(model_path, model, mcfg, fcfg, meta)
+        save_checkpoint(last_path, model, mcfg, fcfg, meta, training_state={
+            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "generator": gen.get_state(),
+            "rng": _rng_state(), "history": history, "best": best, "bad_epochs": bad_epochs, "epoch": epoch,
+            "data_hash": meta_base["data_hash"]})
+        atomic_write_json(out / "history.json", {"history": history, "best": best})
+        if on_epoch is not None:
+            on_epoch(row)
+    if bar is not None:
+        bar.close()
+    if not model_path.exists():  # no epoch ran (e.g. epochs=0): keep the initial weights
+        save_checkpoint(model_path, model, mcfg, fcfg, {**meta_base, "history": history, "best": best})
+    return TrainResult(run_dir=out, model_path=model_path, history=history, best=best, num_train=len(train_items),
+                       num_val=len(val_items), parameters=n_params)
+
+
+def train_ensemble(n: int, data, out: Path, head: str = "evidential", config: TrainConfig | None = None,
+                   **kw) -> TrainResult:
+    """N independently seeded members in ``out/member-<i>/``, plus ``out/ensemble.json``."""
+    cfg = config or TrainConfig()
+    members, results = [], []
+    for i in range(n):
+        mcfg = TrainConfig(**{**cfg.to_dict(), "seed": cfg.seed + 1000 * i})
+        r = train(data, Path(out) / f"member-{i}", head=head, config=mcfg, **kw)
+        members.append(r.model_path)
+        results.append(r)
+    atomic_write_json(Path(out) / "ensemble.json", {
+        "kind": "deep-ensemble", "head": head, "members": [str(p.relative_to(out)) for p in members],
+        "seeds": [cfg.seed + 1000 * i for i in range(n)]})
+    first = results[0]
+    return TrainResult(run_dir=Path(out), model_path=Path(out) / "ensemble.json", history=first.history,
+                       best=first.best, num_train=first.num_train, num_val=first.num_val,
+                       parameters=sum(r.parameters for r in results), members=members)
+
+
+__all__ = ["TrainConfig", "TrainResult", "train", "train_ensemble", "read_subset", "load_model",
+           "load_scene_features", "evaluate_features"]

@@ -1,0 +1,93 @@
+"""Checkpoints: one file holding weights + full configuration + training history.
+
+``load_model`` rebuilds the network from the stored configuration alone, so a checkpoint can be
+used without the training code path (scoring, the API, evaluation).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from model.features import FeatureConfig
+from model.hivt import HiVT, ModelConfig
+from storage.errors import CorruptFileError, NotFoundError
+
+FORMAT = "curator-checkpoint-v1"
+
+
+@dataclass
+class LoadedModel:
+    model: HiVT
+    model_config: ModelConfig
+    feature_config: FeatureConfig
+    meta: dict = field(default_factory=dict)  # history, train config, data hash, parent, ...
+    path: str = ""
+
+    @property
+    def head(self) -> str:
+        return self.model_config.head
+
+
+def save_checkpoint(path: Path, model: HiVT, model_config: ModelConfig, feature_config: FeatureConfig,
+                    meta: dict | None = None, training_state: dict | None = None) -> Path:
+    """Atomically write a checkpoint (temp file + rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": FORMAT,
+        "model_config": model_config.to_dict(),
+        "feature_config": asdict(feature_config),
+        "state_dict": model.state_dict(),
+        "meta": meta or {},
+    }
+    if training_state is not None:
+        payload["training_state"] = training_state
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def read_checkpoint(path: Path) -> dict:
+    path = Path(path)
+    if path.is_dir():
+        path = path / "model.pt"
+    if not path.exists():
+        raise NotFoundError(path, "checkpoint not found")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a broken file
+        raise CorruptFileError(path, f"not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CorruptFileError(path, f"not a {FORMAT} file")
+    payload["_path"] = str(path)
+    return payload
+
+
+def load_model(path: Path, dropout_at_inference: bool = False) -> LoadedModel:
+    """Rebuild the model from a checkpoint file (or a run directory holding ``model.pt``)."""
+    payload = read_checkpoint(path)
+    mcfg = ModelConfig.from_dict(payload["model_config"])
+    fcfg = FeatureConfig(**payload["feature_config"])
+    model = HiVT(mcfg)
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except RuntimeError as exc:
+        raise CorruptFileError(payload["_path"], f"weights do not match the stored configuration ({exc})") from None
+    model.eval()
+    if dropout_at_inference:
+        for m in model.modules():
+            if isinstance(m, torch.nn.Dropout):
+                m.train()
+    return LoadedModel(model=model, model_config=mcfg, feature_config=fcfg, meta=payload.get("meta", {}),
+                       path=payload["_path"])

@@ -1,0 +1,105 @@
+"""The ``curator`` command line, run as a real subprocess."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+CLI = [sys.executable, "-m", "curator.cli"]
+
+
+def run(*args, check=True):
+    proc = subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, timeout=600)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"curator {args} failed ({proc.returncode}): {proc.stderr}")
+    return proc
+
+
+def last_json(stdout: str) -> dict:
+    return json.loads(stdout[stdout.index("{"):])
+
+
+@pytest.mark.parametrize("sub", ["", "generate", "ingest", "inspect", "demo"])
+def test_help_on_every_subcommand(sub):
+    proc = run(*([sub] if sub else []), "--help")
+    assert "Usage" in proc.stdout
+
+
+def test_generate_is_byte_identical(tmp_path):
+    a = last_json(run("generate", "--out", tmp_path / "a", "--scenarios", 120, "--shards", 4, "--seed", 1).stdout)
+    run("generate", "--out", tmp_path / "b", "--scenarios", 120, "--shards", 4, "--seed", 1, "--workers", 1)
+    assert a["scenarios"] == 120 and a["shards"] == 4
+    files = sorted(p.name for p in (tmp_path / "a").iterdir())
+    assert len([f for f in files if f.endswith(".tracks.parquet")]) == 4
+    for f in files:
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+    run("generate", "--out", tmp_path / "c", "--scenarios", 120, "--shards", 4, "--seed", 2)
+    assert (tmp_path / "a/shard-00000.tracks.parquet").read_bytes() != (tmp_path / "c/shard-00000.tracks.parquet").read_bytes()
+    info = last_json(run("inspect", tmp_path / "a").stdout)
+    assert info["scenarios"] == 120 and info["steps"] == {"50+60@10Hz": 120}
+    assert sum(info["behaviours"].values()) == info["scored_agents"]
+    shard = last_json(run("inspect", tmp_path / "a" / "shard-00002.tracks.parquet").stdout)
+    assert shard["kind"] == "shard" and shard["scenarios"] == 30
+
+
+@pytest.mark.slow
+def test_generate_2000_twice_is_byte_identical(tmp_path):
+    for d in ("a", "b"):
+        run("generate", "--out", tmp_path / d, "--scenarios", 2000, "--shards", 4, "--seed", 1)
+    for p in sorted((tmp_path / "a").iterdir()):
+        assert p.read_bytes() == (tmp_path / "b" / p.name).read_bytes(), p.name
+
+
+def test_ingest_eth_ucy_zara1_counts(tmp_path, eth_ucy_dir):
+    out = last_json(run("ingest", "--format", "eth-ucy", "--src", eth_ucy_dir / "zara1/test", "--out", tmp_path / "z").stdout)
+    assert out["scored_agents"] == 2356
+    info = last_json(run("inspect", tmp_path / "z").stdout)
+    assert info["scored_agents"] == 2356 and info["steps"] == {"8+12@2.5Hz": info["scenarios"]}
+    assert info["with_map"] == 0
+    strict = last_json(run("ingest", "--format", "eth-ucy", "--src", eth_ucy_dir / "zara1/test", "--out",
+                           tmp_path / "z2", "--min-agents", 2).stdout)
+    assert strict["scored_agents"] == 2253
+
+
+def test_ingest_av2_sample(tmp_path, av2_val_dir):
+    out = last_json(run("ingest", "--format", "av2", "--src", av2_val_dir, "--out", tmp_path / "a").stdout)
+    assert out["scenarios"] == 1 and out["agents"] == 58
+    info = last_json(run("inspect", tmp_path / "a").stdout)
+    assert info["agents"] == 58 and info["with_map"] == 1 and info["steps"] == {"50+60@10Hz": 1}
+
+
+def _assert_clean_failure(proc, *needles):
+    assert proc.returncode == 2, proc.stderr
+    lines = [l for l in proc.stderr.strip().splitlines() if l.strip() and "it/s" not in l and "scn" not in l]
+    assert len(lines) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def test_bad_inputs_exit_2_with_one_line(tmp_path, eth_ucy_dir, av2_val_dir):
+    _assert_clean_failure(run("inspect", tmp_path / "missing", check=False), "missing")
+    (tmp_path / "empty").mkdir()
+    _assert_clean_failure(run("inspect", tmp_path / "empty", check=False), "no shards")
+    bad = tmp_path / "eth"
+    bad.mkdir()
+    (bad / "broken.txt").write_text("0\t1\t2.0\n10\t1\t2.0\t3.0\n")
+    proc = run("ingest", "--format", "eth-ucy", "--src", bad, "--out", tmp_path / "o1", check=False)
+    _assert_clean_failure(proc, "broken.txt")
+    assert not (tmp_path / "o1").exists()
+    av2 = tmp_path / "av2"
+    shutil.copytree(av2_val_dir, av2)
+    for js in av2.rglob("*.json"):
+        js.write_text("{ this is not json")
+    proc = run("ingest", "--format", "av2", "--src", av2, "--out", tmp_path / "o2", check=False)
+    _assert_clean_failure(proc, ".json")
+    assert not (tmp_path / "o2").exists()
+    _assert_clean_failure(run("ingest", "--format", "kitti", "--src", bad, "--out", tmp_path / "o3", check=False),
+                          "kitti")
+    _assert_clean_failure(run("generate", "--out", tmp_path / "g", "--scenarios", 0, check=False), "scenarios")
+    # an existing non-empty output is not clobbered
+    run("ingest", "--format", "eth-ucy", "--src", eth_ucy_dir / "zara1/test", "--out", tmp_path / "z")
+    proc = run("ingest", "--format", "eth-ucy", "--src", eth_ucy_dir / "zara1/test", "--out", tmp_path / "z", check=False)
+    _assert_clean_failure(proc, "--force")
