@@ -42,10 +42,11 @@ class TrainConfig:
     patience: int = 10  # early stopping: epochs without improvement ...
     min_delta: float = 1e-3  # ... of at least this much in the monitored metric
     monitor: str = "minFDE"  # validation metric (lower is better)
-    grad_clip: float = 10.0  # safety net for the evidential losses; HiVT itself does not clip
+    grad_clip: float = 10.0  # safety net for the evidential losses; HiVT itself does not clip (0 = off)
+    schedule: str = "cosine"  # "cosine" (HiVT) or "constant"
     seed: int = 0
     val_fraction: float = 0.1
-    threads: int = 2
+    threads: int | None = None  # torch intra-op threads; None leaves torch's setting
     eval_batch_size: int = 64
 
     def to_dict(self) -> dict:
@@ -229,7 +230,8 @@ def train(
     cfg = config or TrainConfig()
     if head not in HEADS:
         raise DataError(None, f"unknown head {head!r}; choose one of {', '.join(HEADS)}", "head")
-    torch.set_num_threads(cfg.threads)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     init_payload = read_checkpoint(init) if init else None
@@ -273,7 +275,12 @@ def train(
     n_params = sum(p.numel() for p in model.parameters())
     loss_fn = TrajectoryLoss(head, loss_config or LossConfig())
     opt = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1), eta_min=0.0)
+    if cfg.schedule == "cosine":
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1), eta_min=0.0)
+    elif cfg.schedule == "constant":
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    else:
+        raise DataError(None, f"unknown schedule {cfg.schedule!r} (cosine or constant)", "schedule")
     history: list[dict] = []
     best = {"epoch": -1, cfg.monitor: math.inf}
     bad_epochs = 0
@@ -331,7 +338,7 @@ def train(
                 nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
             for k in ("loss", "reg", "cls"):
-                sums[k] = sums.get(k, 0.0) + float(losses[k])
+                sums[k] = sums.get(k, 0.0) + float(losses[k].detach())
             n_batches += 1
             if bar is not None:
                 bar.update(1)

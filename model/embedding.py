@@ -21,6 +21,7 @@ memory:
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -40,6 +41,25 @@ def init_weights(m: nn.Module) -> None:
         nn.init.zeros_(m.bias)
     elif isinstance(m, nn.Embedding):
         nn.init.normal_(m.weight, mean=0.0, std=0.02)
+
+
+_MKLDNN_LINEAR = bool(getattr(torch.backends, "mkldnn", None) and torch.backends.mkldnn.is_available())
+
+
+def linear(x: Tensor, weight: Tensor, bias: Tensor | None, relu: bool = False) -> Tensor:
+    """``F.linear`` (optionally followed by ReLU). Without autograd, on CPU, it runs oneDNN's
+    fused linear (+ReLU) kernel, which is markedly faster than MKL for the narrow shapes of this
+    model (K = 6 .. 128, N = 64 .. 256) and adds bias / ReLU in the GEMM epilogue."""
+    if (
+        _MKLDNN_LINEAR
+        and x.device.type == "cpu"
+        and x.dtype == torch.float32
+        and x.dim() == 2
+        and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
+    ):
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu" if relu else "none", [], "")
+    y = F.linear(x, weight, bias)
+    return F.relu(y) if relu else y
 
 
 class SingleInputEmbedding(nn.Module):
@@ -103,16 +123,9 @@ class MultipleInputEmbedding(nn.Module):
         return self.aggr_embed(out)
 
     # -- fused path ---------------------------------------------------------------------------
-    def fused_weights(self) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-        """Derived weights of the fused path (differentiable functions of the parameters).
-
-        Returns:
-            G: [sum(k_i + 1), sum(k_i + 1)] block-diagonal quadratic forms of the branch variances.
-            W1: [sum(k_i + 1), n * D] block-diagonal first-stage weights (LN gain folded in).
-            b1: [n * D] first-stage bias (the LN biases).
-            W2: [n * D, D] stacked second-Linear weights (transposed).
-            b2: [D] summed second-Linear biases.
-        """
+    def fused_weights(self) -> FusedWeights:
+        """Derived weights of the fused path (differentiable functions of the parameters; compute
+        once per forward and pass to :meth:`fused`)."""
         D = self.out_channel
         gs, w1s, b1, w2s, b2 = [], [], [], [], 0
         for m in self.module_list:
@@ -120,36 +133,47 @@ class MultipleInputEmbedding(nn.Module):
             A = torch.cat([lin1.weight, lin1.bias[:, None]], dim=1)  # [D, k+1]
             A = A - A.mean(dim=0, keepdim=True)  # centred rows: a - mean(a) = A u
             gs.append(A.t() @ A / D)  # var(a) = u^T G u
-            w1s.append((A * ln1.weight[:, None]).t())  # [k+1, D]
+            w1s.append(A * ln1.weight[:, None])  # [D, k+1]
             b1.append(ln1.bias)
-            w2s.append(lin2.weight.t())
+            w2s.append(lin2.weight)
             b2 = b2 + lin2.bias
-        G, W1 = torch.block_diag(*gs), torch.block_diag(*w1s)
-        return G, W1, torch.cat(b1), torch.cat(w2s, dim=0), b2
+        lin_a = self.aggr_embed[2]
+        return FusedWeights(
+            G=torch.block_diag(*gs),
+            W1=torch.block_diag(*w1s),
+            b1=torch.cat(b1),
+            W2=torch.cat(w2s, dim=1),
+            b2=b2,
+            Wa=lin_a.weight - lin_a.weight.mean(dim=0, keepdim=True),
+            ba=lin_a.bias - lin_a.bias.mean(),
+        )
 
     def fused(
         self,
         inputs: Tensor,
         categorical: Tensor | None = None,
-        affine: bool = True,
-        weights: tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None = None,
+        output: str = "affine",
+        weights: FusedWeights | None = None,
         augmented: bool = False,
-    ) -> Tensor:
+    ) -> Tensor | tuple[Tensor, Tensor]:
         """Same function as :meth:`forward`, computed with fewer memory passes.
 
         Args:
-            inputs: ``[E, sum(in_channels)]`` the continuous inputs concatenated along the last dim.
+            inputs: ``[E, sum(in_channels)]`` the continuous inputs concatenated along the last dim,
+                or ``[E, sum(in_channels[i] + 1)]`` with a column of ones after each branch's
+                input when ``augmented``.
             categorical: optional ``[E, D]`` summed categorical embeddings.
-            affine: False returns the final LayerNorm's normalised output without its gain/bias
-                (``aggr_embed[3]``), for callers that fold them into what follows.
+            output: ``"affine"``: the embedding (as :meth:`forward`); ``"normalised"``: the final
+                LayerNorm's output without its gain and bias; ``"centred"``: a pair
+                ``(y, rstd)`` with ``normalised = y * rstd[:, None]`` (saves a pass for callers
+                that fold the scaling into what follows).
             weights: ``fused_weights()`` computed once by the caller (optional).
-            augmented: ``inputs`` already has a column of ones after each branch's input, i.e. is
-                ``[E, sum(in_channels[i] + 1)]`` (saves a concatenation).
         Returns:
-            ``[E, D]``.
+            ``[E, D]`` or ``([E, D], [E])``.
         """
-        G, W1, b1, W2, b2 = weights if weights is not None else self.fused_weights()
+        w = weights if weights is not None else self.fused_weights()
         E = inputs.shape[0]
+        D = self.out_channel
         n = len(self.in_channels)
         eps = self.module_list[0][1].eps
         if augmented:
@@ -161,29 +185,47 @@ class MultipleInputEmbedding(nn.Module):
                 parts.append(inputs.new_ones(E, 1))
                 o += c
             u = torch.cat(parts, dim=1)  # [E, sum(k+1)]
-        var = (u @ G) * u  # [E, sum(k+1)]
-        if n == 1:
-            var = var.sum(dim=1, keepdim=True)
-            inv = torch.rsqrt(var + eps)
-            us = u * inv
+        var = torch.mm(u, w.G).mul_(u)  # [E, sum(k+1)]
+        sizes = [c + 1 for c in self.in_channels]
+        if len(set(sizes)) == 1:
+            k = sizes[0]
+            inv = var.view(E, n, k).sum(dim=2, keepdim=True).add_(eps).rsqrt_()  # [E, n, 1]
+            us = (u.view(E, n, k) * inv).view(E, n * k)
         else:
-            sizes = [c + 1 for c in self.in_channels]
-            if len(set(sizes)) == 1:
-                s = sizes[0]
-                inv = torch.rsqrt(var.view(E, n, s).sum(dim=2, keepdim=True) + eps)  # [E, n, 1]
-                us = (u.view(E, n, s) * inv).view(E, n * s)
-            else:
-                chunks = torch.split(var, sizes, dim=1)
-                invs = [torch.rsqrt(ch.sum(dim=1, keepdim=True) + eps).expand(-1, s) for ch, s in zip(chunks, sizes)]
-                us = u * torch.cat(invs, dim=1)
-        h = torch.addmm(b1, us, W1).relu_()  # [E, n*D]
-        if categorical is None:
-            s = torch.addmm(b2, h, W2)
-        else:
-            s = torch.addmm(categorical, h, W2).add_(b2)
-        ln_a, lin_a, ln_f = self.aggr_embed[0], self.aggr_embed[2], self.aggr_embed[3]
-        s = F.layer_norm(s, (self.out_channel,), ln_a.weight, ln_a.bias, ln_a.eps).relu_()
-        s = F.linear(s, lin_a.weight, lin_a.bias)
-        if affine:
-            return F.layer_norm(s, (self.out_channel,), ln_f.weight, ln_f.bias, ln_f.eps)
-        return F.layer_norm(s, (self.out_channel,), None, None, ln_f.eps)
+            invs = [ch.sum(dim=1, keepdim=True).add_(eps).rsqrt_().expand(-1, k)
+                    for ch, k in zip(torch.split(var, sizes, dim=1), sizes)]
+            us = u * torch.cat(invs, dim=1)
+        h = linear(us, w.W1, w.b1, relu=True)  # [E, n*D]: the branches after LN + ReLU
+        s = linear(h, w.W2, w.b2)  # summed second Linears
+        if categorical is not None:
+            s = s + categorical
+        ln_a, ln_f = self.aggr_embed[0], self.aggr_embed[3]
+        s = F.layer_norm(s, (D,), ln_a.weight, ln_a.bias, ln_a.eps).relu_()
+        y = linear(s, w.Wa, w.ba)  # centred: the final LayerNorm's mean is 0 by construction
+        if output == "affine":
+            return F.layer_norm(y, (D,), ln_f.weight, ln_f.bias, ln_f.eps)
+        rstd = torch.linalg.vector_norm(y, dim=1).square().div_(D).add_(ln_f.eps).rsqrt_()
+        if output == "centred":
+            return y, rstd
+        if output == "normalised":
+            return y * rstd[:, None]
+        raise ValueError(f"unknown output {output!r}")
+
+
+@dataclass
+class FusedWeights:
+    """Derived weights of :meth:`MultipleInputEmbedding.fused` (F.linear layout ``[out, in]``).
+
+    G: block-diagonal quadratic forms of the branch pre-LayerNorm variances.
+    W1, b1: first stage (branch Linear + LayerNorm folded; input ``u / sigma``), ReLU follows.
+    W2, b2: the branches' second Linears side by side, biases summed.
+    Wa, ba: the aggregation Linear with its rows centred (so its output has zero mean).
+    """
+
+    G: Tensor
+    W1: Tensor
+    b1: Tensor
+    W2: Tensor
+    b2: Tensor
+    Wa: Tensor
+    ba: Tensor

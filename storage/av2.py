@@ -13,9 +13,10 @@ arithmetic only -- no per-row Python loops -- so a single core reads hundreds of
 second, and :func:`iter_av2_scenarios` spreads folders over a process pool.
 
 Only the per-row state columns are required (``track_id, object_type, object_category, timestep,
-position_x, position_y, heading, velocity_x, velocity_y``). ``scenario_id``, ``city``,
-``num_timestamps`` and ``observed`` are used when present (fallbacks: folder name, ``""``,
-``max(timestep) + 1``) and type-checked; the remaining metadata columns are not read.
+position_x, position_y, heading, velocity_x, velocity_y``). ``scenario_id``, ``city`` and
+``num_timestamps`` are used when present (fallbacks: folder name, ``""``, ``max(timestep) + 1``);
+these and ``observed`` are type-checked; the remaining metadata columns are not read. Every row
+present in the file is a valid (track, step); AV2's ``observed`` flag equals ``timestep < 50``.
 
 Every problem with the input raises a :class:`storage.errors.DataError` subclass whose message
 starts with the offending file's path.
@@ -28,6 +29,7 @@ import math
 import multiprocessing
 import os
 from collections import deque
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -214,8 +216,8 @@ def read_av2_scenario(scenario_dir: Path, *, with_map: bool = True) -> Scenario:
         if nt_max < t:
             raise ValueRangeError(path, f"timestep {ts_max} >= num_timestamps {nt_max}", "timestep")
         t = nt_max
-    if t > 100_000:
-        raise ValueRangeError(path, f"implausible number of time steps {t}", "timestep")
+    if t > 100_000 or n * t > 50_000_000:
+        raise ValueRangeError(path, f"implausible size: {n} tracks x {t} time steps", "timestep")
 
     # -- scatter rows into [N, T] --------------------------------------------------------------
     flat = track_code * t + ts
@@ -389,10 +391,17 @@ def parse_av2_map(json_path: Path) -> VectorMap:
     if "lane_segments" not in doc:
         raise SchemaError(json_path, "map JSON has no 'lane_segments'", "lane_segments")
 
-    lanes, lane_ids, inter, ltype = [], [], [], []
+    lanes: list = []  # per lane: list of (x, y) tuples (fast path) or an ndarray
+    lane_ids, inter, ltype = [], [], []
     for lid, rec in _records(json_path, doc["lane_segments"], "lane_segments"):
         if "centerline" in rec:
-            lanes.append(_points(json_path, rec["centerline"], f"lane_segments[{lid}].centerline"))
+            cl = rec["centerline"]
+            try:  # fast path: plain tuples, one numpy conversion for the whole map below
+                pts = [(p["x"], p["y"]) for p in cl] if isinstance(cl, list) and cl else None
+            except (KeyError, TypeError):
+                pts = None
+            lanes.append(pts if pts is not None else
+                         _points(json_path, cl, f"lane_segments[{lid}].centerline"))
         elif "left_lane_boundary" in rec and "right_lane_boundary" in rec:
             # Older static-map archives store only the boundaries; the av2 map API then derives the
             # centerline as the midpoint of both boundaries resampled to 10 points. Do the same.
@@ -409,6 +418,17 @@ def parse_av2_map(json_path: Path) -> VectorMap:
         if lt not in (LaneType.VEHICLE, LaneType.BIKE, LaneType.BUS):
             lt = LaneType.UNKNOWN
         ltype.append(int(lt))
+    lane_lens = np.array([len(p) for p in lanes], np.int64)
+    flat = [xy for pts in lanes for xy in (pts.tolist() if isinstance(pts, np.ndarray) else pts)]
+    try:
+        lane_points = np.array(flat, np.float64).reshape(-1, 2)
+        ok = bool(np.isfinite(lane_points).all())
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:  # slow path only to name the offending lane
+        for lid, pts in zip(lane_ids, lanes):
+            _points(json_path, [{"x": x, "y": y} for x, y in pts], f"lane_segments[{lid}].centerline")
+        raise CorruptFileError(json_path, "unreadable lane centerlines")  # pragma: no cover
 
     crossings, crossing_ids = [], []
     pcs = doc.get("pedestrian_crossings") or {}
@@ -421,13 +441,16 @@ def parse_av2_map(json_path: Path) -> VectorMap:
         crossings.append(np.concatenate([e1, e2[::-1]], axis=0))
         crossing_ids.append(cid)
 
-    return VectorMap.from_polylines(
-        lanes,
+    cmap = VectorMap.from_polylines([], crossings=crossings, crossing_ids=np.array(crossing_ids, np.int64))
+    return VectorMap(
         lane_ids=np.array(lane_ids, np.int64),
+        lane_points=lane_points,
+        lane_offsets=np.concatenate([[0], np.cumsum(lane_lens)]).astype(np.int64),
         is_intersection=np.array(inter, bool),
         lane_type=np.array(ltype, np.int8),
-        crossings=crossings,
-        crossing_ids=np.array(crossing_ids, np.int64),
+        crossing_ids=cmap.crossing_ids,
+        crossing_points=cmap.crossing_points,
+        crossing_offsets=cmap.crossing_offsets,
     )
 
 
@@ -488,26 +511,31 @@ def _iter_parallel(paths: list[Path], workers: int, chunksize: int | None) -> It
     if chunksize is None:
         chunksize = max(1, min(32, math.ceil(len(paths) / (workers * 8))))
     chunks = [[str(p) for p in paths[i : i + chunksize]] for i in range(0, len(paths), chunksize)]
-    ctx = multiprocessing.get_context("spawn")
     max_in_flight = 2 * workers  # bounded: a slow consumer never lets results pile up in memory
-    with ctx.Pool(processes=workers) as pool:
+    # ProcessPoolExecutor rather than multiprocessing.Pool: a worker that dies (e.g. cannot
+    # import __main__ under spawn, or is OOM-killed) raises BrokenProcessPool instead of hanging.
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
         pending: deque = deque()
         nxt = 0
         while nxt < len(chunks) or pending:
             while nxt < len(chunks) and len(pending) < max_in_flight:
-                pending.append(pool.apply_async(_read_chunk, (chunks[nxt],)))
+                pending.append(pool.submit(_read_chunk, chunks[nxt]))
                 nxt += 1
-            scens, err = pending.popleft().get()
+            scens, err = pending.popleft().result()
             yield from scens
             if err is not None:
                 _reraise(err)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def iter_av2_scenarios(src: Path, workers: int = 1, chunksize: int | None = None) -> Iterator[Scenario]:
     """Stream the scenarios under ``src`` in sorted folder order.
 
-    ``workers > 1`` reads in a spawn-context process pool, ``chunksize`` folders per task, with at
-    most ``2 * workers`` tasks in flight (results are handed over in order and never accumulate
+    ``workers > 1`` reads in a spawn-context process pool (so the caller's ``__main__`` must be
+    importable, as for any spawn pool), ``chunksize`` folders per task, with at most
+    ``2 * workers`` tasks in flight (results are handed over in order and never accumulate
     beyond that window). The folder list is built eagerly, so a bad ``src`` raises at call time.
     """
     paths = list_av2_scenarios(src)

@@ -21,6 +21,9 @@ class DataError(Exception):
             where = f"{where} [{field}]"
         super().__init__(f"{where}: {problem}")
 
+    def __reduce__(self):  # picklable across process pools (the default would pass only the message)
+        return (type(self), (self.path, self.problem, self.field))
+
 
 class SchemaError(DataError):
     """Missing, misnamed or wrongly typed columns / keys."""

@@ -85,7 +85,7 @@ def read_eth_ucy_file(path: Path) -> np.ndarray:
                 except ValueError:
                     name = ("frame_id", "ped_id", "x", "y")[j]
                     raise SchemaError(path, f"line {lineno[i]}: non-numeric {name} {tok!r}", name) from None
-        raise  # pragma: no cover
+        arr = np.array([[float(tok) for tok in r] for r in rows], dtype=np.float64)  # e.g. "1_0"
     finite = np.isfinite(arr)
     if not finite.all():
         i, j = (int(v[0]) for v in np.nonzero(~finite))

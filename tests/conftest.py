@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("CURATOR_SHARED_DATA", REPO_ROOT.parent / "shared" / "data"))
@@ -33,3 +34,13 @@ def eth_ucy_dir(shared_data: Path) -> Path:
 @pytest.fixture(scope="session")
 def av2_val_dir(shared_data: Path) -> Path:
     return _require(shared_data / "argoverse2" / "motion_forecasting" / "val")
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tests run on a shared 2-core box next to other processes: oversubscribed intra-op threads
+    make small CPU kernels 10-50x slower, so tests use one thread."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

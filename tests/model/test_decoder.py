@@ -11,6 +11,16 @@ from model.losses import TrajectoryLoss, mode_l2
 A, D, K, T = 7, 32, 6, 12
 
 
+@pytest.fixture(autouse=True)
+def _single_thread():
+    """These tensors are tiny: intra-op threading only adds overhead, and on a busy 2-core machine
+    OpenMP contention made the learning check ~50x slower. Restore the setting afterwards."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _inputs(scale=1.0, seed=0):
     g = torch.Generator().manual_seed(seed)
     return torch.randn(A, D, generator=g) * scale, torch.randn(K, A, D, generator=g) * scale
@@ -130,14 +140,14 @@ def test_learns_fixed_target(head):
     opt = torch.optim.Adam(dec.parameters(), lr=1e-2)
 
     def ade(out):
-        return float((mode_l2(out.loc, y, valid).min(-1).values / valid.sum(-1)).mean())
+        return float((mode_l2(out.loc.detach(), y, valid).min(-1).values / valid.sum(-1)).mean())
 
     for step in range(200):
         out = dec(local, glob)
         res = crit(out, y, valid, epoch=step // 20)
         assert torch.isfinite(res["loss"]), step
         if step == 0:
-            loss0, ade0 = float(res["loss"]), ade(out)
+            loss0, ade0 = float(res["loss"].detach()), ade(out)
         opt.zero_grad()
         res["loss"].backward()
         opt.step()

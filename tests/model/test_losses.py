@@ -31,6 +31,16 @@ from model.losses import (
 )
 
 
+@pytest.fixture(autouse=True)
+def _single_thread():
+    """These tensors are tiny: intra-op threading only adds overhead, and on a busy 2-core machine
+    OpenMP contention made the learning check ~50x slower. Restore the setting afterwards."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def t64(x) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x, dtype=np.float64))
 
@@ -133,7 +143,7 @@ def test_nig_kl_to_prior():
 def test_laplace_nll_matches_scipy():
     rng = np.random.default_rng(1)
     y, mu = rng.normal(0, 3, 200), rng.normal(0, 3, 200)
-    b = np.exp(rng.uniform(-5, 3, 200))
+    b = np.exp(rng.uniform(-2, 3, 200))  # scipy's logpdf underflows to -inf for |y-mu|/b > ~745
     np.testing.assert_allclose(
         laplace_nll(t64(y), t64(mu), t64(b)).numpy(), -stats.laplace.logpdf(y, loc=mu, scale=b), rtol=1e-12
     )
@@ -338,6 +348,6 @@ def test_no_valid_agents_gives_zero_finite_loss(head):
             getattr(out, f).requires_grad_(True)
     y = torch.zeros(5, 4, 2, dtype=torch.float64)
     res = TrajectoryLoss(head)(out, y, torch.zeros(5, 4, dtype=torch.bool))
-    assert float(res["loss"]) == 0.0
+    assert float(res["loss"].detach()) == 0.0
     res["loss"].backward()  # graph stays connected
     assert torch.isfinite(out.loc.grad).all()

@@ -273,6 +273,9 @@ def test_unreadable_parquet(sample_dir: Path, tmp_path: Path, case: str, err):
         ("[1, 2, 3]", SchemaError),
         ('{"lane_segments": {"1": {"id": 1, "lane_type": "VEHICLE"}}}', SchemaError),
         ('{"lane_segments": {"1": {"id": 1, "centerline": [{"x": "a", "y": 1}]}}}', SchemaError),
+        ('{"lane_segments": {"1": {"id": 1, "centerline": [{"x": NaN, "y": 1}]}}}', ValueRangeError),
+        ('{"lane_segments": {"1": {"id": 1, "centerline": []}}}', SchemaError),
+        ('{"lane_segments": {}, "pedestrian_crossings": {"2": {"id": 2, "edge1": []}}}', SchemaError),
         ("", EmptyInputError),
     ],
 )

@@ -1,0 +1,452 @@
+"""Selection: pick scenarios to label / train on from a scoring run's per-agent scores.
+
+``select(store, catalogue, run_id, strategy, budget, seed, filters, agg)`` returns a
+:class:`Manifest`: the request (scoring run, model, strategy, budget, seed, filters, aggregation,
+and a digest of the score files it read), the ordered scenario ids, counts and bytes, and a SHA-256
+over a canonical JSON of request + ids. The same request over the same score files gives a
+byte-identical manifest (no timestamps inside; ``created_at`` lives only in the catalogue row).
+
+Scenario score: the per-scenario aggregate of its scored agents' ``u_agent`` (``agg``: ``max``,
+``mean``, or the ``focal`` agent's), computed by DuckDB (:mod:`storage.scores`); ordering ties are
+broken by scenario id everywhere.
+
+Strategies
+    ``uncertainty``  the top scenarios by score.
+    ``random``       a seeded permutation (numpy PCG64) of the pool sorted by scenario id, so the order
+                     of score files and rows is irrelevant; the seed alone decides.
+    ``error``        the top scenarios by ``minADE`` (needs ground truth; scenarios without it are not
+                     in the pool; a run with none is refused).
+    ``uncertainty-diverse``  top-U with a diversity constraint, so near-duplicates are not all picked:
+        1. candidates: the 3 x budget most uncertain scenarios (for a byte budget: the top-U prefix
+           holding 3 x the bytes), each represented by the ``latent`` vector of its highest-U agent;
+        2. C = min(budget, 64) centres by k-center greedy (farthest-first traversal, Euclidean) in latent
+           space, starting from the most uncertain candidate; for more than 20,000 candidates the
+           centres are searched in a seeded random subsample of 20,000 (the top candidate included);
+        3. every candidate joins its nearest centre's cell; the selection takes cells round-robin,
+           each cell yielding its members in U order (round r takes the r-th most uncertain member of
+           every cell, rounds ordered by U). With budget <= 64 this is exactly k-center coverage (one
+           pick per cell); above, a cluster of near-duplicates gets at most its share per round.
+        Deterministic: distances are computed elementwise (no BLAS reductions) and ties go to the
+        lower candidate index (= higher U, then lower id).
+
+Budgets (:func:`parse_budget`): a count (``"500"``), a fraction of the pool (``"0.25"`` or ``"25%"``,
+rounded half up), or bytes (``"200MB"``, ``"1.5GiB"``: scenarios are taken in strategy order while
+their ``size_bytes`` add up to at most the budget; the prefix stops at the first that does not fit).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from decimal import ROUND_HALF_UP, Decimal, InvalidOperation
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from storage.errors import CorruptFileError, EmptyInputError, NotFoundError, SchemaError, ValueRangeError
+from storage.scores import ScoreFilters, ScoreStore
+from storage.shards import atomic_write_bytes
+
+if TYPE_CHECKING:  # pragma: no cover
+    from storage.catalogue import Catalogue
+
+MANIFEST_VERSION = 1
+STRATEGIES = ("uncertainty", "random", "error", "uncertainty-diverse")
+CANDIDATE_FACTOR = 3
+MAX_CENTERS = 64
+CENTER_SUBSAMPLE = 20_000
+
+_UNITS = {"b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12, "pb": 10**15,
+          "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40, "pib": 2**50}
+_BYTES_RE = re.compile(r"^([0-9]+(?:\.[0-9]+)?|\.[0-9]+)\s*([kmgtp]?i?b)$", re.IGNORECASE)
+_PCT_RE = re.compile(r"^([0-9]+(?:\.[0-9]+)?)\s*%$")
+_FRACTION_RE = re.compile(r"^(?:[0-9]+\.[0-9]*|\.[0-9]+)$")
+_COUNT_RE = re.compile(r"^[0-9]+$")
+
+
+# --------------------------------------------------------------------------------------------
+# budgets
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Budget:
+    kind: str  # "count" | "fraction" | "bytes"
+    value: int | Decimal  # scenarios, fraction in (0, 1], or bytes
+    text: str
+
+    def canonical(self) -> dict:
+        v = self.value if self.kind != "fraction" else format(self.value.normalize(), "f")
+        return {"kind": self.kind, "value": v}
+
+    def count_for(self, pool: int) -> int:
+        """Scenarios this budget asks for out of ``pool`` (count and fraction budgets)."""
+        if self.kind == "count":
+            return int(self.value)
+        if self.kind == "fraction":
+            return int((Decimal(pool) * self.value).to_integral_value(ROUND_HALF_UP))
+        raise ValueError("a byte budget has no scenario count")
+
+    def __str__(self) -> str:
+        return self.text
+
+
+def _budget_error(text: str, problem: str) -> ValueRangeError:
+    return ValueRangeError("budget", f"{text!r}: {problem}", "budget")
+
+
+def parse_budget(text: str | int | float | Budget) -> Budget:
+    """``"500"`` -> 500 scenarios; ``"0.25"`` / ``"25%"`` -> a quarter of the pool; ``"200MB"``,
+    ``"1.5GiB"`` -> bytes (KB/MB/GB/TB are powers of 1000, KiB/MiB/GiB/TiB powers of 1024)."""
+    if isinstance(text, Budget):
+        return text
+    if isinstance(text, bool):
+        raise _budget_error(str(text), "not a budget")
+    if isinstance(text, int):
+        text = str(text)
+    elif isinstance(text, float):
+        if not math.isfinite(text):
+            raise _budget_error(str(text), "must be finite")
+        text = repr(text)
+    if not isinstance(text, str):
+        raise _budget_error(repr(text), "not a budget")
+    s = text.strip()
+    if s.startswith("-"):
+        raise _budget_error(text, "budget must be > 0")
+    if _COUNT_RE.match(s):
+        n = int(s)
+        if n <= 0:
+            raise _budget_error(text, "budget must be > 0")
+        return Budget("count", n, s)
+    m = _PCT_RE.match(s)
+    if m or _FRACTION_RE.match(s):
+        try:
+            f = Decimal(m.group(1)) / 100 if m else Decimal(s)
+        except InvalidOperation:
+            raise _budget_error(text, "not a number") from None
+        if f <= 0:
+            raise _budget_error(text, "budget must be > 0")
+        if f > 1:
+            raise _budget_error(text, "a fraction budget must be at most 1 (the whole pool)")
+        return Budget("fraction", f, s)
+    m = _BYTES_RE.match(s)
+    if m:
+        unit = m.group(2).lower()
+        if unit not in _UNITS:
+            raise _budget_error(text, f"unknown size unit {m.group(2)!r}")
+        b = int(Decimal(m.group(1)) * _UNITS[unit])
+        if b <= 0:
+            raise _budget_error(text, "budget must be > 0")
+        return Budget("bytes", b, s)
+    raise _budget_error(text, "not a budget: expected a count (500), a fraction (0.25 or 25%) or a size "
+                              "(200MB, 1.5GiB)")
+
+
+# --------------------------------------------------------------------------------------------
+# the manifest
+# --------------------------------------------------------------------------------------------
+def canonical_json(obj: Any) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False).encode()
+
+
+def content_hash(inputs: dict, scenario_ids: Sequence[str]) -> str:
+    return hashlib.sha256(canonical_json({"inputs": inputs, "scenario_ids": list(scenario_ids)})).hexdigest()
+
+
+@dataclass
+class Manifest:
+    """A selection: what was asked, what was picked (in order), and a hash over both."""
+
+    inputs: dict
+    scenario_ids: list[str]
+    counts: dict
+    bytes: dict
+    content_sha256: str
+    selection_id: int | None = field(default=None, compare=False)  # catalogue row id (not serialised)
+
+    def to_dict(self) -> dict:
+        return {"version": MANIFEST_VERSION, "inputs": self.inputs, "counts": self.counts, "bytes": self.bytes,
+                "content_sha256": self.content_sha256, "scenario_ids": self.scenario_ids}
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True, ensure_ascii=True, allow_nan=False) + "\n"
+
+    def summary(self) -> dict:
+        """The manifest without its id list (for printing)."""
+        d = self.to_dict()
+        d.pop("scenario_ids")
+        d["selection_id"] = self.selection_id
+        return d
+
+    def write_json(self, path: str | Path) -> Path:
+        path = Path(path)
+        atomic_write_bytes(path, self.to_json().encode())
+        return path
+
+    def write_parquet_ids(self, path: str | Path) -> Path:
+        """The ordered ids as a one-column Parquet file (``scenario_id``), what ``train --subset`` reads."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        table = pa.table({"scenario_id": pa.array(self.scenario_ids, pa.string())}).replace_schema_metadata(
+            {b"curator.selection": canonical_json({"content_sha256": self.content_sha256,
+                                                   "strategy": self.inputs.get("strategy")})})
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            pq.write_table(table, tmp, compression="zstd")
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+    @staticmethod
+    def from_dict(d: Mapping[str, Any], where: str | Path | None = None) -> "Manifest":
+        try:
+            if d.get("version") != MANIFEST_VERSION:
+                raise SchemaError(where, f"manifest version {d.get('version')} != {MANIFEST_VERSION}", "version")
+            m = Manifest(dict(d["inputs"]), list(d["scenario_ids"]), dict(d["counts"]), dict(d["bytes"]),
+                         str(d["content_sha256"]))
+        except (KeyError, TypeError) as e:
+            raise SchemaError(where, f"not a selection manifest ({e})") from None
+        if content_hash(m.inputs, m.scenario_ids) != m.content_sha256:
+            raise CorruptFileError(where, "content_sha256 does not match the manifest's inputs and ids",
+                                   "content_sha256")
+        return m
+
+    @staticmethod
+    def read_json(path: str | Path) -> "Manifest":
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise NotFoundError(path, "no such manifest") from None
+        except ValueError as e:
+            raise CorruptFileError(path, f"manifest does not parse ({e})") from None
+        return Manifest.from_dict(d, path)
+
+
+def read_subset_ids(path: str | Path) -> list[str]:
+    """Scenario ids of a ``write_parquet_ids`` file (or a manifest JSON)."""
+    path = Path(path)
+    if path.suffix == ".json":
+        return Manifest.read_json(path).scenario_ids
+    try:
+        t = pq.read_table(path, columns=["scenario_id"])
+    except (pa.ArrowException, OSError) as e:
+        raise CorruptFileError(path, f"not a subset file with a scenario_id column ({e})") from None
+    return t.column("scenario_id").to_pylist()
+
+
+# --------------------------------------------------------------------------------------------
+# diversity
+# --------------------------------------------------------------------------------------------
+def _sqdist(x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    d = x - c
+    return np.einsum("ij,ij->i", d, d, optimize=False)  # elementwise products, fixed order
+
+
+def diverse_order(latent: np.ndarray, n_centers: int, seed: int = 0,
+                  subsample: int = CENTER_SUBSAMPLE) -> tuple[np.ndarray, dict]:
+    """Order candidates (rows of ``latent``, most uncertain first) by k-center cells round-robin.
+
+    Returns (permutation of range(m), info). See the module docstring for the method."""
+    x = np.ascontiguousarray(latent, dtype=np.float32)
+    m = x.shape[0]
+    if m == 0:
+        return np.zeros(0, np.int64), {"centers": 0}
+    k = max(1, min(int(n_centers), m))
+    if m > subsample:
+        rng = np.random.default_rng([int(seed), 0xD1CE])
+        pool = np.concatenate([[0], np.sort(rng.choice(np.arange(1, m), size=subsample - 1, replace=False))])
+    else:
+        pool = np.arange(m)
+    xs = x[pool]
+    centers = [0]
+    dmin = _sqdist(xs, xs[0])
+    for _ in range(k - 1):
+        j = int(np.argmax(dmin))
+        if dmin[j] <= 0.0:
+            break  # every remaining point coincides with a centre
+        centers.append(j)
+        np.minimum(dmin, _sqdist(xs, xs[j]), out=dmin)
+    cpts = xs[centers]
+    # nearest centre for every candidate (first centre wins ties), in chunks
+    label = np.empty(m, np.int64)
+    step = max(1, 4_000_000 // max(1, len(centers) * x.shape[1]))
+    for lo in range(0, m, step):
+        blk = x[lo:lo + step]
+        best = np.full(blk.shape[0], np.inf, np.float32)
+        lab = np.zeros(blk.shape[0], np.int64)
+        for ci in range(len(centers)):
+            d = _sqdist(blk, cpts[ci])
+            closer = d < best
+            best[closer] = d[closer]
+            lab[closer] = ci
+        label[lo:lo + step] = lab
+    # rank of each candidate inside its cell (candidates are already in U order)
+    order_in = np.lexsort((np.arange(m), label))
+    rank = np.empty(m, np.int64)
+    lab_sorted = label[order_in]
+    starts = np.r_[0, np.flatnonzero(lab_sorted[1:] != lab_sorted[:-1]) + 1]
+    sizes = np.diff(np.r_[starts, m])
+    rank[order_in] = np.arange(m) - np.repeat(starts, sizes)
+    perm = np.lexsort((np.arange(m), rank))
+    return perm, {"centers": len(centers), "largest_cell": int(sizes.max()), "subsampled": bool(m > subsample)}
+
+
+# --------------------------------------------------------------------------------------------
+# selection
+# --------------------------------------------------------------------------------------------
+def _prefix_by_bytes(sizes: np.ndarray, budget: int) -> int:
+    """How many leading items fit into ``budget`` bytes."""
+    cum = np.cumsum(sizes.astype(np.int64))
+    return int(np.searchsorted(cum, budget, side="right"))
+
+
+def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strategy: str,
+           budget: str | int | float | Budget, seed: int = 0, filters: ScoreFilters | Mapping | None = None,
+           agg: str = "max", meta: Any = None, model_id: int | None = None, record: bool = True,
+           manifest_uri: str | None = None, diversity_centers: int = MAX_CENTERS) -> Manifest:
+    """Select scenarios from scoring run ``run_id`` (see the module docstring).
+
+    With a ``catalogue``: the run must exist there (its model id goes into the manifest), shard
+    metadata is joined for ``metadata`` / ``source`` filters, and the selection is stored with
+    ``create_selection`` (``record=False`` skips that). Raises ValueRangeError for a bad strategy,
+    budget or filter, EmptyInputError when the filters match nothing, SchemaError when the strategy
+    needs a column the score files lack (latent, size_bytes) or the error strategy has no ground truth.
+    """
+    if strategy not in STRATEGIES:
+        raise ValueRangeError("strategy", f"unknown strategy {strategy!r} (one of {', '.join(STRATEGIES)})",
+                              "strategy")
+    b = parse_budget(budget)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= int(seed) < 2**63:
+        raise ValueRangeError("seed", f"seed={seed!r} must be an integer in 0..2^63-1", "seed")
+    seed = int(seed)
+    f = ScoreFilters.of(filters)
+    if isinstance(diversity_centers, bool) or not isinstance(diversity_centers, int) or diversity_centers < 1:
+        raise ValueRangeError("diversity_centers", f"{diversity_centers!r} must be a positive integer",
+                              "diversity_centers")
+    snap = store.snapshot(run_id)
+    if catalogue is not None:
+        run = catalogue.get_run(run_id)
+        if model_id is None:
+            model_id = run.model_id
+        if meta is None:
+            meta = catalogue.shard_meta(snap.shard_ids)
+    field_ = "minADE" if strategy == "error" else "u_agent"
+    inputs: dict[str, Any] = {
+        "scoring_run": int(run_id), "model_id": model_id, "strategy": strategy, "budget": b.canonical(),
+        "seed": seed, "filters": f.canonical(), "agg": agg, "score_field": field_,
+        "score_snapshot": {"files": len(snap.files), "digest": snap.digest},
+    }
+    with store.scenario_pool(snap, agg=agg, field=field_, filters=f, meta=meta) as pool:
+        if pool.size == 0:
+            if strategy == "error" and store.count(snap, f, meta) > 0:
+                raise SchemaError(store.root / f"run={run_id}", f"scoring run {run_id} has no ground truth "
+                                  f"(minADE is null for every selected agent): the error strategy needs "
+                                  f"labelled scenarios", "minADE")
+            raise EmptyInputError(store.root / f"run={run_id}", f"filters {json.dumps(f.canonical(), sort_keys=True)} "
+                                  f"match no scored agent in scoring run {run_id}")
+        pool_desc = f"the pool ({pool.size} scenarios" + (
+            f", {pool.total_bytes} bytes)" if pool.total_bytes is not None else ")")
+        n: int | None = None
+        if b.kind == "bytes":
+            if not pool.has_bytes or pool.missing_bytes:
+                raise SchemaError(store.root / f"run={run_id}", "a byte budget needs size_bytes for every "
+                                                                 "scenario in the score files", "size_bytes")
+            if b.value > pool.total_bytes:
+                raise _budget_error(b.text, f"{b.value} bytes is larger than {pool_desc}")
+        else:
+            n = b.count_for(pool.size)
+            if n > pool.size:
+                raise _budget_error(b.text, f"{n} scenarios is larger than {pool_desc}")
+            if n <= 0:
+                raise _budget_error(b.text, f"selects no scenario out of {pool_desc}")
+
+        if strategy in ("uncertainty", "error"):
+            t = pool.top(n) if n is not None else pool.top_bytes(int(b.value))
+            ids = t.column("scenario_id").to_pylist()
+            sizes = t.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
+        elif strategy == "random":
+            t = pool.sorted_ids()
+            perm = np.random.default_rng(seed).permutation(t.num_rows)
+            inputs["method"] = {"rng": "numpy.PCG64", "order": "permutation of scenario ids sorted ascending"}
+            sizes_all = t.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
+            if n is None:
+                n = _prefix_by_bytes(sizes_all[perm], int(b.value))
+            take = perm[:n]
+            ids = t.column("scenario_id").take(pa.array(take)).to_pylist()
+            sizes = sizes_all[take] if sizes_all is not None else None
+        else:  # uncertainty-diverse
+            if n is not None:
+                cand = pool.top(min(pool.size, CANDIDATE_FACTOR * n))
+            else:
+                cand = pool.top_bytes(min(CANDIDATE_FACTOR * int(b.value), pool.total_bytes))
+            cids = cand.column("scenario_id").to_pylist()
+            lat = pool.latent(cids)
+            expected = n if n is not None else math.ceil(len(cids) / CANDIDATE_FACTOR)
+            centers = max(1, min(diversity_centers, expected))
+            perm, info = diverse_order(lat, centers, seed)
+            inputs["method"] = {"candidates": f"top {CANDIDATE_FACTOR}x budget by score",
+                                "candidate_count": len(cids), "centers": centers, "latent_dim": int(lat.shape[1]),
+                                "cells": "k-center greedy (farthest-first, euclidean) + round-robin by U",
+                                "center_subsample": CENTER_SUBSAMPLE}
+            csizes = cand.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
+            if n is None:
+                n = _prefix_by_bytes(csizes[perm], int(b.value))
+            take = perm[:n]
+            ids = [cids[i] for i in take]
+            sizes = csizes[take] if csizes is not None else None
+        if not ids:
+            raise _budget_error(b.text, "is smaller than the first scenario it would select")
+        counts = {"selected": len(ids), "pool": pool.size}
+        known = sizes is not None and pool.missing_bytes == 0
+        nbytes = {"selected": int(np.asarray(sizes, dtype=np.int64).sum()) if known else None,
+                  "pool": pool.total_bytes if pool.missing_bytes == 0 else None}
+    man = Manifest(inputs, ids, counts, nbytes, content_hash(inputs, ids))
+    if catalogue is not None and record:
+        rec = catalogue.create_selection(strategy=strategy, budget=b.canonical(), seed=seed, inputs=inputs,
+                                         scenario_ids=ids, content_sha256=man.content_sha256,
+                                         scoring_run_id=int(run_id), model_id=model_id, bytes=nbytes["selected"],
+                                         manifest_uri=manifest_uri)
+        man.selection_id = rec.id
+    return man
+
+
+def run_select(scores_root: str | Path, run_id: int, strategy: str, budget: str, seed: int = 0,
+               filters: Mapping[str, Any] | None = None, agg: str = "max", catalogue_url: str | None = None,
+               use_catalogue: bool = True, out: str | Path | None = None,
+               ids_out: str | Path | None = None) -> dict:
+    """CLI entry point: select, write the manifest JSON (``out``) and the id Parquet (``ids_out``),
+    record it in the catalogue; returns a JSON-able summary."""
+    from storage.catalogue import Catalogue
+
+    cat = Catalogue(catalogue_url) if use_catalogue else None
+    try:
+        with ScoreStore(scores_root) as store:
+            man = select(store, cat, run_id, strategy, budget, seed, filters, agg, record=False)
+        if out is not None:
+            man.write_json(out)
+        if ids_out is not None:
+            man.write_parquet_ids(ids_out)
+        if cat is not None:
+            rec = cat.create_selection(strategy=strategy, budget=man.inputs["budget"], seed=seed, inputs=man.inputs,
+                                       scenario_ids=man.scenario_ids, content_sha256=man.content_sha256,
+                                       scoring_run_id=int(run_id), model_id=man.inputs.get("model_id"),
+                                       bytes=man.bytes["selected"],
+                                       manifest_uri=str(Path(out).resolve()) if out is not None else None)
+            man.selection_id = rec.id
+    finally:
+        if cat is not None:
+            cat.close()
+    res = man.summary()
+    res["manifest"] = str(out) if out is not None else None
+    res["ids"] = str(ids_out) if ids_out is not None else None
+    return res

@@ -1,0 +1,127 @@
+"""HiVT (Zhou et al., CVPR 2022) wired together: local encoder -> global interactor -> decoder.
+
+Plain PyTorch (no torch_geometric). The decoder (``model.decoder.MultiModalDecoder``) carries the
+uncertainty head: ``"laplace"`` (HiVT), ``"evidential-reg"`` (NIG) or ``"evidential"`` (NIG +
+Dirichlet). Training code lives elsewhere; this module only builds and runs the network.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import TYPE_CHECKING, Any
+
+import torch.nn as nn
+from torch import Tensor
+
+from model.features import Batch
+from model.global_interactor import GlobalInteractor
+from model.local_encoder import DEFAULT_CHUNK_EDGES, LocalEncoder
+
+if TYPE_CHECKING:
+    from model.decoder import DecoderOutput
+
+
+@dataclass
+class ModelConfig:
+    """Hyperparameters of :class:`HiVT` (defaults: HiVT-64 at Argoverse 2 horizons).
+
+    ``chunk_edges`` only trades memory for speed; it does not change the function.
+    """
+
+    embed_dim: int = 64
+    num_modes: int = 6
+    num_heads: int = 8
+    dropout: float = 0.1
+    num_temporal_layers: int = 4
+    num_global_layers: int = 3
+    local_radius: float | None = 50.0
+    num_observed: int = 50
+    num_future: int = 60
+    head: str = "evidential"
+    chunk_edges: int = DEFAULT_CHUNK_EDGES
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+        """Build from a dict; unknown keys are rejected so that typos surface."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown ModelConfig keys: {sorted(unknown)}")
+        return cls(**d)
+
+
+class HiVT(nn.Module):
+    """HiVT backbone + multi-modal decoder.
+
+    Args:
+        cfg: hyperparameters.
+        decoder: optional module replacing ``MultiModalDecoder(cfg.head, D, T_fut, K)``; it must map
+            ``(local_embed [A, D], global_embed [K, A, D])`` to a ``DecoderOutput``.
+    """
+
+    def __init__(self, cfg: ModelConfig | None = None, decoder: nn.Module | None = None) -> None:
+        super().__init__()
+        cfg = cfg or ModelConfig()
+        self.cfg = cfg
+        self.local_encoder = LocalEncoder(
+            historical_steps=cfg.num_observed,
+            embed_dim=cfg.embed_dim,
+            num_heads=cfg.num_heads,
+            dropout=cfg.dropout,
+            num_temporal_layers=cfg.num_temporal_layers,
+            local_radius=cfg.local_radius,
+            chunk_edges=cfg.chunk_edges,
+        )
+        self.global_interactor = GlobalInteractor(
+            embed_dim=cfg.embed_dim,
+            num_modes=cfg.num_modes,
+            num_heads=cfg.num_heads,
+            num_layers=cfg.num_global_layers,
+            dropout=cfg.dropout,
+        )
+        if decoder is None:
+            from model.decoder import MultiModalDecoder
+
+            decoder = MultiModalDecoder(cfg.head, cfg.embed_dim, cfg.num_future, cfg.num_modes)
+        self.decoder = decoder
+
+    def encode(self, batch: Batch) -> tuple[Tensor, Tensor]:
+        """Latent features: local_embed ``[A, D]`` and global_embed ``[K, A, D]``."""
+        if batch.num_observed != self.cfg.num_observed:
+            raise ValueError(
+                f"batch has {batch.num_observed} observed steps, model expects {self.cfg.num_observed}"
+            )
+        local_embed = self.local_encoder(batch)
+        return local_embed, self.global_interactor(batch, local_embed)
+
+    def forward(self, batch: Batch) -> "DecoderOutput":
+        """Predictions for every agent of the batch, in each agent's frame (see ``to_world``)."""
+        local_embed, global_embed = self.encode(batch)
+        return self.decoder(local_embed, global_embed)
+
+    def enable_mc_dropout(self, enabled: bool = True) -> "HiVT":
+        """Switch only the dropout layers to training mode (MC dropout at inference); the rest of
+        the model keeps its mode. ``enabled=False`` puts them back to ``self.training``."""
+        for m in self.modules():
+            if isinstance(m, nn.Dropout):
+                m.train(enabled or self.training)
+        return self
+
+    def num_parameters(self) -> dict[str, int]:
+        """Parameter counts per part and in total."""
+        parts = {
+            "local_encoder": count_parameters(self.local_encoder),
+            "global_interactor": count_parameters(self.global_interactor),
+            "decoder": count_parameters(self.decoder),
+        }
+        parts["backbone"] = parts["local_encoder"] + parts["global_interactor"]
+        parts["total"] = parts["backbone"] + parts["decoder"]
+        return parts
+
+
+def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
+    """Number of (trainable) parameters of ``model``."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)

@@ -1,0 +1,146 @@
+"""Training: learning, checkpoints, determinism, resume, warm start, subsets, CLI."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from curator.train import TrainConfig, evaluate_features, load_scene_features, read_subset, train
+from model.checkpoint import load_model
+from model.features import FeatureConfig, build_features, collate
+from storage.shards import write_corpus
+from tests.helpers import make_scenario
+
+
+def smooth_scenario(i: int, n_agents: int = 5, observed: int = 20, future: int = 30):
+    """Agents on smooth arcs (learnable), a small map."""
+    scn = make_scenario(i, n_agents=n_agents, steps=observed + future, observed=observed)
+    rng = np.random.default_rng(i)
+    t = np.arange(observed + future)[None, :] * 0.1
+    speed = rng.uniform(3, 12, (n_agents, 1))
+    yaw0 = rng.uniform(-np.pi, np.pi, (n_agents, 1))
+    rate = rng.uniform(-0.15, 0.15, (n_agents, 1))
+    yaw = yaw0 + rate * t
+    vel = np.stack([speed * np.cos(yaw), speed * np.sin(yaw)], -1)
+    pos = np.cumsum(vel * 0.1, axis=1) + rng.uniform(-20, 20, (n_agents, 1, 2)) + 500.0
+    scn.valid[:] = True
+    scn.positions = pos
+    scn.headings = yaw.repeat(1, 1) * np.ones_like(t)
+    scn.velocities = vel
+    scn.category[:] = 2
+    scn.category[1] = 3
+    return scn
+
+
+@pytest.fixture(scope="module")
+def small_corpus(tmp_path_factory):
+    d = tmp_path_factory.mktemp("corpus")
+    write_corpus(d, [smooth_scenario(i) for i in range(24)], source="test", shard_size=12)
+    return d
+
+
+FAST = dict(batch_size=8, threads=1, patience=1000)
+
+
+@pytest.mark.parametrize("head", ["laplace", "evidential-reg", "evidential"])
+def test_each_head_overfits_a_handful_of_scenes(tmp_path, small_corpus, head):
+    items = load_scene_features(small_corpus, FeatureConfig())[:2]
+    cfg = TrainConfig(epochs=400, lr=1e-2, schedule="constant", grad_clip=0.0, weight_decay=0.0, **FAST)
+    res = train(small_corpus, tmp_path / head, head=head, config=cfg, train_items=items, val_items=items,
+                model_overrides={"embed_dim": 32, "num_modes": 3, "dropout": 0.0}, progress=False)
+    h = res.history
+    assert all(np.isfinite(r["train_loss"]) for r in h)
+    first, last = h[0]["val_minADE"], min(r["val_minADE"] for r in h)
+    assert last <= 0.1 * first, (first, last)  # error on the fitted scenes falls by >= 90%
+    assert h[-1]["train_loss"] < h[0]["train_loss"]
+
+
+def test_checkpoint_round_trip_gives_identical_predictions(tmp_path, small_corpus):
+    res = train(small_corpus, tmp_path / "run", head="evidential", config=TrainConfig(epochs=2, **FAST),
+                model_overrides={"embed_dim": 32}, progress=False)
+    lm = load_model(res.model_path)
+    assert lm.head == "evidential" and lm.meta["num_train"] == res.num_train
+    items = load_scene_features(small_corpus, lm.feature_config)[:6]
+    b = collate(items)
+    with torch.no_grad():
+        a = lm.model(b)
+        lm2 = load_model(tmp_path / "run")  # run directory works too
+        c = lm2.model(b)
+    torch.testing.assert_close(a.loc, c.loc, rtol=0, atol=0)
+    torch.testing.assert_close(a.pi, c.pi, rtol=0, atol=0)
+    assert (tmp_path / "run" / "config.json").exists()
+    hist = json.loads((tmp_path / "run" / "history.json").read_text())
+    assert len(hist["history"]) == 2
+
+
+def test_same_seed_gives_identical_training(tmp_path, small_corpus):
+    cfg = TrainConfig(epochs=2, seed=7, **FAST)
+    kw = dict(head="laplace", config=cfg, model_overrides={"embed_dim": 32}, progress=False)
+    a = train(small_corpus, tmp_path / "a", **kw)
+    b = train(small_corpus, tmp_path / "b", **kw)
+    assert [r["train_loss"] for r in a.history] == [r["train_loss"] for r in b.history]
+    sa, sb = load_model(a.model_path).model.state_dict(), load_model(b.model_path).model.state_dict()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    c = train(small_corpus, tmp_path / "c", **{**kw, "config": TrainConfig(epochs=2, seed=8, **FAST)})
+    assert [r["train_loss"] for r in c.history] != [r["train_loss"] for r in a.history]
+
+
+def test_resume_continues_where_it_stopped(tmp_path, small_corpus):
+    kw = dict(head="evidential", model_overrides={"embed_dim": 32}, progress=False)
+    full = train(small_corpus, tmp_path / "full", config=TrainConfig(epochs=4, **FAST), **kw)
+
+    class Crash(Exception):
+        pass
+
+    def crash_after_epoch_1(row):
+        if row["epoch"] == 1:
+            raise Crash
+
+    with pytest.raises(Crash):  # the process "dies" after epoch 1 was checkpointed
+        train(small_corpus, tmp_path / "part", config=TrainConfig(epochs=4, **FAST), on_epoch=crash_after_epoch_1,
+              **kw)
+    resumed = train(small_corpus, tmp_path / "part", config=TrainConfig(epochs=4, **FAST), resume=True, **kw)
+    assert [r["epoch"] for r in resumed.history] == [0, 1, 2, 3]
+    np.testing.assert_allclose([r["train_loss"] for r in resumed.history],
+                               [r["train_loss"] for r in full.history], rtol=1e-5)
+
+
+def test_warm_start_and_subset(tmp_path, small_corpus):
+    base = train(small_corpus, tmp_path / "base", head="evidential", config=TrainConfig(epochs=1, **FAST),
+                 model_overrides={"embed_dim": 32}, progress=False)
+    ids = [f"test-{i:05d}" for i in range(0, 24, 2)]
+    (tmp_path / "ids.txt").write_text("\n".join(ids))
+    assert read_subset(tmp_path / "ids.txt") == ids
+    res = train(small_corpus, tmp_path / "warm", head="evidential", config=TrainConfig(epochs=1, **FAST),
+                init=base.model_path, subset=ids, progress=False)
+    assert res.num_train + res.num_val == 12
+    assert load_model(res.model_path).meta["parent"] == str(base.model_path)
+    with pytest.raises(Exception, match="head"):
+        train(small_corpus, tmp_path / "bad", head="laplace", config=TrainConfig(epochs=1, **FAST),
+              init=base.model_path, progress=False)
+
+
+def test_train_and_predict_cli(tmp_path, small_corpus):
+    cli = [sys.executable, "-m", "curator.cli"]
+    p = subprocess.run([*cli, "train", "--data", small_corpus, "--head", "evidential", "--out", tmp_path / "r",
+                        "--epochs", "1", "--embed-dim", "32", "--batch-size", "8"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    summary = json.loads(p.stdout)
+    assert summary["parameters"] > 0 and "parameters:" in p.stderr
+    p = subprocess.run([*cli, "predict", "--model", tmp_path / "r/model.pt", "--data", small_corpus, "--out",
+                        tmp_path / "pred.parquet"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(tmp_path / "pred.parquet")
+    assert t.num_rows == 24 * 5
+    for col in ("u_agent", "u_agent_prob", "aleatoric", "epistemic", "u_cls", "mode_probs", "minADE", "modes_world"):
+        assert col in t.column_names
+    assert np.isfinite(t.column("u_agent").to_numpy()).all()
+    p = subprocess.run([*cli, "predict", "--model", tmp_path / "nope.pt", "--data", small_corpus, "--out",
+                        tmp_path / "x.parquet"], capture_output=True, text=True)
+    assert p.returncode == 2 and "nope.pt" in p.stderr
