@@ -129,39 +129,42 @@ def edge_counts(b: Batch, radius: float) -> dict[str, int]:
 
 
 def flops(b: Batch, cfg: ModelConfig) -> dict[str, float]:
-    """GFLOP per scene of HiVT's formulation and of the factorised one run here."""
+    """GFLOP per scene (2 per multiply-add, GEMM-like work only) of HiVT's formulation and of the
+    factorised one executed here, from the actual edge counts of the batch."""
     D, K, H = cfg.embed_dim, cfg.num_modes, cfg.num_heads
     A, T, F = b.num_agents, b.num_observed, b.num_future
+    S, L = T + 1, cfg.num_temporal_layers
     e = edge_counts(b, cfg.local_radius)
-    lin = 2 * D * D
-    emb_multi = 2 * (2 * 2 * D + lin) + lin  # two branches + aggr Linear
-    emb_single = 2 * 2 * D + 2 * lin
-    block_node = 5 * lin + 2 * (2 * D * 4 * D)  # q, self, ih, hh, out + MLP
-    hivt_edge = emb_multi + 2 * lin + 4 * D  # + k, v projections + score / weighted sum
-    ours_edge = emb_multi + 4 * D + 4 * D * H / H * 1  # scores + weighted sum against [D] (per head)
-    ours_edge = emb_multi + 2 * 2 * D * H  # [deg,D]x[D,H] scores and [H,deg]x[deg,D] sum
-    S = T + 1
-    tmp_layer = S * (4 * lin + 2 * (2 * D * 4 * D)) + 2 * 2 * S * S * D / 2  # causal: half the scores
-    temporal = A * cfg.num_temporal_layers * tmp_layer
-    temporal_ours = A * ((cfg.num_temporal_layers - 1) * tmp_layer + S * 2 * lin + lin * 2 + 2 * 2 * S * D
-                         + 2 * (2 * D * 4 * D))
-    glob_layer_hivt = e["global"] * (4 * lin + 4 * D) + A * (7 * lin + 2 * (2 * D * 4 * D))
-    glob_layer_ours = e["global"] * (2 * 2 * D * H + 4 * D) + A * (9 * lin + 2 * (2 * D * 4 * D) + 2 * lin)
-    dec = A * K * (2 * 2 * D * D + lin + 2 * D * F * 2 + 2 * 2 * D * D + lin + 2 * D)
-    common = A * T * (emb_single + block_node) + A * block_node + temporal * 0 + dec + A * 2 * D * K * D
+    emb_multi = 2 * (2 * 2 * D + 2 * D * D) + 2 * D * D  # two 2-d branches + aggregation Linear
+    emb_single = 2 * 2 * D + 2 * 2 * D * D
+    block = 5 * 2 * D * D + 2 * 2 * D * 4 * D  # q, self, ih, hh, out + 4x MLP
+    tok = 4 * 2 * D * D + 2 * 2 * D * 4 * D  # qkv, out, MLP of one temporal token
+    temporal = A * L * S * (tok + 2 * S * D)  # causal attention: ~S/2 keys, scores + sum
+    dec = A * K * (2 * 2 * D * D + 2 * (2 * D * D + 2 * D * 2 * F) + 2 * 2 * D * D + 2 * D * D)
+    glob_node = 7 * 2 * D * D + 2 * 2 * D * 4 * D
+    common = A * T * emb_single + dec + A * 2 * D * K * D
     hivt = (
-        common + e["aa"] * hivt_edge + e["al"] * hivt_edge + temporal
-        + e["global"] * emb_multi + cfg.num_global_layers * glob_layer_hivt
+        common
+        + A * T * block + (e["aa"] + e["al"]) * (emb_multi + 2 * 2 * D * D + 4 * D) + A * block
+        + temporal
+        + e["global"] * emb_multi + cfg.num_global_layers * (e["global"] * (2 * 2 * D * D + 4 * D) + A * glob_node)
     )
+    # factorised: per edge 2 x [D] x [H] products instead of the k, v projections; per receiver the
+    # folded query [D -> H*D] and value [H*D -> D] GEMMs; the temporal last layer on CLS only
+    blk_f = block - 2 * D * D + 2 * 2 * D * H * D
+    temporal_f = A * ((L - 1) * S * (tok + 2 * S * D) + S * 2 * 2 * D * D + (tok - 2 * 2 * D * D) + 2 * 2 * S * D)
     ours = (
-        common + (e["aa"] + e["al"]) * ours_edge + A * T * 4 * lin + temporal_ours
-        + e["global"] * emb_multi + cfg.num_global_layers * glob_layer_ours
+        common
+        + A * T * blk_f + (e["aa"] + e["al"]) * (emb_multi + 2 * 2 * H * D) + A * blk_f
+        + temporal_f
+        + e["global"] * emb_multi
+        + cfg.num_global_layers * (e["global"] * (2 * 2 * H * D + 4 * D) + A * (glob_node + 2 * 2 * D * D))
     )
     B = b.num_scenes
     return {
-        "hivt_gflop_per_scene": hivt / B / 1e9,
-        "gflop_per_scene_ours": ours / B / 1e9,
-        "edges_per_scene": {k: v / B for k, v in e.items()},
+        "hivt_gflop_per_scene": round(hivt / B / 1e9, 3),
+        "gflop_per_scene_ours": round(ours / B / 1e9, 3),
+        "edges_per_scene": {k: round(v / B, 1) for k, v in e.items()},
     }
 
 

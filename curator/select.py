@@ -386,23 +386,22 @@ def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strate
             sizes = sizes_all[take] if sizes_all is not None else None
         else:  # uncertainty-diverse
             if n is not None:
-                cand = pool.top(min(pool.size, CANDIDATE_FACTOR * n))
+                cand, lat = pool.candidates(n=min(pool.size, CANDIDATE_FACTOR * n))
             else:
-                cand = pool.top_bytes(min(CANDIDATE_FACTOR * int(b.value), pool.total_bytes))
-            cids = cand.column("scenario_id").to_pylist()
-            lat = pool.latent(cids)
-            expected = n if n is not None else math.ceil(len(cids) / CANDIDATE_FACTOR)
+                cand, lat = pool.candidates(max_bytes=min(CANDIDATE_FACTOR * int(b.value), pool.total_bytes))
+            cids = cand.column("scenario_id")
+            expected = n if n is not None else math.ceil(len(cand) / CANDIDATE_FACTOR)
             centers = max(1, min(diversity_centers, expected))
             perm, info = diverse_order(lat, centers, seed)
             inputs["method"] = {"candidates": f"top {CANDIDATE_FACTOR}x budget by score",
-                                "candidate_count": len(cids), "centers": centers, "latent_dim": int(lat.shape[1]),
+                                "candidate_count": len(cand), "centers": centers, "latent_dim": int(lat.shape[1]),
                                 "cells": "k-center greedy (farthest-first, euclidean) + round-robin by U",
                                 "center_subsample": CENTER_SUBSAMPLE}
             csizes = cand.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
             if n is None:
                 n = _prefix_by_bytes(csizes[perm], int(b.value))
             take = perm[:n]
-            ids = [cids[i] for i in take]
+            ids = cids.take(pa.array(take)).to_pylist()
             sizes = csizes[take] if csizes is not None else None
         if not ids:
             raise _budget_error(b.text, "is smaller than the first scenario it would select")

@@ -208,7 +208,9 @@ class MultipleInputEmbedding(nn.Module):
         if output == "centred":
             return y, rstd
         if output == "normalised":
-            return y * rstd[:, None]
+            if torch.is_grad_enabled() and y.requires_grad:
+                return y * rstd[:, None]
+            return y.mul_(rstd[:, None])
         raise ValueError(f"unknown output {output!r}")
 
 

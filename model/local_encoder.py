@@ -22,44 +22,47 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from model.embedding import MultipleInputEmbedding, SingleInputEmbedding, init_weights
+from model.embedding import MultipleInputEmbedding, SingleInputEmbedding, init_weights, linear
 from model.features import NUM_TURN_DIRECTIONS, Batch
 from storage.scenario import LaneType
 
-DEFAULT_CHUNK_EDGES = 16384  # edges per chunk of the edge pipeline (~4 MiB per [E, 64] tensor)
+DEFAULT_CHUNK_EDGES = 8192  # edge slots per chunk of the edge pipeline (2 MiB per [E, 64] tensor)
 DEFAULT_MASK_BUDGET = 1 << 22  # dense (receiver, candidate) pairs per scene group for masks
 
 
 # ------------------------------------------------------------------------------------------------
 # neighbour lists
 # ------------------------------------------------------------------------------------------------
-def ell_from_mask(mask: Tensor, nbr_index: Tensor) -> tuple[Tensor, Tensor]:
-    """Left-packed neighbour lists from a dense receiver x candidate mask.
+def ell_from_mask(mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Left-packed neighbour lists from a dense receiver x candidate mask, rows sorted by
+    decreasing degree.
 
     Args:
         mask: bool ``[R, C]``, True where candidate c is a neighbour of receiver r.
-        nbr_index: int64 ``[R, C]`` (or broadcastable) global index of candidate c for receiver r.
     Returns:
-        nbr: int64 ``[R, Dmax]`` neighbour indices (0 in unused slots), deg: int64 ``[R]``.
+        order ``[R]`` (row r of the outputs is row ``order[r]`` of ``mask``), slots int64
+        ``[R, Dmax]`` (candidate indices, ascending; unused slots hold 0, a valid candidate),
+        deg int64 ``[R]`` (non-increasing).
     """
-    R = mask.shape[0]
+    R, C = mask.shape
     deg = mask.sum(dim=1)
-    dmax = int(deg.max()) if R else 0
-    nbr = torch.zeros(R, dmax, dtype=torch.long, device=mask.device)
+    deg, order = torch.sort(deg, descending=True, stable=True)
+    dmax = int(deg[0]) if R else 0
     if dmax == 0:
-        return nbr, deg
-    r, c = mask.nonzero(as_tuple=True)
-    start = torch.cumsum(deg, 0) - deg
-    col = torch.arange(r.shape[0], device=mask.device) - start[r]
-    nbr[r, col] = nbr_index.expand(mask.shape)[r, c]
-    return nbr, deg
+        return order, torch.zeros(R, 0, dtype=torch.long, device=mask.device), deg
+    m = mask.index_select(0, order)
+    pos = torch.cumsum(m, dim=1, dtype=torch.int32).sub_(1)
+    pos = torch.where(m, pos, C).long()  # column C collects the non-neighbours
+    slots = torch.zeros(R, C + 1, dtype=torch.long, device=mask.device)
+    slots.scatter_(1, pos, torch.arange(C, device=mask.device).expand(R, C))
+    return order, slots[:, :dmax], deg
 
 
 def scene_groups(cost: list[int], budget: int) -> list[tuple[int, int]]:
@@ -76,16 +79,16 @@ def scene_groups(cost: list[int], budget: int) -> list[tuple[int, int]]:
     return groups
 
 
-def row_chunks(deg: Tensor, chunk_edges: int) -> Iterator[tuple[int, int, int]]:
-    """(start, end, max degree) of consecutive row chunks holding about ``chunk_edges`` slots."""
-    R = deg.shape[0]
-    if R == 0:
-        return
-    dmax = max(int(deg.max()), 1)
-    rows = max(1, chunk_edges // dmax)
-    for s in range(0, R, rows):
-        e = min(R, s + rows)
-        yield s, e, int(deg[s:e].max())
+def row_chunks(deg_sorted: list[int], chunk_edges: int) -> Iterator[tuple[int, int, int, int]]:
+    """Chunks of rows sorted by decreasing degree: (start, end, max degree, min degree), each
+    holding about ``chunk_edges`` neighbour slots (at least one row)."""
+    R = len(deg_sorted)
+    s = 0
+    while s < R:
+        dm = deg_sorted[s]
+        e = min(R, s + max(1, chunk_edges // max(dm, 1)))
+        yield s, e, dm, deg_sorted[e - 1]
+        s = e
 
 
 def _rot_mats(theta: Tensor) -> tuple[Tensor, Tensor]:
@@ -173,38 +176,75 @@ class GatedEdgeAttention(nn.Module):
             nn.Dropout(dropout),
         )
 
-    # -- factorised attention pieces ------------------------------------------------------------
-    def edge_queries(self, zn: Tensor, edge_norm: nn.LayerNorm) -> Tensor:
-        """``[R, D]`` normalised receivers -> ``[R, H, D]`` (see :func:`factorised_queries`)."""
-        q = self.lin_q(zn).view(zn.shape[0], self.num_heads, -1)
-        return factorised_queries(q, self.lin_k, edge_norm)
+    # -- factorised attention ------------------------------------------------------------------
+    def attention_weights(self, edge_norm: nn.LayerNorm) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Derived weights of :meth:`aggregate` (F.linear layout), computed once per forward.
 
-    def attend(self, y: Tensor, rstd: Tensor, deg: Tensor, qk: Tensor) -> tuple[Tensor, Tensor]:
-        """Softmax attention of receivers over their neighbour slots.
+        ``Wqk, bqk``: receiver ``zn [R, D]`` -> ``qk [R, H * D]`` with
+        ``qk[r, h] = g * (W_k,h^T q_h) / sqrt(d)``, ``q = lin_q(zn)`` (``g`` = edge LayerNorm gain):
+        the score against the normalised edge ``n`` is ``qk[r, h] . n`` up to a per-(r, h)
+        constant (``q . (W_k beta + b_k)``), which cancels in the softmax.
+        ``Wv, Bv``: ``msg = Wv(ae) + asum @ Bv`` with ``ae [R, H * D] = sum_j alpha_j n_j`` and
+        ``asum [R, H] = sum_j alpha_j`` equals ``sum_j alpha_j (W_v e_j + b_v)``, ``e = g n + beta``.
+        """
+        H, D = self.num_heads, self.embed_dim
+        d = D // H
+        g, beta = edge_norm.weight, edge_norm.bias
+        wk = (self.lin_k.weight * (g / math.sqrt(d))).view(H, d, D)
+        kbig = torch.block_diag(*wk.unbind(0))  # [H*d, H*D]
+        wqk = kbig.t() @ self.lin_q.weight  # [H*D, D]
+        bqk = self.lin_q.bias @ kbig  # [H*D]
+        wv = self.lin_v.weight.view(H, d, D)
+        vbig = torch.block_diag(*(wv * g).unbind(0))  # [H*d, H*D]
+        bv = torch.block_diag(*((wv @ beta) + self.lin_v.bias.view(H, d)).unbind(0))  # [H, H*d]
+        return wqk, bqk, vbig, bv
+
+    def aggregate(
+        self,
+        zn: Tensor,
+        nbr: Tensor,
+        deg: Tensor,
+        edge_fn: Callable[[int, int, Tensor], Tensor],
+        weights: tuple[Tensor, Tensor, Tensor, Tensor],
+        chunk_edges: int,
+    ) -> Tensor:
+        """Attention messages of receivers over their neighbour lists.
 
         Args:
-            y: ``[Rc, S, D]`` centred edge embeddings, S = slots; the normalised (un-scaled)
-                embedding is ``n = y * rstd``.
-            rstd: ``[Rc, S]``.
-            deg: ``[Rc]`` valid slots per row (slots >= deg are padding).
-            qk: ``[Rc, H, D]`` from :meth:`edge_queries`.
+            zn: ``[R, D]`` normalised receivers, sorted by decreasing degree.
+            nbr: ``[R, Dmax]`` neighbour lists (left-packed), ``deg [R]`` their lengths
+                (non-increasing).
+            edge_fn: ``(r0, r1, nbr[r0:r1, :dm]) -> [r1 - r0, dm, D]`` normalised (un-scaled) edge
+                embeddings of receivers r0..r1-1 and their first ``dm`` neighbour slots.
+            weights: :meth:`attention_weights`.
         Returns:
-            ae ``[Rc, H, D]`` = sum_j alpha_j n_j, asum ``[Rc, H]`` = sum_j alpha_j.
+            ``[R, D]`` aggregated messages (0 for receivers without neighbours).
         """
-        S = y.shape[1]
-        r = rstd[:, None, :]
-        s = torch.bmm(qk, y.transpose(1, 2)).mul_(r)  # [Rc, H, S]
-        pad = torch.arange(S, device=y.device)[None, :] >= deg[:, None]  # [Rc, S]
-        s = s.masked_fill_(pad[:, None, :], torch.finfo(s.dtype).min)
-        alpha = torch.softmax(s, dim=-1)
-        if bool((deg == 0).any()):
-            alpha = alpha * (deg > 0).to(alpha.dtype)[:, None, None]
-        alpha = self.attn_drop(alpha)
-        return torch.bmm(alpha * r, y), alpha.sum(dim=-1)
-
-    def edge_values(self, ae: Tensor, asum: Tensor, edge_norm: nn.LayerNorm) -> Tensor:
-        """Aggregated messages ``[R, D]`` (see :func:`factorised_values`)."""
-        return factorised_values(ae, asum, self.lin_v, edge_norm)
+        R, D = zn.shape
+        H = self.num_heads
+        wqk, bqk, wv, bv = weights
+        if R == 0 or nbr.shape[1] == 0:
+            return zn.new_zeros(R, D)
+        deg_list = deg.tolist()
+        msgs = []
+        for s0, s1, dm, dmin in row_chunks(deg_list, chunk_edges):
+            rc = s1 - s0
+            if dm == 0:
+                msgs.append(zn.new_zeros(rc, D))
+                continue
+            n = edge_fn(s0, s1, nbr[s0:s1, :dm])  # [rc, dm, D]
+            qk = linear(zn[s0:s1], wqk, bqk).view(rc, H, D)
+            sc = torch.bmm(qk, n.transpose(1, 2))  # [rc, H, dm]
+            if dmin < dm:
+                pad = torch.arange(dm, device=zn.device)[None, :] >= deg[s0:s1, None]
+                sc = sc.masked_fill(pad[:, None, :], torch.finfo(sc.dtype).min)
+            alpha = torch.softmax(sc, dim=-1)
+            if dmin == 0:
+                alpha = alpha * (deg[s0:s1] > 0).to(alpha.dtype)[:, None, None]
+            alpha = self.attn_drop(alpha)
+            ae = torch.bmm(alpha, n).view(rc, H * D)
+            msgs.append(torch.addmm(linear(ae, wv, None), alpha.sum(dim=-1), bv))
+        return torch.cat(msgs) if len(msgs) > 1 else msgs[0]
 
     def gated_update(self, x: Tensor, zn: Tensor, m: Tensor) -> Tensor:
         """Residual gated update of ``x`` (``zn = norm1(x)``, ``m`` aggregated messages) + MLP."""
@@ -247,10 +287,10 @@ class AAEncoder(GatedEdgeAttention):
         nn.init.normal_(self.bos_token, mean=0.0, std=0.02)
 
     def neighbours(self, batch: Batch, b0: int, b1: int) -> tuple[Tensor, Tensor, Tensor]:
-        """Receivers and neighbour lists of scenes b0..b1-1.
+        """Receivers and neighbour lists of scenes b0..b1-1, sorted by decreasing degree.
 
-        Returns rows ``[R_g]`` (flat agent-step index a*T + t of each valid receiver, ascending),
-        nbr ``[R_g, Dmax]`` (flat agent-step index of each neighbour), deg ``[R_g]``.
+        Returns rows ``[R_g]`` (flat agent-step index a*T + t of each valid receiver), nbr
+        ``[R_g, Dmax]`` (flat agent-step index of each neighbour at the same step), deg ``[R_g]``.
         """
         T = batch.num_observed
         ptr = batch.agent_ptr
@@ -258,42 +298,41 @@ class AAEncoder(GatedEdgeAttention):
         n = int((ptr[b0 + 1 : b1 + 1] - ptr[b0:b1]).max())
         nb = b1 - b0
         dev = batch.x.device
-        bl = batch.batch[a0:a1] - b0
-        sl = batch.agent_slot[a0:a1]
-        valid = batch.obs_valid[a0:a1]  # [Ag, T]
-        P = batch.positions.new_zeros(nb, n, T, 2)
-        V = torch.zeros(nb, n, T, dtype=torch.bool, device=dev)
-        gidx = torch.zeros(nb, n, dtype=torch.long, device=dev)
-        P[bl, sl] = batch.positions[a0:a1]
-        V[bl, sl] = valid
-        gidx[bl, sl] = torch.arange(a0, a1, device=dev)
-        P = P.transpose(1, 2)  # [nb, T, n, 2]
-        V = V.transpose(1, 2)  # [nb, T, n]
-        # receivers in (agent, step) order
-        ra, rt = valid.nonzero(as_tuple=True)  # local agent, step
-        rb, rs = bl[ra], sl[ra]
-        pi = P[rb, rt, rs]  # [R, 2]
-        pj = P[rb, rt]  # [R, n, 2]
-        m = V[rb, rt]  # [R, n]
-        m[torch.arange(ra.shape[0], device=dev), rs] = False  # no self edges
+        pad = (batch.batch[a0:a1] - b0) * n + batch.agent_slot[a0:a1]  # padded slot of each agent
+        P = batch.positions.new_zeros(nb * n, T, 2).index_copy_(0, pad, batch.positions[a0:a1])
+        V = torch.zeros(nb * n, T, dtype=torch.bool, device=dev).index_copy_(0, pad, batch.obs_valid[a0:a1])
+        P = P.view(nb, n, T, 2).transpose(1, 2).contiguous()  # [nb, T, n, 2]
+        V = V.view(nb, n, T).transpose(1, 2).contiguous()  # [nb, T, n]
+        m = V[..., :, None] & V[..., None, :]  # [nb, T, i, j]
+        m &= ~torch.eye(n, dtype=torch.bool, device=dev)
         if self.local_radius is not None:
-            m &= ((pj - pi[:, None, :]) ** 2).sum(-1) < self.local_radius**2
-        cand = gidx[rb] * T + rt[:, None]  # [R, n] flat agent-step index of candidate j
-        nbr, deg = ell_from_mask(m, cand)
-        rows = (ra + a0) * T + rt
+            px, py = P[..., 0], P[..., 1]
+            dx = px[..., None, :] - px[..., :, None]
+            dy = py[..., None, :] - py[..., :, None]
+            m &= dx.mul_(dx).add_(dy.mul_(dy)) < self.local_radius**2
+        q = V.reshape(-1).nonzero().squeeze(1)  # valid receivers, flat (b, t, i)
+        order, slots, deg = ell_from_mask(m.view(-1, n).index_select(0, q))
+        q = q.index_select(0, order)
+        bt = torch.div(q, n, rounding_mode="floor")
+        i = q - bt * n
+        bl = torch.div(bt, T, rounding_mode="floor")
+        t = bt - bl * T
+        first = ptr[b0:b1].index_select(0, bl)  # first agent of the receiver's scene
+        rows = (first + i) * T + t
+        nbr = (first * T + t)[:, None] + slots * T
         return rows, nbr, deg
 
     def forward(self, batch: Batch) -> Tensor:
-        """Returns ``[A, T, D]`` per-step embeddings (rows of invalid steps are unspecified) and the
-        valid mask is ``batch.obs_valid``."""
+        """Returns ``[A, T, D]`` per-step embeddings (rows of invalid steps are 0; the temporal
+        encoder replaces them by its padding token)."""
         A, T, D = batch.num_agents, batch.num_observed, self.embed_dim
         if T != self.historical_steps:
             raise ValueError(f"batch has {T} observed steps, the model was built for {self.historical_steps}")
         cos, sin = _rot_mats(batch.theta)  # [A]
-        # per agent-step tables: [x, p] (scene frame) for neighbour rows
+        # per agent-step table: [x, p] (scene frame), for receivers and neighbours
         table = torch.cat([batch.x, batch.positions], dim=-1).reshape(A * T, 4)
         ws = self.nbr_embed.fused_weights()
-        edge_norm = self.nbr_embed.aggr_embed[3]
+        aw = self.attention_weights(self.nbr_embed.aggr_embed[3])
 
         cost = [T * int(c) ** 2 for c in (batch.agent_ptr[1:] - batch.agent_ptr[:-1]).tolist()]
         outs, all_rows = [], []
@@ -303,38 +342,30 @@ class AAEncoder(GatedEdgeAttention):
                 continue
             ra = torch.div(rows, T, rounding_mode="floor")
             rt = rows - ra * T
-            c, s = cos[ra], sin[ra]
-            xi = table[rows]  # [R, 4]
+            c, s = cos.index_select(0, ra), sin.index_select(0, ra)
+            xi = table.index_select(0, rows)  # [R, 4]
             # centre embedding: own displacement in own frame, BOS token at the start of a run
             xr = torch.stack([c * xi[:, 0] + s * xi[:, 1], -s * xi[:, 0] + c * xi[:, 1]], dim=-1)
             z = self.center_embed(xr)
-            bos = batch.bos_mask.reshape(-1)[rows]
-            z = torch.where(bos[:, None], self.bos_token[rt], z)
+            bos = batch.bos_mask.reshape(-1).index_select(0, rows)
+            z = torch.where(bos[:, None], self.bos_token.index_select(0, rt), z)
             zn = self.norm1(z)
-            qk = self.edge_queries(zn, edge_norm)  # [R, H, D]
             M, off = edge_input_maps(c, s, xi[:, 2:])
-            aes, asums = [], []
-            for s0, s1, dm in row_chunks(deg, self.chunk_edges):
-                if dm == 0:
-                    aes.append(zn.new_zeros(s1 - s0, self.num_heads, D))
-                    asums.append(zn.new_zeros(s1 - s0, self.num_heads))
-                    continue
-                idx = nbr[s0:s1, :dm]
-                u = torch.baddbmm(off[s0:s1], table[idx], M[s0:s1])  # [Rc, dm, 6]
-                y, rstd = self.nbr_embed.fused(u.view(-1, 6), output="centred", weights=ws, augmented=True)
-                ae, asum = self.attend(y.view(s1 - s0, dm, D), rstd.view(s1 - s0, dm), deg[s0:s1], qk[s0:s1])
-                aes.append(ae)
-                asums.append(asum)
-            msg = self.edge_values(torch.cat(aes), torch.cat(asums), edge_norm)
+
+            def edge_fn(r0: int, r1: int, idx: Tensor) -> Tensor:
+                nb = table.index_select(0, idx.reshape(-1)).view(r1 - r0, idx.shape[1], 4)
+                u = torch.baddbmm(off[r0:r1], nb, M[r0:r1])  # [rc, dm, 6]
+                e = self.nbr_embed.fused(u.view(-1, 6), output="normalised", weights=ws, augmented=True)
+                return e.view(r1 - r0, idx.shape[1], D)
+
+            msg = self.aggregate(zn, nbr, deg, edge_fn, aw, self.chunk_edges)
             outs.append(self.gated_update(z, zn, msg))
             all_rows.append(rows)
+        if not outs:
+            return table.new_zeros(A, T, D)
         out = outs[0] if len(outs) == 1 else torch.cat(outs)
         rows = all_rows[0] if len(all_rows) == 1 else torch.cat(all_rows)
-        if rows.shape[0] == A * T:  # every agent valid at every step: rows are 0..A*T-1 in order
-            return out.view(A, T, D)
-        full = out.new_zeros(A * T, D)
-        full = full.index_copy(0, rows, out)
-        return full.view(A, T, D)
+        return out.new_zeros(A * T, D).index_copy(0, rows, out).view(A, T, D)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -359,7 +390,9 @@ class TemporalEncoderLayer(nn.Module):
         self.dropout2 = nn.Dropout(dropout)
 
     def _ff(self, x: Tensor) -> Tensor:
-        return self.dropout2(self.linear2(self.dropout(F.relu(self.linear1(x)))))
+        shape = x.shape
+        h = self.dropout(linear(x.reshape(-1, shape[-1]), self.linear1.weight, self.linear1.bias, relu=True))
+        return self.dropout2(linear(h, self.linear2.weight, self.linear2.bias)).view(shape)
 
     def forward(self, x: Tensor, last_only: bool = False) -> Tensor:
         """``x [A, S, D]`` -> ``[A, S, D]``, or ``[A, D]`` for the last token only when
@@ -368,17 +401,18 @@ class TemporalEncoderLayer(nn.Module):
         H = self.num_heads
         d = D // H
         p = self.attn_drop.p if self.attn_drop.training else 0.0
-        h = self.norm1(x)
-        if not last_only:
-            qkv = self.in_proj(h).view(A, S, 3, H, d).permute(2, 0, 3, 1, 4)  # [3, A, H, S, d]
-            a = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], dropout_p=p, is_causal=True)
-            x = x + self.dropout1(self.out_proj(a.transpose(1, 2).reshape(A, S, D)))
-            return x + self._ff(self.norm2(x))
+        h = self.norm1(x).view(A * S, D)
         w, b = self.in_proj.weight, self.in_proj.bias
-        q = F.linear(h[:, -1], w[:D], b[:D]).view(A, H, 1, d)
-        kv = F.linear(h, w[D:], b[D:]).view(A, S, 2, H, d).permute(2, 0, 3, 1, 4)  # [2, A, H, S, d]
+        if not last_only:
+            qkv = linear(h, w, b).view(A, S, 3, H, d).permute(2, 0, 3, 1, 4)  # [3, A, H, S, d]
+            a = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], dropout_p=p, is_causal=True)
+            a = linear(a.transpose(1, 2).reshape(A * S, D), self.out_proj.weight, self.out_proj.bias)
+            x = x + self.dropout1(a.view(A, S, D))
+            return x + self._ff(self.norm2(x))
+        q = linear(h.view(A, S, D)[:, -1], w[:D], b[:D]).view(A, H, 1, d)
+        kv = linear(h, w[D:], b[D:]).view(A, S, 2, H, d).permute(2, 0, 3, 1, 4)  # [2, A, H, S, d]
         a = F.scaled_dot_product_attention(q, kv[0], kv[1], dropout_p=p)  # [A, H, 1, d]
-        y = x[:, -1] + self.dropout1(self.out_proj(a.reshape(A, D)))
+        y = x[:, -1] + self.dropout1(linear(a.reshape(A, D), self.out_proj.weight, self.out_proj.bias))
         return y + self._ff(self.norm2(y))
 
 
@@ -387,10 +421,17 @@ class TemporalEncoder(nn.Module):
     CLS token appended, learnable positional embeddings, causal mask; output = CLS ``[A, D]``."""
 
     def __init__(
-        self, historical_steps: int, embed_dim: int, num_heads: int = 8, num_layers: int = 4, dropout: float = 0.1
+        self,
+        historical_steps: int,
+        embed_dim: int,
+        num_heads: int = 8,
+        num_layers: int = 4,
+        dropout: float = 0.1,
+        chunk_agents: int = 64,
     ) -> None:
         super().__init__()
         self.historical_steps = historical_steps
+        self.chunk_agents = chunk_agents
         self.layers = nn.ModuleList([TemporalEncoderLayer(embed_dim, num_heads, dropout) for _ in range(num_layers)])
         self.norm = nn.LayerNorm(embed_dim)
         self.padding_token = nn.Parameter(torch.empty(historical_steps, embed_dim))
@@ -401,15 +442,19 @@ class TemporalEncoder(nn.Module):
             nn.init.normal_(p, mean=0.0, std=0.02)
 
     def forward(self, x: Tensor, valid: Tensor) -> Tensor:
-        """``x [A, T, D]``, ``valid [A, T]`` -> ``[A, D]``."""
+        """``x [A, T, D]``, ``valid [A, T]`` -> ``[A, D]``. Agents are processed in chunks of
+        ``chunk_agents`` so that the per-token activations stay in cache."""
         A = x.shape[0]
-        x = torch.where(valid[..., None], x, self.padding_token)
-        x = torch.cat([x, self.cls_token.expand(A, 1, -1)], dim=1) + self.pos_embed
-        for i, layer in enumerate(self.layers):
-            x = layer(x, last_only=i == len(self.layers) - 1)
-        if x.dim() == 3:  # no layers
-            x = x[:, -1]
-        return self.norm(x)
+        outs = []
+        for a0 in range(0, A, self.chunk_agents):
+            a1 = min(A, a0 + self.chunk_agents)
+            h = torch.where(valid[a0:a1, :, None], x[a0:a1], self.padding_token)
+            h = torch.cat([h, self.cls_token.expand(a1 - a0, 1, -1)], dim=1) + self.pos_embed
+            for i, layer in enumerate(self.layers):
+                h = layer(h, last_only=i == len(self.layers) - 1)
+            outs.append(h[:, -1] if h.dim() == 3 else h)  # 3-dim only without layers
+        out = torch.cat(outs) if len(outs) > 1 else outs[0]
+        return self.norm(out)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -441,82 +486,71 @@ class ALEncoder(GatedEdgeAttention):
         for p in (self.is_intersection_embed, self.turn_direction_embed, self.lane_type_embed):
             nn.init.normal_(p, mean=0.0, std=0.02)
 
-    def neighbours(self, batch: Batch, b0: int, b1: int) -> tuple[Tensor, Tensor]:
-        """Lane neighbour lists of the agents of scenes b0..b1-1 (all agents are rows; agents not
-        present at the last observed step get none). Returns nbr ``[A_g, Dmax]`` (global lane
-        index), deg ``[A_g]``."""
+    def neighbours(self, batch: Batch, b0: int, b1: int) -> tuple[Tensor, Tensor, Tensor]:
+        """Lane neighbour lists of the agents of scenes b0..b1-1 (every agent is a row; agents not
+        present at the last observed step get none), sorted by decreasing degree.
+
+        Returns rows ``[A_g]`` (agent index), nbr ``[A_g, Dmax]`` (lane index), deg ``[A_g]``.
+        """
         ptr, lptr = batch.agent_ptr, batch.lane_ptr
         a0, a1 = int(ptr[b0]), int(ptr[b1])
         l0, l1 = int(lptr[b0]), int(lptr[b1])
         dev = batch.x.device
         nl = int((lptr[b0 + 1 : b1 + 1] - lptr[b0:b1]).max())
-        if nl == 0:
-            return torch.zeros(a1 - a0, 0, dtype=torch.long, device=dev), torch.zeros(
-                a1 - a0, dtype=torch.long, device=dev
-            )
         nb = b1 - b0
-        lb = batch.lane_batch[l0:l1] - b0
-        ls = batch.lane_slot[l0:l1]
-        LP = batch.lane_positions.new_full((nb, nl, 2), float("inf"))
-        LP[lb, ls] = batch.lane_positions[l0:l1]
-        gl = torch.zeros(nb, nl, dtype=torch.long, device=dev)
-        gl[lb, ls] = torch.arange(l0, l1, device=dev)
         bl = batch.batch[a0:a1] - b0
+        LP = batch.lane_positions.new_full((nb * nl, 2), float("inf"))
+        if l1 > l0:
+            LP.index_copy_(0, (batch.lane_batch[l0:l1] - b0) * nl + batch.lane_slot[l0:l1], batch.lane_positions[l0:l1])
         pa = batch.positions[a0:a1, -1]  # [Ag, 2]
-        d2 = ((LP[bl] - pa[:, None, :]) ** 2).sum(-1)  # [Ag, nl]  (inf for padding)
+        d = LP.view(nb, nl, 2).index_select(0, bl) - pa[:, None, :]  # [Ag, nl, 2] (inf for padding)
+        d2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
         m = torch.isfinite(d2) & batch.obs_valid[a0:a1, -1:]
         if self.local_radius is not None:
             m &= d2 < self.local_radius**2
-        return ell_from_mask(m, gl[bl])
+        order, slots, deg = ell_from_mask(m)
+        nbr = (slots + lptr[b0:b1].index_select(0, bl.index_select(0, order))[:, None]).clamp_(max=max(l1 - 1, 0))
+        return order + a0, nbr, deg
 
     def forward(self, batch: Batch, x: Tensor) -> Tensor:
         """``x [A, D]`` temporal embeddings -> ``[A, D]``."""
-        D = self.embed_dim
+        A, D = x.shape
         xn = self.norm1(x)
-        edge_norm = self.lane_embed.aggr_embed[3]
         if batch.num_lanes == 0:
-            msg = xn.new_zeros(x.shape)
-            return self.gated_update(x, xn, msg)
+            return self.gated_update(x, xn, xn.new_zeros(x.shape))
         ws = self.lane_embed.fused_weights()
+        aw = self.attention_weights(self.lane_embed.aggr_embed[3])
         cos, sin = _rot_mats(batch.theta)
-        qk = self.edge_queries(xn, edge_norm)
-        M, off = edge_input_maps(cos, sin, batch.positions[:, -1])
         table = torch.cat([batch.lane_vectors, batch.lane_positions], dim=-1)  # [L, 4]
         cat_table = (
             self.is_intersection_embed[batch.lane_is_intersection.clamp(0, 1)]
             + self.turn_direction_embed[batch.lane_turn.clamp(0, NUM_TURN_DIRECTIONS - 1)]
             + self.lane_type_embed[batch.lane_type.clamp(0, len(LaneType) - 1)]
-            + ws.b2
-        )  # [L, D], includes the second-Linear bias
-        ws_nob = dataclasses.replace(ws, b2=torch.zeros_like(ws.b2))
-        cost = [
-            int(a) * int(lc)
-            for a, lc in zip(
-                (batch.agent_ptr[1:] - batch.agent_ptr[:-1]).tolist(), (batch.lane_ptr[1:] - batch.lane_ptr[:-1]).tolist()
+        )  # [L, D]
+        sizes = (batch.agent_ptr[1:] - batch.agent_ptr[:-1]).tolist()
+        lsizes = (batch.lane_ptr[1:] - batch.lane_ptr[:-1]).tolist()
+        msgs, all_rows = [], []
+        for b0, b1 in scene_groups([int(a) * int(lc) for a, lc in zip(sizes, lsizes)], self.mask_budget):
+            rows, nbr, deg = self.neighbours(batch, b0, b1)
+            M, off = edge_input_maps(
+                cos.index_select(0, rows), sin.index_select(0, rows), batch.positions[:, -1].index_select(0, rows)
             )
-        ]
-        aes, asums = [], []
-        for b0, b1 in scene_groups(cost, self.mask_budget):
-            a0 = int(batch.agent_ptr[b0])
-            nbr, deg = self.neighbours(batch, b0, b1)
-            for s0, s1, dm in row_chunks(deg, self.chunk_edges):
-                if dm == 0:
-                    aes.append(xn.new_zeros(s1 - s0, self.num_heads, D))
-                    asums.append(xn.new_zeros(s1 - s0, self.num_heads))
-                    continue
-                r0, r1 = a0 + s0, a0 + s1
-                idx = nbr[s0:s1, :dm]
-                u = torch.baddbmm(off[r0:r1], table[idx], M[r0:r1])  # [Rc, dm, 6]
-                y, rstd = self.lane_embed.fused(
-                    u.view(-1, 6), categorical=cat_table[idx.reshape(-1)], output="centred", weights=ws_nob,
+
+            def edge_fn(r0: int, r1: int, idx: Tensor) -> Tensor:
+                flat = idx.reshape(-1)
+                nb = table.index_select(0, flat).view(r1 - r0, idx.shape[1], 4)
+                u = torch.baddbmm(off[r0:r1], nb, M[r0:r1])  # [rc, dm, 6]
+                e = self.lane_embed.fused(
+                    u.view(-1, 6), categorical=cat_table.index_select(0, flat), output="normalised", weights=ws,
                     augmented=True,
                 )
-                ae, asum = self.attend(y.view(s1 - s0, dm, D), rstd.view(s1 - s0, dm), deg[s0:s1], qk[r0:r1])
-                aes.append(ae)
-                asums.append(asum)
-        ae = torch.cat(aes) if aes else xn.new_zeros(x.shape[0], self.num_heads, D)
-        asum = torch.cat(asums) if asums else xn.new_zeros(x.shape[0], self.num_heads)
-        msg = self.edge_values(ae, asum, edge_norm)
+                return e.view(r1 - r0, idx.shape[1], D)
+
+            msgs.append(self.aggregate(xn.index_select(0, rows), nbr, deg, edge_fn, aw, self.chunk_edges))
+            all_rows.append(rows)
+        msg = torch.cat(msgs) if len(msgs) > 1 else msgs[0]
+        rows = torch.cat(all_rows) if len(all_rows) > 1 else all_rows[0]
+        msg = msg.new_zeros(A, D).index_copy(0, rows, msg)
         return self.gated_update(x, xn, msg)
 
 

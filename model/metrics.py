@@ -70,12 +70,22 @@ def rejection_curve(error, uncertainty) -> np.ndarray:
     """Shifts retention curve: value at retained fraction f = (sum of retained errors) / N.
 
     Samples are sorted by ascending uncertainty; the most certain f*N are kept, the rest go to an
-    oracle (error 0). Returns N+1 values for f = 0, 1/N, ..., 1.
+    oracle (error 0). Returns N+1 values for f = 0, 1/N, ..., 1. Samples with tied uncertainty are
+    retained in random order in expectation: inside a tie group every error is replaced by the
+    group mean (so a constant uncertainty gives exactly the random curve, whatever the data order).
     """
-    error, uncertainty = _np(error).astype(np.float64), _np(uncertainty).astype(np.float64)
+    error, uncertainty = _np(error).astype(np.float64).ravel(), _np(uncertainty).astype(np.float64).ravel()
+    if error.shape != uncertainty.shape:
+        raise ValueError(f"error and uncertainty differ in size: {error.shape} vs {uncertainty.shape}")
     order = np.argsort(uncertainty, kind="stable")
     n = error.size
-    return np.concatenate([[0.0], np.cumsum(error[order])]) / max(n, 1)
+    e, u = error[order], uncertainty[order]
+    if n > 1 and (u[1:] == u[:-1]).any():
+        starts = np.flatnonzero(np.concatenate([[True], u[1:] != u[:-1]]))
+        sums = np.add.reduceat(e, starts)
+        counts = np.diff(np.concatenate([starts, [n]]))
+        e = np.repeat(sums / counts, counts)
+    return np.concatenate([[0.0], np.cumsum(e)]) / max(n, 1)
 
 
 def r_auc(error, uncertainty) -> float:
@@ -83,11 +93,29 @@ def r_auc(error, uncertainty) -> float:
     return float(rejection_curve(error, uncertainty).mean())
 
 
-def r_auc_references(error, seed: int = 0) -> dict[str, float]:
-    """Random (expected mean_error/2 for large N) and oracle (uncertainty = error) R-AUC."""
-    error = _np(error).astype(np.float64)
-    rng = np.random.default_rng(seed)
-    return {"random": r_auc(error, rng.random(error.size)), "oracle": r_auc(error, error)}
+def r_auc_references(error) -> dict[str, float]:
+    """Random and oracle R-AUC for these errors.
+
+    random: the expectation over random orderings, exactly mean_error / 2 (the expected curve is
+    the straight line i/N * mean_error, whose mean over i = 0..N is mean_error / 2).
+    oracle: uncertainty = error (the best achievable ordering).
+    """
+    error = _np(error).astype(np.float64).ravel()
+    if error.size == 0:
+        return {"random": float("nan"), "oracle": float("nan")}
+    return {"random": float(error.mean() / 2.0), "oracle": r_auc(error, error)}
+
+
+def reliability_bins(confidence, correct, bins: int = 15) -> dict[str, np.ndarray]:
+    """Per equal-width bin over (0, 1]: mean confidence, accuracy, count (NaN where empty)."""
+    confidence, correct = _np(confidence).astype(np.float64), _np(correct).astype(np.float64)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    b = np.clip(np.digitize(confidence, edges[1:-1], right=True), 0, bins - 1)
+    count = np.bincount(b, minlength=bins).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        conf = np.bincount(b, weights=confidence, minlength=bins) / count
+        acc = np.bincount(b, weights=correct, minlength=bins) / count
+    return {"edges": edges, "confidence": conf, "accuracy": acc, "count": count}
 
 
 def aggregate(per_agent: dict[str, np.ndarray], uncertainty=None, bins: int = 15) -> dict[str, float]:

@@ -468,7 +468,12 @@ class _ShardFacts:
 
 def _read_shard_facts(path: str | Path, data_roots) -> _ShardFacts:
     real = resolve_shard_path(path, data_roots)
-    reader = ShardReader(real)  # validates the footer index, schema and the map file
+    try:
+        reader = ShardReader(real)  # validates the footer index, schema and the map file
+    except DataError:
+        raise
+    except (KeyError, IndexError, ValueError, TypeError) as e:  # e.g. a Parquet file without shard columns
+        raise SchemaError(path, f"not a curator shard ({type(e).__name__}: {e})") from None
     map_real = reader.map_path.resolve()
     if not _inside(map_real, _roots(data_roots)):
         raise DataError(reader.map_path, f"map file resolves to {map_real}, outside the data roots", "path")

@@ -84,7 +84,7 @@ UNCERTAINTY_FIELDS = ("u_agent", "u_agent_prob", "aleatoric", "epistemic", "u_cl
 ERROR_FIELDS = ("minADE", "minFDE", "wADE", "wFDE")
 SCORE_FIELDS = UNCERTAINTY_FIELDS + ERROR_FIELDS
 AGGREGATIONS = ("max", "mean", "focal")
-ROW_GROUP_ROWS = 131072
+ROW_GROUP_ROWS = 65536
 _IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,62}$")
 _FILE_RE = re.compile(r"^shard=(\d+)\.parquet$")
 _RUN_RE = re.compile(r"^run=(\d+)$")
@@ -235,7 +235,9 @@ def write_score_file(path: str | Path, table: pa.Table, metadata: Mapping[str, A
         if ids != [int(m.group(1))]:
             raise ValueRangeError(path, f"file is for shard {m.group(1)} but rows have shard_id {sorted(ids)[:5]}",
                                   "shard_id")
-    md = {"schema_version": SCORES_SCHEMA_VERSION, "rows": table.num_rows, **(metadata or {})}
+    table = _layout(table)
+    md = {"schema_version": SCORES_SCHEMA_VERSION, "rows": table.num_rows, "sorted_by": _LAYOUT,
+          **(metadata or {})}
     table = table.replace_schema_metadata({SCORES_KEY: json.dumps(md, sort_keys=True, default=str).encode()})
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
@@ -257,6 +259,27 @@ def write_score_file(path: str | Path, table: pa.Table, metadata: Mapping[str, A
         tmp.unlink(missing_ok=True)
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     return {"path": str(path), "rows": table.num_rows, "bytes": path.stat().st_size, "sha256": digest}
+
+
+_LAYOUT = "scenario max u_agent desc, scenario_id, u_agent desc, track_id"
+
+
+def _layout(table: pa.Table) -> pa.Table:
+    """Rows grouped by scenario (agents of one scenario contiguous: cheap per-scenario aggregation),
+    scenarios in descending order of their highest U (row-group max statistics then fall along the
+    file, so top-k / keyset queries on U skip whole row groups); inside a scenario, agents by
+    descending U. (scenario_id, track_id) is unique, so this is a total, deterministic order."""
+    if table.num_rows == 0:
+        return table
+    enc = pc.dictionary_encode(table["scenario_id"].combine_chunks())
+    codes = enc.indices.to_numpy(zero_copy_only=False)
+    smax = np.full(len(enc.dictionary), -np.inf)
+    np.maximum.at(smax, codes, table["u_agent"].to_numpy())
+    keys = pa.table({"m": pa.array(smax[codes]), "s": table["scenario_id"], "u": table["u_agent"],
+                     "t": table["track_id"]})
+    order = pc.sort_indices(keys, sort_keys=[("m", "descending"), ("s", "ascending"), ("u", "descending"),
+                                             ("t", "ascending")])
+    return table.take(order)
 
 
 def _fsync_dir(d: Path) -> None:
@@ -555,11 +578,26 @@ class ScoreStore:
         k = _check_limit(k, "k", 1_000_000)
         order = _check_field(order)
         q = self._query(run, filters, meta)
-        cols = _agent_select(q)
+        return self._top_rows(q, q.where + [f"s.{order} IS NOT NULL"], order, ascending, k)
+
+    def _top_rows(self, q: _Query, conds: list[str], order: str, ascending: bool, k: int,
+                  params: Mapping[str, Any] | None = None) -> list[dict]:
+        """The first ``k`` rows by (order, scenario_id, track_id, shard_id) among rows passing ``conds``.
+
+        Two passes: the k-th ``order`` value from that one column (cheap; files are sorted by U, so
+        DuckDB's Top-N filter skips row groups), then the full rows at or beyond it (the threshold
+        prunes row groups by statistics instead of decoding every column of every row)."""
         d = "ASC" if ascending else "DESC"
-        sql = (f"SELECT {cols} FROM {q.sql_from}{_where(q.where + [f's.{order} IS NOT NULL'])} "
+        kth = self._run_sql(q, f"SELECT s.{order} AS v FROM {q.sql_from}{_where(conds)} ORDER BY s.{order} {d} "
+                               f"LIMIT 1 OFFSET {k - 1}", params)
+        conds2 = list(conds)
+        p = dict(params or {})
+        if kth:
+            p["k_thr"] = kth[0]["v"]
+            conds2.append(f"s.{order} {'<=' if ascending else '>='} $k_thr")
+        sql = (f"SELECT {_agent_select(q)} FROM {q.sql_from}{_where(conds2)} "
                f"ORDER BY s.{order} {d}, s.scenario_id, s.track_id, s.shard_id LIMIT {k}")
-        return self._run_sql(q, sql)
+        return self._run_sql(q, sql, p)
 
     def page(self, run: int, order: str = "u_agent", limit: int = 100, page_token: str | None = None,
              behaviour: str | Sequence[str] | None = None, shard: int | Sequence[int] | None = None,
@@ -590,10 +628,7 @@ class ScoreStore:
             conds.append(f"(s.{order} {cmp} $k_score OR (s.{order} = $k_score AND (s.scenario_id > $k_sid OR "
                          f"(s.scenario_id = $k_sid AND (s.track_id > $k_tid OR "
                          f"(s.track_id = $k_tid AND s.shard_id > $k_shard))))))")
-        d = "ASC" if ascending else "DESC"
-        sql = (f"SELECT {_agent_select(q)} FROM {q.sql_from}{_where(conds)} "
-               f"ORDER BY s.{order} {d}, s.scenario_id, s.track_id, s.shard_id LIMIT {limit + 1}")
-        rows = self._run_sql(q, sql, params)
+        rows = self._top_rows(q, conds, order, ascending, limit + 1, params)
         nxt = None
         if len(rows) > limit:
             rows = rows[:limit]
@@ -765,35 +800,70 @@ class ScenarioPool:
         cols = "scenario_id" + (", size_bytes" if self.has_bytes else "")
         return _arrow(self._cur, f"SELECT {cols} FROM {self._name} ORDER BY scenario_id")
 
+    def candidates(self, n: int | None = None, max_bytes: int | None = None) -> tuple[pa.Table, np.ndarray]:
+        """The top ``n`` scenarios (or the top prefix within ``max_bytes``) with their latent vectors:
+        (table scenario_id, score[, size_bytes] in pool order, float32 [rows, D]). Each scenario's
+        vector comes from its representative agent: the highest-score row the pool aggregated, ties
+        to the smaller track id (an ordered aggregate: independent of scan order)."""
+        if (n is None) == (max_bytes is None):
+            raise ValueError("give exactly one of n and max_bytes")
+        self._need_latent()
+        cand = f"cand_{uuid.uuid4().hex[:12]}"
+        cols = "scenario_id, score" + (", size_bytes" if self.has_bytes else "")
+        if n is not None:
+            src = (f"SELECT {cols}, row_number() OVER (ORDER BY score DESC, scenario_id) AS pos FROM {self._name} "
+                   f"ORDER BY score DESC, scenario_id LIMIT {int(n)}")
+            params: dict[str, Any] = {}
+        else:
+            src = (f"SELECT {cols}, pos FROM (SELECT {cols}, row_number() OVER w AS pos, sum(size_bytes) OVER "
+                   f"(w ROWS BETWEEN UNBOUNDED PRECEDING AND CURRENT ROW) AS cum FROM {self._name} "
+                   f"WINDOW w AS (ORDER BY score DESC, scenario_id)) WHERE cum <= $b")
+            params = {"b": int(max_bytes)}
+        self._cur.execute(f"CREATE TEMP TABLE {cand} AS {src}", params).fetchall()
+        try:
+            table = _arrow(self._cur, f"SELECT {cols} FROM {cand} ORDER BY pos")
+            return table, self._latent_of(cand, table.num_rows)
+        finally:
+            self._cur.execute(f"DROP TABLE IF EXISTS {cand}").fetchall()
+
     def latent(self, scenario_ids: Sequence[str]) -> np.ndarray:
-        """float32 [len(ids), D]: each scenario's latent vector, taken from its representative agent (the
-        one with the highest score among the rows the pool aggregated; ties by track_id)."""
+        """float32 [len(ids), D]: the representative latent vector of each given scenario (see candidates)."""
+        self._need_latent()
+        ids = pa.table({"scenario_id": pa.array(list(scenario_ids), pa.string()),
+                        "pos": pa.array(np.arange(len(scenario_ids), dtype=np.int64))})
+        tag = uuid.uuid4().hex[:12]
+        src, cand = f"cand_src_{tag}", f"cand_{tag}"
+        self._cur.register(src, ids)
+        try:
+            self._cur.execute(f"CREATE TEMP TABLE {cand} AS SELECT * FROM {src}").fetchall()
+            return self._latent_of(cand, len(scenario_ids))
+        finally:
+            self._cur.execute(f"DROP TABLE IF EXISTS {cand}").fetchall()
+            self._cur.unregister(src)
+
+    def _need_latent(self) -> None:
         if "latent" not in self._q.columns:
             raise SchemaError(self._store.root, "score files have no latent column (needed by the diversity "
                                                 "strategy)", "latent")
+
+    def _latent_of(self, cand: str, rows: int) -> np.ndarray:
         q = self._q
-        ids = pa.table({"scenario_id": pa.array(list(scenario_ids), pa.string()),
-                        "pos": pa.array(np.arange(len(scenario_ids), dtype=np.int64))})
-        cand = f"cand_{uuid.uuid4().hex[:12]}"
-        self._cur.register(cand, ids)
-        try:
-            conds = q.where + [f"s.{self.field} IS NOT NULL"]
-            if self.agg == "focal":
-                conds.append("s.focal")
-            sql = (f"SELECT c.pos AS pos, s.latent AS latent FROM {q.sql_from} JOIN {cand} c ON c.scenario_id = "
-                   f"s.scenario_id{_where(conds)} QUALIFY row_number() OVER (PARTITION BY s.scenario_id ORDER BY "
-                   f"s.{self.field} DESC, s.track_id, s.shard_id) = 1 ORDER BY pos")
-            t = _arrow(self._cur, sql, _used(q.params, sql))
-        finally:
-            self._cur.unregister(cand)
-        if t.num_rows != len(scenario_ids):
+        conds = q.where + [f"s.{self.field} IS NOT NULL"]
+        if self.agg == "focal":
+            conds.append("s.focal")
+        sql = (f"SELECT c.pos AS pos, l.latent AS latent FROM {cand} c JOIN (SELECT s.scenario_id AS scenario_id, "
+               f"first(s.latent ORDER BY s.{self.field} DESC, s.track_id, s.shard_id) AS latent "
+               f"FROM {q.sql_from} SEMI JOIN {cand} k ON k.scenario_id = s.scenario_id{_where(conds)} "
+               f"GROUP BY s.scenario_id) l ON l.scenario_id = c.scenario_id ORDER BY c.pos")
+        t = _arrow(self._cur, sql, _used(q.params, sql))
+        if t.num_rows != rows:
             raise DataError(self._store.root, "latent vectors missing for some candidate scenarios", "latent")
         col = t.column("latent").combine_chunks()
         if pa.types.is_fixed_size_list(col.type):
             dim = col.type.list_size
         else:
             dim = int(pc.list_value_length(col)[0].as_py()) if len(col) else 0
-        return col.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(len(scenario_ids), dim)
+        return col.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(rows, dim)
 
 
 # --------------------------------------------------------------------------------------------

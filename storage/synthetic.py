@@ -32,9 +32,12 @@ What a scene holds
   for all T steps and moving; other tracks are ``UNSCORED`` (valid at the last observed step
   and >= 20 steps) or ``FRAGMENT``.
 * **Labels** (``Scenario.behaviour``): every vehicle / bus / cyclist gets the behaviour it shows
-  over the 11 s window (one of ``BEHAVIOURS``); pedestrians and parked vehicles get "".
-  ``Scenario.rarity`` is "rare" when any scored agent has a behaviour in ``RARE_BEHAVIOURS``,
-  else "common".
+  over the 11 s window (one of ``BEHAVIOURS``); pedestrians and parked vehicles get "". Unscored
+  context vehicles turn at intersections too (labelled ``turn_*`` when the turn is visible), so
+  count behaviours over ``scored_mask`` only. ``Scenario.rarity`` is "rare" when any scored
+  agent has a behaviour in ``RARE_BEHAVIOURS``, else "common". The focal behaviour is checked on
+  the simulated trajectory (turn completed, hard braking happened, ...); a scene that does not
+  realise it is redrawn from the same (seed, index) random stream.
 
 Behaviour rates (``DEFAULT_BEHAVIOUR_RATES``)
 ---------------------------------------------
@@ -53,7 +56,8 @@ of a hard-braking focal agent that brakes harder than 4 m/s^2 becomes ``sudden_b
 vehicle that stops for a crossing pedestrian ``yield_to_pedestrian``). Turns and U-turns need an
 intersection: they are drawn only in intersection maps with their rate divided by the
 intersection map weight, and the other behaviours are rescaled so the marginals equal the
-configured rates exactly (requires sum(turn_left, turn_right, u_turn) <= intersection weight).
+configured rates exactly (requires sum(turn_left, turn_right, u_turn) <= intersection weight;
+with no intersection map at all, turns and U-turns are dropped and the rest renormalised).
 
 Default map weights (``DEFAULT_MAP_WEIGHTS``): straight 0.25, curve 0.15, three_way 0.25,
 four_way 0.35.
@@ -68,10 +72,12 @@ How the rare behaviours look (timings relative to the end of the observed window
 * ``lane_change``: lateral move of one lane width over 3.0-4.2 s starting between -0.8 s and
   +2.0 s, preceded by a 0.2-0.4 m "indicator-like" drift towards the target lane.
 * ``sudden_braking``: 4.5-8 m/s^2 braking starting between -0.2 s and +3.0 s down to 0-35 % of the
-  speed, spontaneous or after a slower vehicle cuts in from the adjacent lane (its drift is
-  visible ~2 s before).
-* ``yield_to_pedestrian``: a pedestrian steps onto a crossing ahead; the vehicle starts braking
-  between -0.5 s and +1.5 s and stops before the crossing until the pedestrian has passed.
+  speed, spontaneous (half the scenes) or after a slower vehicle cuts in from the adjacent lane
+  (then up to 9 m/s^2; the cutter's drift starts ~0.8 s before it enters the lane).
+* ``yield_to_pedestrian``: one to three pedestrians step onto a crossing ahead; the vehicle
+  starts braking (~2-3 m/s^2) between -0.5 s and +1.5 s and slows to a crawl or stops before the
+  crossing while they pass (typically to below 30 % of its speed). Other vehicles whose lane
+  the pedestrians cross yield as well.
 * ``erratic``: weaving (0.4-1.0 m at 0.15-0.4 Hz) and jerky accelerations (+-2.5 m/s^2), weak in
   the history and full strength in the future.
 * ``cyclist``: a cyclist riding in the right-most lane (or the bike lane when there is one).
@@ -80,8 +86,11 @@ Observation noise (positions 0.05 m, headings 0.01 rad, velocities 0.05 m/s, all
 added to the recorded tracks, never to the labels. Positions / headings / velocities of invalid
 steps are 0.
 
-Speed: ~100+ scenes/s on one core for the default config (see ``tests/storage/test_synthetic.py``
-and the module report); ~16 agents per scene on average.
+Size and speed (default config): ~16 agents per scene (3.5 scored), ~1 550 valid agent-steps and
+~1 900 stored centerline points per scene (~87 KB per scene in a shard); ~150 scenes/s of CPU
+time on one core (measured 2026-12 on the 2-core dev box; ~100-120/s wall-clock while it was
+shared). The car-following model steps at 5 Hz, output steps in between are exact for its
+piecewise-constant accelerations.
 """
 
 from __future__ import annotations
@@ -138,6 +147,7 @@ _LOOKAHEAD = 150.0  # car-following interaction range (m)
 _MAX_ATTEMPTS = 8
 _A_LAT = 2.5  # comfortable lateral acceleration for curve speeds (m/s^2)
 _B_CURVE = 2.0  # deceleration used to anticipate curves (m/s^2)
+_SIM_DT = 0.2  # car-following step (s)
 _PED_AHEAD = 6.0  # drivers yield once a crossing pedestrian is this close to their lane centre (m)
 _BIKE_KEY = 100_000  # lane-key offset: cyclists in a bike lane only interact with each other
 
@@ -159,7 +169,9 @@ def _pairs(m: Mapping[str, float] | Sequence[tuple[str, float]] | None, names: S
     total = sum(vals)
     if total <= 0:
         raise ValueError(f"{what} must not all be 0")
-    return tuple((n, v / total) for n, v in zip(names, vals))
+    if abs(total - 1.0) > 1e-9:  # already-normalised weights are kept bit for bit (round trips)
+        vals = [v / total for v in vals]
+    return tuple(zip(names, vals))
 
 
 def _range(v: Any, name: str, lo: float = 0.0) -> tuple[float, float]:
@@ -252,6 +264,11 @@ class SyntheticConfig:
         # the intersection-only behaviours are drawn in intersection maps only; rescale the rest
         rates = dict(self.behaviour_rates)
         w_i = sum(w for k, w in self.map_weights if k in _INTERSECTION_KINDS)
+        if w_i == 0 and any(rates[b] for b in INTERSECTION_BEHAVIOURS):
+            # no intersections at all: turns and U-turns cannot happen, drop them
+            s(self, "behaviour_rates", _pairs({k: (0.0 if k in INTERSECTION_BEHAVIOURS else v)
+                                               for k, v in rates.items()}, BEHAVIOURS, "behaviour rate", {}))
+            rates = dict(self.behaviour_rates)
         r_i = sum(rates[b] for b in INTERSECTION_BEHAVIOURS)
         if r_i > w_i + 1e-9:
             raise ValueError(f"turn_left + turn_right + u_turn rates ({r_i:.3f}) exceed the weight of "
@@ -286,7 +303,7 @@ class SyntheticConfig:
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name in ("behaviour_rates", "map_weights"):
-                v = {k: round(float(w), 12) for k, w in v}
+                v = {k: float(w) for k, w in v}
             elif isinstance(v, tuple):
                 v = list(v)
             out[f.name] = v
@@ -358,7 +375,7 @@ def _bezier(p0: np.ndarray, d0: np.ndarray, p3: np.ndarray, d3: np.ndarray, turn
             if a > 0.5 and b > 0.5:
                 h0, h3 = 0.5523 * a, 0.5523 * b
     p1, p2 = p0 + h0 * d0, p3 - h3 * d3
-    t = np.linspace(0.0, 1.0, max(24, int(dist / 0.25)))[:, None]
+    t = np.linspace(0.0, 1.0, max(24, int(dist / 0.6)))[:, None]
     c = ((1 - t) ** 3) * p0 + 3 * ((1 - t) ** 2) * t * p1 + 3 * (1 - t) * t * t * p2 + (t ** 3) * p3
     return _resample(c, _DS)
 
@@ -764,10 +781,13 @@ class _Path:
         return np.concatenate([[0.0], np.cumsum(np.diff(self.s) * 2.0 / (v[:-1] + v[1:]))])
 
     def pose(self, s: float) -> tuple[float, float, float]:
-        x = float(np.interp(s, self.s, self.xy[:, 0]))
-        y = float(np.interp(s, self.s, self.xy[:, 1]))
-        h = math.atan2(float(np.interp(s, self.s, self.sn)), float(np.interp(s, self.s, self.c)))
-        return x, y, h
+        ss = self.s
+        i = min(max(int(np.searchsorted(ss, s)) - 1, 0), len(ss) - 2)
+        f = min(max((s - ss[i]) / (ss[i + 1] - ss[i]), 0.0), 1.0)
+        (x0, y0), (x1, y1) = self.xy[i], self.xy[i + 1]
+        c = self.c[i] + f * (self.c[i + 1] - self.c[i])
+        sn = self.sn[i] + f * (self.sn[i + 1] - self.sn[i])
+        return float(x0 + f * (x1 - x0)), float(y0 + f * (y1 - y0)), math.atan2(sn, c)
 
 
 # =================================================================================================
@@ -823,14 +843,16 @@ class _Fail(Exception):
 
 
 class _Builder:
-    def __init__(self, cfg: SyntheticConfig, rng: np.random.Generator):
+    def __init__(self, cfg: SyntheticConfig, rng: np.random.Generator, strict: bool = True):
         self.cfg = cfg
         self.rng = rng
+        self.strict = strict  # False: accept the scene even if the focal behaviour did not come out
         self.T = cfg.num_steps
         self.dt = cfg.dt
-        self.k = max(1, int(math.ceil(self.dt / 0.1 - 1e-9)))  # simulation substeps per output step
-        self.sdt = self.dt / self.k
-        self.Ts = (self.T - 1) * self.k + 1
+        # the car-following model runs at 5 Hz (or finer when the output rate is below 5 Hz); the
+        # output steps in between follow exactly from the piecewise-constant accelerations
+        self.sdt = _SIM_DT if self.dt <= _SIM_DT else self.dt / math.ceil(self.dt / _SIM_DT - 1e-9)
+        self.Ts = int(math.ceil((self.T - 1) * self.dt / self.sdt - 1e-9)) + 1
         self.tobs = cfg.num_observed - 1  # index of the last observed step
         self.window = (self.T - 1) * self.dt
         self.vehs: list[_Veh] = []
@@ -841,8 +863,13 @@ class _Builder:
         self.paths: dict[tuple, _Path] = {}
         self.ped_obstacles: list[tuple] = []  # (lane, q, t0, t1)  sim steps
         self.focal_lanes: set[int] = set()
+        self.ctx_routes: dict[bool, tuple] = {}  # cyclist? -> (routes, cumulative weights)
 
     # -- helpers -----------------------------------------------------------------------------------
+    def ss(self, t_out: float) -> int:
+        """Simulation step of output step ``t_out``."""
+        return int(round(t_out * self.dt / self.sdt))
+
     def path(self, r: _Route) -> _Path:
         p = self.paths.get(r.lanes)
         if p is None:
@@ -1100,7 +1127,7 @@ class _Builder:
             raw = vals[idx]
             ker = np.ones(5) / 5
             noise = np.convolve(np.concatenate([np.full(2, raw[0]), raw, np.full(2, raw[-1])]), ker, "valid")
-            ramp_s = np.interp(np.arange(self.Ts) / self.k, t, ramp)
+            ramp_s = np.interp(np.arange(self.Ts) * (self.sdt / self.dt), t, ramp)
             veh.noise = noise * ramp_s
             veh.meta["t_event"] = tr
         self.init_speed(veh)
@@ -1123,10 +1150,9 @@ class _Builder:
         d = (d_a - np.sign(d_a) * pre) * (1 - prog)
         veh.d = d
         veh.wander = 0.5
-        k = self.k
         # followers on the target lane react once the vehicle is a third of the way over
-        t_in = int(round((t_lc + 0.3 * dur) * k))
-        veh.rows = self.rows_for(veh, t0=t_in) + self.rows_for(veh, t1=(t_lc + dur) * k, lanes=lanes_a,
+        t_in = self.ss(t_lc + 0.3 * dur)
+        veh.rows = self.rows_for(veh, t0=t_in) + self.rows_for(veh, t1=self.ss(t_lc + dur), lanes=lanes_a,
                                                                scales=scales)
 
     def _setup_braking(self, veh: _Veh) -> _Veh | None:
@@ -1147,7 +1173,7 @@ class _Builder:
         n_b = int(math.ceil((v_b - v_end) / b / self.sdt))
         hold = int(rng.uniform(1.0, 2.5) / self.sdt)
         cap = np.full(self.Ts, np.inf)
-        s0 = t_b * self.k
+        s0 = self.ss(t_b)
         cap[s0: s0 + n_b] = -b
         cap[s0 + n_b: s0 + n_b + hold] = 0.0
         veh.cap = cap
@@ -1197,6 +1223,8 @@ class _Builder:
         t_on = self.ev(-0.5, 1.5, 3.0)
         v = min(veh.v0, float(np.interp(s_obs - 40, veh.path.s, veh.path.va)))
         b_y = rng.uniform(1.6, 2.6)
+        # short windows: brake harder so that the stop still happens before the end
+        b_y = min(max(b_y, 0.6 * v / max((self.T - 1 - t_on) * self.dt, 0.5)), 4.0)
         d_on = v * v / (2 * b_y) + 0.3 * v + 3.0
         if not self.place_event(veh, s_obs - veh.length / 2 - d_on, t_on, t_min=max(1, t_on - 8)):
             return None
@@ -1275,7 +1303,7 @@ class _Builder:
 
     def place_context_vehicle(self, cyclist: bool = False) -> bool:
         rng, m = self.rng, self.m
-        for _ in range(6):
+        if cyclist not in self.ctx_routes:
             if m.intersection:
                 routes = [r for r in m.routes if m.route_ok(r)]
                 w = np.array([{"through": 3.0, "left": 1.0, "right": 1.0, "uturn": 0.08}[r.move] for r in routes])
@@ -1287,9 +1315,12 @@ class _Builder:
                 keep = [i for i in keep if routes[i].lanes[0] not in self.focal_lanes] or keep
                 routes = [routes[i] for i in keep]
                 w = w[keep]
-            if not routes:
-                return False
-            r = routes[int(rng.choice(len(routes), p=w / w.sum()))]
+            self.ctx_routes[cyclist] = (routes, np.cumsum(w) / w.sum() if len(routes) else w)
+        routes, cw = self.ctx_routes[cyclist]
+        if not routes:
+            return False
+        for _ in range(6):
+            r = routes[min(int(np.searchsorted(cw, rng.random(), side="right")), len(routes) - 1)]
             vtype = "cyclist" if cyclist else ("bus" if rng.random() < 0.06 else "vehicle")
             label = "cyclist" if cyclist else {"road": "lane_keeping", "through": "lane_keeping", "left": "turn_left",
                                                "right": "turn_right", "uturn": "u_turn"}[r.move]
@@ -1373,7 +1404,7 @@ class _Builder:
     def simulate(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         vehs = self.vehs
         n = len(vehs)
-        Ts, k, dt = self.Ts, self.k, self.sdt
+        Ts, dt = self.Ts, self.sdt
         # rows -> arrays
         ra, rkey, rps, rlo, rhi, rls, rsc, rt0, rt1, rbase = ([] for _ in range(10))
         for i, v in enumerate(vehs):
@@ -1490,10 +1521,10 @@ class _Builder:
         G[:n] += [v.s0 for v in vehs]
         V = np.zeros(n + 1)
         V[:n] = [v.v for v in vehs]
-        s_hist = np.zeros((self.T, n))
-        v_hist = np.zeros((self.T, n))
-        a_hist = np.zeros((self.T, n))
-        s_hist[0], v_hist[0] = G[:n], V[:n]
+        s_all = np.zeros((Ts, n))
+        v_all = np.zeros((Ts, n))
+        a_all = np.zeros((Ts, n))
+        s_all[0], v_all[0] = G[:n], V[:n]
         sv = G[:n]
         vv = V[:n]
         inv_v0 = 1.0 / v0
@@ -1540,15 +1571,23 @@ class _Builder:
             np.maximum(acc, np.maximum(vv * -inv_dt, -9.0), out=acc)
             sv += vv * dt + acc * half_dt2
             vv += acc * dt
-            if (t + 1) % k == 0:
-                j = (t + 1) // k
-                s_hist[j] = sv
-                v_hist[j] = vv
-                a_hist[j - 1] = acc
+            s_all[t + 1] = sv
+            v_all[t + 1] = vv
+            a_all[t] = acc
         self.rec_ped = rec_ped
         self.ped_pair_agent = pa[ped_idx]
-        s_hist -= offs[:n]
         self.offs, self.gs = offs[:n], gs
+        # output steps from the piecewise-constant accelerations
+        t_out = np.arange(self.T) * self.dt
+        j = np.minimum((t_out / dt + 1e-9).astype(np.int64), Ts - 1)
+        tau = (t_out - j * dt)[:, None]
+        aj = a_all[j]
+        s_hist = s_all[j] + v_all[j] * tau + 0.5 * aj * tau * tau - offs[:n]
+        v_hist = np.maximum(v_all[j] + aj * tau, 0.0)
+        a_hist = np.zeros((self.T, n))
+        if self.T > 1:
+            a_hist[:-1] = np.diff(v_hist, axis=0) / self.dt
+            a_hist[-1] = a_hist[-2]
         return s_hist.T.copy(), v_hist.T.copy(), a_hist.T.copy()
 
     # -- the scene ---------------------------------------------------------------------------------
@@ -1566,7 +1605,7 @@ class _Builder:
             if not _set_phase(m, rng, need):
                 raise _Fail("phase")
         n_total = int(rng.integers(cfg.min_agents, cfg.max_agents + 1))
-        n_scored = int(rng.integers(cfg.min_scored, cfg.max_scored + 1))
+        n_scored = min(int(rng.integers(cfg.min_scored, cfg.max_scored + 1)), n_total)
         n_ped = int(rng.integers(0, min(cfg.max_pedestrians, max(n_total - n_scored, 0)) + 1))
         if not m.intersection:
             n_ped = min(n_ped, 2)
@@ -1575,6 +1614,9 @@ class _Builder:
         self.n_vehicle_budget = max(n_total - n_ped - n_park, n_scored)
         self.focal = None
         self.focal = self.place_focal(beh)
+        # a yielding scene brings its own pedestrians, a cut-in its cutter
+        n_ped = max(n_ped, len(self.peds))
+        self.n_vehicle_budget = max(n_total - n_ped - n_park, len(self.vehs) + n_scored - 1)
         for _ in range(n_scored - 1):
             self.place_scored_lane_keeper()
         if m.intersection:
@@ -1606,6 +1648,11 @@ class _Builder:
                     self.parked.append((x, y, h))
         s, v, a = self.simulate()
         return self.finish(s, v, a)
+
+    def _yielded(self, v: np.ndarray, t_on: int) -> bool:
+        """Speed fell below max(2 m/s, 30 %) after ``t_on`` (less drop asked of short windows)."""
+        keep = 1.0 - min(0.7, 0.13 * (self.T - 1 - t_on) * self.dt)
+        return bool(v[t_on:].min() < max(2.0, keep * v[t_on]))
 
     def finish(self, s: np.ndarray, v: np.ndarray, a: np.ndarray) -> dict:
         """Positions from the simulated arc lengths; validity, labels, categories."""
@@ -1639,26 +1686,21 @@ class _Builder:
         fv = vehs[fi]
         if not valid[fi].all():
             raise _Fail("focal not fully observed")
-        if np.hypot(*(pos[fi, -1] - pos[fi, 0])) < 5.0:
-            raise _Fail("focal not moving")
         beh = fv.label
         dh = float(np.unwrap(hd[fi])[-1] - np.unwrap(hd[fi])[0])
-        if beh == "turn_left" and not 0.95 < dh < 2.2:
-            raise _Fail("left turn not completed")
-        if beh == "turn_right" and not -2.2 < dh < -0.95:
-            raise _Fail("right turn not completed")
-        if beh == "u_turn" and not dh > 2.6:
-            raise _Fail("u-turn not completed")
-        if beh == "sudden_braking" and not (a[fi, self.tobs - 2:].min() <= -SUDDEN_BRAKE_DECEL):
-            raise _Fail("no hard braking")
-        if beh == "yield_to_pedestrian":
-            t_on = fv.meta["t_event"]
-            if not v[fi, t_on:].min() < max(2.0, 0.3 * v[fi, t_on]):
-                raise _Fail("no yield")
-        if beh == "erratic" and v[fi, fut].mean() < 3.0:
-            raise _Fail("erratic vehicle stuck")
-        if beh not in ("sudden_braking", "yield_to_pedestrian") and a[fi].min() <= -3.5:
-            raise _Fail("focal agent brakes hard")
+        checks = [
+            (np.hypot(*(pos[fi, -1] - pos[fi, 0])) >= min(5.0, 1.5 * self.window), "focal not moving"),
+            (beh != "turn_left" or 0.95 < dh < 2.2, "left turn not completed"),
+            (beh != "turn_right" or -2.2 < dh < -0.95, "right turn not completed"),
+            (beh != "u_turn" or dh > 2.6, "u-turn not completed"),
+            (beh != "sudden_braking" or a[fi, max(self.tobs - 2, 0):].min() <= -SUDDEN_BRAKE_DECEL, "no hard braking"),
+            (beh != "yield_to_pedestrian" or self._yielded(v[fi], fv.meta.get("t_event", 0)), "no yield"),
+            (beh != "erratic" or v[fi, fut].mean() >= 3.0, "erratic vehicle stuck"),
+            (beh in ("sudden_braking", "yield_to_pedestrian") or a[fi].min() > -3.5, "focal agent brakes hard"),
+        ]
+        for ok, why in checks:
+            if not ok and self.strict:
+                raise _Fail(why)
         # incidental labels of the other scored agents
         yielded = np.zeros(n, bool)
         if self.rec_ped.size:
@@ -1667,7 +1709,7 @@ class _Builder:
                 if mn < -1.0:
                     yielded[p_agent] = True
         scored = np.array([vv.scored for vv in vehs])
-        moving = np.hypot(*(pos[:, -1] - pos[:, 0]).T) >= 2.0
+        moving = np.hypot(*(pos[:, -1] - pos[:, 0]).T) >= min(2.0, 0.6 * self.window)
         for i, vv in enumerate(vehs):
             if not vv.scored or vv.focal:
                 if not vv.scored and labels[i] == "lane_keeping" and vv.vtype != "cyclist":
@@ -1683,7 +1725,7 @@ class _Builder:
                 labels[i] = "sudden_braking"
             elif yielded[i]:
                 labels[i] = "yield_to_pedestrian"
-        if beh == "lane_keeping" and any(labels[i] != "lane_keeping" for i in range(n) if scored[i]):
+        if self.strict and beh == "lane_keeping" and any(labels[i] != "lane_keeping" for i in range(n) if scored[i]):
             raise _Fail("incidental " + ",".join(labels[i] for i in range(n) if scored[i] and labels[i] != "lane_keeping"))
         # context turners that never show their turn inside their visible window
         for i, vv in enumerate(vehs):
@@ -1728,16 +1770,18 @@ def _generate(index: int, seed: int, cfg: SyntheticConfig, debug: bool = False):
         except _Fail:
             res = None
     if res is None:
-        # extremely rare: fall back to a plain lane-keeping scene of the same map kind
+        # rare (a few per 10 000 with the defaults; more with extreme configs): fall back to a plain
+        # lane-keeping scene of the same map kind, accepted as it comes out
         for _ in range(_MAX_ATTEMPTS):
-            b = _Builder(cfg, rng)
+            b = _Builder(cfg, rng, strict=False)
             try:
                 res = b.build("lane_keeping", kind)
                 break
             except _Fail:
                 res = None
-        if res is None:  # pragma: no cover - defensive
-            raise RuntimeError(f"synthetic generator could not build scene (seed={seed}, index={index})")
+        if res is None:
+            raise RuntimeError(f"synthetic generator could not build a scene (seed={seed}, index={index}); "
+                               "the config leaves no room (check speed_limit, lanes_per_direction, ...)")
     scn = _assemble(b, res, cfg, seed, index, rng)
     return (scn, b, res) if debug else scn
 
@@ -1747,7 +1791,6 @@ def _assemble(b: _Builder, res: dict, cfg: SyntheticConfig, seed: int, index: in
     T = cfg.num_steps
     dt = cfg.dt
     vehs = b.vehs
-    n_v = len(vehs)
     pos_l = [res["pos"]]
     valid_l = [res["valid"]]
     hd_l = [res["hd"]]
@@ -1789,28 +1832,30 @@ def _assemble(b: _Builder, res: dict, cfg: SyntheticConfig, seed: int, index: in
     cat[focal] = TrackCategory.FOCAL
     keep = valid.sum(1) >= 2
     keep[focal] = True
-    # noise
-    pos = pos + rng.normal(0.0, cfg.pos_noise_std, pos.shape) if cfg.pos_noise_std else pos
-    hd = hd + rng.normal(0.0, cfg.heading_noise_std, hd.shape) if cfg.heading_noise_std else hd
-    vel = vel + rng.normal(0.0, cfg.velocity_noise_std, vel.shape) if cfg.velocity_noise_std else vel
-    # random rigid transform of the whole scene
+    # random rigid transform of the whole scene, agent order and ids (noise is drawn last, so
+    # configs that differ only in noise give the same scene)
     theta = float(rng.uniform(-np.pi, np.pi))
     dist = float(rng.uniform(*cfg.translation_range))
     phi = float(rng.uniform(-np.pi, np.pi))
     tr = np.array([dist * math.cos(phi), dist * math.sin(phi)])
+    vmap = _stored_map(b.m, cfg, theta, tr, int(rng.integers(10_000_000, 90_000_000)))
+    idx = np.flatnonzero(keep)
+    idx = idx[rng.permutation(len(idx))]
+    tid0 = int(rng.integers(1000, 90000))
+    pos, valid, hd, vel = pos[idx], valid[idx], hd[idx], vel[idx]
+    if cfg.pos_noise_std:
+        pos = pos + rng.normal(0.0, cfg.pos_noise_std, pos.shape)
+    if cfg.heading_noise_std:
+        hd = hd + rng.normal(0.0, cfg.heading_noise_std, hd.shape)
+    if cfg.velocity_noise_std:
+        vel = vel + rng.normal(0.0, cfg.velocity_noise_std, vel.shape)
     pos = _rot(pos, theta) + tr
     vel = _rot(vel, theta)
     hd = _wrap(hd + theta)
-    vmap = _stored_map(b.m, cfg, theta, tr, int(rng.integers(10_000_000, 90_000_000)))
-    # order, ids
-    idx = np.flatnonzero(keep)
-    idx = idx[rng.permutation(len(idx))]
-    pos, valid, hd, vel = pos[idx], valid[idx], hd[idx], vel[idx]
     m = ~valid
     pos[m] = 0.0
     hd[m] = 0.0
     vel[m] = 0.0
-    tid0 = int(rng.integers(1000, 90000))
     track_ids = np.array([str(tid0 + i) for i in range(len(idx))], dtype=object)
     beh = np.array([labels[i] for i in idx], dtype=object)
     cat = cat[idx]
@@ -1858,25 +1903,32 @@ _BEHAVIOUR_COLOURS = {
 }
 
 
-def plot_scenarios(scenarios: Sequence[Scenario], path: str, ncols: int = 3, size: float = 5.0) -> None:
-    """A PNG grid of scenes: lanes grey, crossings hatched, agents coloured by behaviour,
-    observed part solid, future dashed, focal agent thick, pedestrians as dots."""
-    import matplotlib
+def plot_scenarios(scenarios: Sequence[Scenario], path: str, ncols: int = 3, size: float = 5.0,
+                   radius: float | None = None) -> None:
+    """Write a PNG grid of scenes to ``path``: lanes grey (intersection lanes lighter, bike lanes
+    green), crossings hatched, agents coloured by behaviour with the observed part solid and the
+    future dashed, scored agents thicker, the focal agent thickest, pedestrians as dots. Each panel
+    is centred on the focal agent (``radius`` metres around it; default: fit its track).
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Needs only matplotlib (imported lazily; no pyplot, so any interactive backend is left alone).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
 
     scenarios = list(scenarios)
+    ncols = max(1, min(ncols, len(scenarios)))
     nrows = max(1, int(math.ceil(len(scenarios) / ncols)))
-    fig, axes = plt.subplots(nrows, ncols, figsize=(size * ncols, size * nrows), squeeze=False)
+    fig = Figure(figsize=(size * ncols, size * nrows + 0.4))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, squeeze=False)
     ped_code = AGENT_TYPE_CODE["pedestrian"]
     for ax, scn in zip(axes.ravel(), scenarios):
         vm = scn.map
         if vm is not None:
             for i in range(vm.num_lanes):
                 p = vm.lane(i)
-                col = "#b0b0b0" if not vm.is_intersection[i] else "#d8d8d8"
+                col = "#b0b0b0" if not vm.is_intersection[i] else "#dadada"
                 if vm.lane_type[i] == LaneType.BIKE:
                     col = "#a8d8a8"
                 ax.plot(p[:, 0], p[:, 1], color=col, lw=0.8, zorder=1)
@@ -1898,8 +1950,8 @@ def plot_scenarios(scenarios: Sequence[Scenario], path: str, ncols: int = 3, siz
             if scn.agent_type[a] == ped_code:
                 ax.scatter(p[v, 0], p[v, 1], s=1.5, color="#333333", zorder=3)
                 continue
-            ho = np.where(v[:obs])[0]
-            fu = np.where(v[obs - 1:])[0] + obs - 1
+            ho = np.flatnonzero(v[:obs])
+            fu = np.flatnonzero(v[obs - 1:]) + obs - 1
             if len(ho):
                 ax.plot(p[ho, 0], p[ho, 1], "-", color=col, lw=lw, alpha=alpha, zorder=4)
             if len(fu):
@@ -1909,19 +1961,18 @@ def plot_scenarios(scenarios: Sequence[Scenario], path: str, ncols: int = 3, siz
                        edgecolors="k" if focal else "none")
         foc = scn.focal_index
         fb = str(scn.behaviour[foc]) if foc is not None and scn.behaviour is not None else "?"
-        ax.set_title(f"{scn.scenario_id} {scn.city}\nfocal: {fb} ({scn.rarity})", fontsize=9)
+        ax.set_title(f"{scn.scenario_id} {scn.city}\nfocal: {fb} ({scn.rarity or '-'})", fontsize=9)
         ax.set_aspect("equal")
         if foc is not None:
             pv = scn.positions[foc][scn.valid[foc]]
             c = 0.5 * (pv.min(0) + pv.max(0))
-            r = max(45.0, 0.5 * np.ptp(pv, 0).max() + 25)
+            r = radius if radius is not None else max(45.0, 0.5 * np.ptp(pv, 0).max() + 25)
             ax.set_xlim(c[0] - r, c[0] + r)
             ax.set_ylim(c[1] - r, c[1] + r)
         ax.tick_params(labelsize=6)
     for ax in axes.ravel()[len(scenarios):]:
         ax.axis("off")
     handles = [Line2D([0], [0], color=c, lw=2, label=k or "context") for k, c in _BEHAVIOUR_COLOURS.items()]
-    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8)
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    fig.legend(handles=handles, loc="lower center", ncol=5, fontsize=8)
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     fig.savefig(path, dpi=90)
-    plt.close(fig)

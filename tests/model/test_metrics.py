@@ -72,3 +72,40 @@ def test_constant_velocity_extrapolates_a_straight_track():
     scn.valid[2] = True
     pred = constant_velocity(scn)
     np.testing.assert_allclose(pred[2, 0], scn.positions[2, scn.num_observed:], atol=1e-9)
+
+
+def test_tied_uncertainty_gives_the_random_curve():
+    from model.metrics import r_auc_references
+
+    err = np.array([4.0, 0.0, 2.0, 2.0])
+    const = np.zeros(4)
+    # all tied -> every retained error counts as the mean 2: curve 0, .5, 1, 1.5, 2 -> R-AUC 1 = mean/2
+    np.testing.assert_allclose(rejection_curve(err, const), [0, 0.5, 1.0, 1.5, 2.0])
+    assert r_auc(err, const) == pytest.approx(1.0)
+    assert r_auc(err[::-1], const) == pytest.approx(1.0)  # independent of the data order
+    # partial ties: u = (1, 0, 1, 0): group {0.0, 2.0} (mean 1) first, then {4.0, 2.0} (mean 3)
+    np.testing.assert_allclose(rejection_curve(err, [1, 0, 1, 0]), [0, 0.25, 0.5, 1.25, 2.0])
+    refs = r_auc_references(err)
+    assert refs["random"] == pytest.approx(1.0)  # exactly mean / 2
+    # oracle: sorted 0, 2, 2, 4 -> curve 0, 0, .5, 1, 2 -> mean 0.7
+    assert refs["oracle"] == pytest.approx(0.7)
+
+
+def test_reliability_bins_hand_worked():
+    from model.metrics import reliability_bins
+
+    rb = reliability_bins([0.9, 0.9, 0.3, 0.3, 1.0], [1, 0, 0, 0, 1], bins=15)
+    assert rb["count"][13] == 2 and rb["count"][4] == 2 and rb["count"][14] == 1
+    assert rb["accuracy"][13] == pytest.approx(0.5) and rb["confidence"][4] == pytest.approx(0.3)
+    assert np.isnan(rb["accuracy"][0])
+
+
+def test_aggregate_reports_r_auc_and_references():
+    gt = np.zeros((3, 1, 2))
+    pred = np.array([[[[1.0, 0.0]]], [[[2.0, 0.0]]], [[[3.0, 0.0]]]])  # errors 1, 2, 3
+    agg = aggregate(agent_metrics(pred, gt, np.ones((3, 1), bool), np.ones((3, 1))), uncertainty=[3, 2, 1])
+    # worst ordering: curve 0, 1, 5/3, 2 -> mean 7/6 ; random = 1 ; oracle: 0, 1/3, 1, 2 -> 5/6
+    assert agg["minADE_RAUC"] == pytest.approx(7 / 6)
+    assert agg["minADE_RAUC_random"] == pytest.approx(1.0)
+    assert agg["minADE_RAUC_oracle"] == pytest.approx(5 / 6)
+    assert agg["ECE"] == pytest.approx(0.0)  # K=1: confidence 1, always correct
