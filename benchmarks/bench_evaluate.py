@@ -13,8 +13,9 @@ eval, no_grad, a fixed torch thread count:
 * ``ensemble``     5 evidential models (independently initialised), one pass each + the same clustering.
 
 Weights are untrained (timing does not depend on them). Each method runs one untimed warm-up batch,
-then ``--repeats`` timed sweeps over all batches; the median sweep is reported as seconds per
-scenario, plus the ratio to ``evidential``. ``clustering_s_per_scenario`` isolates the k-means part.
+then ``--repeats`` rounds of timed sweeps over all batches, the methods interleaved round robin;
+the median sweep is reported as seconds per scenario, plus the ratio to ``evidential``. On a
+shared 2-core machine use ``--threads 1`` (oversubscribed threads distort small kernels badly). ``clustering_s_per_scenario`` isolates the k-means part.
 The paper (V100, per prediction): Laplace 5.2e-3 s, EvReg 5.6e-3 s, MC Dropout 5.4e-2 s, Deep
 Ensemble (5) 6.2e-2 s, i.e. MC Dropout ~10x and the ensemble ~11x a single evidential pass.
 """
@@ -40,14 +41,18 @@ from model.uncertainty import compute_uncertainty  # noqa: E402
 from storage.synthetic import generate_scenarios  # noqa: E402
 
 
-def _sweep(fn, batches, repeats: int) -> list[float]:
-    fn(batches[0])  # warm-up
-    times = []
+def _interleaved(fns: dict, batches, repeats: int) -> dict[str, list[float]]:
+    """Warm every method up on one batch, then ``repeats`` rounds in which every method sweeps all
+    batches in turn (round robin, so a load change on a shared machine hits all methods alike)."""
+    for fn in fns.values():
+        fn(batches[0])
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        for b in batches:
-            fn(b)
-        times.append(time.perf_counter() - t0)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            for b in batches:
+                fn(b)
+            times[name].append(time.perf_counter() - t0)
     return times
 
 
@@ -113,12 +118,13 @@ def main() -> None:
         "mc_dropout": (mc, count_parameters(evid)),
         "ensemble": (ens, sum(count_parameters(m) for m in members)),
     }
+    times = _interleaved({**{n: fn for n, (fn, _) in methods.items()}, "clustering": clustering_only}, batches,
+                         repeats)
     res = {}
     for name, (fn, params) in methods.items():
-        times = _sweep(fn, batches, repeats)
-        res[name] = {"s_per_scenario": statistics.median(times) / scenes, "sweeps_s": [round(t, 4) for t in times],
-                     "parameters": params}
-    clus = _sweep(clustering_only, batches, repeats)
+        res[name] = {"s_per_scenario": statistics.median(times[name]) / scenes,
+                     "sweeps_s": [round(t, 4) for t in times[name]], "parameters": params}
+    clus = times["clustering"]
     base = res["evidential"]["s_per_scenario"]
     for name in res:
         res[name]["ratio_vs_evidential"] = round(res[name]["s_per_scenario"] / base, 3)

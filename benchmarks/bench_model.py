@@ -36,9 +36,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.features import Batch, build_features, collate  # noqa: E402
-from model.hivt import HiVT, ModelConfig, count_parameters  # noqa: E402
-from storage.scenario import Scenario, TrackCategory, VectorMap  # noqa: E402
+from model.features import Batch, build_features, collate
+from model.hivt import HiVT, ModelConfig, count_parameters
+from storage.scenario import Scenario, TrackCategory, VectorMap
 
 REFERENCE = {"fwd_av1": 38.0, "fwd_av2": 8.5, "train_eth": 156.0, "train_driving": 27.0}
 
@@ -171,7 +171,7 @@ def flops(b: Batch, cfg: ModelConfig) -> dict[str, float]:
 # ------------------------------------------------------------------------------------------------
 # timing
 # ------------------------------------------------------------------------------------------------
-def _timed(fn, batches: list[Batch], iters: int, warmup: int = 1) -> list[float]:  # noqa: ANN001
+def _timed(fn, batches: list[Batch], iters: int, warmup: int = 1) -> list[float]:
     for i in range(warmup):
         fn(batches[i % len(batches)])
     times = []
@@ -198,7 +198,7 @@ def bench_forward(name: str, spec: dict, heads: list[str], iters: int, profile: 
         torch.manual_seed(0)
         model = HiVT(ModelConfig(num_observed=spec["obs"], num_future=spec["fut"], num_modes=6, head=head)).eval()
 
-        def fwd(b: Batch) -> None:
+        def fwd(b: Batch, model: HiVT = model) -> None:
             with torch.no_grad():
                 model(b)
 
@@ -235,7 +235,7 @@ def bench_train(name: str, spec: dict, heads: list[str], iters: int) -> dict:
         loss_fn = TrajectoryLoss(head)
         opt = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-4)
 
-        def step(b: Batch) -> None:
+        def step(b: Batch, model: HiVT = model, opt: torch.optim.Optimizer = opt, loss_fn=loss_fn) -> None:
             opt.zero_grad(set_to_none=True)
             out = model(b)
             loss_fn(out, b.y, b.y_valid)["loss"].backward()

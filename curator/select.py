@@ -18,8 +18,9 @@ Strategies
                      in the pool; a run with none is refused).
     ``uncertainty-diverse``  top-U with a diversity constraint, so near-duplicates are not all picked:
         1. candidates: the 3 x budget most uncertain scenarios (for a byte budget: the top-U prefix
-           holding 3 x the bytes), each represented by the ``latent`` vector of its highest-U agent;
-        2. C = min(budget, 64) centres by k-center greedy (farthest-first traversal, Euclidean) in latent
+           holding 3 x the bytes), each represented by the ``latent`` vector of its highest-U agent
+           (ties: the larger track id);
+        2. C = min(budget, 64) centres (byte budgets: min(candidates / 3, 64)) by k-center greedy (farthest-first traversal, Euclidean) in latent
            space, starting from the most uncertain candidate; for more than 20,000 candidates the
            centres are searched in a seeded random subsample of 20,000 (the top candidate included);
         3. every candidate joins its nearest centre's cell; the selection takes cells round-robin,
@@ -277,19 +278,16 @@ def diverse_order(latent: np.ndarray, n_centers: int, seed: int = 0,
         centers.append(j)
         np.minimum(dmin, _sqdist(xs, xs[j]), out=dmin)
     cpts = xs[centers]
-    # nearest centre for every candidate (first centre wins ties), in chunks
+    # nearest centre for every candidate (first centre wins ties): squared distances accumulated one
+    # dimension at a time (a fixed summation order, no BLAS), in chunks
     label = np.empty(m, np.int64)
-    step = max(1, 4_000_000 // max(1, len(centers) * x.shape[1]))
-    for lo in range(0, m, step):
-        blk = x[lo:lo + step]
-        best = np.full(blk.shape[0], np.inf, np.float32)
-        lab = np.zeros(blk.shape[0], np.int64)
-        for ci in range(len(centers)):
-            d = _sqdist(blk, cpts[ci])
-            closer = d < best
-            best[closer] = d[closer]
-            lab[closer] = ci
-        label[lo:lo + step] = lab
+    for lo in range(0, m, 65536):
+        blk = x[lo:lo + 65536]
+        acc = np.zeros((blk.shape[0], cpts.shape[0]), np.float32)
+        for k in range(x.shape[1]):
+            d = blk[:, k:k + 1] - cpts[None, :, k]
+            acc += d * d
+        label[lo:lo + 65536] = np.argmin(acc, axis=1)
     # rank of each candidate inside its cell (candidates are already in U order)
     order_in = np.lexsort((np.arange(m), label))
     rank = np.empty(m, np.int64)
@@ -346,7 +344,8 @@ def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strate
         "seed": seed, "filters": f.canonical(), "agg": agg, "score_field": field_,
         "score_snapshot": {"files": len(snap.files), "digest": snap.digest},
     }
-    with store.scenario_pool(snap, agg=agg, field=field_, filters=f, meta=meta) as pool:
+    with store.scenario_pool(snap, agg=agg, field=field_, filters=f, meta=meta,
+                             latent=strategy == "uncertainty-diverse") as pool:
         if pool.size == 0:
             if strategy == "error" and store.count(snap, f, meta) > 0:
                 raise SchemaError(store.root / f"run={run_id}", f"scoring run {run_id} has no ground truth "

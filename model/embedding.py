@@ -24,9 +24,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
 
 def init_weights(m: nn.Module) -> None:
@@ -60,6 +59,25 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None, relu: bool = False) -
         return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu" if relu else "none", [], "")
     y = F.linear(x, weight, bias)
     return F.relu(y) if relu else y
+
+
+class Dropout(nn.Dropout):
+    """``nn.Dropout`` with a cheaper mask on CPU: 31 random bits per element from a 64-bit RNG draw
+    per two elements (``bernoulli_`` draws one double per element and is ~2x slower). Same
+    semantics (keep probability 1 - p, survivors scaled by 1 / (1 - p)); MC dropout finds it as
+    an ``nn.Dropout``."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        p = self.p
+        if not self.training or p == 0.0:
+            return x
+        if p >= 1.0:
+            return x * 0.0
+        n = x.numel()
+        bits = torch.empty((n + 1) // 2, dtype=torch.int64, device=x.device).random_()
+        r = bits.view(torch.int32)[:n].view(x.shape).bitwise_and_(0x7FFFFFFF)
+        keep = r >= int(p * 2**31)
+        return torch.where(keep, x * (1.0 / (1.0 - p)), 0.0)
 
 
 class SingleInputEmbedding(nn.Module):

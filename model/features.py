@@ -424,7 +424,7 @@ class Batch:
     def num_lanes(self) -> int:
         return int(self.lane_vectors.shape[0])
 
-    def to(self, device: torch.device | str) -> "Batch":
+    def to(self, device: torch.device | str) -> Batch:
         """Copy of the batch with every tensor on ``device`` (float64 scene poses stay float64)."""
         kw = {}
         for f in fields(self):
@@ -506,7 +506,7 @@ def to_world(loc: np.ndarray | Tensor, feats: SceneFeatures | Batch) -> np.ndarr
     if squeeze:
         arr = arr[:, None]
 
-    def np_(v):  # noqa: ANN001, ANN202
+    def np_(v):
         return v.detach().cpu().numpy() if isinstance(v, Tensor) else np.asarray(v)
 
     theta = np_(feats.theta).astype(np.float64)

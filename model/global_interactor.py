@@ -16,12 +16,11 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn as nn
-from torch import Tensor
+from torch import Tensor, nn
 
-from model.embedding import MultipleInputEmbedding, init_weights
+from model.embedding import Dropout, MultipleInputEmbedding, init_weights
 from model.features import Batch
-from model.local_encoder import factorised_queries, factorised_values, scene_groups
+from model.local_encoder import factorised_queries, factorised_values, gated_update, scene_groups
 
 DEFAULT_PAIR_BUDGET = 1 << 17  # (receiver, sender) pairs per scene group (edge tensor ~32 MiB at D=64)
 
@@ -39,19 +38,19 @@ class GlobalInteractorLayer(nn.Module):
         self.lin_v_node = nn.Linear(embed_dim, embed_dim)
         self.lin_v_edge = nn.Linear(embed_dim, embed_dim)
         self.lin_self = nn.Linear(embed_dim, embed_dim)
-        self.attn_drop = nn.Dropout(dropout)
+        self.attn_drop = Dropout(dropout)
         self.lin_ih = nn.Linear(embed_dim, embed_dim)
         self.lin_hh = nn.Linear(embed_dim, embed_dim)
         self.out_proj = nn.Linear(embed_dim, embed_dim)
-        self.proj_drop = nn.Dropout(dropout)
+        self.proj_drop = Dropout(dropout)
         self.norm1 = nn.LayerNorm(embed_dim)
         self.norm2 = nn.LayerNorm(embed_dim)
         self.mlp = nn.Sequential(
             nn.Linear(embed_dim, embed_dim * 4),
             nn.ReLU(inplace=True),
-            nn.Dropout(dropout),
+            Dropout(dropout),
             nn.Linear(embed_dim * 4, embed_dim),
-            nn.Dropout(dropout),
+            Dropout(dropout),
         )
 
     def forward(self, x: Tensor, e: Tensor, mask: Tensor, edge_norm: nn.LayerNorm) -> Tensor:
@@ -82,11 +81,7 @@ class GlobalInteractorLayer(nn.Module):
         at = alpha.transpose(1, 2).reshape(b * n, H, n)
         m_edge = factorised_values(torch.bmm(at, ev), at.sum(-1), self.lin_v_edge, edge_norm)
         m = m_node + m_edge
-        xn = xn.reshape(b * n, D)
-        gate = torch.sigmoid(self.lin_ih(m) + self.lin_hh(xn))
-        z = m + gate * (self.lin_self(xn) - m)
-        x = x + self.proj_drop(self.out_proj(z)).view(b, n, D)
-        return x + self.mlp(self.norm2(x))
+        return gated_update(self, x.reshape(b * n, D), xn.reshape(b * n, D), m).view(b, n, D)
 
 
 class GlobalInteractor(nn.Module):

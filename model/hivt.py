@@ -10,8 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import TYPE_CHECKING, Any
 
-import torch.nn as nn
-from torch import Tensor
+from torch import Tensor, nn
 
 from model.features import Batch
 from model.global_interactor import GlobalInteractor
@@ -44,7 +43,7 @@ class ModelConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
         """Build from a dict; unknown keys are rejected so that typos surface."""
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
@@ -97,12 +96,12 @@ class HiVT(nn.Module):
         local_embed = self.local_encoder(batch)
         return local_embed, self.global_interactor(batch, local_embed)
 
-    def forward(self, batch: Batch) -> "DecoderOutput":
+    def forward(self, batch: Batch) -> DecoderOutput:
         """Predictions for every agent of the batch, in each agent's frame (see ``to_world``)."""
         local_embed, global_embed = self.encode(batch)
         return self.decoder(local_embed, global_embed)
 
-    def enable_mc_dropout(self, enabled: bool = True) -> "HiVT":
+    def enable_mc_dropout(self, enabled: bool = True) -> HiVT:
         """Switch only the dropout layers to training mode (MC dropout at inference); the rest of
         the model keeps its mode. ``enabled=False`` puts them back to ``self.training``."""
         for m in self.modules():

@@ -20,16 +20,14 @@ passing per step. Here all steps (and all scenes of a batch) go through one set 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable, Iterator
 
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
-from model.embedding import MultipleInputEmbedding, SingleInputEmbedding, init_weights, linear
+from model.embedding import Dropout, MultipleInputEmbedding, SingleInputEmbedding, init_weights, linear
 from model.features import NUM_TURN_DIRECTIONS, Batch
 from storage.scenario import LaneType
 
@@ -120,7 +118,7 @@ def factorised_queries(q: Tensor, lin_k: nn.Linear, edge_norm: nn.LayerNorm) -> 
     ``qk[r, h] = edge_norm.weight * (W_k,h^T q[r, h]) / sqrt(d)``, so that the score against an edge
     embedding ``e = g * n + beta`` is ``qk . n`` up to a per-(r, h) constant (which, like the key
     bias, cancels in the softmax)."""
-    R, H, d = q.shape
+    _, H, d = q.shape
     D = lin_k.weight.shape[1]
     qk = torch.bmm(q.transpose(0, 1), lin_k.weight.view(H, d, D))  # [H, R, D]
     return (qk * (edge_norm.weight / math.sqrt(d))).transpose(0, 1).contiguous()
@@ -136,6 +134,19 @@ def factorised_values(ae: Tensor, asum: Tensor, lin_v: nn.Linear, edge_norm: nn.
     out = torch.bmm(ae.transpose(0, 1), wv).transpose(0, 1)  # [R, H, d]
     out = torch.addcmul(out, asum[..., None], lin_v.bias.view(H, d))
     return out.reshape(R, H * d)
+
+
+def gated_update(blk: nn.Module, x: Tensor, zn: Tensor, m: Tensor) -> Tensor:
+    """HiVT's update with the layers of ``blk`` (lin_ih, lin_hh, lin_self, out_proj, proj_drop,
+    norm2, mlp): ``z = m + sigmoid(W_ih m + W_hh zn) * (W_self zn - m)``,
+    ``x + drop(W_out z)``, then ``+ MLP(norm2(.))``. ``x, zn, m: [R, D]``."""
+    lin_ih, lin_hh, lin_self, out_proj = blk.lin_ih, blk.lin_hh, blk.lin_self, blk.out_proj
+    gate = torch.sigmoid(linear(m, lin_ih.weight, lin_ih.bias) + linear(zn, lin_hh.weight, lin_hh.bias))
+    z = m + gate * (linear(zn, lin_self.weight, lin_self.bias) - m)
+    x = x + blk.proj_drop(linear(z, out_proj.weight, out_proj.bias))
+    fc1, drop1, fc2, drop2 = blk.mlp[0], blk.mlp[2], blk.mlp[3], blk.mlp[4]
+    h = drop1(linear(blk.norm2(x), fc1.weight, fc1.bias, relu=True))
+    return x + drop2(linear(h, fc2.weight, fc2.bias))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -161,19 +172,19 @@ class GatedEdgeAttention(nn.Module):
         self.lin_k = nn.Linear(embed_dim, embed_dim)
         self.lin_v = nn.Linear(embed_dim, embed_dim)
         self.lin_self = nn.Linear(embed_dim, embed_dim)
-        self.attn_drop = nn.Dropout(dropout)
+        self.attn_drop = Dropout(dropout)
         self.lin_ih = nn.Linear(embed_dim, embed_dim)
         self.lin_hh = nn.Linear(embed_dim, embed_dim)
         self.out_proj = nn.Linear(embed_dim, embed_dim)
-        self.proj_drop = nn.Dropout(dropout)
+        self.proj_drop = Dropout(dropout)
         self.norm1 = nn.LayerNorm(embed_dim)
         self.norm2 = nn.LayerNorm(embed_dim)
         self.mlp = nn.Sequential(
             nn.Linear(embed_dim, embed_dim * 4),
             nn.ReLU(inplace=True),
-            nn.Dropout(dropout),
+            Dropout(dropout),
             nn.Linear(embed_dim * 4, embed_dim),
-            nn.Dropout(dropout),
+            Dropout(dropout),
         )
 
     # -- factorised attention ------------------------------------------------------------------
@@ -248,10 +259,7 @@ class GatedEdgeAttention(nn.Module):
 
     def gated_update(self, x: Tensor, zn: Tensor, m: Tensor) -> Tensor:
         """Residual gated update of ``x`` (``zn = norm1(x)``, ``m`` aggregated messages) + MLP."""
-        gate = torch.sigmoid(self.lin_ih(m) + self.lin_hh(zn))
-        z = m + gate * (self.lin_self(zn) - m)
-        x = x + self.proj_drop(self.out_proj(z))
-        return x + self.mlp(self.norm2(x))
+        return gated_update(self, x, zn, m)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -352,7 +360,7 @@ class AAEncoder(GatedEdgeAttention):
             zn = self.norm1(z)
             M, off = edge_input_maps(c, s, xi[:, 2:])
 
-            def edge_fn(r0: int, r1: int, idx: Tensor) -> Tensor:
+            def edge_fn(r0: int, r1: int, idx: Tensor, off: Tensor = off, M: Tensor = M) -> Tensor:
                 nb = table.index_select(0, idx.reshape(-1)).view(r1 - r0, idx.shape[1], 4)
                 u = torch.baddbmm(off[r0:r1], nb, M[r0:r1])  # [rc, dm, 6]
                 e = self.nbr_embed.fused(u.view(-1, 6), output="normalised", weights=ws, augmented=True)
@@ -380,19 +388,33 @@ class TemporalEncoderLayer(nn.Module):
         self.num_heads = num_heads
         self.in_proj = nn.Linear(embed_dim, 3 * embed_dim)
         self.out_proj = nn.Linear(embed_dim, embed_dim)
-        self.attn_drop = nn.Dropout(dropout)
+        self.attn_drop = Dropout(dropout)
         self.linear1 = nn.Linear(embed_dim, embed_dim * 4)
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = Dropout(dropout)
         self.linear2 = nn.Linear(embed_dim * 4, embed_dim)
         self.norm1 = nn.LayerNorm(embed_dim)
         self.norm2 = nn.LayerNorm(embed_dim)
-        self.dropout1 = nn.Dropout(dropout)
-        self.dropout2 = nn.Dropout(dropout)
+        self.dropout1 = Dropout(dropout)
+        self.dropout2 = Dropout(dropout)
 
     def _ff(self, x: Tensor) -> Tensor:
         shape = x.shape
         h = self.dropout(linear(x.reshape(-1, shape[-1]), self.linear1.weight, self.linear1.bias, relu=True))
         return self.dropout2(linear(h, self.linear2.weight, self.linear2.bias)).view(shape)
+
+    def _attention(self, q: Tensor, k: Tensor, v: Tensor, causal: bool) -> Tensor:
+        """``q [A, H, Sq, d]``, ``k, v [A, H, S, d]`` -> ``[A, H, Sq, d]``. PyTorch's fused kernel
+        for long sequences without dropout; otherwise batched matmuls (faster for short sequences
+        and with dropout, where the fused CPU path falls back to a slow reference)."""
+        S = k.shape[2]
+        dropping = self.attn_drop.training and self.attn_drop.p > 0
+        if S > 32 and not dropping:
+            return F.scaled_dot_product_attention(q, k, v, is_causal=causal)
+        Sq, d = q.shape[2], q.shape[3]
+        s = torch.matmul(q, k.transpose(-1, -2)) * (d**-0.5)  # [A, H, Sq, S]
+        if causal:
+            s = s + torch.full((Sq, S), float("-inf"), device=s.device, dtype=s.dtype).triu_(1)
+        return torch.matmul(self.attn_drop(torch.softmax(s, dim=-1)), v)
 
     def forward(self, x: Tensor, last_only: bool = False) -> Tensor:
         """``x [A, S, D]`` -> ``[A, S, D]``, or ``[A, D]`` for the last token only when
@@ -400,18 +422,17 @@ class TemporalEncoderLayer(nn.Module):
         A, S, D = x.shape
         H = self.num_heads
         d = D // H
-        p = self.attn_drop.p if self.attn_drop.training else 0.0
         h = self.norm1(x).view(A * S, D)
         w, b = self.in_proj.weight, self.in_proj.bias
         if not last_only:
             qkv = linear(h, w, b).view(A, S, 3, H, d).permute(2, 0, 3, 1, 4)  # [3, A, H, S, d]
-            a = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], dropout_p=p, is_causal=True)
+            a = self._attention(qkv[0], qkv[1], qkv[2], causal=True)
             a = linear(a.transpose(1, 2).reshape(A * S, D), self.out_proj.weight, self.out_proj.bias)
             x = x + self.dropout1(a.view(A, S, D))
             return x + self._ff(self.norm2(x))
         q = linear(h.view(A, S, D)[:, -1], w[:D], b[:D]).view(A, H, 1, d)
         kv = linear(h, w[D:], b[D:]).view(A, S, 2, H, d).permute(2, 0, 3, 1, 4)  # [2, A, H, S, d]
-        a = F.scaled_dot_product_attention(q, kv[0], kv[1], dropout_p=p)  # [A, H, 1, d]
+        a = self._attention(q, kv[0], kv[1], causal=False)  # [A, H, 1, d]
         y = x[:, -1] + self.dropout1(linear(a.reshape(A, D), self.out_proj.weight, self.out_proj.bias))
         return y + self._ff(self.norm2(y))
 
@@ -427,11 +448,11 @@ class TemporalEncoder(nn.Module):
         num_heads: int = 8,
         num_layers: int = 4,
         dropout: float = 0.1,
-        chunk_agents: int = 64,
+        chunk_tokens: int = 4096,
     ) -> None:
         super().__init__()
         self.historical_steps = historical_steps
-        self.chunk_agents = chunk_agents
+        self.chunk_tokens = chunk_tokens
         self.layers = nn.ModuleList([TemporalEncoderLayer(embed_dim, num_heads, dropout) for _ in range(num_layers)])
         self.norm = nn.LayerNorm(embed_dim)
         self.padding_token = nn.Parameter(torch.empty(historical_steps, embed_dim))
@@ -442,12 +463,13 @@ class TemporalEncoder(nn.Module):
             nn.init.normal_(p, mean=0.0, std=0.02)
 
     def forward(self, x: Tensor, valid: Tensor) -> Tensor:
-        """``x [A, T, D]``, ``valid [A, T]`` -> ``[A, D]``. Agents are processed in chunks of
-        ``chunk_agents`` so that the per-token activations stay in cache."""
-        A = x.shape[0]
+        """``x [A, T, D]``, ``valid [A, T]`` -> ``[A, D]``. Agents are processed in chunks of about
+        ``chunk_tokens`` tokens so that the per-token activations stay in cache."""
+        A, T = x.shape[:2]
+        step = max(1, self.chunk_tokens // (T + 1))
         outs = []
-        for a0 in range(0, A, self.chunk_agents):
-            a1 = min(A, a0 + self.chunk_agents)
+        for a0 in range(0, A, step):
+            a1 = min(A, a0 + step)
             h = torch.where(valid[a0:a1, :, None], x[a0:a1], self.padding_token)
             h = torch.cat([h, self.cls_token.expand(a1 - a0, 1, -1)], dim=1) + self.pos_embed
             for i, layer in enumerate(self.layers):
@@ -495,7 +517,6 @@ class ALEncoder(GatedEdgeAttention):
         ptr, lptr = batch.agent_ptr, batch.lane_ptr
         a0, a1 = int(ptr[b0]), int(ptr[b1])
         l0, l1 = int(lptr[b0]), int(lptr[b1])
-        dev = batch.x.device
         nl = int((lptr[b0 + 1 : b1 + 1] - lptr[b0:b1]).max())
         nb = b1 - b0
         bl = batch.batch[a0:a1] - b0
@@ -536,7 +557,7 @@ class ALEncoder(GatedEdgeAttention):
                 cos.index_select(0, rows), sin.index_select(0, rows), batch.positions[:, -1].index_select(0, rows)
             )
 
-            def edge_fn(r0: int, r1: int, idx: Tensor) -> Tensor:
+            def edge_fn(r0: int, r1: int, idx: Tensor, off: Tensor = off, M: Tensor = M) -> Tensor:
                 flat = idx.reshape(-1)
                 nb = table.index_select(0, flat).view(r1 - r0, idx.shape[1], 4)
                 u = torch.baddbmm(off[r0:r1], nb, M[r0:r1])  # [rc, dm, 6]

@@ -578,9 +578,14 @@ class Catalogue:
     def migrate(self) -> str | None:
         """``alembic upgrade head`` on this database; a no-op when already there. Returns the revision."""
         from alembic import command
+        from alembic.util import CommandError
 
         head = self.head_revision()
-        if self.current_revision() == head:
+        try:
+            current = self.current_revision()
+        except exc.OperationalError as e:
+            raise DataError(safe_url(self.url), f"cannot open the catalogue ({e.orig})", "url") from None
+        if current == head:
             return head
         for attempt in range(10):
             try:
@@ -589,6 +594,10 @@ class Catalogue:
                         conn.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_MIGRATION_LOCK})
                     command.upgrade(self._alembic_config(conn), "head")
                 break
+            except CommandError as e:
+                raise SchemaError(safe_url(self.url), f"catalogue schema revision {current!r} cannot be upgraded "
+                                                      f"by this curator (written by a newer version?): {e}",
+                                  "alembic_version") from None
             except exc.OperationalError as e:
                 if not _transient(e) or attempt == 9:
                     raise
@@ -1014,6 +1023,8 @@ class Catalogue:
 
 
 def _demote_production(s: Session) -> None:
+    if s.get_bind().dialect.name == "postgresql":  # serialise promotions (SQLite: BEGIN IMMEDIATE does)
+        s.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": _PG_MIGRATION_LOCK + 1})
     for m in s.scalars(sa.select(ModelORM).where(ModelORM.stage == "production")):
         m.stage = "archived"
     s.flush()

@@ -480,7 +480,8 @@ class ScoreStore:
 
     @contextmanager
     def _cursor(self, register: Mapping[str, pa.Table] | None = None) -> Iterator[duckdb.DuckDBPyConnection]:
-        cur = self._con.cursor()
+        with self._lock:  # one DuckDB cursor (connection) per query; the parent is not thread-safe
+            cur = self._con.cursor()
         try:
             for name, t in (register or {}).items():
                 cur.register(name, t)
@@ -716,18 +717,24 @@ class ScoreStore:
         return self._run_sql(q, sql)
 
     # -- scenario-level ------------------------------------------------------------------------
-    def _scenario_sql(self, q: _Query, agg: str, field: str, with_bytes: bool) -> str:
+    def _scenario_sql(self, q: _Query, agg: str, field: str, with_bytes: bool, details: bool = True,
+                      latent: bool = False) -> str:
         conds = q.where + [f"s.{field} IS NOT NULL"]
         if agg == "focal":
             conds.append("s.focal")
         # mean over a sorted list: the same bits whatever order DuckDB's threads combine rows in
         score = f"list_avg(list_sort(list(s.{field})))" if agg == "mean" else f"max(s.{field})"
-        cols = [f"s.scenario_id AS scenario_id", f"{score} AS score", "count(*) AS agents",
-                "min(s.shard_id) AS shard_id"]
+        cols = ["s.scenario_id AS scenario_id", f"{score} AS score"]
+        if details:
+            cols += ["count(*) AS agents", "min(s.shard_id) AS shard_id"]
         if with_bytes:
             cols.append("max(s.size_bytes) AS size_bytes")
-        if "source" in q.columns:
+        if details and "source" in q.columns:
             cols.append("min(s.source) AS source")
+        if latent:
+            # the representative agent's vector: highest score; ties to the larger (track_id, shard_id),
+            # a unique key, so the pick does not depend on scan order
+            cols.append(f"arg_max(s.latent, {{'u': s.{field}, 't': s.track_id, 'h': s.shard_id}}) AS latent")
         return f"SELECT {', '.join(cols)} FROM {q.sql_from}{_where(conds)} GROUP BY s.scenario_id"
 
     def scenario_scores(self, run: int | Snapshot, agg: str = "max", filters=None, meta=None, field: str = "u_agent",
@@ -745,21 +752,26 @@ class ScoreStore:
 
     @contextmanager
     def scenario_pool(self, run: int | Snapshot, agg: str = "max", field: str = "u_agent", filters=None,
-                      meta=None) -> Iterator["ScenarioPool"]:
-        """The per-scenario scores of ``run`` materialised once in a DuckDB temp table (for selection)."""
+                      meta=None, latent: bool = False) -> Iterator["ScenarioPool"]:
+        """The per-scenario scores of ``run`` materialised once in a DuckDB temp table (for selection):
+        scenario_id, score[, size_bytes][, latent of the representative agent when ``latent``]."""
         agg, field = _check_agg(agg), _check_field(field)
         snap = run if isinstance(run, Snapshot) else self.snapshot(run)
         q = self._query(snap, filters, meta)
         has_bytes = "size_bytes" in q.columns
+        if latent and "latent" not in q.columns:
+            raise SchemaError(self.root, "score files have no latent column (needed by the diversity strategy)",
+                              "latent")
         name = f"pool_{uuid.uuid4().hex[:12]}"
         with self._cursor(q.register) as cur:
-            sql = f"CREATE TEMP TABLE {name} AS {self._scenario_sql(q, agg, field, has_bytes)}"
+            sql = (f"CREATE TEMP TABLE {name} AS "
+                   f"{self._scenario_sql(q, agg, field, has_bytes, details=False, latent=latent)}")
             try:
                 cur.execute(sql, _used(q.params, sql)).fetchall()
             except duckdb.IOException as e:
                 raise CorruptFileError(self.root, f"cannot read score files ({e})") from None
             try:
-                yield ScenarioPool(self, cur, name, q, snap, agg, field, has_bytes)
+                yield ScenarioPool(self, cur, name, q, snap, agg, field, has_bytes, latent)
             finally:
                 cur.execute(f"DROP TABLE IF EXISTS {name}").fetchall()
 
@@ -768,8 +780,9 @@ class ScenarioPool:
     """Per-scenario scores in a temp table; ordering is always (score DESC, scenario_id ASC)."""
 
     def __init__(self, store: ScoreStore, cur, name: str, q: _Query, snap: Snapshot, agg: str, field: str,
-                 has_bytes: bool):
+                 has_bytes: bool, has_latent: bool = False):
         self._store, self._cur, self._name, self._q = store, cur, name, q
+        self.has_latent = has_latent
         self.snapshot, self.agg, self.field, self.has_bytes = snap, agg, field, has_bytes
         row = cur.execute(f"SELECT count(*), {'sum(size_bytes)' if has_bytes else 'NULL'}, "
                           f"count(*) FILTER (WHERE {'size_bytes IS NULL' if has_bytes else 'true'}) "
@@ -802,68 +815,52 @@ class ScenarioPool:
 
     def candidates(self, n: int | None = None, max_bytes: int | None = None) -> tuple[pa.Table, np.ndarray]:
         """The top ``n`` scenarios (or the top prefix within ``max_bytes``) with their latent vectors:
-        (table scenario_id, score[, size_bytes] in pool order, float32 [rows, D]). Each scenario's
-        vector comes from its representative agent: the highest-score row the pool aggregated, ties
-        to the smaller track id (an ordered aggregate: independent of scan order)."""
+        (table scenario_id, score[, size_bytes] in pool order, float32 [rows, D]). Needs a pool
+        opened with ``latent=True``."""
         if (n is None) == (max_bytes is None):
             raise ValueError("give exactly one of n and max_bytes")
         self._need_latent()
-        cand = f"cand_{uuid.uuid4().hex[:12]}"
         cols = "scenario_id, score" + (", size_bytes" if self.has_bytes else "")
         if n is not None:
-            src = (f"SELECT {cols}, row_number() OVER (ORDER BY score DESC, scenario_id) AS pos FROM {self._name} "
-                   f"ORDER BY score DESC, scenario_id LIMIT {int(n)}")
-            params: dict[str, Any] = {}
+            t = _arrow(self._cur, f"SELECT {cols}, latent FROM {self._name} ORDER BY score DESC, scenario_id "
+                                  f"LIMIT {int(n)}")
         else:
-            src = (f"SELECT {cols}, pos FROM (SELECT {cols}, row_number() OVER w AS pos, sum(size_bytes) OVER "
-                   f"(w ROWS BETWEEN UNBOUNDED PRECEDING AND CURRENT ROW) AS cum FROM {self._name} "
-                   f"WINDOW w AS (ORDER BY score DESC, scenario_id)) WHERE cum <= $b")
-            params = {"b": int(max_bytes)}
-        self._cur.execute(f"CREATE TEMP TABLE {cand} AS {src}", params).fetchall()
-        try:
-            table = _arrow(self._cur, f"SELECT {cols} FROM {cand} ORDER BY pos")
-            return table, self._latent_of(cand, table.num_rows)
-        finally:
-            self._cur.execute(f"DROP TABLE IF EXISTS {cand}").fetchall()
+            t = _arrow(self._cur, f"SELECT {cols}, latent FROM (SELECT *, sum(size_bytes) OVER (ORDER BY score DESC, "
+                                  f"scenario_id ROWS BETWEEN UNBOUNDED PRECEDING AND CURRENT ROW) AS cum FROM "
+                                  f"{self._name}) WHERE cum <= $b ORDER BY score DESC, scenario_id",
+                       {"b": int(max_bytes)})
+        return t.drop_columns(["latent"]), _matrix(t.column("latent"))
 
     def latent(self, scenario_ids: Sequence[str]) -> np.ndarray:
-        """float32 [len(ids), D]: the representative latent vector of each given scenario (see candidates)."""
+        """float32 [len(ids), D]: the representative latent vector of each given scenario."""
         self._need_latent()
         ids = pa.table({"scenario_id": pa.array(list(scenario_ids), pa.string()),
                         "pos": pa.array(np.arange(len(scenario_ids), dtype=np.int64))})
-        tag = uuid.uuid4().hex[:12]
-        src, cand = f"cand_src_{tag}", f"cand_{tag}"
+        src = f"ids_{uuid.uuid4().hex[:12]}"
         self._cur.register(src, ids)
         try:
-            self._cur.execute(f"CREATE TEMP TABLE {cand} AS SELECT * FROM {src}").fetchall()
-            return self._latent_of(cand, len(scenario_ids))
+            t = _arrow(self._cur, f"SELECT p.latent FROM {src} i JOIN {self._name} p ON p.scenario_id = i.scenario_id "
+                                  f"ORDER BY i.pos")
         finally:
-            self._cur.execute(f"DROP TABLE IF EXISTS {cand}").fetchall()
             self._cur.unregister(src)
+        if t.num_rows != len(scenario_ids):
+            raise NotFoundError(self._store.root, "some scenarios are not in the pool", "scenario_id")
+        return _matrix(t.column("latent"))
 
     def _need_latent(self) -> None:
-        if "latent" not in self._q.columns:
-            raise SchemaError(self._store.root, "score files have no latent column (needed by the diversity "
-                                                "strategy)", "latent")
+        if not self.has_latent:
+            raise SchemaError(self._store.root, "this pool has no latent vectors (open it with latent=True; the "
+                                                "score files need a latent column)", "latent")
 
-    def _latent_of(self, cand: str, rows: int) -> np.ndarray:
-        q = self._q
-        conds = q.where + [f"s.{self.field} IS NOT NULL"]
-        if self.agg == "focal":
-            conds.append("s.focal")
-        sql = (f"SELECT c.pos AS pos, l.latent AS latent FROM {cand} c JOIN (SELECT s.scenario_id AS scenario_id, "
-               f"first(s.latent ORDER BY s.{self.field} DESC, s.track_id, s.shard_id) AS latent "
-               f"FROM {q.sql_from} SEMI JOIN {cand} k ON k.scenario_id = s.scenario_id{_where(conds)} "
-               f"GROUP BY s.scenario_id) l ON l.scenario_id = c.scenario_id ORDER BY c.pos")
-        t = _arrow(self._cur, sql, _used(q.params, sql))
-        if t.num_rows != rows:
-            raise DataError(self._store.root, "latent vectors missing for some candidate scenarios", "latent")
-        col = t.column("latent").combine_chunks()
-        if pa.types.is_fixed_size_list(col.type):
-            dim = col.type.list_size
-        else:
-            dim = int(pc.list_value_length(col)[0].as_py()) if len(col) else 0
-        return col.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(rows, dim)
+
+def _matrix(col: pa.ChunkedArray) -> np.ndarray:
+    col = col.combine_chunks()
+    rows = len(col)
+    if pa.types.is_fixed_size_list(col.type):
+        dim = col.type.list_size
+    else:
+        dim = int(pc.list_value_length(col)[0].as_py()) if rows else 0
+    return col.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(rows, dim)
 
 
 # --------------------------------------------------------------------------------------------

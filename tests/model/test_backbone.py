@@ -13,8 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import torch
-import torch.nn as nn
-from torch import Tensor
+from torch import Tensor, nn
 
 from model.embedding import MultipleInputEmbedding, SingleInputEmbedding
 from model.features import Batch, FeatureConfig, build_features, collate, to_world
@@ -249,6 +248,11 @@ def test_matches_edge_list_reference(with_map: bool, drop: float) -> None:
         ref_local, ref_glob = reference_encode(model, b)
     torch.testing.assert_close(local, ref_local, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(glob, ref_glob, atol=1e-4, rtol=1e-4)
+    # the autograd path (other kernels, no in-place ops) computes the same function
+    local_g, glob_g = model.encode(b)
+    assert local_g.requires_grad
+    torch.testing.assert_close(local_g.detach(), ref_local, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(glob_g.detach(), ref_glob, atol=1e-4, rtol=1e-4)
 
 
 def test_rotation_translation_invariance() -> None:
@@ -338,6 +342,22 @@ def test_dropout_modes() -> None:
         assert not torch.allclose(m1, m2)  # MC dropout: stochastic
         model.enable_mc_dropout(False)
         assert torch.equal(model(b).loc, e1)
+
+
+def test_fast_dropout_statistics() -> None:
+    from model.embedding import Dropout
+
+    torch.manual_seed(0)
+    d = Dropout(0.1)
+    y = d(torch.ones(200_000))
+    kept = y > 0
+    assert abs(kept.float().mean().item() - 0.9) < 0.005
+    torch.testing.assert_close(y[kept], torch.full_like(y[kept], 1 / 0.9))
+    x = torch.randn(7, 5, requires_grad=True)
+    d(x).sum().backward()
+    g = x.grad.flatten()
+    assert torch.all((g == 0) | torch.isclose(g, torch.tensor(1 / 0.9)))
+    assert torch.equal(d.eval()(x), x)
 
 
 def test_temporal_layer_is_causal() -> None:

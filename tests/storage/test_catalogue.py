@@ -417,3 +417,12 @@ def test_concurrent_processes_do_not_corrupt_the_catalogue(catalogue_url, tmp_pa
     assert cat.integrity_check() == []
     assert cat.current_revision() == cat.head_revision()
     cat.close()
+
+
+def test_a_catalogue_from_a_newer_version_is_refused(catalogue_url):
+    cat = Catalogue(catalogue_url)
+    with cat.engine.begin() as c:
+        c.execute(sa.text("UPDATE alembic_version SET version_num = '9999_future'"))
+    cat.close()
+    with pytest.raises(SchemaError, match="newer version"):
+        Catalogue(catalogue_url)

@@ -328,7 +328,7 @@ def test_scenario_pool_latent_comes_from_the_representative_agent(tmp_path):
         cur = best.get(r["scenario_id"])
         if cur is None or (r["u_agent"], ) > (cur["u_agent"], ):
             best[r["scenario_id"]] = r
-    with st.scenario_pool(1) as pool:
+    with st.scenario_pool(1, latent=True) as pool:
         assert pool.size == len(best) and pool.total_bytes == sum(r["size_bytes"] for r in best.values())
         ids = sorted(best)[:7]
         lat = pool.latent(ids)
@@ -339,3 +339,18 @@ def test_scenario_pool_latent_comes_from_the_representative_agent(tmp_path):
         assert sum(sizes) <= 300_000
         order = pool.top(pool.size).column("size_bytes").to_pylist()
         assert sizes == order[:len(sizes)] and sum(order[:len(sizes) + 1]) > 300_000
+
+
+def test_representative_latent_ties_are_broken_by_track_id(tmp_path):
+    st = ScoreStore(tmp_path)
+    t = synthetic_score_table(0, 1, agents_per_scenario=3, latent_dim=2)
+    t = t.set_column(t.schema.get_field_index("u_agent"), "u_agent", pa.array([2.0, 2.0, 1.0]))
+    t = t.set_column(t.schema.get_field_index("scored"), "scored", pa.array([True, True, True]))
+    t = t.set_column(t.schema.get_field_index("latent"), "latent",
+                     pa.FixedSizeListArray.from_arrays(pa.array(np.array([0, 0, 1, 1, 2, 2], np.float32)), 2))
+    st.write(1, 0, t)
+    with st.scenario_pool(1, latent=True) as pool:
+        np.testing.assert_array_equal(pool.latent([t["scenario_id"][0].as_py()]), [[1.0, 1.0]])  # track t1 > t0
+    with pytest.raises(SchemaError, match="latent"):
+        with st.scenario_pool(1) as pool:
+            pool.latent(["x"])
