@@ -15,7 +15,8 @@ eval, no_grad, a fixed torch thread count:
 Weights are untrained (timing does not depend on them). Each method runs one untimed warm-up batch,
 then ``--repeats`` rounds of timed sweeps over all batches, the methods interleaved round robin;
 the median sweep is reported as seconds per scenario, plus the ratio to ``evidential``. On a
-shared 2-core machine use ``--threads 1`` (oversubscribed threads distort small kernels badly). ``clustering_s_per_scenario`` isolates the k-means part.
+shared 2-core machine use ``--threads 1`` (oversubscribed threads distort small kernels badly).
+``clustering_s_per_scenario`` isolates the k-means part.
 The paper (V100, per prediction): Laplace 5.2e-3 s, EvReg 5.6e-3 s, MC Dropout 5.4e-2 s, Deep
 Ensemble (5) 6.2e-2 s, i.e. MC Dropout ~10x and the ensemble ~11x a single evidential pass.
 """
@@ -34,11 +35,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.features import FeatureConfig, build_features, collate  # noqa: E402
-from model.hivt import HiVT, ModelConfig, count_parameters  # noqa: E402
-from model.sampling import cluster_from_outputs, mc_dropout_outputs  # noqa: E402
-from model.uncertainty import compute_uncertainty  # noqa: E402
-from storage.synthetic import generate_scenarios  # noqa: E402
+from model.features import FeatureConfig, build_features, collate
+from model.hivt import HiVT, ModelConfig, count_parameters
+from model.sampling import cluster_from_outputs, mc_dropout_outputs
+from model.uncertainty import compute_uncertainty
+from storage.synthetic import generate_scenarios
 
 
 def _interleaved(fns: dict, batches, repeats: int) -> dict[str, list[float]]:
@@ -94,6 +95,7 @@ def main() -> None:
     def single(model):
         def fn(b):
             compute_uncertainty(model(b))
+
         return fn
 
     @torch.no_grad()
@@ -118,16 +120,20 @@ def main() -> None:
         "mc_dropout": (mc, count_parameters(evid)),
         "ensemble": (ens, sum(count_parameters(m) for m in members)),
     }
-    times = _interleaved({**{n: fn for n, (fn, _) in methods.items()}, "clustering": clustering_only}, batches,
-                         repeats)
+    times = _interleaved(
+        {**{n: fn for n, (fn, _) in methods.items()}, "clustering": clustering_only}, batches, repeats
+    )
     res = {}
-    for name, (fn, params) in methods.items():
-        res[name] = {"s_per_scenario": statistics.median(times[name]) / scenes,
-                     "sweeps_s": [round(t, 4) for t in times[name]], "parameters": params}
+    for name, (_, params) in methods.items():
+        res[name] = {
+            "s_per_scenario": statistics.median(times[name]) / scenes,
+            "sweeps_s": [round(t, 4) for t in times[name]],
+            "parameters": params,
+        }
     clus = times["clustering"]
     base = res["evidential"]["s_per_scenario"]
-    for name in res:
-        res[name]["ratio_vs_evidential"] = round(res[name]["s_per_scenario"] / base, 3)
+    for r in res.values():
+        r["ratio_vs_evidential"] = round(r["s_per_scenario"] / base, 3)
     out = {
         "benchmark": "evaluate_inference",
         "quick": args.quick,

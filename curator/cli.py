@@ -25,6 +25,44 @@ app = typer.Typer(
 )
 
 
+@app.callback()
+def _global(
+    catalogue: Optional[str] = typer.Option(None, "--catalogue", envvar="CURATOR_CATALOGUE",
+                                            help="Catalogue SQLAlchemy URL (default sqlite:///./curator.db)."),
+    scores: Optional[Path] = typer.Option(None, "--scores", envvar="CURATOR_SCORES",
+                                          help="Score store root directory (default ./scores)."),
+) -> None:
+    """Global options are exported to the environment so every layer reads the same settings."""
+    import os
+
+    if catalogue:
+        os.environ["CURATOR_CATALOGUE"] = catalogue
+    if scores:
+        os.environ["CURATOR_SCORES"] = str(scores)
+
+
+shards_app = typer.Typer(help="Register and list shards in the catalogue.", no_args_is_help=True)
+app.add_typer(shards_app, name="shards")
+
+
+@shards_app.command("add")
+def shards_add(path: Path = typer.Argument(..., help="A shard file or a corpus directory.")) -> None:
+    """Register a shard or every shard of a corpus (idempotent)."""
+    from curator.settings import catalogue_url, data_roots
+    from storage.catalogue import catalogue_register
+
+    _print_json(catalogue_register(path, catalogue_url(), data_roots()))
+
+
+@shards_app.command("list")
+def shards_list(limit: int = typer.Option(100, "--limit"), after: Optional[int] = typer.Option(None, "--after")) -> None:
+    """List registered shards (paginated by id)."""
+    from curator.settings import catalogue_url
+    from storage.catalogue import catalogue_list_shards
+
+    _print_json(catalogue_list_shards(catalogue_url(), limit=limit, after_id=after))
+
+
 def _progress_bar(total: int, desc: str):
     from tqdm import tqdm
 
@@ -145,6 +183,68 @@ def predict(
     from curator.predict import predict as run_predict
 
     _print_json(run_predict(model, data, out, batch_size=batch_size))
+
+
+@app.command()
+def score(
+    model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint to score with."),
+    shards: Optional[list[int]] = typer.Option(None, "--shards", help="Shard ids (default: every registered shard)."),
+    run: Optional[int] = typer.Option(None, "--run", help="Resume this scoring run (scores only missing shards)."),
+    batch_size: int = typer.Option(32, "--batch-size"),
+) -> None:
+    """Score shards by U_agent into the score store; prints the scoring run id as the last line."""
+    from curator.score import score as run_score
+    from curator.settings import catalogue_url
+    from storage.catalogue import Catalogue
+
+    with Catalogue(catalogue_url()) as cat:
+        rec = run_score(cat, model_path=model, shard_ids=shards or None, run_id=run, batch_size=batch_size)
+    d = rec.to_dict()
+    _print_json({k: d[k] for k in ("id", "model_id", "status", "shard_count", "shards_done", "shards_failed", "rows",
+                                   "error")} | {"failed": [s for s in d["shards"] if s["status"] == "failed"]})
+    typer.echo(rec.id)
+    if rec.status == "failed":
+        raise typer.Exit(1)
+
+
+@app.command()
+def select(
+    run: int = typer.Option(..., "--run", help="Scoring run id."),
+    strategy: str = typer.Option(..., "--strategy", help="uncertainty, random, error or uncertainty-diverse."),
+    budget: str = typer.Option(..., "--budget", help="Count (500), fraction of the pool (0.25) or bytes (200MB)."),
+    seed: int = typer.Option(0, "--seed"),
+    agg: str = typer.Option("max", "--agg", help="Per-scenario aggregation: max, mean or focal."),
+    source: Optional[str] = typer.Option(None, "--source", help="Only scenarios from this source."),
+    shard: Optional[list[int]] = typer.Option(None, "--shard", help="Only these shard ids."),
+    behaviour: Optional[str] = typer.Option(None, "--behaviour", help="Only agents with this behaviour label."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write the manifest JSON here."),
+    ids_out: Optional[Path] = typer.Option(None, "--ids-out", help="Write the Parquet id list (for train --subset)."),
+) -> None:
+    """Select scenarios under a budget; prints the manifest JSON including its SHA-256."""
+    from curator.select import run_select
+    from curator.settings import catalogue_url, scores_root
+
+    filters = {k: v for k, v in (("source", source), ("shard", shard), ("behaviour", behaviour)) if v}
+    res, man = run_select(scores_root(), run, strategy, budget, seed, filters or None, agg, catalogue_url(),
+                          out=out, ids_out=ids_out, return_manifest=True)
+    typer.echo(f"selection {res['selection_id']}: {len(man.scenario_ids)} scenarios, sha256 {man.content_sha256}",
+               err=True)
+    typer.echo(man.to_json(), nl=False)
+
+
+@app.command()
+def report(
+    run: int = typer.Option(..., "--run", help="Scoring run id."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for PNG plots."),
+    top_fraction: float = typer.Option(0.1, "--top-fraction"),
+) -> None:
+    """Score distribution, behaviour enrichment in the top fraction, and U-vs-error correlation."""
+    from curator.report import run_report
+    from curator.settings import scores_root
+    from storage.scores import ScoreStore
+
+    with ScoreStore(scores_root()) as store:
+        _print_json(run_report(store, run, out, top_fraction))
 
 
 @app.command()

@@ -50,7 +50,7 @@ import numpy as np
 import torch
 
 from model.checkpoint import LoadedModel, load_model
-from model.error_regression import TARGETS, ErrorRegressor, ErrorRegressorConfig
+from model.error_regression import TARGETS, ErrorRegressor, ErrorRegressorConfig, pool_latent
 from model.features import Batch, FeatureConfig, build_features, collate
 from model.hivt import count_parameters
 from model.metrics import agent_metrics, aggregate, r_auc
@@ -61,8 +61,18 @@ from storage.scenario import Scenario
 from storage.shards import atomic_write_bytes, atomic_write_json, iter_corpus
 
 BASELINES = ("mc-dropout", "ensemble", "error-regression")
-TABLE_COLUMNS = ("minADE", "wADE", "minFDE", "wFDE", "MR", "minADE R-AUC", "wADE R-AUC", "ECE",
-                 "time/scenario (s)", "parameters")
+TABLE_COLUMNS = (
+    "minADE",
+    "wADE",
+    "minFDE",
+    "wFDE",
+    "MR",
+    "minADE R-AUC",
+    "wADE R-AUC",
+    "ECE",
+    "time/scenario (s)",
+    "parameters",
+)
 NUM_GALLERY = 4
 
 
@@ -129,8 +139,9 @@ def parse_baselines(baselines: Sequence[str] | str | None) -> list[str]:
             if not name:
                 continue
             if name not in BASELINES:
-                raise EvaluationInputError(None, f"unknown baseline {name!r}; choose from {', '.join(BASELINES)}",
-                                           "baselines")
+                raise EvaluationInputError(
+                    None, f"unknown baseline {name!r}; choose from {', '.join(BASELINES)}", "baselines"
+                )
             if name not in names:
                 names.append(name)
     return names
@@ -157,11 +168,16 @@ def _load_spec(path: Path) -> _Spec:
         first = lms[0]
         for m, lm in zip(members[1:], lms[1:]):
             mc, fc = lm.model_config, first.model_config
-            if (mc.num_observed, mc.num_future, mc.num_modes) != (fc.num_observed, fc.num_future, fc.num_modes):
+            if (mc.num_observed, mc.num_future, mc.num_modes) != (
+                fc.num_observed,
+                fc.num_future,
+                fc.num_modes,
+            ):
                 raise EvaluationInputError(m, "ensemble members differ in horizon or number of modes")
             if asdict(lm.feature_config) != asdict(first.feature_config):
-                raise EvaluationInputError(m, "ensemble members differ in feature configuration (agent frames "
-                                              "would not agree)")
+                raise EvaluationInputError(
+                    m, "ensemble members differ in feature configuration (agent frames would not agree)"
+                )
         return _Spec(path=path, label=_label(path), kind="ensemble", members=lms)
     return _Spec(path=path, label=_label(path), kind="single", members=[load_model(path)])
 
@@ -176,8 +192,11 @@ def _read_corpus(path: Path, what: str) -> list[Scenario]:
     h = (scenarios[0].num_observed, scenarios[0].num_future)
     for s in scenarios:
         if (s.num_observed, s.num_future) != h:
-            raise ValueRangeError(path, f"scenarios differ in horizon: {s.scenario_id} has "
-                                        f"{s.num_observed}+{s.num_future}, {scenarios[0].scenario_id} {h[0]}+{h[1]}")
+            raise ValueRangeError(
+                path,
+                f"scenarios differ in horizon: {s.scenario_id} has "
+                f"{s.num_observed}+{s.num_future}, {scenarios[0].scenario_id} {h[0]}+{h[1]}",
+            )
     return scenarios
 
 
@@ -191,11 +210,16 @@ def _check_corpus(path: Path, scenarios: list[Scenario], specs: list[_Spec], wha
     obs, fut = scenarios[0].num_observed, scenarios[0].num_future
     for sp in specs:
         if sp.horizon != (obs, fut):
-            raise HorizonMismatchError(sp.path, f"checkpoint horizon {sp.horizon[0]}+{sp.horizon[1]} steps does not "
-                                                f"match the {what} corpus {path} ({obs}+{fut})")
+            raise HorizonMismatchError(
+                sp.path,
+                f"checkpoint horizon {sp.horizon[0]}+{sp.horizon[1]} steps does not "
+                f"match the {what} corpus {path} ({obs}+{fut})",
+            )
     n = int(sum(evaluable_mask(s).sum() for s in scenarios))
     if n == 0:
-        raise EmptyInputError(path, f"{what} corpus has no scored agents with a full valid future to evaluate")
+        raise EmptyInputError(
+            path, f"{what} corpus has no scored agents with a full valid future to evaluate"
+        )
     return n
 
 
@@ -220,8 +244,9 @@ class _FeatureSet:
 
 def _feature_set(scenarios: list[Scenario], fcfg: FeatureConfig, batch_size: int) -> _FeatureSet:
     batches, masks = [], []
-    cols: dict[str, list] = {k: [] for k in ("scene", "agent_row", "y", "y_valid", "theta", "anchor", "origin",
-                                             "rotation")}
+    cols: dict[str, list] = {
+        k: [] for k in ("scene", "agent_row", "y", "y_valid", "theta", "anchor", "origin", "rotation")
+    }
     offsets = []
     for start in range(0, len(scenarios), batch_size):
         chunk = scenarios[start : start + batch_size]
@@ -240,7 +265,9 @@ def _feature_set(scenarios: list[Scenario], fcfg: FeatureConfig, batch_size: int
         cols["origin"].append(b.origin.numpy()[bi])
         cols["rotation"].append(b.rotation.numpy()[bi])
     cat = {k: np.concatenate(v) for k, v in cols.items()}
-    return _FeatureSet(batches=batches, masks=masks, num_scenes=len(scenarios), batch_scene_offset=offsets, **cat)
+    return _FeatureSet(
+        batches=batches, masks=masks, num_scenes=len(scenarios), batch_scene_offset=offsets, **cat
+    )
 
 
 def _fcfg_key(fcfg: FeatureConfig) -> str:
@@ -278,77 +305,88 @@ class _RowData:
     extra: dict = field(default_factory=dict)
 
 
-def _timed(fn):
-    t0 = time.perf_counter()
-    r = fn()
-    return r, time.perf_counter() - t0
-
-
 @torch.no_grad()
 def _run_single(lm: LoadedModel, fs: _FeatureSet) -> dict:
     """Forward + uncertainty per batch (timed), latent features (timed separately)."""
     model = lm.model
     model.eval()
-
-    def step(b):
-        local, glob = model.encode(b)
-        out = model.decoder(local, glob)
-        return local, glob, out, compute_uncertainty(out)
-
-    step(fs.batches[0])  # warm-up, untimed
+    compute_uncertainty(model(fs.batches[0]))  # warm-up, untimed
     loc, pi, u, up, lat, lat_all = [], [], [], [], [], []
     sec, sec_latent = 0.0, 0.0
     for b, m in zip(fs.batches, fs.masks):
-        (local, glob, out, unc), dt = _timed(lambda: step(b))
-        sec += dt
-
-        def latent():
-            p = out.pi.t().unsqueeze(-1)
-            return torch.cat([local, glob.mean(0), (p * glob).sum(0)], -1)
-
-        z, dt = _timed(latent)
-        sec_latent += dt
+        t0 = time.perf_counter()
+        local, glob = model.encode(b)
+        out = model.decoder(local, glob)  # == model(b)
+        unc = compute_uncertainty(out)
+        t1 = time.perf_counter()
+        z = pool_latent(local, glob, out.pi)
+        t2 = time.perf_counter()
+        sec += t1 - t0
+        sec_latent += t2 - t1
         loc.append(out.loc[m].numpy())
         pi.append(out.pi[m].numpy())
         u.append(unc.u_agent[m].numpy())
         up.append(unc.u_agent_prob[m].numpy())
         lat.append(z[m].numpy())
         lat_all.append(z)
-    return {"loc": np.concatenate(loc), "pi": np.concatenate(pi), "u": np.concatenate(u).astype(np.float64),
-            "u_prob": np.concatenate(up).astype(np.float64), "latent": np.concatenate(lat), "latent_all": lat_all,
-            "seconds": sec, "seconds_latent": sec_latent}
+    return {
+        "loc": np.concatenate(loc),
+        "pi": np.concatenate(pi),
+        "u": np.concatenate(u).astype(np.float64),
+        "u_prob": np.concatenate(up).astype(np.float64),
+        "latent": np.concatenate(lat),
+        "latent_all": lat_all,
+        "seconds": sec,
+        "seconds_latent": sec_latent,
+    }
+
+
+def _sampled_outputs(b: Batch, i: int, mc_model, passes: int, seed: int, members) -> list:
+    if mc_model is not None:
+        return mc_dropout_outputs(mc_model, b, passes, seed=seed + i)
+    return [m(b) for m in members]
 
 
 @torch.no_grad()
-def _run_clustered(fs: _FeatureSet, outputs_fn, k: int, want_latent_of=None) -> dict:
-    """Run ``outputs_fn(batch, i) -> list[DecoderOutput]`` + clustering per batch (timed)."""
-    first = fs.batches[0]
-    cluster_from_outputs(outputs_fn(first, 0), k=k)  # warm-up
+def _run_clustered(
+    fs: _FeatureSet, k: int, mc_model=None, passes: int = 5, seed: int = 0, members: Sequence | None = None
+) -> dict:
+    """MC Dropout (``mc_model``, ``passes``; masks seeded by ``seed`` + batch index) or Deep
+    Ensemble (``members``) outputs + k-means clustering per batch (timed). For ensembles the
+    latent features of member 0 are kept too (untimed), for the t-SNE."""
+    for mm in members or []:
+        mm.eval()
+    cluster_from_outputs(_sampled_outputs(fs.batches[0], 0, mc_model, passes, seed, members), k=k)  # warm-up
     loc, pi, u, pv, lat = [], [], [], [], []
     sec = 0.0
     for i, (b, m) in enumerate(zip(fs.batches, fs.masks)):
-        res, dt = _timed(lambda: cluster_from_outputs(outputs_fn(b, i), k=k))
-        sec += dt
+        t0 = time.perf_counter()
+        res = cluster_from_outputs(_sampled_outputs(b, i, mc_model, passes, seed, members), k=k)
+        sec += time.perf_counter() - t0
         loc.append(res.loc[m].numpy())
         pi.append(res.pi[m].numpy())
         u.append(res.u_agent[m].numpy())
         pv.append(res.pass_var[m].numpy())
-        if want_latent_of is not None:
-            local, glob = want_latent_of.encode(b)
-            out = want_latent_of.decoder(local, glob)
-            p = out.pi.t().unsqueeze(-1)
-            lat.append(torch.cat([local, glob.mean(0), (p * glob).sum(0)], -1)[m].numpy())
-    return {"loc": np.concatenate(loc), "pi": np.concatenate(pi), "u": np.concatenate(u).astype(np.float64),
-            "pass_var": np.concatenate(pv).astype(np.float64), "seconds": sec,
-            "latent": np.concatenate(lat) if lat else None}
+        if members:
+            local, glob = members[0].encode(b)
+            lat.append(pool_latent(local, glob, members[0].decoder(local, glob).pi)[m].numpy())
+    return {
+        "loc": np.concatenate(loc),
+        "pi": np.concatenate(pi),
+        "u": np.concatenate(u).astype(np.float64),
+        "pass_var": np.concatenate(pv).astype(np.float64),
+        "seconds": sec,
+        "latent": np.concatenate(lat) if lat else None,
+    }
 
 
 def _errors(loc, fs: _FeatureSet, pi, target: str) -> np.ndarray:
     return agent_metrics(loc, fs.y, fs.y_valid, pi)[target]
 
 
-def _fit_error_regression(lm: LoadedModel, base: dict, fs: _FeatureSet, train_fs: _FeatureSet | None,
-                          target: str, seed: int) -> tuple[np.ndarray, float, int, dict]:
+def _fit_error_regression(
+    lm: LoadedModel, base: dict, fs: _FeatureSet, train_fs: _FeatureSet | None, target: str, seed: int
+) -> tuple[np.ndarray, float, int, dict]:
     """Predicted error per evaluated agent, the MLP's timed seconds, its parameters, details."""
     cfg = ErrorRegressorConfig(seed=seed)
     if train_fs is not None:
@@ -371,14 +409,20 @@ def _fit_error_regression(lm: LoadedModel, base: dict, fs: _FeatureSet, train_fs
             if pred_idx.size == 0:
                 continue
             if fit_idx.size < 2:
-                raise EvaluationInputError(None, "error-regression cross-fitting needs evaluated agents in both "
-                                                 "halves of the data; pass --train-data")
+                raise EvaluationInputError(
+                    None,
+                    "error-regression cross-fitting needs evaluated agents in both "
+                    "halves of the data; pass --train-data",
+                )
             reg = ErrorRegressor.fit(base["latent"][fit_idx], err[fit_idx], target, cfg)
             pred[pred_idx] = reg.predict(base["latent"][pred_idx])
             regs.append(reg)
         reg = regs[0]
-        info = {"fit_on": "2-fold cross-fitting over the evaluation scenarios", "folds": 2,
-                "fit_epochs": [len(r.history) for r in regs]}
+        info = {
+            "fit_on": "2-fold cross-fitting over the evaluation scenarios",
+            "folds": 2,
+            "fit_epochs": [len(r.history) for r in regs],
+        }
     # time the MLP on every agent of every batch (what inference would do), on top of the model time
     reg.predict(base["latent_all"][0])
     t0 = time.perf_counter()
@@ -398,27 +442,53 @@ def _fmt_params(n: int) -> str:
 def _table_rows(rows: list[dict]) -> list[list[str]]:
     out = []
     for r in rows:
-        out.append([r["name"], f"{r['minADE']:.3f}", f"{r['wADE']:.3f}", f"{r['minFDE']:.3f}", f"{r['wFDE']:.3f}",
-                    f"{r['MR']:.3f}", f"{r['minADE_RAUC']:.3f}", f"{r['wADE_RAUC']:.3f}", f"{r['ECE']:.3f}",
-                    f"{r['time_per_scenario_s']:.2e}", _fmt_params(r["parameters"])])
+        out.append(
+            [
+                r["name"],
+                f"{r['minADE']:.3f}",
+                f"{r['wADE']:.3f}",
+                f"{r['minFDE']:.3f}",
+                f"{r['wFDE']:.3f}",
+                f"{r['MR']:.3f}",
+                f"{r['minADE_RAUC']:.3f}",
+                f"{r['wADE_RAUC']:.3f}",
+                f"{r['ECE']:.3f}",
+                f"{r['time_per_scenario_s']:.2e}",
+                _fmt_params(r["parameters"]),
+            ]
+        )
     return out
 
 
 def _markdown(report: dict) -> str:
     rows = report["rows"]
     head = ["method", *TABLE_COLUMNS]
-    lines = [f"# Evaluation: {report['data']}", "",
-             f"{report['num_agents']} evaluated agents (scored, full future) in {report['num_scenarios']} scenarios; "
-             f"torch threads {report['threads']}, batch {report['batch_size']}, seed {report['seed']}.", "",
-             "| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * len(TABLE_COLUMNS)) + "|"]
+    lines = [
+        f"# Evaluation: {report['data']}",
+        "",
+        (
+            f"{report['num_agents']} evaluated agents (scored, full future) in {report['num_scenarios']} "
+            f"scenarios; torch threads {report['threads']}, batch {report['batch_size']}, "
+            f"seed {report['seed']}."
+        ),
+        "",
+        "| " + " | ".join(head) + " |",
+        "|" + "|".join(["---"] + ["---:"] * len(TABLE_COLUMNS)) + "|",
+    ]
     lines += ["| " + " | ".join(r) + " |" for r in _table_rows(rows)]
-    lines += ["", "R-AUC references (same errors as the row): random = mean error / 2, oracle = uncertainty = error.", "",
-              "| method | uncertainty | minADE R-AUC (random / oracle) | wADE R-AUC (random / oracle) |",
-              "|---|---|---:|---:|"]
+    lines += [
+        "",
+        "R-AUC references (same errors as the row): random = mean error / 2, oracle = uncertainty = error.",
+        "",
+        "| method | uncertainty | minADE R-AUC (random / oracle) | wADE R-AUC (random / oracle) |",
+        "|---|---|---:|---:|",
+    ]
     for r in rows:
-        lines.append(f"| {r['name']} | {r['uncertainty']} | {r['minADE_RAUC']:.3f} ({r['minADE_RAUC_random']:.3f} / "
-                     f"{r['minADE_RAUC_oracle']:.3f}) | {r['wADE_RAUC']:.3f} ({r['wADE_RAUC_random']:.3f} / "
-                     f"{r['wADE_RAUC_oracle']:.3f}) |")
+        lines.append(
+            f"| {r['name']} | {r['uncertainty']} | {r['minADE_RAUC']:.3f} ({r['minADE_RAUC_random']:.3f} / "
+            f"{r['minADE_RAUC_oracle']:.3f}) | {r['wADE_RAUC']:.3f} ({r['wADE_RAUC_random']:.3f} / "
+            f"{r['wADE_RAUC_oracle']:.3f}) |"
+        )
     if report.get("plots"):
         lines += ["", "Figures: " + ", ".join(f"[{p}]({p})" for p in report["plots"])]
     return "\n".join(lines) + "\n"
@@ -427,9 +497,27 @@ def _markdown(report: dict) -> str:
 def _csv(rows: list[dict]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf)
-    keys = ["minADE", "wADE", "minFDE", "wFDE", "MR", "minADE_RAUC", "wADE_RAUC", "ECE", "time_per_scenario_s",
-            "parameters", "minADE_RAUC_random", "minADE_RAUC_oracle", "wADE_RAUC_random", "wADE_RAUC_oracle",
-            "brier_minFDE", "agents", "method", "head", "num_modes"]
+    keys = [
+        "minADE",
+        "wADE",
+        "minFDE",
+        "wFDE",
+        "MR",
+        "minADE_RAUC",
+        "wADE_RAUC",
+        "ECE",
+        "time_per_scenario_s",
+        "parameters",
+        "minADE_RAUC_random",
+        "minADE_RAUC_oracle",
+        "wADE_RAUC_random",
+        "wADE_RAUC_oracle",
+        "brier_minFDE",
+        "agents",
+        "method",
+        "head",
+        "num_modes",
+    ]
     w.writerow(["name", *keys])
     for r in rows:
         w.writerow([r["name"], *[r[k] for k in keys]])
@@ -437,16 +525,20 @@ def _csv(rows: list[dict]) -> str:
 
 
 def _primary(rows: list[_RowData]) -> _RowData:
-    for pred in (lambda r: r.method == "model" and r.spec.head == "evidential", lambda r: r.method == "model",
-                 lambda r: r.latent is not None):
+    for pred in (
+        lambda r: r.method == "model" and r.spec.head == "evidential",
+        lambda r: r.method == "model",
+        lambda r: r.latent is not None,
+    ):
         for r in rows:
             if pred(r):
                 return r
     return rows[0]
 
 
-def _gallery_entries(row: _RowData, order: np.ndarray, fs: _FeatureSet, scenarios: list[Scenario],
-                     err: np.ndarray, what: str) -> list:
+def _gallery_entries(
+    row: _RowData, order: np.ndarray, fs: _FeatureSet, scenarios: list[Scenario], err: np.ndarray, what: str
+) -> list:
     from curator.plots import _percentile_rank
 
     entries, seen = [], set()
@@ -457,20 +549,32 @@ def _gallery_entries(row: _RowData, order: np.ndarray, fs: _FeatureSet, scenario
             continue
         seen.add(s)
         idx = np.flatnonzero(fs.scene == s)
-        pred = {"agent_index": fs.agent_row[idx], "modes": _to_world(row.loc[idx], fs, idx), "probs": row.pi[idx],
-                "uncertainty": row.u[idx], "error": err[idx]}
+        pred = {
+            "agent_index": fs.agent_row[idx],
+            "modes": _to_world(row.loc[idx], fs, idx),
+            "probs": row.pi[idx],
+            "uncertainty": row.u[idx],
+            "error": err[idx],
+        }
         scn = scenarios[s]
         a = int(fs.agent_row[i])
-        caption = (f"{what} #{len(entries) + 1}: {scn.scenario_id} / {scn.track_ids[a]} - U {row.u[i]:.3g} "
-                   f"(pct {pct[i]:.0f}), minADE {err[i]:.2f} m")
+        caption = (
+            f"{what} #{len(entries) + 1}: {scn.scenario_id} / {scn.track_ids[a]} - U {row.u[i]:.3g} "
+            f"(pct {pct[i]:.0f}), minADE {err[i]:.2f} m"
+        )
         entries.append((scn, pred, a, caption))
         if len(entries) == NUM_GALLERY:
             break
     return entries
 
 
-def _make_plots(rows: list[_RowData], fs_by_row: dict[str, _FeatureSet], scenarios: list[Scenario],
-                staging: Path, seed: int) -> list[str]:
+def _make_plots(
+    rows: list[_RowData],
+    fs_by_row: dict[str, _FeatureSet],
+    scenarios: list[Scenario],
+    staging: Path,
+    seed: int,
+) -> list[str]:
     from curator import plots
 
     files = []
@@ -479,15 +583,22 @@ def _make_plots(rows: list[_RowData], fs_by_row: dict[str, _FeatureSet], scenari
     m = agent_metrics(prim.loc, fs.y, fs.y_valid, prim.pi)
     err = m["minADE"]
     err_max = float(np.quantile(err, 0.99)) if err.size else 1.0
-    for fname, order, what in (("trajectories_uncertain.png", np.argsort(-prim.u, kind="stable"), "most uncertain"),
-                               ("trajectories_error.png", np.argsort(-err, kind="stable"), "highest error")):
+    for fname, order, what in (
+        ("trajectories_uncertain.png", np.argsort(-prim.u, kind="stable"), "most uncertain"),
+        ("trajectories_error.png", np.argsort(-err, kind="stable"), "highest error"),
+    ):
         entries = _gallery_entries(prim, order, fs, scenarios, err, what)
         plots.plot_agent_gallery(entries, staging / fname, f"{prim.name}: {what} agents", prim.u, err_max)
         files.append(fname)
     lat_row = prim if prim.latent is not None else next((r for r in rows if r.latent is not None), None)
     if lat_row is not None:
-        plots.plot_tsne(lat_row.latent, lat_row.u, staging / "tsne.png", seed=seed,
-                        title=f"t-SNE of latent features, {lat_row.name}")
+        plots.plot_tsne(
+            lat_row.latent,
+            lat_row.u,
+            staging / "tsne.png",
+            seed=seed,
+            title=f"t-SNE of latent features, {lat_row.name}",
+        )
         files.append("tsne.png")
     methods, rel = {}, {}
     for r in rows:
@@ -511,9 +622,20 @@ def _unique(name: str, used: set[str]) -> str:
     return name
 
 
-def evaluate(data: Path, models: list[Path], baselines: list[str] | str | None, train_data: Path | None, out: Path,
-             mc_passes: int = 5, error_target: str = "minADE", seed: int = 0, batch_size: int = 32,
-             threads: int | None = None, plots: bool = True, progress: bool = False) -> dict:
+def evaluate(
+    data: Path,
+    models: list[Path],
+    baselines: list[str] | str | None,
+    train_data: Path | None,
+    out: Path,
+    mc_passes: int = 5,
+    error_target: str = "minADE",
+    seed: int = 0,
+    batch_size: int = 32,
+    threads: int | None = None,
+    plots: bool = True,
+    progress: bool = False,
+) -> dict:
     """Evaluate ``models`` (+ ``baselines``) on corpus ``data``; write the report into ``out``.
 
     Args:
@@ -536,8 +658,9 @@ def evaluate(data: Path, models: list[Path], baselines: list[str] | str | None, 
     # -- 1. arguments: all checks before heavy work
     names = parse_baselines(baselines)
     if error_target not in TARGETS:
-        raise EvaluationInputError(None, f"error target must be one of {', '.join(TARGETS)}, got {error_target!r}",
-                                   "error_target")
+        raise EvaluationInputError(
+            None, f"error target must be one of {', '.join(TARGETS)}, got {error_target!r}", "error_target"
+        )
     if int(mc_passes) < 2:
         raise EvaluationInputError(None, f"MC Dropout needs at least 2 passes, got {mc_passes}", "mc_passes")
     if int(batch_size) < 1:
@@ -556,16 +679,26 @@ def evaluate(data: Path, models: list[Path], baselines: list[str] | str | None, 
     singles = [s for s in specs if s.kind == "single"]
     ensembles = [s for s in specs if s.kind == "ensemble"]
     if "ensemble" in names and not ensembles:
-        raise EvaluationInputError(None, "the ensemble baseline needs an ensemble run directory among --model "
-                                         "(one with ensemble.json, from `curator train --ensemble N`)", "baselines")
+        raise EvaluationInputError(
+            None,
+            "the ensemble baseline needs an ensemble run directory among --model "
+            "(one with ensemble.json, from `curator train --ensemble N`)",
+            "baselines",
+        )
     for b in ("mc-dropout", "error-regression"):
         if b in names and not singles:
-            raise EvaluationInputError(None, f"the {b} baseline needs at least one single-model checkpoint among "
-                                             f"--model (ensemble directories do not count)", "baselines")
+            raise EvaluationInputError(
+                None,
+                f"the {b} baseline needs at least one single-model checkpoint among "
+                f"--model (ensemble directories do not count)",
+                "baselines",
+            )
     if "mc-dropout" in names:
         for s in singles:
             if s.first.model_config.dropout <= 0:
-                raise EvaluationInputError(s.path, "model has dropout 0: MC Dropout passes would be identical")
+                raise EvaluationInputError(
+                    s.path, "model has dropout 0: MC Dropout passes would be identical"
+                )
     if train_data is not None and "error-regression" not in names:
         train_data = None  # not needed
     scenarios = _read_corpus(data, "evaluation")
@@ -576,8 +709,11 @@ def evaluate(data: Path, models: list[Path], baselines: list[str] | str | None, 
             train_scenarios = _read_corpus(Path(train_data), "training")
             _check_corpus(Path(train_data), train_scenarios, singles, "training")
         elif sum(1 for s in scenarios if evaluable_mask(s).any()) < 2:
-            raise EvaluationInputError(data, "error-regression without --train-data cross-fits over the scenarios and "
-                                             "needs at least 2 scenarios with evaluated agents")
+            raise EvaluationInputError(
+                data,
+                "error-regression without --train-data cross-fits over the scenarios and "
+                "needs at least 2 scenarios with evaluated agents",
+            )
     out = Path(out)
 
     # -- 2. heavy work
@@ -606,23 +742,49 @@ def evaluate(data: Path, models: list[Path], baselines: list[str] | str | None, 
         for spec in specs:
             fs = fs_for(spec)
             if fs.y.shape[0] != n_eval:
-                raise RuntimeError(f"evaluated agents from features ({fs.y.shape[0]}) != from scenarios ({n_eval})")
+                raise RuntimeError(
+                    f"evaluated agents from features ({fs.y.shape[0]}) != from scenarios ({n_eval})"
+                )
             if spec.kind == "single":
                 lm = spec.first
                 base = _run_single(lm, fs)
                 name = _unique(f"{lm.head} ({spec.label})", used)
-                rows.append(_RowData(name, "model", spec, base["loc"], base["pi"], base["u"], base["seconds"],
-                                     spec.parameters, "u_agent", {"u_agent_prob": base["u_prob"]}, base["latent"]))
+                rows.append(
+                    _RowData(
+                        name,
+                        "model",
+                        spec,
+                        base["loc"],
+                        base["pi"],
+                        base["u"],
+                        base["seconds"],
+                        spec.parameters,
+                        "u_agent",
+                        {"u_agent_prob": base["u_prob"]},
+                        base["latent"],
+                    )
+                )
                 fs_by_row[name] = fs
                 log(f"{name}: {base['seconds']:.2f}s")
                 if "mc-dropout" in names:
-                    model = lm.model
-                    res = _run_clustered(fs, lambda b, i: mc_dropout_outputs(model, b, mc_passes, seed=seed + i),
-                                         spec.num_modes)
+                    res = _run_clustered(fs, spec.num_modes, mc_model=lm.model, passes=mc_passes, seed=seed)
                     mname = _unique(f"MC Dropout N={mc_passes} ({spec.label})", used)
-                    rows.append(_RowData(mname, "mc-dropout", spec, res["loc"], res["pi"], res["u"], res["seconds"],
-                                         spec.parameters, "cluster variance", {"slot_variance": res["pass_var"]},
-                                         None, {"passes": mc_passes}))
+                    rows.append(
+                        _RowData(
+                            mname,
+                            "mc-dropout",
+                            spec,
+                            res["loc"],
+                            res["pi"],
+                            res["u"],
+                            res["seconds"],
+                            spec.parameters,
+                            "cluster variance",
+                            {"slot_variance": res["pass_var"]},
+                            None,
+                            {"passes": mc_passes},
+                        )
+                    )
                     fs_by_row[mname] = fs
                     log(f"{mname}: {res['seconds']:.2f}s")
                 if "error-regression" in names:
@@ -634,20 +796,44 @@ def evaluate(data: Path, models: list[Path], baselines: list[str] | str | None, 
                         tfs = train_fsets[key]
                     pred, sec, n_mlp, info = _fit_error_regression(lm, base, fs, tfs, error_target, seed)
                     ename = _unique(f"Error Regression {error_target} ({spec.label})", used)
-                    rows.append(_RowData(ename, "error-regression", spec, base["loc"], base["pi"], pred,
-                                         base["seconds"] + sec, spec.parameters + n_mlp,
-                                         f"predicted {error_target}", {}, None,
-                                         {**info, "mlp_parameters": n_mlp, "target": error_target}))
+                    rows.append(
+                        _RowData(
+                            ename,
+                            "error-regression",
+                            spec,
+                            base["loc"],
+                            base["pi"],
+                            pred,
+                            base["seconds"] + sec,
+                            spec.parameters + n_mlp,
+                            f"predicted {error_target}",
+                            {},
+                            None,
+                            {**info, "mlp_parameters": n_mlp, "target": error_target},
+                        )
+                    )
                     fs_by_row[ename] = fs
                     log(f"{ename}: fitted")
             else:
                 members = [m.model for m in spec.members]
-                res = _run_clustered(fs, lambda b, i: [m(b) for m in members], spec.num_modes,
-                                     want_latent_of=members[0])
+                res = _run_clustered(fs, spec.num_modes, members=members)
                 ename = _unique(f"Deep Ensemble N={len(members)} {spec.head} ({spec.label})", used)
-                rows.append(_RowData(ename, "ensemble", spec, res["loc"], res["pi"], res["u"], res["seconds"],
-                                     spec.parameters, "cluster variance", {"slot_variance": res["pass_var"]},
-                                     res["latent"], {"members": [m.path for m in spec.members]}))
+                rows.append(
+                    _RowData(
+                        ename,
+                        "ensemble",
+                        spec,
+                        res["loc"],
+                        res["pi"],
+                        res["u"],
+                        res["seconds"],
+                        spec.parameters,
+                        "cluster variance",
+                        {"slot_variance": res["pass_var"]},
+                        res["latent"],
+                        {"members": [m.path for m in spec.members]},
+                    )
+                )
                 fs_by_row[ename] = fs
                 log(f"{ename}: {res['seconds']:.2f}s")
 
@@ -660,18 +846,37 @@ def evaluate(data: Path, models: list[Path], baselines: list[str] | str | None, 
             alt = {}
             for k, v in r.alt_u.items():
                 alt[k] = {"minADE_RAUC": r_auc(per["minADE"], v), "wADE_RAUC": r_auc(per["wADE"], v)}
-            report_rows.append({
-                "name": r.name, "method": r.method, "head": r.spec.head, "num_modes": int(r.loc.shape[1]),
-                "models": [m.path for m in r.spec.members], **agg,
-                "time_per_scenario_s": r.seconds / max(fs.num_scenes, 1), "seconds_total": r.seconds,
-                "parameters": int(r.parameters), "uncertainty": r.uncertainty, "alt_uncertainty": alt, **r.extra,
-            })
+            report_rows.append(
+                {
+                    "name": r.name,
+                    "method": r.method,
+                    "head": r.spec.head,
+                    "num_modes": int(r.loc.shape[1]),
+                    "models": [m.path for m in r.spec.members],
+                    **agg,
+                    "time_per_scenario_s": r.seconds / max(fs.num_scenes, 1),
+                    "seconds_total": r.seconds,
+                    "parameters": int(r.parameters),
+                    "uncertainty": r.uncertainty,
+                    "alt_uncertainty": alt,
+                    **r.extra,
+                }
+            )
         report = {
-            "data": str(data), "num_scenarios": len(scenarios), "num_agents": n_eval,
-            "evaluated_agents": "scored/focal agents present at the last observed step with a fully valid future",
-            "threads": used_threads, "batch_size": batch_size, "seed": seed, "mc_passes": mc_passes,
-            "error_target": error_target, "baselines": names, "train_data": str(train_data) if train_data else None,
-            "ece_bins": 15, "rows": report_rows,
+            "data": str(data),
+            "num_scenarios": len(scenarios),
+            "num_agents": n_eval,
+            "evaluated_agents": "scored/focal agents present at the last observed step with a fully valid "
+            "future",
+            "threads": used_threads,
+            "batch_size": batch_size,
+            "seed": seed,
+            "mc_passes": mc_passes,
+            "error_target": error_target,
+            "baselines": names,
+            "train_data": str(train_data) if train_data else None,
+            "ece_bins": 15,
+            "rows": report_rows,
         }
 
         # -- 4. write (staging folder, then move in)
@@ -708,5 +913,11 @@ def _json_safe(obj):
     return obj
 
 
-__all__ = ["evaluate", "parse_baselines", "BASELINES", "EvaluationInputError", "HorizonMismatchError",
-           "evaluable_mask"]
+__all__ = [
+    "BASELINES",
+    "EvaluationInputError",
+    "HorizonMismatchError",
+    "evaluable_mask",
+    "evaluate",
+    "parse_baselines",
+]

@@ -73,8 +73,13 @@ def _prediction_arrays(prediction) -> dict[str, np.ndarray]:
     else:
         rows = list(prediction)
     if not rows:
-        return {"agent_index": np.zeros(0, np.int64), "modes": np.zeros((0, 1, 1, 2)), "probs": np.zeros((0, 1)),
-                "uncertainty": np.zeros(0), "error": np.zeros(0)}
+        return {
+            "agent_index": np.zeros(0, np.int64),
+            "modes": np.zeros((0, 1, 1, 2)),
+            "probs": np.zeros((0, 1)),
+            "uncertainty": np.zeros(0),
+            "error": np.zeros(0),
+        }
     probs = np.array([r["mode_probs"] for r in rows], np.float64)
     k = probs.shape[1]
     flat = np.array([r["modes_world"] for r in rows], np.float64)
@@ -83,8 +88,13 @@ def _prediction_arrays(prediction) -> dict[str, np.ndarray]:
     def col(name):
         return np.array([np.nan if r.get(name) is None else r[name] for r in rows], np.float64)
 
-    return {"agent_index": np.array([r["agent_index"] for r in rows], np.int64), "modes": modes, "probs": probs,
-            "uncertainty": col("u_agent"), "error": col("minADE")}
+    return {
+        "agent_index": np.array([r["agent_index"] for r in rows], np.int64),
+        "modes": modes,
+        "probs": probs,
+        "uncertainty": col("u_agent"),
+        "error": col("minADE"),
+    }
 
 
 def _draw_lanes(ax, scn: Scenario) -> None:
@@ -97,8 +107,17 @@ def _draw_lanes(ax, scn: Scenario) -> None:
     ax.add_collection(LineCollection(segs, colors=LANE_COLOUR, linewidths=0.8, zorder=0))
 
 
-def _draw_scene(ax, scn: Scenario, pred: dict[str, np.ndarray], values: np.ndarray, norm, cmap: str,
-                focus: int | None = None, window: float | None = 45.0, context: bool = True):
+def _draw_scene(
+    ax,
+    scn: Scenario,
+    pred: dict[str, np.ndarray],
+    values: np.ndarray,
+    norm,
+    cmap: str,
+    focus: int | None = None,
+    window: float | None = 45.0,
+    context: bool = True,
+):
     """Draw one panel; returns the scatter (for a colour bar)."""
     obs = scn.num_observed
     _draw_lanes(ax, scn)
@@ -109,8 +128,14 @@ def _draw_scene(ax, scn: Scenario, pred: dict[str, np.ndarray], values: np.ndarr
                 continue
             v = scn.valid[i, :obs]
             if v.sum() > 1:
-                ax.plot(scn.positions[i, :obs][v, 0], scn.positions[i, :obs][v, 1], color="#999999", lw=0.6,
-                        alpha=0.6, zorder=1)
+                ax.plot(
+                    scn.positions[i, :obs][v, 0],
+                    scn.positions[i, :obs][v, 1],
+                    color="#999999",
+                    lw=0.6,
+                    alpha=0.6,
+                    zorder=1,
+                )
     pts = []
     for j, a in enumerate(pred["agent_index"]):
         v_obs = scn.valid[a, :obs]
@@ -121,16 +146,31 @@ def _draw_scene(ax, scn: Scenario, pred: dict[str, np.ndarray], values: np.ndarr
         v_fut = scn.valid[a, obs:]
         gt = scn.positions[a, obs:][v_fut]
         if len(gt):
-            ax.plot(np.r_[hist[-1:, 0], gt[:, 0]] if len(hist) else gt[:, 0],
-                    np.r_[hist[-1:, 1], gt[:, 1]] if len(hist) else gt[:, 1], color=GT_COLOUR, lw=lw, zorder=4)
+            ax.plot(
+                np.r_[hist[-1:, 0], gt[:, 0]] if len(hist) else gt[:, 0],
+                np.r_[hist[-1:, 1], gt[:, 1]] if len(hist) else gt[:, 1],
+                color=GT_COLOUR,
+                lw=lw,
+                zorder=4,
+            )
         pmax = max(float(pred["probs"][j].max()), 1e-9)
         for k in range(pred["modes"].shape[1]):
             p = float(pred["probs"][j, k])
-            alpha = float(np.clip(p / pmax, 0.08, 1.0)) if a != focus else float(np.clip(0.15 + 0.85 * p / pmax, 0, 1))
+            alpha = (
+                float(np.clip(p / pmax, 0.08, 1.0))
+                if a != focus
+                else float(np.clip(0.15 + 0.85 * p / pmax, 0, 1))
+            )
             m = pred["modes"][j, k]
             start = hist[-1:] if len(hist) else m[:1]
-            ax.plot(np.r_[start[:, 0], m[:, 0]], np.r_[start[:, 1], m[:, 1]], color=PRED_COLOUR, lw=lw * 0.9,
-                    alpha=alpha, zorder=5)
+            ax.plot(
+                np.r_[start[:, 0], m[:, 0]],
+                np.r_[start[:, 1], m[:, 1]],
+                color=PRED_COLOUR,
+                lw=lw * 0.9,
+                alpha=alpha,
+                zorder=5,
+            )
         pts.append(hist[-1] if len(hist) else pred["modes"][j, 0, 0])
     pts = np.asarray(pts).reshape(-1, 2)
     sizes = np.where(pred["agent_index"] == focus, 130, 60) if focus is not None else np.full(len(pts), 60)
@@ -139,8 +179,18 @@ def _draw_scene(ax, scn: Scenario, pred: dict[str, np.ndarray], values: np.ndarr
     import matplotlib
 
     cm = matplotlib.colormaps[cmap].with_extremes(bad="#bbbbbb")
-    sc = ax.scatter(pts[:, 0], pts[:, 1], c=np.asarray(values, np.float64), cmap=cm,
-                    norm=norm, s=sizes, edgecolors="k", linewidths=0.6, zorder=4.5, plotnonfinite=True)
+    sc = ax.scatter(
+        pts[:, 0],
+        pts[:, 1],
+        c=np.asarray(values, np.float64),
+        cmap=cm,
+        norm=norm,
+        s=sizes,
+        edgecolors="k",
+        linewidths=0.6,
+        zorder=4.5,
+        plotnonfinite=True,
+    )
     if focus is not None and focus in predicted and window:
         j = int(np.flatnonzero(pred["agent_index"] == focus)[0])
         v = scn.valid[focus]
@@ -166,9 +216,12 @@ def _draw_scene(ax, scn: Scenario, pred: dict[str, np.ndarray], values: np.ndarr
 def _legend_handles():
     from matplotlib.lines import Line2D
 
-    return [Line2D([], [], color=HIST_COLOUR, label="history"), Line2D([], [], color=GT_COLOUR, label="ground truth"),
-            Line2D([], [], color=PRED_COLOUR, label="predicted modes (opacity = p)"),
-            Line2D([], [], color=LANE_COLOUR, label="lanes")]
+    return [
+        Line2D([], [], color=HIST_COLOUR, label="history"),
+        Line2D([], [], color=GT_COLOUR, label="ground truth"),
+        Line2D([], [], color=PRED_COLOUR, label="predicted modes (opacity = p)"),
+        Line2D([], [], color=LANE_COLOUR, label="lanes"),
+    ]
 
 
 def _two_panels(fig, axes, scn, pred, u_ref, err_max, focus=None):
@@ -178,12 +231,14 @@ def _two_panels(fig, axes, scn, pred, u_ref, err_max, focus=None):
     sc = _draw_scene(axes[0], scn, pred, u_pct, Normalize(0, 100), U_CMAP, focus)
     fig.colorbar(sc, ax=axes[0], fraction=0.046, pad=0.02).set_label("uncertainty percentile", fontsize=7)
     sc = _draw_scene(axes[1], scn, pred, pred["error"], Normalize(0, max(err_max, 1e-6)), ERR_CMAP, focus)
-    fig.colorbar(sc, ax=axes[1], fraction=0.046, pad=0.02).set_label("minADE (m; grey = no ground truth)",
-                                                                      fontsize=7)
+    fig.colorbar(sc, ax=axes[1], fraction=0.046, pad=0.02).set_label(
+        "minADE (m; grey = no ground truth)", fontsize=7
+    )
 
 
-def plot_scene(scenario: Scenario, prediction, path: str | Path, title: str | None = None,
-               focus: int | None = None) -> Path:
+def plot_scene(
+    scenario: Scenario, prediction, path: str | Path, title: str | None = None, focus: int | None = None
+) -> Path:
     """One scene's trajectory plot (two panels: agents coloured by uncertainty / by error).
 
     ``prediction``: rows of ``curator.predict.predict_tables`` (a pyarrow Table or list of dicts,
@@ -207,8 +262,13 @@ def plot_scene(scenario: Scenario, prediction, path: str | Path, title: str | No
     return path
 
 
-def plot_agent_gallery(entries: Sequence[tuple[Scenario, dict, int, str]], path: str | Path, title: str,
-                       u_ref: np.ndarray, err_max: float) -> Path:
+def plot_agent_gallery(
+    entries: Sequence[tuple[Scenario, dict, int, str]],
+    path: str | Path,
+    title: str,
+    u_ref: np.ndarray,
+    err_max: float,
+) -> Path:
     """Rows of (scenario, prediction arrays of that scene, focus agent row, caption); each row has
     the uncertainty panel (left) and the error panel (right), zoomed on the focus agent."""
     plt = _plt()
@@ -218,7 +278,7 @@ def plot_agent_gallery(entries: Sequence[tuple[Scenario, dict, int, str]], path:
         _two_panels(fig, row, scn, pred, u_ref, err_max, focus)
         row[0].set_title(f"{caption}\ncoloured by uncertainty", fontsize=8)
         row[1].set_title(f"{caption}\ncoloured by error", fontsize=8)
-    for row in axes[len(entries):]:
+    for row in axes[len(entries) :]:
         for ax in row:
             ax.axis("off")
     fig.suptitle(title, fontsize=11)
@@ -248,8 +308,15 @@ def knn_log_density(x: np.ndarray, k: int = 10) -> np.ndarray:
     return -np.log(np.maximum(dist[:, 1:].mean(1), 1e-12))
 
 
-def plot_tsne(latent: np.ndarray, uncertainty: np.ndarray, path: str | Path, seed: int = 0, max_points: int = 2000,
-              k: int = 10, title: str = "t-SNE of latent features") -> Path:
+def plot_tsne(
+    latent: np.ndarray,
+    uncertainty: np.ndarray,
+    path: str | Path,
+    seed: int = 0,
+    max_points: int = 2000,
+    k: int = 10,
+    title: str = "t-SNE of latent features",
+) -> Path:
     """2-D t-SNE (seeded, subsampled to ``max_points``) coloured by uncertainty and by kNN density."""
     from matplotlib.colors import Normalize
     from sklearn.manifold import TSNE
@@ -265,14 +332,17 @@ def plot_tsne(latent: np.ndarray, uncertainty: np.ndarray, path: str | Path, see
     if x.shape[0] >= 5:
         perplexity = float(min(30.0, (x.shape[0] - 1) / 3.0))
         emb = TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(
-            (x - x.mean(0)) / np.maximum(x.std(0), 1e-9))
+            (x - x.mean(0)) / np.maximum(x.std(0), 1e-9)
+        )
         dens = knn_log_density(x, k)
         for ax, val, cmap, label, norm in (
             (axes[0], _percentile_rank(u), U_CMAP, "uncertainty percentile", Normalize(0, 100)),
             (axes[1], dens, "plasma", f"log kNN density (k={min(k, x.shape[0] - 1)}, latent space)", None),
         ):
             order = np.argsort(val)  # high values drawn last (on top)
-            sc = ax.scatter(emb[order, 0], emb[order, 1], c=val[order], cmap=cmap, norm=norm, s=6, linewidths=0)
+            sc = ax.scatter(
+                emb[order, 0], emb[order, 1], c=val[order], cmap=cmap, norm=norm, s=6, linewidths=0
+            )
             fig.colorbar(sc, ax=ax, fraction=0.046, pad=0.02).set_label(label, fontsize=8)
             ax.set_xticks([])
             ax.set_yticks([])
@@ -340,13 +410,17 @@ def plot_rejection_curves(methods: Mapping[str, Mapping[str, np.ndarray]], path:
     return path
 
 
-def plot_reliability(methods: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, bins: int = 15) -> Path:
+def plot_reliability(
+    methods: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, bins: int = 15
+) -> Path:
     """``methods[name] = {"confidence": max_k p_k, "correct": argmax mode is the min-FDE mode}``.
     Top: accuracy vs confidence per bin (diagonal = calibrated); bottom: how many agents per bin."""
     from model.metrics import expected_calibration_error, reliability_bins
 
     plt = _plt()
-    fig, (ax, axh) = plt.subplots(2, 1, figsize=(6.5, 7.5), gridspec_kw={"height_ratios": [3, 1.2]}, sharex=True)
+    fig, (ax, axh) = plt.subplots(
+        2, 1, figsize=(6.5, 7.5), gridspec_kw={"height_ratios": [3, 1.2]}, sharex=True
+    )
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     ax.plot([0, 1], [0, 1], color="grey", ls="--", lw=1, label="perfect calibration")
     edges = np.linspace(0, 1, bins + 1)
@@ -356,8 +430,15 @@ def plot_reliability(methods: Mapping[str, Mapping[str, np.ndarray]], path: str 
         rb = reliability_bins(d["confidence"], d["correct"], bins)
         ok = rb["count"] > 0
         ece = expected_calibration_error(d["confidence"], d["correct"], bins)
-        ax.plot(rb["confidence"][ok], rb["accuracy"][ok], marker="o", ms=3.5, color=col, lw=1.4,
-                label=f"{name} (ECE {ece:.3f})")
+        ax.plot(
+            rb["confidence"][ok],
+            rb["accuracy"][ok],
+            marker="o",
+            ms=3.5,
+            color=col,
+            lw=1.4,
+            label=f"{name} (ECE {ece:.3f})",
+        )
         frac = rb["count"] / max(rb["count"].sum(), 1)
         axh.step(centres, frac, where="mid", color=col, lw=1.2)
     ax.set_xlim(0, 1)
@@ -376,5 +457,11 @@ def plot_reliability(methods: Mapping[str, Mapping[str, np.ndarray]], path: str 
     return path
 
 
-__all__ = ["plot_scene", "plot_agent_gallery", "plot_tsne", "plot_rejection_curves", "plot_reliability",
-           "knn_log_density"]
+__all__ = [
+    "knn_log_density",
+    "plot_agent_gallery",
+    "plot_rejection_curves",
+    "plot_reliability",
+    "plot_scene",
+    "plot_tsne",
+]

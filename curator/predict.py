@@ -46,8 +46,13 @@ def check_horizon(lm: LoadedModel, scn: Scenario, where=None) -> None:
 
 @torch.no_grad()
 def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: int = 32,
-                   include_modes: bool = True, scored_only: bool = False) -> Iterator[pa.Table]:
-    """One Arrow table per batch of scenes: one row per agent present at the last observed step."""
+                   include_modes: bool = True, scored_only: bool = False,
+                   include_latent: bool = False) -> Iterator[pa.Table]:
+    """One Arrow table per batch of scenes: one row per agent present at the last observed step.
+
+    ``include_latent`` adds the agent's local embedding (``latent``, fixed-size list of D floats),
+    used by diversity-aware selection, error regression and t-SNE plots.
+    """
     model = lm.model
     k = lm.model_config.num_modes
     for chunk in _chunks(scenarios, batch_size):
@@ -55,7 +60,8 @@ def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: i
             check_horizon(lm, s)
         feats = [build_features(s, lm.feature_config) for s in chunk]
         b = collate(feats)
-        out = model(b)
+        local_embed, global_embed = model.encode(b)
+        out = model.decoder(local_embed, global_embed)
         unc = compute_uncertainty(out)
         present = b.obs_valid[:, -1]
         keep = present & (b.scored if scored_only else torch.ones_like(present))
@@ -73,6 +79,9 @@ def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: i
             "track_id": pa.array(track_ids),
             "agent_index": pa.array(agent_idx.astype(np.int32)),
             "shard": pa.array([chunk[s].shard for s in scn_of]),
+            "size_bytes": pa.array([chunk[s].size_bytes for s in scn_of], pa.int64()),
+            "source": pa.array([chunk[s].source for s in scn_of]),
+            "rarity": pa.array([chunk[s].rarity for s in scn_of]),
             "scored": pa.array(b.scored[idx].numpy()),
             "focal": pa.array(b.focal[idx].numpy()),
             "agent_type": pa.array(b.agent_type[idx].numpy().astype(np.int8)),
@@ -90,8 +99,11 @@ def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: i
         for name in ("minADE", "minFDE", "wADE", "wFDE"):
             vals = np.where(has_gt.numpy(), m[name], np.nan)
             cols[name] = pa.array(vals, mask=~has_gt.numpy())
+        if include_latent:
+            lat = local_embed[idx].numpy().astype(np.float32)
+            cols["latent"] = pa.FixedSizeListArray.from_arrays(pa.array(lat.ravel()), lat.shape[1])
         if include_modes:
-            world = to_world(out.loc, b)[idx.numpy()].astype(np.float32)  # [n, K, T, 2]
+            world = np.asarray(to_world(out.loc.numpy(), b))[idx.numpy()].astype(np.float32)  # [n, K, T, 2]
             t = world.shape[2]
             cols["modes_world"] = pa.FixedSizeListArray.from_arrays(pa.array(world.ravel()), k * t * 2)
         yield pa.table(cols)

@@ -421,7 +421,7 @@ def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strate
 def run_select(scores_root: str | Path, run_id: int, strategy: str, budget: str, seed: int = 0,
                filters: Mapping[str, Any] | None = None, agg: str = "max", catalogue_url: str | None = None,
                use_catalogue: bool = True, out: str | Path | None = None,
-               ids_out: str | Path | None = None) -> dict:
+               ids_out: str | Path | None = None, return_manifest: bool = False):
     """CLI entry point: select, write the manifest JSON (``out``) and the id Parquet (``ids_out``),
     record it in the catalogue; returns a JSON-able summary."""
     from storage.catalogue import Catalogue
@@ -447,4 +447,4 @@ def run_select(scores_root: str | Path, run_id: int, strategy: str, budget: str,
     res = man.summary()
     res["manifest"] = str(out) if out is not None else None
     res["ids"] = str(ids_out) if ids_out is not None else None
-    return res
+    return (res, man) if return_manifest else res

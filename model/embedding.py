@@ -1,4 +1,5 @@
-"""Input embeddings of HiVT (ZikangZhou/HiVT, models/embedding.py; REFERENCE 2), plus a fused path.
+"""Input embeddings of HiVT (ZikangZhou/HiVT, models/embedding.py; REFERENCE 2), a fused path, and
+two helpers (``linear``, ``Dropout``) used across the backbone.
 
 ``MultipleInputEmbedding`` embeds every agent-agent and agent-lane edge, which makes it the most
 expensive module of the backbone (one call per edge, ~10^5 edges per Argoverse-2 scene).
@@ -14,8 +15,8 @@ memory:
 * all branches share one block-diagonal GEMM, and their second Linears (whose outputs are summed)
   become one GEMM with the concatenated weights (K = branches * D), the categorical embeddings
   entering as the GEMM's additive input.
-* the final LayerNorm can return the un-scaled normalised vectors so that the caller folds its
-  affine parameters into the attention that follows (see ``local_encoder.GatedEdgeAttention``).
+* the aggregation Linear's rows are centred, so the final LayerNorm only needs the norm; callers
+  can take the centred vectors and inverse norms and fold scaling, gain and bias into what follows.
 """
 
 from __future__ import annotations
@@ -45,10 +46,13 @@ def init_weights(m: nn.Module) -> None:
 _MKLDNN_LINEAR = bool(getattr(torch.backends, "mkldnn", None) and torch.backends.mkldnn.is_available())
 
 
-def linear(x: Tensor, weight: Tensor, bias: Tensor | None, relu: bool = False) -> Tensor:
-    """``F.linear`` (optionally followed by ReLU). Without autograd, on CPU, it runs oneDNN's
-    fused linear (+ReLU) kernel, which is markedly faster than MKL for the narrow shapes of this
-    model (K = 6 .. 128, N = 64 .. 256) and adds bias / ReLU in the GEMM epilogue."""
+def linear(x: Tensor, weight: Tensor, bias: Tensor | None, relu: bool = False, add: Tensor | None = None) -> Tensor:
+    """``F.linear(x, weight, bias) (+ add)``, optionally followed by ReLU (not with ``add``).
+
+    Without autograd, on CPU, it runs oneDNN's fused linear kernel, which is markedly faster than
+    the default GEMM path for the narrow shapes of this model (K = 6 .. 512, N = 64 .. 512) and
+    applies bias, ReLU or the addition in the GEMM epilogue.
+    """
     if (
         _MKLDNN_LINEAR
         and x.device.type == "cpu"
@@ -56,8 +60,12 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None, relu: bool = False) -
         and x.dim() == 2
         and not (torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad))
     ):
+        if add is not None:
+            return torch.ops.mkldnn._linear_pointwise.binary(x, add, weight, bias, "add")
         return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu" if relu else "none", [], "")
     y = F.linear(x, weight, bias)
+    if add is not None:
+        return y + add
     return F.relu(y) if relu else y
 
 
@@ -214,9 +222,7 @@ class MultipleInputEmbedding(nn.Module):
                     for ch, k in zip(torch.split(var, sizes, dim=1), sizes)]
             us = u * torch.cat(invs, dim=1)
         h = linear(us, w.W1, w.b1, relu=True)  # [E, n*D]: the branches after LN + ReLU
-        s = linear(h, w.W2, w.b2)  # summed second Linears
-        if categorical is not None:
-            s = s + categorical
+        s = linear(h, w.W2, w.b2, add=categorical)  # summed second Linears (+ categorical)
         ln_a, ln_f = self.aggr_embed[0], self.aggr_embed[3]
         s = F.layer_norm(s, (D,), ln_a.weight, ln_a.bias, ln_a.eps).relu_()
         y = linear(s, w.Wa, w.ba)  # centred: the final LayerNorm's mean is 0 by construction

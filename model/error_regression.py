@@ -31,9 +31,18 @@ from model.features import Batch
 TARGETS = ("minADE", "wADE")
 
 
+def pool_latent(local_embed: Tensor, global_embed: Tensor, pi: Tensor) -> Tensor:
+    """``[local, mean_k global_k, sum_k pi_k global_k]``.
+
+    Shapes: local ``[A, D]``, global ``[K, A, D]``, pi ``[A, K]`` -> ``[A, 3D]``."""
+    w = pi.t().unsqueeze(-1).to(global_embed.dtype)  # [K, A, 1]
+    return torch.cat([local_embed, global_embed.mean(0), (w * global_embed).sum(0)], dim=-1)
+
+
 @torch.no_grad()
 def latent_features(model: nn.Module, batch: Batch) -> Tensor:
-    """``[A, 3D]`` frozen latent features of every agent of ``batch`` (see module doc)."""
+    """``[A, 3D]`` frozen latent features of every agent of ``batch`` (see module doc); the
+    model's mode (train / eval) is restored afterwards."""
     was = model.training
     model.eval()
     try:
@@ -41,18 +50,7 @@ def latent_features(model: nn.Module, batch: Batch) -> Tensor:
         out = model.decoder(local, glob)
     finally:
         model.train(was)
-    pi = out.pi.t().unsqueeze(-1)  # [K, A, 1]
-    return torch.cat([local, glob.mean(0), (pi * glob).sum(0)], dim=-1)
-
-
-@torch.no_grad()
-def latent_and_output(model: nn.Module, batch: Batch):
-    """``(latent [A, 3D], DecoderOutput)`` from one pass (what evaluation needs for both)."""
-    model.eval()
-    local, glob = model.encode(batch)
-    out = model.decoder(local, glob)
-    pi = out.pi.t().unsqueeze(-1)
-    return torch.cat([local, glob.mean(0), (pi * glob).sum(0)], dim=-1), out
+    return pool_latent(local, glob, out.pi)
 
 
 class _MLP(nn.Module):
@@ -85,8 +83,15 @@ class ErrorRegressorConfig:
 class ErrorRegressor:
     """Fitted error regressor; ``predict(features)`` -> predicted error (metres, >= 0)."""
 
-    def __init__(self, net: _MLP, mean: Tensor, std: Tensor, target: str, config: ErrorRegressorConfig,
-                 history: list[dict]):
+    def __init__(
+        self,
+        net: _MLP,
+        mean: Tensor,
+        std: Tensor,
+        target: str,
+        config: ErrorRegressorConfig,
+        history: list[dict],
+    ):
         self.net, self.mean, self.std = net, mean, std
         self.target, self.config, self.history = target, config, history
 
@@ -96,14 +101,17 @@ class ErrorRegressor:
 
     @torch.no_grad()
     def predict(self, features) -> np.ndarray:
-        x = torch.as_tensor(np.asarray(features, np.float32) if not isinstance(features, Tensor) else features,
-                            dtype=torch.float32)
+        x = torch.as_tensor(
+            np.asarray(features, np.float32) if not isinstance(features, Tensor) else features,
+            dtype=torch.float32,
+        )
         self.net.eval()
         return torch.expm1(self.net((x - self.mean) / self.std)).clamp(min=0.0).numpy().astype(np.float64)
 
     @classmethod
-    def fit(cls, features, errors, target: str = "minADE", config: ErrorRegressorConfig | None = None
-            ) -> "ErrorRegressor":
+    def fit(
+        cls, features, errors, target: str = "minADE", config: ErrorRegressorConfig | None = None
+    ) -> ErrorRegressor:
         """Fit on ``features [N, F]`` and the model's per-agent ``errors [N]`` (metres)."""
         cfg = config or ErrorRegressorConfig()
         if target not in TARGETS:
@@ -111,14 +119,16 @@ class ErrorRegressor:
         x = torch.as_tensor(np.asarray(features, np.float32))
         e = torch.as_tensor(np.asarray(errors, np.float64), dtype=torch.float32)
         if x.ndim != 2 or x.shape[0] != e.shape[0] or x.shape[0] < 2:
-            raise ValueError(f"need features [N, F] and errors [N] with N >= 2, got {tuple(x.shape)}, {tuple(e.shape)}")
+            raise ValueError(
+                f"need features [N, F] and errors [N] with N >= 2, got {tuple(x.shape)}, {tuple(e.shape)}"
+            )
         if not torch.isfinite(x).all() or not torch.isfinite(e).all():
             raise ValueError("non-finite features or errors")
         y = torch.log1p(e.clamp(min=0.0))
         gen = torch.Generator().manual_seed(cfg.seed)
         n = x.shape[0]
         perm = torch.randperm(n, generator=gen)
-        n_val = int(round(cfg.val_fraction * n)) if n >= 20 else 0
+        n_val = round(cfg.val_fraction * n) if n >= 20 else 0
         val_idx, tr_idx = perm[:n_val], perm[n_val:]
         mean = x[tr_idx].mean(0)
         std = x[tr_idx].std(0, unbiased=False).clamp(min=1e-6)
@@ -160,4 +170,4 @@ class ErrorRegressor:
         return cls(net, mean, std, target, cfg, history)
 
 
-__all__ = ["TARGETS", "latent_features", "latent_and_output", "ErrorRegressor", "ErrorRegressorConfig"]
+__all__ = ["TARGETS", "ErrorRegressor", "ErrorRegressorConfig", "latent_features", "pool_latent"]

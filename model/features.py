@@ -161,7 +161,7 @@ def _headings(
     least ``min_disp`` away; recorded velocity (if faster than ``min_disp`` per second); else 0.
 
     Returns:
-        theta float64 [N], heading_valid bool [N], last float int [N] (last valid observed index).
+        theta float64 [N], heading_valid bool [N], last int [N] (last valid observed index, -1 if none).
     """
     n = pos.shape[0]
     last = _last_valid_index(valid)

@@ -2,20 +2,27 @@
 agent-lane attention (ZikangZhou/HiVT, models/local_encoder.py; REFERENCE 2).
 
 The official code loops over the observed steps in Python and runs one PyTorch-Geometric message
-passing per step. Here all steps (and all scenes of a batch) go through one set of tensor ops:
+passing per step. Here all steps of all scenes of a batch go through the same few tensor ops:
 
-* Neighbour lists are built per group of scenes from dense padded masks and stored as "ELL"
-  rows: receiver r (an agent at one step) has ``deg[r]`` neighbours in ``nbr[r, :deg[r]]``; rows are
-  processed in chunks of about ``chunk_edges`` edges so the per-edge tensors stay in cache.
-* Attention is *factorised* so that no per-edge key or value projection is ever computed:
+* Neighbour lists come from dense, per-scene padded masks (``[scenes, T, N, N]`` for agent-agent,
+  ``[agents, lanes]`` for agent-lane; a batch is split into scene groups to bound their size) and
+  are stored as "ELL" rows sorted by decreasing degree: receiver r (an agent at one step) has
+  ``deg[r]`` neighbours in ``nbr[r, :deg[r]]``. Rows are processed in chunks of about
+  ``chunk_edges`` neighbour slots, so that the per-edge tensors stay in cache and padding is
+  negligible. (Index-based scatter-softmax over an edge list was the alternative; its gathers of
+  64-wide rows and scatter-adds cost more than the padded dense softmax over sorted rows.)
+* Attention is *factorised*, so no per-edge key or value projection is computed:
   ``q_h . (W_k e + b_k) = (W_k,h^T q_h) . e + const`` (the constant cancels in the softmax) and
-  ``sum_j a_j (W_v e_j + b_v) = W_v (sum_j a_j e_j) + b_v sum_j a_j``. The per-edge work is a
-  ``[deg, D] x [D, H]`` product for the scores and a ``[H, deg] x [deg, D]`` one for the weighted
-  sum instead of two ``D x D`` projections; the edge embedding's final LayerNorm gain/bias folds
-  into the same formulas. It is the same function as HiVT's (checked against an edge-list
-  re-implementation in tests/model/test_backbone.py).
+  ``sum_j a_j (W_v e_j + b_v) = W_v (sum_j a_j e_j) + b_v sum_j a_j``. Per edge this leaves a
+  ``[H] x [D]`` score product and a weighted sum instead of two ``D x D`` projections (-40% FLOPs);
+  the edge embedding's final LayerNorm folds into the same formulas (``fused(output="centred")``).
+* The edge embedding runs on the fused path of ``MultipleInputEmbedding`` (closed-form LayerNorm of
+  the 2-d branches, one GEMM for both branches' second Linears, oneDNN GEMMs with fused bias/ReLU).
 * The temporal transformer's last layer only evaluates the CLS query (with the causal mask nothing
-  else can reach the output).
+  else reaches the output).
+
+It is the same function as HiVT's, checked against a literal edge-list re-implementation in
+tests/model/test_backbone.py.
 """
 
 from __future__ import annotations
@@ -188,35 +195,33 @@ class GatedEdgeAttention(nn.Module):
         )
 
     # -- factorised attention ------------------------------------------------------------------
-    def attention_weights(self, edge_norm: nn.LayerNorm) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Derived weights of :meth:`aggregate` (F.linear layout), computed once per forward.
+    def attention_weights(self, edge_norm: nn.LayerNorm) -> tuple[Tensor, Tensor, Tensor]:
+        """Derived weights of :meth:`aggregate`, computed once per forward.
 
-        ``Wqk, bqk``: receiver ``zn [R, D]`` -> ``qk [R, H * D]`` with
-        ``qk[r, h] = g * (W_k,h^T q_h) / sqrt(d)``, ``q = lin_q(zn)`` (``g`` = edge LayerNorm gain):
-        the score against the normalised edge ``n`` is ``qk[r, h] . n`` up to a per-(r, h)
-        constant (``q . (W_k beta + b_k)``), which cancels in the softmax.
-        ``Wv, Bv``: ``msg = Wv(ae) + asum @ Bv`` with ``ae [R, H * D] = sum_j alpha_j n_j`` and
-        ``asum [R, H] = sum_j alpha_j`` equals ``sum_j alpha_j (W_v e_j + b_v)``, ``e = g n + beta``.
+        ``wk [H, d, D]``: per head ``qk_h = q_h @ wk[h] = g * (W_k,h^T q_h) / sqrt(d)`` with
+        ``q = lin_q(zn)`` and ``g`` the edge LayerNorm gain; the score against the normalised edge
+        ``n`` is ``qk_h . n`` up to a per-(receiver, head) constant ``q_h . (W_k,h beta + b_k,h)``,
+        which cancels in the softmax.
+        ``wv [H, D, d]``, ``bv [H, H * d]``: ``msg_h = ae_h @ wv[h] + asum_h * bv[h]`` with
+        ``ae_h = sum_j alpha_hj n_j`` and ``asum_h = sum_j alpha_hj`` equals
+        ``sum_j alpha_hj (W_v,h e_j + b_v,h)`` for ``e = g n + beta``.
         """
         H, D = self.num_heads, self.embed_dim
         d = D // H
         g, beta = edge_norm.weight, edge_norm.bias
         wk = (self.lin_k.weight * (g / math.sqrt(d))).view(H, d, D)
-        kbig = torch.block_diag(*wk.unbind(0))  # [H*d, H*D]
-        wqk = kbig.t() @ self.lin_q.weight  # [H*D, D]
-        bqk = self.lin_q.bias @ kbig  # [H*D]
-        wv = self.lin_v.weight.view(H, d, D)
-        vbig = torch.block_diag(*(wv * g).unbind(0))  # [H*d, H*D]
-        bv = torch.block_diag(*((wv @ beta) + self.lin_v.bias.view(H, d)).unbind(0))  # [H, H*d]
-        return wqk, bqk, vbig, bv
+        wv3 = self.lin_v.weight.view(H, d, D)
+        wv = (wv3 * g).transpose(1, 2)  # [H, D, d]
+        bv = torch.block_diag(*((wv3 @ beta) + self.lin_v.bias.view(H, d)).unbind(0))  # [H, H*d]
+        return wk, wv, bv
 
     def aggregate(
         self,
         zn: Tensor,
         nbr: Tensor,
         deg: Tensor,
-        edge_fn: Callable[[int, int, Tensor], Tensor],
-        weights: tuple[Tensor, Tensor, Tensor, Tensor],
+        edge_fn: Callable[[int, int, Tensor], tuple[Tensor, Tensor]],
+        weights: tuple[Tensor, Tensor, Tensor],
         chunk_edges: int,
     ) -> Tensor:
         """Attention messages of receivers over their neighbour lists.
@@ -225,15 +230,18 @@ class GatedEdgeAttention(nn.Module):
             zn: ``[R, D]`` normalised receivers, sorted by decreasing degree.
             nbr: ``[R, Dmax]`` neighbour lists (left-packed), ``deg [R]`` their lengths
                 (non-increasing).
-            edge_fn: ``(r0, r1, nbr[r0:r1, :dm]) -> [r1 - r0, dm, D]`` normalised (un-scaled) edge
-                embeddings of receivers r0..r1-1 and their first ``dm`` neighbour slots.
+            edge_fn: ``(r0, r1, nbr[r0:r1, :dm]) -> (y [r1 - r0, dm, D], rstd [r1 - r0, dm])``,
+                the edge embeddings of receivers r0..r1-1 and their first ``dm`` neighbour slots
+                as centred vectors and inverse norms (normalised, un-scaled ``n = y * rstd``; see
+                ``MultipleInputEmbedding.fused(output="centred")``).
             weights: :meth:`attention_weights`.
         Returns:
             ``[R, D]`` aggregated messages (0 for receivers without neighbours).
         """
         R, D = zn.shape
         H = self.num_heads
-        wqk, bqk, wv, bv = weights
+        d = D // H
+        wk, wv, bv = weights
         if R == 0 or nbr.shape[1] == 0:
             return zn.new_zeros(R, D)
         deg_list = deg.tolist()
@@ -243,9 +251,11 @@ class GatedEdgeAttention(nn.Module):
             if dm == 0:
                 msgs.append(zn.new_zeros(rc, D))
                 continue
-            n = edge_fn(s0, s1, nbr[s0:s1, :dm])  # [rc, dm, D]
-            qk = linear(zn[s0:s1], wqk, bqk).view(rc, H, D)
-            sc = torch.bmm(qk, n.transpose(1, 2))  # [rc, H, dm]
+            y, rstd = edge_fn(s0, s1, nbr[s0:s1, :dm])  # [rc, dm, D], [rc, dm]: n = y * rstd
+            r = rstd[:, None, :]
+            q = linear(zn[s0:s1], self.lin_q.weight, self.lin_q.bias).view(rc, H, d)
+            qk = torch.bmm(q.transpose(0, 1), wk).transpose(0, 1)  # [rc, H, D]
+            sc = torch.bmm(qk, y.transpose(1, 2)) * r  # [rc, H, dm]
             if dmin < dm:
                 pad = torch.arange(dm, device=zn.device)[None, :] >= deg[s0:s1, None]
                 sc = sc.masked_fill(pad[:, None, :], torch.finfo(sc.dtype).min)
@@ -253,8 +263,9 @@ class GatedEdgeAttention(nn.Module):
             if dmin == 0:
                 alpha = alpha * (deg[s0:s1] > 0).to(alpha.dtype)[:, None, None]
             alpha = self.attn_drop(alpha)
-            ae = torch.bmm(alpha, n).view(rc, H * D)
-            msgs.append(torch.addmm(linear(ae, wv, None), alpha.sum(dim=-1), bv))
+            ae = torch.bmm(alpha * r, y)  # [rc, H, D]
+            m = torch.bmm(ae.transpose(0, 1), wv).transpose(0, 1).reshape(rc, D)  # [rc, H*d]
+            msgs.append(torch.addmm(m, alpha.sum(dim=-1), bv))
         return torch.cat(msgs) if len(msgs) > 1 else msgs[0]
 
     def gated_update(self, x: Tensor, zn: Tensor, m: Tensor) -> Tensor:
@@ -363,8 +374,8 @@ class AAEncoder(GatedEdgeAttention):
             def edge_fn(r0: int, r1: int, idx: Tensor, off: Tensor = off, M: Tensor = M) -> Tensor:
                 nb = table.index_select(0, idx.reshape(-1)).view(r1 - r0, idx.shape[1], 4)
                 u = torch.baddbmm(off[r0:r1], nb, M[r0:r1])  # [rc, dm, 6]
-                e = self.nbr_embed.fused(u.view(-1, 6), output="normalised", weights=ws, augmented=True)
-                return e.view(r1 - r0, idx.shape[1], D)
+                y, rstd = self.nbr_embed.fused(u.view(-1, 6), output="centred", weights=ws, augmented=True)
+                return y.view(r1 - r0, idx.shape[1], D), rstd.view(r1 - r0, idx.shape[1])
 
             msg = self.aggregate(zn, nbr, deg, edge_fn, aw, self.chunk_edges)
             outs.append(self.gated_update(z, zn, msg))
@@ -562,10 +573,10 @@ class ALEncoder(GatedEdgeAttention):
                 nb = table.index_select(0, flat).view(r1 - r0, idx.shape[1], 4)
                 u = torch.baddbmm(off[r0:r1], nb, M[r0:r1])  # [rc, dm, 6]
                 e = self.lane_embed.fused(
-                    u.view(-1, 6), categorical=cat_table.index_select(0, flat), output="normalised", weights=ws,
+                    u.view(-1, 6), categorical=cat_table.index_select(0, flat), output="centred", weights=ws,
                     augmented=True,
                 )
-                return e.view(r1 - r0, idx.shape[1], D)
+                return e[0].view(r1 - r0, idx.shape[1], D), e[1].view(r1 - r0, idx.shape[1])
 
             msgs.append(self.aggregate(xn.index_select(0, rows), nbr, deg, edge_fn, aw, self.chunk_edges))
             all_rows.append(rows)

@@ -64,7 +64,7 @@ class ClusteredPrediction:
 
 def _farthest_point_init(x: Tensor, w: Tensor, k: int) -> Tensor:
     """Indices ``[A, k]`` of initial centres: argmax weight first, then farthest points."""
-    A, M, _ = x.shape
+    A = x.shape[0]
     rows = torch.arange(A, device=x.device)
     first = torch.argmax(w, dim=1)  # ties -> lowest index (deterministic)
     idx = [first]
@@ -76,8 +76,9 @@ def _farthest_point_init(x: Tensor, w: Tensor, k: int) -> Tensor:
     return torch.stack(idx, dim=1)
 
 
-def kmeans_trajectories(candidates: Tensor, weights: Tensor | None, k: int,
-                        iters: int = 25) -> tuple[Tensor, Tensor, Tensor]:
+def kmeans_trajectories(
+    candidates: Tensor, weights: Tensor | None, k: int, iters: int = 25
+) -> tuple[Tensor, Tensor, Tensor]:
     """Batched Lloyd k-means of every agent's candidate trajectories.
 
     Args:
@@ -93,8 +94,11 @@ def kmeans_trajectories(candidates: Tensor, weights: Tensor | None, k: int,
         raise ValueError(f"need at least k={k} candidates per agent, got {M}")
     x = candidates.reshape(A, M, T * C).to(torch.float64)
     if A == 0:
-        return (candidates.new_zeros((0, k, T, C)), torch.zeros((0, M), dtype=torch.long),
-                candidates.new_zeros((0, k)))
+        return (
+            candidates.new_zeros((0, k, T, C)),
+            torch.zeros((0, M), dtype=torch.long),
+            candidates.new_zeros((0, k)),
+        )
     w = weights if weights is not None else torch.zeros(A, M, dtype=x.dtype, device=x.device)
     init = _farthest_point_init(x, w.to(x.dtype), k)
     centres = torch.gather(x, 1, init.unsqueeze(-1).expand(A, k, T * C))
@@ -102,7 +106,9 @@ def kmeans_trajectories(candidates: Tensor, weights: Tensor | None, k: int,
     xx = (x * x).sum(-1, keepdim=True)  # [A, M, 1]
     for _ in range(max(1, iters)):
         # |x - c|^2 = |x|^2 - 2 x.c + |c|^2 via one batched matmul (float64: no cancellation trouble)
-        d = xx - 2.0 * torch.bmm(x, centres.transpose(1, 2)) + (centres * centres).sum(-1).unsqueeze(1)  # [A, M, k]
+        d = (
+            xx - 2.0 * torch.bmm(x, centres.transpose(1, 2)) + (centres * centres).sum(-1).unsqueeze(1)
+        )  # [A, M, k]
         new_assign = torch.argmin(d, dim=2)
         onehot = torch.nn.functional.one_hot(new_assign, k).to(x.dtype)  # [A, M, k]
         counts = onehot.sum(1)  # [A, k]
@@ -117,8 +123,9 @@ def kmeans_trajectories(candidates: Tensor, weights: Tensor | None, k: int,
     return centres.reshape(A, k, T, C).to(candidates.dtype), assign, counts.to(candidates.dtype)
 
 
-def cluster_candidates(candidates: Tensor, cand_pi: Tensor, k: int, num_sources: int, share: str = "pi",
-                       iters: int = 25) -> ClusteredPrediction:
+def cluster_candidates(
+    candidates: Tensor, cand_pi: Tensor, k: int, num_sources: int, share: str = "pi", iters: int = 25
+) -> ClusteredPrediction:
     """Cluster ``[A, N*K', T, 2]`` candidates (probabilities ``cand_pi [A, N*K']``, each source's
     rows summing to 1) from ``num_sources`` = N passes / members back to ``k`` modes."""
     if share not in ("pi", "count"):
@@ -134,8 +141,9 @@ def cluster_candidates(candidates: Tensor, cand_pi: Tensor, k: int, num_sources:
     member_centre = torch.gather(centres, 1, assign[:, :, None, None].expand(A, M, T, 2))  # [A, M, T, 2]
     sq = ((candidates - member_centre) ** 2).sum(-1).mean(-1)  # [A, M]: mean_t |c_t - mode_t|^2
     var = torch.einsum("amk,am->ak", onehot, sq) / counts.clamp(min=1)
-    return ClusteredPrediction(loc=centres, pi=pi, cluster_var=var, u_agent=(pi * var).sum(-1), assign=assign,
-                               counts=counts)
+    return ClusteredPrediction(
+        loc=centres, pi=pi, cluster_var=var, u_agent=(pi * var).sum(-1), assign=assign, counts=counts
+    )
 
 
 def _stack_outputs(outs: Sequence[DecoderOutput]) -> tuple[Tensor, Tensor, Tensor]:
@@ -148,8 +156,9 @@ def _stack_outputs(outs: Sequence[DecoderOutput]) -> tuple[Tensor, Tensor, Tenso
 
 
 @torch.no_grad()
-def mc_dropout_outputs(model: torch.nn.Module, batch: Batch, passes: int = DEFAULT_PASSES, seed: int = 0,
-                       dropout: bool = True) -> list[DecoderOutput]:
+def mc_dropout_outputs(
+    model: torch.nn.Module, batch: Batch, passes: int = DEFAULT_PASSES, seed: int = 0, dropout: bool = True
+) -> list[DecoderOutput]:
     """``passes`` forward passes of ``model`` with only its dropout layers in training mode.
 
     The dropout masks come from a private, seeded RNG stream (``torch.random.fork_rng``), so the
@@ -181,8 +190,14 @@ def _set_dropout(model: torch.nn.Module, on: bool) -> None:
 
 
 @torch.no_grad()
-def mc_dropout_predict(model: torch.nn.Module, batch: Batch, passes: int = DEFAULT_PASSES, seed: int = 0,
-                       share: str = "pi", k: int | None = None) -> ClusteredPrediction:
+def mc_dropout_predict(
+    model: torch.nn.Module,
+    batch: Batch,
+    passes: int = DEFAULT_PASSES,
+    seed: int = 0,
+    share: str = "pi",
+    k: int | None = None,
+) -> ClusteredPrediction:
     """MC Dropout baseline: N dropout passes -> N*K candidates -> K k-means modes + variance U."""
     outs = mc_dropout_outputs(model, batch, passes=passes, seed=seed)
     cand, cand_pi, slot_var = _stack_outputs(outs)
@@ -201,8 +216,9 @@ def ensemble_outputs(models: Sequence[torch.nn.Module], batch: Batch) -> list[De
 
 
 @torch.no_grad()
-def ensemble_predict(models: Sequence[torch.nn.Module], batch: Batch, share: str = "pi",
-                     k: int | None = None) -> ClusteredPrediction:
+def ensemble_predict(
+    models: Sequence[torch.nn.Module], batch: Batch, share: str = "pi", k: int | None = None
+) -> ClusteredPrediction:
     """Deep Ensemble baseline: each member's K modes -> N*K candidates -> K k-means modes + U."""
     if not models:
         raise ValueError("an ensemble needs at least one model")
@@ -210,7 +226,9 @@ def ensemble_predict(models: Sequence[torch.nn.Module], batch: Batch, share: str
     return cluster_from_outputs(outs, k=k, share=share)
 
 
-def cluster_from_outputs(outs: Sequence[DecoderOutput], k: int | None = None, share: str = "pi") -> ClusteredPrediction:
+def cluster_from_outputs(
+    outs: Sequence[DecoderOutput], k: int | None = None, share: str = "pi"
+) -> ClusteredPrediction:
     """Cluster already computed outputs (passes or members) back to ``k`` (default: their K) modes."""
     cand, cand_pi, slot_var = _stack_outputs(outs)
     res = cluster_candidates(cand, cand_pi, k or outs[0].num_modes, len(outs), share=share)
@@ -218,6 +236,14 @@ def cluster_from_outputs(outs: Sequence[DecoderOutput], k: int | None = None, sh
     return res
 
 
-__all__ = ["ClusteredPrediction", "kmeans_trajectories", "cluster_candidates", "mc_dropout_outputs",
-           "mc_dropout_predict", "ensemble_outputs", "ensemble_predict", "cluster_from_outputs",
-           "DEFAULT_PASSES"]
+__all__ = [
+    "DEFAULT_PASSES",
+    "ClusteredPrediction",
+    "cluster_candidates",
+    "cluster_from_outputs",
+    "ensemble_outputs",
+    "ensemble_predict",
+    "kmeans_trajectories",
+    "mc_dropout_outputs",
+    "mc_dropout_predict",
+]

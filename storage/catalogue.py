@@ -730,6 +730,15 @@ class Catalogue:
 
         return self._tx(fn, readonly=True)
 
+    def find_model(self, uri: str | Path) -> ModelRecord | None:
+        """The most recently registered model with this checkpoint uri, if any."""
+        def fn(s: Session) -> ModelRecord | None:
+            row = s.scalars(sa.select(ModelORM).where(ModelORM.uri == str(uri)).order_by(ModelORM.id.desc())
+                            .limit(1)).first()
+            return ModelRecord.of(row) if row is not None else None
+
+        return self._tx(fn, readonly=True)
+
     def list_models(self, stage: str | None = None, limit: int = 100,
                     after_id: int | None = None) -> list[ModelRecord]:
         limit = _check_limit(limit)
@@ -889,6 +898,27 @@ class Catalogue:
                 f"{run.shards_failed} shards failed" if run.shards_failed else None)
             run.finished_at = _now()
             run.started_at = run.started_at or run.finished_at
+            s.flush()
+            return self._run_record(s, run)
+
+        return self._tx(fn)
+
+    def reopen_run(self, run_id: int) -> RunRecord:
+        """Resume a finished or interrupted run: failed shards go back to pending and the run to running.
+        Done shards stay done, so a resumed run only scores what is missing."""
+
+        def fn(s: Session) -> RunRecord:
+            run = s.get(ScoringRunORM, run_id, with_for_update=self.dialect == "postgresql")
+            if run is None:
+                raise NotFoundError(self._where(), f"scoring run {run_id} does not exist", "run_id")
+            if run.status == "succeeded":
+                return self._run_record(s, run)
+            for rs in s.scalars(sa.select(RunShardORM).where(RunShardORM.run_id == run_id,
+                                                             RunShardORM.status == "failed")):
+                rs.status, rs.updated_at = "pending", _now()
+            run.shards_failed = 0
+            run.status, run.error, run.finished_at = "running", None, None
+            run.started_at = run.started_at or _now()
             s.flush()
             return self._run_record(s, run)
 

@@ -18,6 +18,9 @@ import numpy as np
 from storage.errors import ValueRangeError
 
 
+MAX_COORDINATE_M = 1e7  # no map frame is larger than this; beyond it a value is corrupt, not a position
+
+
 class AgentType(str, Enum):
     """Agent classes, spelled as Argoverse 2 spells ``object_type``."""
 
@@ -200,6 +203,8 @@ class Scenario:
         pv = self.positions[self.valid]
         if not np.isfinite(pv).all():
             raise ValueRangeError(where, "NaN/inf in valid positions", "positions")
+        if pv.size and np.abs(pv).max() > MAX_COORDINATE_M:
+            raise ValueRangeError(where, f"position beyond {MAX_COORDINATE_M:g} m from the origin", "positions")
         if self.headings is not None and not np.isfinite(self.headings[self.valid]).all():
             raise ValueRangeError(where, "NaN/inf in valid headings", "heading")
         if self.velocities is not None and not np.isfinite(self.velocities[self.valid]).all():

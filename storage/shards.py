@@ -416,7 +416,8 @@ class ShardReader:
         self.path = path
         self.name = path.name[: -len(TRACKS_SUFFIX)] if path.name.endswith(TRACKS_SUFFIX) else path.stem
         try:
-            self._tracks = pq.ParquetFile(path, read_dictionary=_DICT_COLUMNS)
+            names = set(pq.read_schema(path).names)
+            self._tracks = pq.ParquetFile(path, read_dictionary=[c for c in _DICT_COLUMNS if c in names])
         except (pa.ArrowException, OSError) as exc:
             raise CorruptFileError(path, f"not a readable Parquet file ({exc})") from None
         kv = self._tracks.metadata.metadata or {}
@@ -498,7 +499,11 @@ class ShardReader:
         if m["has_map"]:
             vmap = _map_from_rows(mc, m["map_offset"], m["map_offset"] + m["map_rows"]) if m["map_rows"] else \
                 VectorMap.from_polylines([])
-        return _tracks_to_scenario(tc, lo, lo + m["num_rows"], m, vmap, self.name, self.path)
+        scn = _tracks_to_scenario(tc, lo, lo + m["num_rows"], m, vmap, self.name, self.path)
+        try:
+            return scn.validate()
+        except DataError as exc:  # Parquet has no page checksums: catch decoded garbage here
+            raise CorruptFileError(self.path, f"scenario {m['scenario_id']}: {exc.problem}", exc.field) from None
 
     def read(self, scenario_id: str) -> Scenario:
         """One scenario by id, decoding only its row group."""

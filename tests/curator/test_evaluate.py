@@ -35,23 +35,47 @@ def setup(tmp_path_factory):
     tc = TrainConfig(epochs=1, batch_size=8, threads=1)
     runs = {}
     for head in ("laplace", "evidential"):
-        runs[head] = train(data, root / head, head=head, config=tc, model_overrides=TINY, progress=False).model_path
+        runs[head] = train(
+            data, root / head, head=head, config=tc, model_overrides=TINY, progress=False
+        ).model_path
     train_ensemble(2, data, root / "ens", head="evidential", config=tc, model_overrides=TINY, progress=False)
     runs["ens"] = root / "ens"
     return root, data, runs
 
 
 def test_end_to_end_every_row_and_file(setup, tmp_path):
-    root, data, runs = setup
+    _, data, runs = setup
     out = tmp_path / "report"
-    rep = evaluate(data, [runs["laplace"], runs["evidential"], runs["ens"]],
-                   ["mc-dropout,ensemble", "error-regression"], None, out, mc_passes=2, seed=0, batch_size=8)
+    rep = evaluate(
+        data,
+        [runs["laplace"], runs["evidential"], runs["ens"]],
+        ["mc-dropout,ensemble", "error-regression"],
+        None,
+        out,
+        mc_passes=2,
+        seed=0,
+        batch_size=8,
+    )
     names = [r["name"] for r in rep["rows"]]
-    assert names == ["laplace (laplace)", "MC Dropout N=2 (laplace)", "Error Regression minADE (laplace)",
-                     "evidential (evidential)", "MC Dropout N=2 (evidential)",
-                     "Error Regression minADE (evidential)", "Deep Ensemble N=2 evidential (ens)"]
-    for f in ("metrics.json", "table.md", "table.csv", "trajectories_uncertain.png", "trajectories_error.png",
-              "tsne.png", "rejection_curves.png", "reliability.png"):
+    assert names == [
+        "laplace (laplace)",
+        "MC Dropout N=2 (laplace)",
+        "Error Regression minADE (laplace)",
+        "evidential (evidential)",
+        "MC Dropout N=2 (evidential)",
+        "Error Regression minADE (evidential)",
+        "Deep Ensemble N=2 evidential (ens)",
+    ]
+    for f in (
+        "metrics.json",
+        "table.md",
+        "table.csv",
+        "trajectories_uncertain.png",
+        "trajectories_error.png",
+        "tsne.png",
+        "rejection_curves.png",
+        "reliability.png",
+    ):
         p = out / f
         assert p.exists() and p.stat().st_size > 200, f
         if f.endswith(".png"):
@@ -61,8 +85,21 @@ def test_end_to_end_every_row_and_file(setup, tmp_path):
     assert [r["name"] for r in saved["rows"]] == names and saved["num_agents"] > 0
     rows = {r["name"]: r for r in saved["rows"]}
     for r in saved["rows"]:
-        for k in ("minADE", "wADE", "minFDE", "wFDE", "MR", "minADE_RAUC", "wADE_RAUC", "ECE", "time_per_scenario_s",
-                  "minADE_RAUC_random", "minADE_RAUC_oracle", "wADE_RAUC_random", "wADE_RAUC_oracle"):
+        for k in (
+            "minADE",
+            "wADE",
+            "minFDE",
+            "wFDE",
+            "MR",
+            "minADE_RAUC",
+            "wADE_RAUC",
+            "ECE",
+            "time_per_scenario_s",
+            "minADE_RAUC_random",
+            "minADE_RAUC_oracle",
+            "wADE_RAUC_random",
+            "wADE_RAUC_oracle",
+        ):
             assert np.isfinite(r[k]), (r["name"], k)
         assert r["time_per_scenario_s"] > 0 and r["parameters"] > 0 and r["agents"] == saved["num_agents"]
         assert r["minADE_RAUC_oracle"] <= r["minADE_RAUC"] + 1e-9
@@ -81,9 +118,17 @@ def test_end_to_end_every_row_and_file(setup, tmp_path):
 
 
 def test_error_regression_on_train_data_with_wade_target(setup, tmp_path):
-    root, data, runs = setup
-    rep = evaluate(data, [runs["laplace"]], ["error-regression"], data, tmp_path / "r", error_target="wADE",
-                   batch_size=8, plots=False)
+    _, data, runs = setup
+    rep = evaluate(
+        data,
+        [runs["laplace"]],
+        ["error-regression"],
+        data,
+        tmp_path / "r",
+        error_target="wADE",
+        batch_size=8,
+        plots=False,
+    )
     er = rep["rows"][1]
     assert er["name"] == "Error Regression wADE (laplace)" and er["fit_on"] == "train_data"
     assert not list((tmp_path / "r").glob("*.png"))
@@ -99,7 +144,7 @@ def test_plot_scene_from_prediction_rows_and_arrays(setup, tmp_path):
     from model.features import build_features, collate, to_world
     from storage.shards import iter_corpus
 
-    root, data, runs = setup
+    _, data, runs = setup
     scn = next(iter(iter_corpus(data)))
     lm = load_model(runs["evidential"])
     feats = build_features(scn, lm.feature_config)
@@ -107,17 +152,25 @@ def test_plot_scene_from_prediction_rows_and_arrays(setup, tmp_path):
         out = lm.model(collate([feats]))
     world = np.asarray(to_world(out.loc.numpy(), feats))  # [n, K, T, 2]
     n, k = out.pi.shape
-    table = pa.table({
-        "agent_index": pa.array(feats.agent_index.astype(np.int32)),
-        "mode_probs": pa.FixedSizeListArray.from_arrays(pa.array(out.pi.numpy().ravel()), k),
-        "modes_world": pa.FixedSizeListArray.from_arrays(pa.array(world.astype(np.float32).ravel()), world[0].size),
-        "u_agent": pa.array(np.linspace(0, 1, n)),
-        "minADE": pa.array([None] + [1.0] * (n - 1), type=pa.float64()),
-    })
+    table = pa.table(
+        {
+            "agent_index": pa.array(feats.agent_index.astype(np.int32)),
+            "mode_probs": pa.FixedSizeListArray.from_arrays(pa.array(out.pi.numpy().ravel()), k),
+            "modes_world": pa.FixedSizeListArray.from_arrays(
+                pa.array(world.astype(np.float32).ravel()), world[0].size
+            ),
+            "u_agent": pa.array(np.linspace(0, 1, n)),
+            "minADE": pa.array([None] + [1.0] * (n - 1), type=pa.float64()),
+        }
+    )
     p = plot_scene(scn, table, tmp_path / "scene.png")
     assert p.read_bytes()[:4] == b"\x89PNG"
-    p = plot_scene(scn, {"agent_index": feats.agent_index, "modes": world, "probs": out.pi.numpy()},
-                   tmp_path / "scene2.png", focus=int(feats.agent_index[0]))
+    p = plot_scene(
+        scn,
+        {"agent_index": feats.agent_index, "modes": world, "probs": out.pi.numpy()},
+        tmp_path / "scene2.png",
+        focus=int(feats.agent_index[0]),
+    )
     assert p.stat().st_size > 1000
 
 
@@ -138,25 +191,42 @@ def _untrained_checkpoint(path: Path, obs: int, fut: int, dropout: float = 0.1) 
 
 
 def test_bad_inputs_fail_early_with_data_errors(setup, tmp_path, no_heavy_work):
-    root, data, runs = setup
+    _, data, runs = setup
     out = tmp_path / "out"
     cases = [
-        (dict(data=tmp_path / "nope", models=[runs["laplace"]]), NotFoundError, "nope"),
-        (dict(models=[tmp_path / "missing.pt"]), NotFoundError, "missing.pt"),
-        (dict(models=[runs["laplace"]], baselines=["error-regression"], train_data=tmp_path / "nodata"),
-         NotFoundError, "nodata"),
-        (dict(models=[runs["laplace"]], baselines=["ensemble"]), EvaluationInputError, "ensemble run directory"),
-        (dict(models=[runs["ens"]], baselines=["mc-dropout"]), EvaluationInputError, "single-model"),
-        (dict(models=[runs["ens"]], baselines=["error-regression"]), EvaluationInputError, "single-model"),
-        (dict(models=[runs["laplace"]], baselines=["bogus"]), EvaluationInputError, "bogus"),
-        (dict(models=[runs["laplace"]], error_target="minFDE"), EvaluationInputError, "minFDE"),
-        (dict(models=[]), EvaluationInputError, "no model"),
-        (dict(models=[_untrained_checkpoint(tmp_path / "long.pt", 50, 60)]), HorizonMismatchError, r"50\+60"),
-        (dict(models=[_untrained_checkpoint(tmp_path / "nodrop.pt", OBS, FUT, 0.0)], baselines=["mc-dropout"]),
-         EvaluationInputError, "dropout 0"),
+        ({"data": tmp_path / "nope", "models": [runs["laplace"]]}, NotFoundError, "nope"),
+        ({"models": [tmp_path / "missing.pt"]}, NotFoundError, "missing.pt"),
+        (
+            {
+                "models": [runs["laplace"]],
+                "baselines": ["error-regression"],
+                "train_data": tmp_path / "nodata",
+            },
+            NotFoundError,
+            "nodata",
+        ),
+        (
+            {"models": [runs["laplace"]], "baselines": ["ensemble"]},
+            EvaluationInputError,
+            "ensemble run directory",
+        ),
+        ({"models": [runs["ens"]], "baselines": ["mc-dropout"]}, EvaluationInputError, "single-model"),
+        ({"models": [runs["ens"]], "baselines": ["error-regression"]}, EvaluationInputError, "single-model"),
+        ({"models": [runs["laplace"]], "baselines": ["bogus"]}, EvaluationInputError, "bogus"),
+        ({"models": [runs["laplace"]], "error_target": "minFDE"}, EvaluationInputError, "minFDE"),
+        ({"models": []}, EvaluationInputError, "no model"),
+        ({"models": [_untrained_checkpoint(tmp_path / "long.pt", 50, 60)]}, HorizonMismatchError, r"50\+60"),
+        (
+            {
+                "models": [_untrained_checkpoint(tmp_path / "nodrop.pt", OBS, FUT, 0.0)],
+                "baselines": ["mc-dropout"],
+            },
+            EvaluationInputError,
+            "dropout 0",
+        ),
     ]
     for kw, err, text in cases:
-        args = dict(data=data, models=None, baselines=[], train_data=None, out=out)
+        args = {"data": data, "models": None, "baselines": [], "train_data": None, "out": out}
         args.update(kw)
         with pytest.raises(err, match=text) as info:
             evaluate(**args)

@@ -53,8 +53,17 @@ def test_bad_target_and_shapes():
 
 def test_latent_features_shape_and_frozen():
     torch.manual_seed(0)
-    model = HiVT(ModelConfig(embed_dim=16, num_modes=3, num_heads=2, num_observed=20, num_future=10,
-                             num_temporal_layers=1, num_global_layers=1))
+    model = HiVT(
+        ModelConfig(
+            embed_dim=16,
+            num_modes=3,
+            num_heads=2,
+            num_observed=20,
+            num_future=10,
+            num_temporal_layers=1,
+            num_global_layers=1,
+        )
+    )
     model.train()
     b = collate([build_features(make_scenario(0, n_agents=4, steps=30, observed=20), FeatureConfig())])
     z1, z2 = latent_features(model, b), latent_features(model, b)

@@ -60,7 +60,8 @@ def test_rejection_curve_and_r_auc_hand_worked():
 def test_random_r_auc_is_half_the_mean_error():
     rng = np.random.default_rng(0)
     err = rng.exponential(size=20000)
-    agg = aggregate(agent_metrics(np.zeros((1, 1, 1, 2)), np.zeros((1, 1, 2)), np.ones((1, 1), bool), np.ones((1, 1))))
+    agg = aggregate(agent_metrics(np.zeros((1, 1, 1, 2)), np.zeros((1, 1, 2)), np.ones((1, 1), bool),
+                                  np.ones((1, 1))))
     assert agg["agents"] == 1
     assert r_auc(err, rng.random(err.size)) == pytest.approx(err.mean() / 2, rel=0.02)
 

@@ -2,7 +2,6 @@
 
 import copy
 
-import numpy as np
 import pytest
 import torch
 
@@ -20,8 +19,14 @@ from tests.helpers import make_scenario
 
 def _hand_candidates():
     # one agent, T = 1 step, N = 2 sources x 3 modes = 6 candidates
-    pts = [(0, 0), (10, 0), (0, 2),      # source A, probabilities .5 .3 .2
-           (0, 1), (10, 2), (1, 0)]      # source B, probabilities .6 .3 .1
+    pts = [
+        (0, 0),
+        (10, 0),
+        (0, 2),  # source A, probabilities .5 .3 .2
+        (0, 1),
+        (10, 2),
+        (1, 0),
+    ]  # source B, probabilities .6 .3 .1
     cand = torch.tensor(pts, dtype=torch.float64).view(1, 6, 1, 2)
     pi = torch.tensor([[0.5, 0.3, 0.2, 0.6, 0.3, 0.1]], dtype=torch.float64)
     return cand, pi
@@ -34,7 +39,9 @@ def test_kmeans_hand_worked_means_shares_variance():
     # (tie with (10,2) -> lower index) -> cluster 0 = the four near the origin, cluster 1 = the two at x=10
     assert res.assign[0].tolist() == [0, 1, 0, 0, 1, 0]
     # cluster means: {(0,0),(0,2),(0,1),(1,0)} -> (0.25, 0.75); {(10,0),(10,2)} -> (10, 1)
-    torch.testing.assert_close(res.loc[0, :, 0], torch.tensor([[0.25, 0.75], [10.0, 1.0]], dtype=torch.float64))
+    torch.testing.assert_close(
+        res.loc[0, :, 0], torch.tensor([[0.25, 0.75], [10.0, 1.0]], dtype=torch.float64)
+    )
     # probability shares: (.5 + .2 + .6 + .1) / 2 = 0.7 ; (.3 + .3) / 2 = 0.3
     torch.testing.assert_close(res.pi[0], torch.tensor([0.7, 0.3], dtype=torch.float64))
     # within-cluster variance: squared distances to (0.25, 0.75): .625, 1.625, .125, 1.125 -> mean 0.875
@@ -89,8 +96,16 @@ def test_fewer_distinct_candidates_than_k_gives_empty_clusters_with_zero_share()
 @pytest.fixture(scope="module")
 def tiny():
     torch.manual_seed(0)
-    cfg = ModelConfig(embed_dim=16, num_modes=3, num_heads=2, num_observed=20, num_future=10, dropout=0.2,
-                      num_temporal_layers=1, num_global_layers=1)
+    cfg = ModelConfig(
+        embed_dim=16,
+        num_modes=3,
+        num_heads=2,
+        num_observed=20,
+        num_future=10,
+        dropout=0.2,
+        num_temporal_layers=1,
+        num_global_layers=1,
+    )
     model = HiVT(cfg).eval()
     scenes = [make_scenario(i, n_agents=4, steps=30, observed=20) for i in range(2)]
     batch = collate([build_features(s, FeatureConfig()) for s in scenes])

@@ -133,3 +133,14 @@ def test_directory_without_scenarios(tmp_path):
     (tmp_path / MANIFEST_NAME).write_text("{not json")
     with pytest.raises(CorruptFileError, match="manifest"):
         list(iter_corpus(tmp_path))
+
+
+def test_decoded_garbage_is_a_corrupt_file_error(tmp_path):
+    write_shard(tmp_path / "s", [make_scenario(0)])
+    r = ShardReader(tmp_path / "s.tracks.parquet")
+    # overwrite one stored position with an absurd value through a rewritten shard
+    bad = make_scenario(0)
+    bad.positions[2, 30] = 5e8
+    with pytest.raises(ValueRangeError, match="beyond"):
+        write_shard(tmp_path / "b", [bad])
+    assert r.read("test-00000").num_agents == 6

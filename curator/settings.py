@@ -1,0 +1,28 @@
+"""Where curator keeps its state, from the environment (one place, so CLI, jobs and API agree).
+
+- ``CURATOR_CATALOGUE``: SQLAlchemy URL of the catalogue (default ``sqlite:///./curator.db``)
+- ``CURATOR_SCORES``: root directory of the score store (default ``./scores``)
+- ``CURATOR_DATA_ROOTS``: ``:``-separated directories shards may be registered from (default: any)
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+DEFAULT_CATALOGUE = "sqlite:///./curator.db"
+
+
+def catalogue_url(url: str | None = None) -> str:
+    return url or os.environ.get("CURATOR_CATALOGUE") or DEFAULT_CATALOGUE
+
+
+def scores_root(root: str | Path | None = None) -> Path:
+    return Path(root or os.environ.get("CURATOR_SCORES") or "scores")
+
+
+def data_roots(roots: list[str] | None = None) -> list[Path] | None:
+    if roots:
+        return [Path(r) for r in roots]
+    env = os.environ.get("CURATOR_DATA_ROOTS")
+    return [Path(r) for r in env.split(os.pathsep) if r] if env else None

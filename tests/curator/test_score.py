@@ -1,0 +1,129 @@
+"""Scoring pipeline end to end: register, score, resume, corrupt shard, select, report (real SQLite,
+real Parquet, real model)."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pyarrow.parquet as pq
+import pytest
+
+from curator.score import score
+from curator.train import TrainConfig, train
+from storage.catalogue import Catalogue
+from storage.shards import write_corpus
+from storage.synthetic import SyntheticConfig, generate_scenarios
+
+CFG = SyntheticConfig(num_observed=20, num_future=30, min_agents=6, max_agents=10)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("score")
+    write_corpus(d / "corpus", generate_scenarios(36, seed=3, config=CFG), source="synthetic", shard_size=12)
+    res = train(d / "corpus", d / "run", head="evidential", progress=False,
+                config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
+    return d, res.model_path
+
+
+def test_score_resume_and_corrupt_shard(setup, tmp_path):
+    d, model = setup
+    corpus = tmp_path / "corpus"
+    shutil.copytree(d / "corpus", corpus)
+    good = (corpus / "shard-00001.tracks.parquet").read_bytes()
+    cat = Catalogue(f"sqlite:///{tmp_path / 'cat.db'}")
+    shards = cat.register_corpus(corpus)
+    # the disk corrupts the middle shard after registration (Parquet itself would decode garbage)
+    (corpus / "shard-00001.tracks.parquet").write_bytes(good[:2000] + b"\0" * 100 + good[2100:])
+    run = score(cat, model, scores_root=tmp_path / "scores", progress=False)
+    assert run.status == "failed" and run.shards_done == 2 and run.shards_failed == 1
+    failed = [s for s in run.shards if s.status == "failed"]
+    assert failed[0].shard_id == shards[1].id and "shard-00001" in failed[0].error
+    assert "checksum" in failed[0].error
+    rows_before = run.rows
+    # fix the shard and resume: only the failed shard is scored, nothing duplicated
+    files_before = {p: p.stat().st_mtime_ns for p in (tmp_path / "scores").rglob("*.parquet")}
+    (corpus / "shard-00001.tracks.parquet").write_bytes(good)
+    run2 = score(cat, run_id=run.id, scores_root=tmp_path / "scores", progress=False)
+    assert run2.status == "succeeded" and run2.shards_done == 3
+    for p, m in files_before.items():
+        assert p.stat().st_mtime_ns == m  # done shards were not rewritten
+    total = sum(pq.ParquetFile(p).metadata.num_rows for p in (tmp_path / "scores").rglob("*.parquet"))
+    assert total == run2.rows > rows_before
+    keys = set()
+    for p in (tmp_path / "scores").rglob("*.parquet"):
+        t = pq.read_table(p, columns=["scenario_id", "track_id"])
+        keys |= set(zip(*[t.column(c).to_pylist() for c in ("scenario_id", "track_id")]))
+    assert len(keys) == total  # no duplicated rows
+
+
+def test_crash_between_write_and_catalogue_is_adopted(setup, tmp_path):
+    d, model = setup
+    cat = Catalogue(f"sqlite:///{tmp_path / 'cat.db'}")
+    cat.register_corpus(d / "corpus")
+    calls = []
+
+    def die_after_first_shard(p):
+        calls.append(p)
+        if "done" in p.message:
+            raise KeyboardInterrupt  # the worker dies right after shard 1 was recorded
+
+    with pytest.raises(KeyboardInterrupt):
+        score(cat, model, scores_root=tmp_path / "scores", progress=False, on_progress=die_after_first_shard)
+    run_id = cat.list_runs()[0].id
+    assert cat.get_run(run_id).shards_done == 1
+    run = score(cat, run_id=run_id, scores_root=tmp_path / "scores", progress=False)
+    assert run.status == "succeeded" and run.shards_done == 3
+
+
+def test_horizon_mismatch_is_refused(setup, tmp_path):
+    d, model = setup
+    write_corpus(tmp_path / "other", generate_scenarios(3, seed=1, config=SyntheticConfig(num_observed=10,
+                                                                                            num_future=20)),
+                 source="synthetic")
+    cat = Catalogue(f"sqlite:///{tmp_path / 'cat.db'}")
+    cat.register_corpus(tmp_path / "other")
+    with pytest.raises(Exception, match="num_observed|expects"):
+        score(cat, model, scores_root=tmp_path / "scores", progress=False)
+
+
+def test_cli_shards_score_select_report(setup, tmp_path):
+    d, model = setup
+    env_args = ["--catalogue", f"sqlite:///{tmp_path / 'c.db'}", "--scores", str(tmp_path / "scores")]
+    cli = [sys.executable, "-m", "curator.cli", *env_args]
+
+    def run(*a, check=True):
+        p = subprocess.run([*cli, *map(str, a)], capture_output=True, text=True, timeout=600)
+        if check:
+            assert p.returncode == 0, p.stderr
+        return p
+
+    reg = json.loads(run("shards", "add", d / "corpus").stdout)
+    assert reg["scenarios"] == 36 and len(reg["shards"]) == 3
+    listed = json.loads(run("shards", "list").stdout)
+    assert [s["id"] for s in listed["shards"]] == [s["id"] for s in reg["shards"]]
+    out = run("score", "--model", model).stdout.strip().splitlines()
+    run_id = int(out[-1])
+    manifests = {}
+    for strategy in ("uncertainty", "random", "error", "uncertainty-diverse"):
+        p = run("select", "--run", run_id, "--strategy", strategy, "--budget", "0.25", "--seed", 1,
+                "--ids-out", tmp_path / f"{strategy}.parquet")
+        man = json.loads(p.stdout)
+        assert len(man["scenario_ids"]) == 9 and len(man["content_sha256"]) == 64
+        manifests[strategy] = man
+        again = json.loads(run("select", "--run", run_id, "--strategy", strategy, "--budget", "0.25",
+                               "--seed", 1).stdout)
+        assert again == man  # same request -> same manifest
+    assert manifests["uncertainty"]["scenario_ids"] != manifests["random"]["scenario_ids"]
+    rep = json.loads(run("report", "--run", run_id, "--out", tmp_path / "rep").stdout)
+    assert rep["scenarios"] == 36 and rep["enrichment"]["behaviours"]
+    assert (tmp_path / "rep" / f"run{run_id}_scores.png").exists()
+    bad = run("select", "--run", run_id, "--strategy", "nope", "--budget", "5", check=False)
+    assert bad.returncode == 2 and "nope" in bad.stderr
+    bad = run("select", "--run", run_id, "--strategy", "random", "--budget", "5000", check=False)
+    assert bad.returncode == 2
+    # the selection trains through --subset
+    p = run("train", "--data", d / "corpus", "--head", "evidential", "--out", tmp_path / "r2", "--epochs", 1,
+            "--embed-dim", 16, "--subset", tmp_path / "uncertainty.parquet")
+    assert json.loads(p.stdout)["num_train"] + json.loads(p.stdout)["num_val"] == 9
