@@ -73,7 +73,9 @@ def synthetic_scene(
     for _ in range(max(1, n_lane_vectors // seg)):
         p0 = rng.uniform(-lane_extent, lane_extent, 2)
         ang = rng.uniform(-math.pi, math.pi) + rng.choice([0, 0.05, -0.05]) * np.arange(seg)
-        lanes.append(np.concatenate([p0[None], p0 + np.cumsum(3.0 * np.stack([np.cos(ang), np.sin(ang)], -1), 0)]))
+        lanes.append(
+            np.concatenate([p0[None], p0 + np.cumsum(3.0 * np.stack([np.cos(ang), np.sin(ang)], -1), 0)])
+        )
     cat = np.full(n_agents, int(TrackCategory.SCORED), np.int8)
     cat[0] = int(TrackCategory.FOCAL)
     return Scenario(
@@ -87,12 +89,21 @@ def synthetic_scene(
         sample_rate_hz=hz,
         headings=h,
         velocities=vel,
-        map=VectorMap.from_polylines(lanes, is_intersection=rng.random(len(lanes)) < 0.2) if n_lane_vectors else None,
+        map=VectorMap.from_polylines(lanes, is_intersection=rng.random(len(lanes)) < 0.2)
+        if n_lane_vectors
+        else None,
     )
 
 
 def make_batches(
-    n_batches: int, batch_size: int, n_agents: int, t_obs: int, t_fut: int, n_lanes: int, seed: int, hz: float = 10.0,
+    n_batches: int,
+    batch_size: int,
+    n_agents: int,
+    t_obs: int,
+    t_fut: int,
+    n_lanes: int,
+    seed: int,
+    hz: float = 10.0,
     **kw,
 ) -> list[Batch]:
     rng = np.random.default_rng(seed)
@@ -145,17 +156,24 @@ def flops(b: Batch, cfg: ModelConfig) -> dict[str, float]:
     common = A * T * emb_single + dec + A * 2 * D * K * D
     hivt = (
         common
-        + A * T * block + (e["aa"] + e["al"]) * (emb_multi + 2 * 2 * D * D + 4 * D) + A * block
+        + A * T * block
+        + (e["aa"] + e["al"]) * (emb_multi + 2 * 2 * D * D + 4 * D)
+        + A * block
         + temporal
-        + e["global"] * emb_multi + cfg.num_global_layers * (e["global"] * (2 * 2 * D * D + 4 * D) + A * glob_node)
+        + e["global"] * emb_multi
+        + cfg.num_global_layers * (e["global"] * (2 * 2 * D * D + 4 * D) + A * glob_node)
     )
     # factorised: per edge 2 x [D] x [H] products instead of the k, v projections; per receiver the
     # folded query [D -> H*D] and value [H*D -> D] GEMMs; the temporal last layer on CLS only
     blk_f = block - 2 * D * D + 2 * 2 * D * H * D
-    temporal_f = A * ((L - 1) * S * (tok + 2 * S * D) + S * 2 * 2 * D * D + (tok - 2 * 2 * D * D) + 2 * 2 * S * D)
+    temporal_f = A * (
+        (L - 1) * S * (tok + 2 * S * D) + S * 2 * 2 * D * D + (tok - 2 * 2 * D * D) + 2 * 2 * S * D
+    )
     ours = (
         common
-        + A * T * blk_f + (e["aa"] + e["al"]) * (emb_multi + 2 * 2 * H * D) + A * blk_f
+        + A * T * blk_f
+        + (e["aa"] + e["al"]) * (emb_multi + 2 * 2 * H * D)
+        + A * blk_f
         + temporal_f
         + e["global"] * emb_multi
         + cfg.num_global_layers * (e["global"] * (2 * 2 * H * D + 4 * D) + A * (glob_node + 2 * 2 * D * D))
@@ -196,7 +214,9 @@ def bench_forward(name: str, spec: dict, heads: list[str], iters: int, profile: 
     res: dict = {"spec": spec}
     for head in heads:
         torch.manual_seed(0)
-        model = HiVT(ModelConfig(num_observed=spec["obs"], num_future=spec["fut"], num_modes=6, head=head)).eval()
+        model = HiVT(
+            ModelConfig(num_observed=spec["obs"], num_future=spec["fut"], num_modes=6, head=head)
+        ).eval()
 
         def fwd(b: Batch, model: HiVT = model) -> None:
             with torch.no_grad():
@@ -224,13 +244,22 @@ def bench_train(name: str, spec: dict, heads: list[str], iters: int) -> dict:
 
     bs = spec["batch"]
     batches = make_batches(
-        2, bs, spec["agents"], spec["obs"], spec["fut"], spec["lanes"], seed=2, hz=spec.get("hz", 10.0),
+        2,
+        bs,
+        spec["agents"],
+        spec["obs"],
+        spec["fut"],
+        spec["lanes"],
+        seed=2,
+        hz=spec.get("hz", 10.0),
         agent_radius=spec.get("agent_radius", 24.0),
     )
     res: dict = {"spec": spec}
     for head in heads:
         torch.manual_seed(0)
-        model = HiVT(ModelConfig(num_observed=spec["obs"], num_future=spec["fut"], num_modes=spec["K"], head=head))
+        model = HiVT(
+            ModelConfig(num_observed=spec["obs"], num_future=spec["fut"], num_modes=spec["K"], head=head)
+        )
         model.train()
         loss_fn = TrajectoryLoss(head)
         opt = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-4)
@@ -298,7 +327,7 @@ def main() -> None:
     heads = list(HEADS)
     q = args.quick
     fwd_iters = 2 if q else 6
-    train_iters = 3 if q else 10
+    train_iters = 2 if q else 10
     out: dict = {
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
@@ -309,20 +338,34 @@ def main() -> None:
         "train": {},
     }
     specs_fwd = {
-        "av1": {"obs": 20, "fut": 30, "agents": 30, "lanes": 300, "batch": 8 if q else 32},
-        "av2": {"obs": 50, "fut": 60, "agents": 50, "lanes": 600, "batch": 8 if q else 32},
+        "av1": {"obs": 20, "fut": 30, "agents": 30, "lanes": 300, "batch": 4 if q else 32},
+        "av2": {"obs": 50, "fut": 60, "agents": 50, "lanes": 600, "batch": 4 if q else 32},
     }
     t0 = time.perf_counter()
     for name, spec in specs_fwd.items():
         out["forward"][name] = bench_forward(name, spec, heads, fwd_iters, args.profile)
     specs_train = {
-        "eth": {"obs": 8, "fut": 12, "agents": 8, "lanes": 0, "K": 20, "batch": 32, "hz": 2.5, "agent_radius": 8.0},
+        "eth": {
+            "obs": 8,
+            "fut": 12,
+            "agents": 8,
+            "lanes": 0,
+            "K": 20,
+            "batch": 32,
+            "hz": 2.5,
+            "agent_radius": 8.0,
+        },
         "driving": {"obs": 20, "fut": 30, "agents": 15, "lanes": 150, "K": 6, "batch": 16},
     }
     for name, spec in specs_train.items():
         out["train"][name] = bench_train(name, spec, heads if not q else heads[:1], train_iters)
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     out["load_avg_end"] = os.getloadavg()
+    if max(out["load_avg_start"][0], out["load_avg_end"][0]) > 1.2:
+        out["warning"] = (
+            "other processes were using the CPU (load average > 1.2): multi-threaded timings stall "
+            "at every parallel region while a core is taken and are not representative"
+        )
     out["wall_s"] = time.perf_counter() - t0
     out["official_reference_scenes_per_s"] = REFERENCE
     print(json.dumps(out, indent=2))

@@ -46,7 +46,9 @@ def init_weights(m: nn.Module) -> None:
 _MKLDNN_LINEAR = bool(getattr(torch.backends, "mkldnn", None) and torch.backends.mkldnn.is_available())
 
 
-def linear(x: Tensor, weight: Tensor, bias: Tensor | None, relu: bool = False, add: Tensor | None = None) -> Tensor:
+def linear(
+    x: Tensor, weight: Tensor, bias: Tensor | None, relu: bool = False, add: Tensor | None = None
+) -> Tensor:
     """``F.linear(x, weight, bias) (+ add)``, optionally followed by ReLU (not with ``add``).
 
     Without autograd, on CPU, it runs oneDNN's fused linear kernel, which is markedly faster than
@@ -70,10 +72,10 @@ def linear(x: Tensor, weight: Tensor, bias: Tensor | None, relu: bool = False, a
 
 
 class Dropout(nn.Dropout):
-    """``nn.Dropout`` with a cheaper mask on CPU: 31 random bits per element from a 64-bit RNG draw
-    per two elements (``bernoulli_`` draws one double per element and is ~2x slower). Same
-    semantics (keep probability 1 - p, survivors scaled by 1 / (1 - p)); MC dropout finds it as
-    an ``nn.Dropout``."""
+    """``nn.Dropout`` with a cheaper mask on CPU: 15 random bits per element, four elements per
+    64-bit RNG draw (``bernoulli_`` draws a double per element and is 2-3x slower). The drop
+    probability is rounded to a multiple of 2^-15 (0.1 -> 0.100006) and survivors are scaled by
+    the exact inverse keep probability. MC dropout finds it as an ``nn.Dropout``."""
 
     def forward(self, x: Tensor) -> Tensor:
         p = self.p
@@ -82,10 +84,11 @@ class Dropout(nn.Dropout):
         if p >= 1.0:
             return x * 0.0
         n = x.numel()
-        bits = torch.empty((n + 1) // 2, dtype=torch.int64, device=x.device).random_()
-        r = bits.view(torch.int32)[:n].view(x.shape).bitwise_and_(0x7FFFFFFF)
-        keep = r >= int(p * 2**31)
-        return torch.where(keep, x * (1.0 / (1.0 - p)), 0.0)
+        thr = round(p * 32768)
+        bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device).random_()
+        r = bits.view(torch.int16)[:n].view(x.shape).bitwise_and_(0x7FFF)
+        keep = r >= thr
+        return torch.where(keep, x * (32768.0 / (32768 - thr)), 0.0)
 
 
 class SingleInputEmbedding(nn.Module):
@@ -218,8 +221,10 @@ class MultipleInputEmbedding(nn.Module):
             inv = var.view(E, n, k).sum(dim=2, keepdim=True).add_(eps).rsqrt_()  # [E, n, 1]
             us = (u.view(E, n, k) * inv).view(E, n * k)
         else:
-            invs = [ch.sum(dim=1, keepdim=True).add_(eps).rsqrt_().expand(-1, k)
-                    for ch, k in zip(torch.split(var, sizes, dim=1), sizes)]
+            invs = [
+                ch.sum(dim=1, keepdim=True).add_(eps).rsqrt_().expand(-1, k)
+                for ch, k in zip(torch.split(var, sizes, dim=1), sizes)
+            ]
             us = u * torch.cat(invs, dim=1)
         h = linear(us, w.W1, w.b1, relu=True)  # [E, n*D]: the branches after LN + ReLU
         s = linear(h, w.W2, w.b2, add=categorical)  # summed second Linears (+ categorical)

@@ -144,7 +144,9 @@ class GlobalInteractor(nn.Module):
                 ],
                 dim=-1,
             )  # [nb, n, n, 6]
-            e = self.rel_embed.fused(u.view(-1, 6), output="normalised", weights=ws, augmented=True).view(nb, n, n, D)
+            e = self.rel_embed.fused(u.view(-1, 6), output="normalised", weights=ws, augmented=True).view(
+                nb, n, n, D
+            )
             for layer in self.global_interactor_layers:
                 x = layer(x, e, mask, edge_norm)
             outs.append(x[bl, sl])

@@ -371,7 +371,9 @@ class AAEncoder(GatedEdgeAttention):
             zn = self.norm1(z)
             M, off = edge_input_maps(c, s, xi[:, 2:])
 
-            def edge_fn(r0: int, r1: int, idx: Tensor, off: Tensor = off, M: Tensor = M) -> Tensor:
+            def edge_fn(
+                r0: int, r1: int, idx: Tensor, off: Tensor = off, M: Tensor = M
+            ) -> tuple[Tensor, Tensor]:
                 nb = table.index_select(0, idx.reshape(-1)).view(r1 - r0, idx.shape[1], 4)
                 u = torch.baddbmm(off[r0:r1], nb, M[r0:r1])  # [rc, dm, 6]
                 y, rstd = self.nbr_embed.fused(u.view(-1, 6), output="centred", weights=ws, augmented=True)
@@ -464,7 +466,9 @@ class TemporalEncoder(nn.Module):
         super().__init__()
         self.historical_steps = historical_steps
         self.chunk_tokens = chunk_tokens
-        self.layers = nn.ModuleList([TemporalEncoderLayer(embed_dim, num_heads, dropout) for _ in range(num_layers)])
+        self.layers = nn.ModuleList(
+            [TemporalEncoderLayer(embed_dim, num_heads, dropout) for _ in range(num_layers)]
+        )
         self.norm = nn.LayerNorm(embed_dim)
         self.padding_token = nn.Parameter(torch.empty(historical_steps, embed_dim))
         self.cls_token = nn.Parameter(torch.empty(1, embed_dim))
@@ -533,7 +537,9 @@ class ALEncoder(GatedEdgeAttention):
         bl = batch.batch[a0:a1] - b0
         LP = batch.lane_positions.new_full((nb * nl, 2), float("inf"))
         if l1 > l0:
-            LP.index_copy_(0, (batch.lane_batch[l0:l1] - b0) * nl + batch.lane_slot[l0:l1], batch.lane_positions[l0:l1])
+            LP.index_copy_(
+                0, (batch.lane_batch[l0:l1] - b0) * nl + batch.lane_slot[l0:l1], batch.lane_positions[l0:l1]
+            )
         pa = batch.positions[a0:a1, -1]  # [Ag, 2]
         d = LP.view(nb, nl, 2).index_select(0, bl) - pa[:, None, :]  # [Ag, nl, 2] (inf for padding)
         d2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]
@@ -541,7 +547,9 @@ class ALEncoder(GatedEdgeAttention):
         if self.local_radius is not None:
             m &= d2 < self.local_radius**2
         order, slots, deg = ell_from_mask(m)
-        nbr = (slots + lptr[b0:b1].index_select(0, bl.index_select(0, order))[:, None]).clamp_(max=max(l1 - 1, 0))
+        nbr = (slots + lptr[b0:b1].index_select(0, bl.index_select(0, order))[:, None]).clamp_(
+            max=max(l1 - 1, 0)
+        )
         return order + a0, nbr, deg
 
     def forward(self, batch: Batch, x: Tensor) -> Tensor:
@@ -565,15 +573,22 @@ class ALEncoder(GatedEdgeAttention):
         for b0, b1 in scene_groups([int(a) * int(lc) for a, lc in zip(sizes, lsizes)], self.mask_budget):
             rows, nbr, deg = self.neighbours(batch, b0, b1)
             M, off = edge_input_maps(
-                cos.index_select(0, rows), sin.index_select(0, rows), batch.positions[:, -1].index_select(0, rows)
+                cos.index_select(0, rows),
+                sin.index_select(0, rows),
+                batch.positions[:, -1].index_select(0, rows),
             )
 
-            def edge_fn(r0: int, r1: int, idx: Tensor, off: Tensor = off, M: Tensor = M) -> Tensor:
+            def edge_fn(
+                r0: int, r1: int, idx: Tensor, off: Tensor = off, M: Tensor = M
+            ) -> tuple[Tensor, Tensor]:
                 flat = idx.reshape(-1)
                 nb = table.index_select(0, flat).view(r1 - r0, idx.shape[1], 4)
                 u = torch.baddbmm(off[r0:r1], nb, M[r0:r1])  # [rc, dm, 6]
                 e = self.lane_embed.fused(
-                    u.view(-1, 6), categorical=cat_table.index_select(0, flat), output="centred", weights=ws,
+                    u.view(-1, 6),
+                    categorical=cat_table.index_select(0, flat),
+                    output="centred",
+                    weights=ws,
                     augmented=True,
                 )
                 return e[0].view(r1 - r0, idx.shape[1], D), e[1].view(r1 - r0, idx.shape[1])
@@ -608,7 +623,9 @@ class LocalEncoder(nn.Module):
         self.aa_encoder = AAEncoder(
             historical_steps, embed_dim, num_heads, dropout, local_radius, chunk_edges=chunk_edges
         )
-        self.temporal_encoder = TemporalEncoder(historical_steps, embed_dim, num_heads, num_temporal_layers, dropout)
+        self.temporal_encoder = TemporalEncoder(
+            historical_steps, embed_dim, num_heads, num_temporal_layers, dropout
+        )
         self.al_encoder = ALEncoder(embed_dim, num_heads, dropout, local_radius, chunk_edges=chunk_edges)
 
     def forward(self, batch: Batch) -> Tensor:

@@ -46,16 +46,36 @@ FAST = dict(batch_size=8, threads=1, patience=1000)
 
 
 @pytest.mark.parametrize("head", ["laplace", "evidential-reg", "evidential"])
-def test_each_head_overfits_a_handful_of_scenes(tmp_path, small_corpus, head):
-    items = load_scene_features(small_corpus, FeatureConfig())[:2]
-    cfg = TrainConfig(epochs=400, lr=1e-2, schedule="constant", grad_clip=0.0, weight_decay=0.0, **FAST)
-    res = train(small_corpus, tmp_path / head, head=head, config=cfg, train_items=items, val_items=items,
-                model_overrides={"embed_dim": 32, "num_modes": 3, "dropout": 0.0}, progress=False)
-    h = res.history
-    assert all(np.isfinite(r["train_loss"]) for r in h)
-    first, last = h[0]["val_minADE"], min(r["val_minADE"] for r in h)
-    assert last <= 0.1 * first, (first, last)  # error on the fitted scenes falls by >= 90%
-    assert h[-1]["train_loss"] < h[0]["train_loss"]
+def test_each_head_overfits_a_handful_of_scenes(small_corpus, head):
+    """The network + head + loss can memorise a couple of scenes: best-mode error falls by >= 90%
+    and the loss falls (NLL losses have no zero floor, so the error is the scale-free measure)."""
+    from model.hivt import HiVT, ModelConfig
+    from model.losses import TrajectoryLoss
+    from model.metrics import agent_metrics
+
+    torch.manual_seed(0)
+    b = collate(load_scene_features(small_corpus, FeatureConfig())[:2])
+    model = HiVT(ModelConfig(head=head, embed_dim=32, num_modes=2, dropout=0.0, num_observed=20, num_future=30))
+    loss_fn = TrajectoryLoss(head)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+
+    def error() -> float:
+        with torch.no_grad():
+            out = model(b)
+        return float(agent_metrics(out.loc, b.y, b.y_valid, out.pi)["minADE"].mean())
+
+    first, losses, errors = error(), [], []
+    for step in range(500):
+        loss = loss_fn(model(b), b.y, b.y_valid, epoch=step)["loss"]
+        assert torch.isfinite(loss)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+        if step % 25 == 24:
+            errors.append(error())
+    assert min(errors) <= 0.1 * first, (first, errors)
+    assert np.mean(losses[-25:]) < np.mean(losses[:25]) - 1.0
 
 
 def test_checkpoint_round_trip_gives_identical_predictions(tmp_path, small_corpus):

@@ -55,12 +55,24 @@ def make_scenario(
         for i in range(5):
             p0 = rng.uniform(-spread, spread, 2)
             a = rng.uniform(-math.pi, math.pi) + 0.1 * np.arange(8)
-            lanes.append(np.concatenate([p0[None], p0 + np.cumsum(4.0 * np.stack([np.cos(a), np.sin(a)], -1), 0)]))
-        vm = VectorMap.from_polylines(lanes, is_intersection=[i % 2 == 1 for i in range(5)], lane_type=[0, 0, 1, 2, 4])
+            lanes.append(
+                np.concatenate([p0[None], p0 + np.cumsum(4.0 * np.stack([np.cos(a), np.sin(a)], -1), 0)])
+            )
+        vm = VectorMap.from_polylines(
+            lanes, is_intersection=[i % 2 == 1 for i in range(5)], lane_type=[0, 0, 1, 2, 4]
+        )
     return Scenario(
-        scenario_id=sid, track_ids=np.array([f"{sid}-{i}" for i in range(n_agents)], dtype=object),
-        agent_type=np.zeros(n_agents, np.int8), category=cat, positions=pos, valid=valid,
-        num_observed=t_obs, sample_rate_hz=10.0, headings=h, velocities=vel, map=vm,
+        scenario_id=sid,
+        track_ids=np.array([f"{sid}-{i}" for i in range(n_agents)], dtype=object),
+        agent_type=np.zeros(n_agents, np.int8),
+        category=cat,
+        positions=pos,
+        valid=valid,
+        num_observed=t_obs,
+        sample_rate_hz=10.0,
+        headings=h,
+        velocities=vel,
+        map=vm,
     )
 
 
@@ -68,12 +80,25 @@ def transform_scenario(scn: Scenario, angle: float, shift: np.ndarray) -> Scenar
     R = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
     vm = scn.map
     if vm is not None:
-        vm = VectorMap(lane_ids=vm.lane_ids, lane_points=vm.lane_points @ R.T + shift,
-                       lane_offsets=vm.lane_offsets, is_intersection=vm.is_intersection, lane_type=vm.lane_type)
+        vm = VectorMap(
+            lane_ids=vm.lane_ids,
+            lane_points=vm.lane_points @ R.T + shift,
+            lane_offsets=vm.lane_offsets,
+            is_intersection=vm.is_intersection,
+            lane_type=vm.lane_type,
+        )
     return Scenario(
-        scenario_id=scn.scenario_id, track_ids=scn.track_ids, agent_type=scn.agent_type, category=scn.category,
-        positions=scn.positions @ R.T + shift, valid=scn.valid, num_observed=scn.num_observed,
-        sample_rate_hz=scn.sample_rate_hz, headings=scn.headings + angle, velocities=scn.velocities @ R.T, map=vm,
+        scenario_id=scn.scenario_id,
+        track_ids=scn.track_ids,
+        agent_type=scn.agent_type,
+        category=scn.category,
+        positions=scn.positions @ R.T + shift,
+        valid=scn.valid,
+        num_observed=scn.num_observed,
+        sample_rate_hz=scn.sample_rate_hz,
+        headings=scn.headings + angle,
+        velocities=scn.velocities @ R.T,
+        map=vm,
     )
 
 
@@ -139,7 +164,9 @@ def _gated(blk: nn.Module, x: Tensor, xn: Tensor, m: Tensor) -> Tensor:
     return x + blk.mlp(blk.norm2(x))
 
 
-def _pairs(b: Batch, ok_i: Tensor, ok_j: Tensor, pos: Tensor | None, radius: float | None) -> tuple[Tensor, Tensor]:
+def _pairs(
+    b: Batch, ok_i: Tensor, ok_j: Tensor, pos: Tensor | None, radius: float | None
+) -> tuple[Tensor, Tensor]:
     """(receiver i, sender j) pairs of the same scene, i != j."""
     A = b.num_agents
     i, j = torch.meshgrid(torch.arange(A), torch.arange(A), indexing="ij")
@@ -165,7 +192,9 @@ def reference_encode(model: HiVT, b: Batch) -> tuple[Tensor, Tensor]:
         zn = aa.norm1(z)
         i, j = _pairs(b, b.obs_valid[:, t], b.obs_valid[:, t], b.positions[:, t], r)
         e = aa.nbr_embed([_rot(b.x[j, t], th[i]), _rot(b.positions[j, t] - b.positions[i, t], th[i])])
-        m = _scatter_attn(aa.lin_q(zn[i]).view(-1, H, d), aa.lin_k(e).view(-1, H, d), aa.lin_v(e).view(-1, H, d), i, A)
+        m = _scatter_attn(
+            aa.lin_q(zn[i]).view(-1, H, d), aa.lin_k(e).view(-1, H, d), aa.lin_v(e).view(-1, H, d), i, A
+        )
         steps.append(_gated(aa, z, zn, m))
     x = torch.stack(steps, 1)  # [A, T, D]
     # (b) temporal
@@ -194,10 +223,15 @@ def reference_encode(model: HiVT, b: Batch) -> tuple[Tensor, Tensor]:
         ai, li = ai[ok], li[ok]
         e = al.lane_embed(
             [_rot(b.lane_vectors[li], th[ai]), _rot(b.lane_positions[li] - p_last[ai], th[ai])],
-            [al.is_intersection_embed[b.lane_is_intersection[li]], al.turn_direction_embed[b.lane_turn[li]],
-             al.lane_type_embed[b.lane_type[li]]],
+            [
+                al.is_intersection_embed[b.lane_is_intersection[li]],
+                al.turn_direction_embed[b.lane_turn[li]],
+                al.lane_type_embed[b.lane_type[li]],
+            ],
         )
-        m = _scatter_attn(al.lin_q(xn[ai]).view(-1, H, d), al.lin_k(e).view(-1, H, d), al.lin_v(e).view(-1, H, d), ai, A)
+        m = _scatter_attn(
+            al.lin_q(xn[ai]).view(-1, H, d), al.lin_k(e).view(-1, H, d), al.lin_v(e).view(-1, H, d), ai, A
+        )
     local = _gated(al, x, xn, m)
     # global interactor
     i, j = _pairs(b, b.obs_valid[:, -1], b.obs_valid[:, -1], None, None)
@@ -229,8 +263,9 @@ def test_embeddings_fused_path_matches_reference() -> None:
     for grad in (False, True):  # the no-grad path may run other kernels (oneDNN)
         with torch.set_grad_enabled(grad):
             x = torch.cat([a, b], 1)
-            torch.testing.assert_close(emb.fused(x, categorical=cat, output="normalised") * g + beta, ref,
-                                       atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(
+                emb.fused(x, categorical=cat, output="normalised") * g + beta, ref, atol=1e-5, rtol=1e-5
+            )
             y, rstd = emb.fused(x, categorical=cat, output="centred")
             torch.testing.assert_close(y * rstd[:, None] * g + beta, ref, atol=1e-5, rtol=1e-5)
     assert SingleInputEmbedding(2, 64)(a).shape == (500, 64)
@@ -239,8 +274,10 @@ def test_embeddings_fused_path_matches_reference() -> None:
 @pytest.mark.parametrize("with_map,drop", [(True, 0.0), (True, 0.25), (False, 0.2)])
 def test_matches_edge_list_reference(with_map: bool, drop: float) -> None:
     rng = np.random.default_rng(10)
-    scenes = [make_scenario(rng, n_agents=n, with_map=with_map, drop=drop, spread=45.0, sid=f"s{n}")
-              for n in (5, 8, 1, 3)]
+    scenes = [
+        make_scenario(rng, n_agents=n, with_map=with_map, drop=drop, spread=45.0, sid=f"s{n}")
+        for n in (5, 8, 1, 3)
+    ]
     b = collate([build_features(s) for s in scenes])
     model = make_model(6, 5, chunk_edges=37)  # tiny chunks: many chunks, ragged degrees
     with torch.no_grad():
@@ -384,7 +421,9 @@ def test_parameter_count_close_to_hivt64() -> None:
             assert counts["total"] == count_parameters(model)
             assert abs(counts["total"] - 662_000) / 662_000 < 0.10
     # the backbone alone: identical to HiVT-64's at AV1 horizons up to the lane-type embedding
-    assert count_parameters(HiVT(ModelConfig(num_observed=20, num_future=30), decoder=nn.Identity())) == 616_064
+    assert (
+        count_parameters(HiVT(ModelConfig(num_observed=20, num_future=30), decoder=nn.Identity())) == 616_064
+    )
 
 
 def test_config_roundtrip() -> None:

@@ -66,8 +66,11 @@ def make_scenario(
     vm = None
     if with_map:
         lanes = _lanes(rng)
-        vm = VectorMap.from_polylines(lanes, is_intersection=[i % 2 == 0 for i in range(len(lanes))],
-                                      lane_type=[0, 1, 0, 2][: len(lanes)])
+        vm = VectorMap.from_polylines(
+            lanes,
+            is_intersection=[i % 2 == 0 for i in range(len(lanes))],
+            lane_type=[0, 1, 0, 2][: len(lanes)],
+        )
     return Scenario(
         scenario_id=sid,
         track_ids=np.array([f"{sid}-{i}" for i in range(n_agents)], dtype=object),
@@ -94,13 +97,21 @@ def transform_scenario(scn: Scenario, angle: float, shift: np.ndarray) -> Scenar
     vm = scn.map
     if vm is not None:
         vm = VectorMap(
-            lane_ids=vm.lane_ids, lane_points=tp(vm.lane_points), lane_offsets=vm.lane_offsets,
-            is_intersection=vm.is_intersection, lane_type=vm.lane_type,
+            lane_ids=vm.lane_ids,
+            lane_points=tp(vm.lane_points),
+            lane_offsets=vm.lane_offsets,
+            is_intersection=vm.is_intersection,
+            lane_type=vm.lane_type,
         )
     return Scenario(
-        scenario_id=scn.scenario_id, track_ids=scn.track_ids, agent_type=scn.agent_type,
-        category=scn.category, positions=tp(scn.positions), valid=scn.valid,
-        num_observed=scn.num_observed, sample_rate_hz=scn.sample_rate_hz,
+        scenario_id=scn.scenario_id,
+        track_ids=scn.track_ids,
+        agent_type=scn.agent_type,
+        category=scn.category,
+        positions=tp(scn.positions),
+        valid=scn.valid,
+        num_observed=scn.num_observed,
+        sample_rate_hz=scn.sample_rate_hz,
         headings=None if scn.headings is None else scn.headings + angle,
         velocities=None if scn.velocities is None else scn.velocities @ R.T,
         map=vm,
@@ -236,10 +247,15 @@ def test_lane_turn_direction_and_cap() -> None:
     right = left * np.array([1.0, -1.0])
     vm = VectorMap.from_polylines([straight, left, right])
     scn = Scenario(
-        scenario_id="turns", track_ids=np.array(["a"], dtype=object), agent_type=np.zeros(1, np.int8),
+        scenario_id="turns",
+        track_ids=np.array(["a"], dtype=object),
+        agent_type=np.zeros(1, np.int8),
         category=np.array([int(TrackCategory.FOCAL)], np.int8),
-        positions=np.stack([np.arange(5.0), np.zeros(5)], -1)[None], valid=np.ones((1, 5), bool),
-        num_observed=3, sample_rate_hz=10.0, map=vm,
+        positions=np.stack([np.arange(5.0), np.zeros(5)], -1)[None],
+        valid=np.ones((1, 5), bool),
+        num_observed=3,
+        sample_rate_hz=10.0,
+        map=vm,
     )
     f = build_features(scn)
     assert f.num_lanes == 27
