@@ -53,6 +53,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--patience", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     results = {}
     path = args.out / "results.json"
@@ -71,7 +72,8 @@ def main() -> None:
         run = args.out / f"run-{scene}"
         res = train(dirs["train"], run, head="evidential", val=dirs["val"], progress=True,
                     config=TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                                       patience=args.patience, seed=args.seed),
+                                       patience=args.patience, seed=args.seed,
+                                       threads=args.threads),
                     model_overrides={"embed_dim": args.embed_dim, "num_modes": 20})
         lm = load_model(res.model_path)
         test_items = load_scene_features(dirs["test"], lm.feature_config)
