@@ -161,11 +161,29 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def batches(items: list, batch_size: int, generator: torch.Generator | None = None) -> Iterable[list]:
-    idx = torch.randperm(len(items), generator=generator).tolist() if generator is not None else range(len(items))
-    idx = list(idx)
-    for i in range(0, len(idx), batch_size):
-        yield [items[j] for j in idx[i : i + batch_size]]
+def batches(items: list, batch_size: int, generator: torch.Generator | None = None,
+            bucket_batches: int = 32) -> Iterable[list]:
+    """Batches of ``items``; shuffled when a ``generator`` is given.
+
+    Shuffled batches are size-bucketed: the model pads every scene of a batch to the batch's
+    largest scene, so a random batch with one crowded scene (ETH/UCY has 13 agents at the median
+    and 93 at most) costs as much as a batch of crowded scenes. Within random windows of
+    ``bucket_batches`` batches, scenes are sorted by agent count before being cut into batches,
+    and the batch order is shuffled again: training stays stochastic, padding mostly disappears.
+    """
+    n = len(items)
+    if generator is None:
+        for i in range(0, n, batch_size):
+            yield items[i : i + batch_size]
+        return
+    idx = torch.randperm(n, generator=generator).tolist()
+    window = max(batch_size * bucket_batches, batch_size)
+    chunks: list[list[int]] = []
+    for w in range(0, n, window):
+        part = sorted(idx[w : w + window], key=lambda j: (items[j].num_agents, j))
+        chunks.extend(part[i : i + batch_size] for i in range(0, len(part), batch_size))
+    for c in torch.randperm(len(chunks), generator=generator).tolist():
+        yield [items[j] for j in chunks[c]]
 
 
 @torch.no_grad()
@@ -174,7 +192,8 @@ def evaluate_features(model: HiVT, items: list[SceneFeatures], batch_size: int =
     """minADE/minFDE/MR/wADE of the scored agents (or all agents with a full future)."""
     model.eval()
     acc: dict[str, list[np.ndarray]] = {}
-    for chunk in batches(items, batch_size):
+    by_size = sorted(items, key=lambda it: it.num_agents)  # less padding; the means do not depend on order
+    for chunk in batches(by_size, batch_size):
         b = collate(chunk)
         out = model(b)
         mask = b.y_valid.all(-1) & (b.scored if scored_only else torch.ones_like(b.scored))
