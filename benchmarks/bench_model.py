@@ -189,14 +189,17 @@ def flops(b: Batch, cfg: ModelConfig) -> dict[str, float]:
 # ------------------------------------------------------------------------------------------------
 # timing
 # ------------------------------------------------------------------------------------------------
+CLOCK = time.perf_counter  # --clock cpu: time.process_time (CPU seconds of this process)
+
+
 def _timed(fn, batches: list[Batch], iters: int, warmup: int = 1) -> list[float]:
     for i in range(warmup):
         fn(batches[i % len(batches)])
     times = []
     for i in range(iters):
-        t0 = time.perf_counter()
+        t0 = CLOCK()
         fn(batches[i % len(batches)])
-        times.append(time.perf_counter() - t0)
+        times.append(CLOCK() - t0)
     return times
 
 
@@ -320,8 +323,17 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="few iterations, small batches")
     ap.add_argument("--profile", action="store_true", help="per-part timings and top operators")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument(
+        "--clock",
+        choices=["wall", "cpu"],
+        default="wall",
+        help="cpu: time by CPU seconds of this process (with --threads 1 this is robust to other "
+        "processes sharing the machine; with more threads it also counts spin-waiting)",
+    )
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    global CLOCK
+    CLOCK = time.process_time if args.clock == "cpu" else time.perf_counter
     from model.decoder import HEADS
 
     heads = list(HEADS)
@@ -334,6 +346,7 @@ def main() -> None:
         "cpu": platform.processor() or platform.machine(),
         "load_avg_start": os.getloadavg(),
         "quick": q,
+        "clock": args.clock,
         "forward": {},
         "train": {},
     }

@@ -316,7 +316,7 @@ def _run_single(lm: LoadedModel, fs: _FeatureSet) -> dict:
     for b, m in zip(fs.batches, fs.masks):
         t0 = time.perf_counter()
         local, glob = model.encode(b)
-        out = model.decoder(local, glob)  # == model(b)
+        out = model.decode(b, local, glob)  # == model(b)
         unc = compute_uncertainty(out)
         t1 = time.perf_counter()
         z = pool_latent(local, glob, out.pi)

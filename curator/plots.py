@@ -414,7 +414,8 @@ def plot_reliability(
     methods: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, bins: int = 15
 ) -> Path:
     """``methods[name] = {"confidence": max_k p_k, "correct": argmax mode is the min-FDE mode}``.
-    Top: accuracy vs confidence per bin (diagonal = calibrated); bottom: how many agents per bin."""
+    Top: accuracy vs confidence per non-empty bin (diagonal = calibrated; marker area grows with the
+    bin's share of agents); bottom: the fraction of agents per bin."""
     from model.metrics import expected_calibration_error, reliability_bins
 
     plt = _plt()
@@ -430,15 +431,10 @@ def plot_reliability(
         rb = reliability_bins(d["confidence"], d["correct"], bins)
         ok = rb["count"] > 0
         ece = expected_calibration_error(d["confidence"], d["correct"], bins)
-        ax.plot(
-            rb["confidence"][ok],
-            rb["accuracy"][ok],
-            marker="o",
-            ms=3.5,
-            color=col,
-            lw=1.4,
-            label=f"{name} (ECE {ece:.3f})",
-        )
+        ax.plot(rb["confidence"][ok], rb["accuracy"][ok], color=col, lw=1.2, alpha=0.8,
+                label=f"{name} (ECE {ece:.3f})")
+        share = rb["count"][ok] / max(rb["count"].sum(), 1)
+        ax.scatter(rb["confidence"][ok], rb["accuracy"][ok], s=12 + 150 * share, color=col, zorder=3)
         frac = rb["count"] / max(rb["count"].sum(), 1)
         axh.step(centres, frac, where="mid", color=col, lw=1.2)
     ax.set_xlim(0, 1)

@@ -61,7 +61,7 @@ def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: i
         feats = [build_features(s, lm.feature_config) for s in chunk]
         b = collate(feats)
         local_embed, global_embed = model.encode(b)
-        out = model.decoder(local_embed, global_embed)
+        out = model.decode(b, local_embed, global_embed)
         unc = compute_uncertainty(out)
         present = b.obs_valid[:, -1]
         keep = present & (b.scored if scored_only else torch.ones_like(present))

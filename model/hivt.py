@@ -20,6 +20,23 @@ if TYPE_CHECKING:
     from model.decoder import DecoderOutput
 
 
+def constant_velocity_prior(batch: Batch, num_future: int) -> Tensor:
+    """[A, T_fut, 2]: the last observed displacement, rotated into each agent's frame, repeated.
+
+    Zero for agents without two valid observations at the end of their history.
+    """
+    import torch
+
+    last = batch.x[:, -1]  # scene frame, displacement between the last two observed steps
+    ok = (batch.obs_valid[:, -1] & batch.obs_valid[:, -2]).unsqueeze(-1) if batch.x.shape[1] > 1 else \
+        torch.zeros_like(last[:, :1], dtype=torch.bool)
+    c, s = torch.cos(batch.theta), torch.sin(batch.theta)
+    v = torch.stack([c * last[:, 0] + s * last[:, 1], -s * last[:, 0] + c * last[:, 1]], -1)
+    v = torch.where(ok, v, torch.zeros_like(v))
+    steps = torch.arange(1, num_future + 1, dtype=v.dtype, device=v.device)
+    return v.unsqueeze(1) * steps.view(1, -1, 1)
+
+
 @dataclass
 class ModelConfig:
     """Hyperparameters of :class:`HiVT` (defaults: HiVT-64 at Argoverse 2 horizons).
@@ -38,6 +55,10 @@ class ModelConfig:
     num_future: int = 60
     head: str = "evidential"
     chunk_edges: int = DEFAULT_CHUNK_EDGES
+    # Predict residuals on a constant-velocity extrapolation in each agent's frame (not in HiVT):
+    # an untrained model starts at constant velocity and learning only has to add the corrections,
+    # which matters on a CPU budget of a few thousand steps. Rotation/translation invariant.
+    cv_prior: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -46,6 +67,7 @@ class ModelConfig:
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
         """Build from a dict; unknown keys are rejected so that typos surface."""
         names = {f.name for f in fields(cls)}
+        d = {"cv_prior": False, **d}  # checkpoints written before the prior existed had none
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"unknown ModelConfig keys: {sorted(unknown)}")
@@ -99,7 +121,14 @@ class HiVT(nn.Module):
     def forward(self, batch: Batch) -> DecoderOutput:
         """Predictions for every agent of the batch, in each agent's frame (see ``to_world``)."""
         local_embed, global_embed = self.encode(batch)
-        return self.decoder(local_embed, global_embed)
+        return self.decode(batch, local_embed, global_embed)
+
+    def decode(self, batch: Batch, local_embed: Tensor, global_embed: Tensor) -> DecoderOutput:
+        """Decoder output for given latents (+ the constant-velocity prior when configured)."""
+        out = self.decoder(local_embed, global_embed)
+        if self.cfg.cv_prior:
+            out.loc = out.loc + constant_velocity_prior(batch, self.cfg.num_future).unsqueeze(1)
+        return out
 
     def enable_mc_dropout(self, enabled: bool = True) -> HiVT:
         """Switch only the dropout layers to training mode (MC dropout at inference); the rest of
