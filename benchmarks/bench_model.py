@@ -285,30 +285,31 @@ def bench_train(name: str, spec: dict, heads: list[str], iters: int) -> dict:
 
 
 def profile_forward(model: HiVT, b: Batch) -> dict:
-    """Wall time per model part (eval, no_grad) and the top operators."""
+    """Time per model part (eval, no_grad; the benchmark's clock) and the top operators."""
     from torch.profiler import ProfilerActivity, profile
 
     parts: dict[str, float] = {}
     le = model.local_encoder
     with torch.no_grad():
         for _ in range(2):
-            t0 = time.perf_counter()
+            t0 = CLOCK()
             aa = le.aa_encoder(b)
-            t1 = time.perf_counter()
+            t1 = CLOCK()
             te = le.temporal_encoder(aa, b.obs_valid)
-            t2 = time.perf_counter()
+            t2 = CLOCK()
             local = le.al_encoder(b, te)
-            t3 = time.perf_counter()
+            t3 = CLOCK()
             glob = model.global_interactor(b, local)
-            t4 = time.perf_counter()
+            t4 = CLOCK()
             model.decoder(local, glob)
-            t5 = time.perf_counter()
+            t5 = CLOCK()
+        per = 1e3 / b.num_scenes
         parts = {
-            "agent_agent_ms": 1e3 * (t1 - t0),
-            "temporal_ms": 1e3 * (t2 - t1),
-            "agent_lane_ms": 1e3 * (t3 - t2),
-            "global_ms": 1e3 * (t4 - t3),
-            "decoder_ms": 1e3 * (t5 - t4),
+            "agent_agent_ms_per_scene": round(per * (t1 - t0), 2),
+            "temporal_ms_per_scene": round(per * (t2 - t1), 2),
+            "agent_lane_ms_per_scene": round(per * (t3 - t2), 2),
+            "global_ms_per_scene": round(per * (t4 - t3), 2),
+            "decoder_ms_per_scene": round(per * (t5 - t4), 2),
         }
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             model(b)

@@ -164,3 +164,30 @@ def test_train_and_predict_cli(tmp_path, small_corpus):
     p = subprocess.run([*cli, "predict", "--model", tmp_path / "nope.pt", "--data", small_corpus, "--out",
                         tmp_path / "x.parquet"], capture_output=True, text=True)
     assert p.returncode == 2 and "nope.pt" in p.stderr
+
+
+@pytest.mark.slow
+def test_a_few_minutes_of_training_beats_constant_velocity(tmp_path):
+    """Held-out synthetic scenes (20+30 steps at 10 Hz): minADE and minFDE below constant velocity."""
+    from curator.corpus import generate_corpus
+    from model.baselines import constant_velocity
+    from model.metrics import agent_metrics
+    from storage.shards import iter_corpus
+    from storage.synthetic import SyntheticConfig
+
+    cfg = SyntheticConfig(num_observed=20, num_future=30)
+    generate_corpus(tmp_path / "train", 300, 2, seed=11, config=cfg)
+    generate_corpus(tmp_path / "test", 80, 1, seed=12, config=cfg)
+    res = train(tmp_path / "train", tmp_path / "run", head="evidential", progress=False,
+                config=TrainConfig(epochs=4, batch_size=16, lr=1e-3, threads=1), model_overrides={"embed_dim": 32})
+    lm = load_model(res.model_path)
+    model = evaluate_features(lm.model, load_scene_features(tmp_path / "test", lm.feature_config))
+    cv = []
+    for scn in iter_corpus(tmp_path / "test"):
+        s = scn.scored_mask
+        am = agent_metrics(constant_velocity(scn)[s], scn.positions[s, scn.num_observed:],
+                           scn.valid[s, scn.num_observed:], np.ones((s.sum(), 1)))
+        cv.append(np.stack([am["minADE"], am["minFDE"]], 1))
+    cv_ade, cv_fde = np.concatenate(cv).mean(0)
+    assert model["minADE"] < 0.9 * cv_ade, (model, cv_ade)
+    assert model["minFDE"] < 0.9 * cv_fde, (model, cv_fde)
