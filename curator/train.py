@@ -162,7 +162,7 @@ def seed_everything(seed: int) -> None:
 
 
 def batches(items: list, batch_size: int, generator: torch.Generator | None = None,
-            bucket_batches: int = 32) -> Iterable[list]:
+            bucket_batches: int = 32, max_pairs: int = 65536) -> Iterable[list]:
     """Batches of ``items``; shuffled when a ``generator`` is given.
 
     Shuffled batches are size-bucketed: the model pads every scene of a batch to the batch's
@@ -170,6 +170,8 @@ def batches(items: list, batch_size: int, generator: torch.Generator | None = No
     and 93 at most) costs as much as a batch of crowded scenes. Within random windows of
     ``bucket_batches`` batches, scenes are sorted by agent count before being cut into batches,
     and the batch order is shuffled again: training stays stochastic, padding mostly disappears.
+    A batch is also cut early when scenes x (largest scene)^2 would pass ``max_pairs`` agent
+    pairs, so a window of crowded scenes does not allocate gigabytes of edge features.
     """
     n = len(items)
     if generator is None:
@@ -181,7 +183,15 @@ def batches(items: list, batch_size: int, generator: torch.Generator | None = No
     chunks: list[list[int]] = []
     for w in range(0, n, window):
         part = sorted(idx[w : w + window], key=lambda j: (items[j].num_agents, j))
-        chunks.extend(part[i : i + batch_size] for i in range(0, len(part), batch_size))
+        cur: list[int] = []
+        for j in part:
+            n_max = items[j].num_agents  # sorted ascending: the newest scene is the largest
+            if cur and (len(cur) == batch_size or (len(cur) + 1) * n_max * n_max > max_pairs):
+                chunks.append(cur)
+                cur = []
+            cur.append(j)
+        if cur:
+            chunks.append(cur)
     for c in torch.randperm(len(chunks), generator=generator).tolist():
         yield [items[j] for j in chunks[c]]
 
