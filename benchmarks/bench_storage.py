@@ -89,16 +89,21 @@ def main() -> None:
 
         # -- AV2 ingest: the real sample copied under many ids
         if AV2_SAMPLE.exists():
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
             src_dir = next(p for p in AV2_SAMPLE.iterdir() if p.is_dir())
             split = work / "av2split"
             split.mkdir()
-            for i in range(copies):
+            table = pq.read_table(next(src_dir.glob("scenario_*.parquet")))
+            js_src = next(src_dir.glob("log_map_archive_*.json"))
+            col = table.schema.get_field_index("scenario_id")
+            for i in range(copies):  # the real scenario under many ids (the id lives inside the file too)
                 sid = f"{i:08d}-0000-0000-0000-000000000000"
                 d = split / sid
                 d.mkdir()
-                pq_src = next(src_dir.glob("scenario_*.parquet"))
-                js_src = next(src_dir.glob("log_map_archive_*.json"))
-                os.symlink(pq_src, d / f"scenario_{sid}.parquet")
+                t = table.set_column(col, "scenario_id", pa.array([sid] * table.num_rows))
+                pq.write_table(t, d / f"scenario_{sid}.parquet")
                 os.symlink(js_src, d / f"log_map_archive_{sid}.json")
             for workers in (1, 2):
                 t0 = time.perf_counter()
@@ -111,7 +116,7 @@ def main() -> None:
         res["peak_rss_mib_this_process"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    print(json.dumps(res, indent=2))
+        print(json.dumps(res, indent=2))
 
 
 if __name__ == "__main__":

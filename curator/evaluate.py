@@ -881,6 +881,8 @@ def evaluate(
 
         # -- 4. write (staging folder, then move in)
         out.mkdir(parents=True, exist_ok=True)
+        umask = os.umask(0)
+        os.umask(umask)
         staging = out / f".partial-{os.getpid()}"
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir()
@@ -891,6 +893,7 @@ def evaluate(
             atomic_write_bytes(staging / "table.md", _markdown(report).encode())
             atomic_write_bytes(staging / "table.csv", _csv(report_rows).encode())
             for f in sorted(staging.iterdir()):
+                os.chmod(f, 0o666 & ~umask)  # temp-file writers create 0600 files
                 os.replace(f, out / f.name)
         finally:
             shutil.rmtree(staging, ignore_errors=True)

@@ -372,26 +372,36 @@ def _downsample_curve(curve: np.ndarray, points: int = 600) -> tuple[np.ndarray,
     return f[i], curve[i]
 
 
+def _colours(n: int) -> list:
+    import matplotlib
+
+    cmap = matplotlib.colormaps["tab10" if n <= 10 else "tab20"]
+    return [cmap(i % cmap.N) for i in range(n)]
+
+
 def plot_rejection_curves(methods: Mapping[str, Mapping[str, np.ndarray]], path: str | Path) -> Path:
     """``methods[name] = {"minADE": err, "wADE": err, "uncertainty": u}``. One panel per error; each
-    method solid, its random reference dotted and its oracle dashed in the same colour (drawn once
-    per distinct error vector: rows sharing predictions share references)."""
+    method solid; random reference dotted and oracle dashed, thin, in the colour of the first row
+    of each group of rows with (nearly, mean within 2 %) the same errors: rows built on one model
+    share references. Legends sit below the panels."""
     from model.metrics import r_auc, rejection_curve
 
     plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    n = len(methods)
+    colours = _colours(n)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.2 + 0.22 * ((n + 3) // 2)))
     for ax, key in zip(axes, ("minADE", "wADE")):
-        drawn: list[np.ndarray] = []  # references drawn once per distinct error vector
+        drawn: list[float] = []  # mean errors whose references are drawn
         for i, (name, d) in enumerate(methods.items()):
-            col = colours[i % len(colours)]
+            col = colours[i]
             err, u = np.asarray(d[key], np.float64), np.asarray(d["uncertainty"], np.float64)
             f, c = _downsample_curve(rejection_curve(err, u))
             ax.plot(f, c, color=col, lw=1.8, label=f"{name} (R-AUC {r_auc(err, u):.3f})", zorder=3)
-            if any(e.shape == err.shape and np.array_equal(e, err) for e in drawn):
+            me = float(err.mean())
+            if any(abs(me - m) <= 0.02 * max(abs(m), 1e-9) for m in drawn):
                 continue
-            drawn.append(err)
-            ax.plot([0, 1], [0, err.mean()], color=col, lw=0.9, ls=":", zorder=2)
+            drawn.append(me)
+            ax.plot([0, 1], [0, me], color=col, lw=0.9, ls=":", zorder=2)
             f, c = _downsample_curve(rejection_curve(err, err))
             ax.plot(f, c, color=col, lw=0.9, ls="--", zorder=2)
         ax.plot([], [], color="grey", ls=":", label="random (same errors)")
@@ -402,7 +412,7 @@ def plot_rejection_curves(methods: Mapping[str, Mapping[str, np.ndarray]], path:
         ax.set_xlim(0, 1)
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper left")
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, frameon=False)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
@@ -422,12 +432,12 @@ def plot_reliability(
     fig, (ax, axh) = plt.subplots(
         2, 1, figsize=(6.5, 7.5), gridspec_kw={"height_ratios": [3, 1.2]}, sharex=True
     )
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colours = _colours(len(methods))
     ax.plot([0, 1], [0, 1], color="grey", ls="--", lw=1, label="perfect calibration")
     edges = np.linspace(0, 1, bins + 1)
     centres = (edges[:-1] + edges[1:]) / 2
     for i, (name, d) in enumerate(methods.items()):
-        col = colours[i % len(colours)]
+        col = colours[i]
         rb = reliability_bins(d["confidence"], d["correct"], bins)
         ok = rb["count"] > 0
         ece = expected_calibration_error(d["confidence"], d["correct"], bins)

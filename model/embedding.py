@@ -43,7 +43,21 @@ def init_weights(m: nn.Module) -> None:
         nn.init.normal_(m.weight, mean=0.0, std=0.02)
 
 
-_MKLDNN_LINEAR = bool(getattr(torch.backends, "mkldnn", None) and torch.backends.mkldnn.is_available())
+def _mkldnn_linear_works() -> bool:
+    """oneDNN's fused linear is a private PyTorch op: use it only if it exists and is correct."""
+    try:
+        if not torch.backends.mkldnn.is_available():
+            return False
+        x, w, b = torch.randn(3, 5), torch.randn(4, 5), torch.randn(4)
+        y = torch.ops.mkldnn._linear_pointwise(x, w, b, "relu", [], "")
+        z = torch.ops.mkldnn._linear_pointwise.binary(x, y, w, b, "add")
+        ref = F.relu(F.linear(x, w, b))
+        return bool(torch.allclose(y, ref, atol=1e-5) and torch.allclose(z, F.linear(x, w, b) + ref, atol=1e-5))
+    except Exception:  # noqa: BLE001 - any failure means: fall back to F.linear
+        return False
+
+
+_MKLDNN_LINEAR = _mkldnn_linear_works()
 
 
 def linear(

@@ -15,10 +15,24 @@ with k-means:
   step-averaging as the evidential ``U_traj``), and per agent ``u_agent = sum_k p_k var_k``.
 
 k-means is batched over agents in torch (one set of Lloyd iterations for all agents at once) with
-a deterministic farthest-point initialisation: the first centre is the highest-probability
-candidate, every further centre the candidate farthest (squared L2 over the whole trajectory) from
-the centres chosen so far. Empty clusters keep their previous centre and get share 0 (with the
-farthest-point init this only happens when an agent has fewer than K distinct candidates).
+several deterministic starts, keeping per agent the one with the lowest k-means objective:
+
+* each source's own K modes (when every source gives K modes): the modes of one pass / member are
+  distinct by construction, and the other sources' candidates gather around them;
+* farthest-point: the first centre is the highest-probability candidate, every further centre the
+  candidate farthest (squared L2 over the whole trajectory) from the centres chosen so far.
+
+Farthest-point alone seeds clusters on outlying (usually low-probability) modes and often ends in
+a poor local minimum that averages the plausible modes together: on a 5-member ensemble of small
+evidential models (synthetic corpus, 128 scenes) it gave minADE 1.36 m against 1.08-1.15 m for the
+members, the multi-start 1.13 m. Empty clusters keep their previous centre and get share 0 (this
+only happens when an agent has fewer than K distinct candidates).
+
+Speed: every agent's candidates are centred on their mean (so float32 distances through the
+``|x|^2 - 2 x.c + |c|^2`` expansion stay accurate), all starts of an agent share one batched
+matmul per Lloyd iteration, and agents whose assignments stopped changing leave the iteration. On
+one CPU thread this clusters 30 candidates of 2,000 agents in about 0.4 s (a few ms per scene,
+against ~100 ms per scene for the five forward passes it follows).
 
 Everything is in each agent's local frame, as ``DecoderOutput`` is; all models of an ensemble must
 share the horizon and the feature configuration (so the frames agree).
@@ -66,60 +80,107 @@ def _farthest_point_init(x: Tensor, w: Tensor, k: int) -> Tensor:
     """Indices ``[A, k]`` of initial centres: argmax weight first, then farthest points."""
     A = x.shape[0]
     rows = torch.arange(A, device=x.device)
+    xx = (x * x).sum(-1)  # [A, M]
+    gram = torch.bmm(x, x.transpose(1, 2))  # [A, M, M]
+    d2 = (xx.unsqueeze(2) + xx.unsqueeze(1) - 2.0 * gram).clamp(min=0.0)  # pairwise squared distances
     first = torch.argmax(w, dim=1)  # ties -> lowest index (deterministic)
     idx = [first]
-    d_min = ((x - x[rows, first].unsqueeze(1)) ** 2).sum(-1)  # [A, M]
+    d_min = d2[rows, first]  # [A, M]
     for _ in range(1, k):
         nxt = torch.argmax(d_min, dim=1)
         idx.append(nxt)
-        d_min = torch.minimum(d_min, ((x - x[rows, nxt].unsqueeze(1)) ** 2).sum(-1))
+        d_min = torch.minimum(d_min, d2[rows, nxt])
     return torch.stack(idx, dim=1)
 
 
+def _lloyd(x: Tensor, centres: Tensor, iters: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Batched Lloyd iterations of ``S`` independent starts per agent.
+
+    ``x [A, M, D]``, ``centres [A, S, k, D]`` -> (centres ``[A, S, k, D]``, assign ``[A, S, M]``,
+    squared distance of every point to its final centre ``[A, S, M]``). All starts of an agent
+    share one ``[M, D] x [D, S*k]`` matmul per iteration; agents whose assignments stopped changing
+    (in every start) drop out of the following iterations.
+    """
+    A, S, k, D = centres.shape
+    M = x.shape[1]
+    xx = (x * x).sum(-1, keepdim=True)  # [A, M, 1]
+
+    def sqdist(xa: Tensor, xxa: Tensor, c: Tensor) -> Tensor:  # |x - c|^2 = |x|^2 - 2 x.c + |c|^2
+        n = xa.shape[0]
+        cf = c.reshape(n, S * k, D)
+        d = xxa - 2.0 * torch.bmm(xa, cf.transpose(1, 2)) + (cf * cf).sum(-1).unsqueeze(1)
+        return d.view(n, M, S, k)
+
+    centres = centres.clone()
+    assign = torch.full((A, M, S), -1, dtype=torch.long, device=x.device)
+    active = torch.arange(A, device=x.device)
+    for _ in range(max(1, iters)):
+        xa, ca = x[active], centres[active]
+        n = xa.shape[0]
+        new_assign = torch.argmin(sqdist(xa, xx[active], ca), dim=3)  # [n, M, S]
+        onehot = torch.nn.functional.one_hot(new_assign, k).to(x.dtype)  # [n, M, S, k]
+        counts = onehot.sum(1)  # [n, S, k]
+        sums = torch.bmm(onehot.view(n, M, S * k).transpose(1, 2), xa).view(n, S, k, D)
+        centres[active] = torch.where(counts.unsqueeze(-1) > 0, sums / counts.clamp(min=1).unsqueeze(-1), ca)
+        changed = (new_assign != assign[active]).flatten(1).any(1)
+        assign[active] = new_assign
+        active = active[changed]
+        if active.numel() == 0:
+            break
+    dist = torch.gather(sqdist(x, xx, centres), 3, assign.unsqueeze(-1)).squeeze(-1).clamp(min=0.0)
+    return centres, assign.transpose(1, 2), dist.transpose(1, 2)
+
+
 def kmeans_trajectories(
-    candidates: Tensor, weights: Tensor | None, k: int, iters: int = 25
+    candidates: Tensor,
+    weights: Tensor | None,
+    k: int,
+    iters: int = 25,
+    init_sets: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Batched Lloyd k-means of every agent's candidate trajectories.
+    """Batched Lloyd k-means of every agent's candidate trajectories, several deterministic starts.
+
+    Starts: the farthest-point initialisation (see module doc) plus, when given, every row of
+    ``init_sets [I, k]`` (candidate indices used as initial centres, the same for all agents). All
+    starts run in one batched Lloyd pass; per agent the result with the lowest k-means objective
+    (sum of squared distances to the assigned centres) is kept, ties going to the earlier start
+    (``init_sets`` rows first, farthest-point last).
 
     Args:
         candidates: ``[A, M, T, 2]`` (M >= k).
-        weights: ``[A, M]`` candidate weights (used for the first centre only) or None.
+        weights: ``[A, M]`` candidate weights (pick the farthest-point start's first centre) or None.
         k: clusters per agent.
         iters: maximum Lloyd iterations (stops earlier once no assignment changes).
+        init_sets: optional ``[I, k]`` int64 extra starts.
     Returns:
         (centres ``[A, k, T, 2]``, assign ``[A, M]`` int64, counts ``[A, k]`` float).
     """
     A, M, T, C = candidates.shape
     if M < k:
         raise ValueError(f"need at least k={k} candidates per agent, got {M}")
-    x = candidates.reshape(A, M, T * C).to(torch.float64)
     if A == 0:
         return (
             candidates.new_zeros((0, k, T, C)),
             torch.zeros((0, M), dtype=torch.long),
             candidates.new_zeros((0, k)),
         )
-    w = weights if weights is not None else torch.zeros(A, M, dtype=x.dtype, device=x.device)
-    init = _farthest_point_init(x, w.to(x.dtype), k)
-    centres = torch.gather(x, 1, init.unsqueeze(-1).expand(A, k, T * C))
-    assign = None
-    xx = (x * x).sum(-1, keepdim=True)  # [A, M, 1]
-    for _ in range(max(1, iters)):
-        # |x - c|^2 = |x|^2 - 2 x.c + |c|^2 via one batched matmul (float64: no cancellation trouble)
-        d = (
-            xx - 2.0 * torch.bmm(x, centres.transpose(1, 2)) + (centres * centres).sum(-1).unsqueeze(1)
-        )  # [A, M, k]
-        new_assign = torch.argmin(d, dim=2)
-        onehot = torch.nn.functional.one_hot(new_assign, k).to(x.dtype)  # [A, M, k]
-        counts = onehot.sum(1)  # [A, k]
-        sums = torch.einsum("amk,amd->akd", onehot, x)
-        centres = torch.where(counts.unsqueeze(-1) > 0, sums / counts.clamp(min=1).unsqueeze(-1), centres)
-        if assign is not None and torch.equal(new_assign, assign):
-            assign = new_assign
-            break
-        assign = new_assign
-    onehot = torch.nn.functional.one_hot(assign, k).to(x.dtype)
-    counts = onehot.sum(1)
+    # centre every agent's candidates on their mean (small magnitudes: float32 distances via the
+    # |x|^2 - 2 x.c + |c|^2 expansion stay accurate), cluster, shift the centres back
+    dtype = torch.promote_types(candidates.dtype, torch.float32)
+    flat = candidates.reshape(A, M, T * C).to(dtype)
+    mean = flat.mean(1, keepdim=True)
+    x = flat - mean
+    w = weights if weights is not None else torch.zeros(A, M, dtype=dtype, device=x.device)
+    starts = [] if init_sets is None else [row.to(torch.long).expand(A, k) for row in init_sets]
+    starts.append(_farthest_point_init(x, w.to(dtype), k))
+    init = torch.stack(starts, 1)  # [A, S, k] candidate indices
+    n_start = init.shape[1]
+    centres0 = torch.gather(x, 1, init.reshape(A, n_start * k, 1).expand(-1, -1, T * C))
+    centres, assign, dist = _lloyd(x, centres0.view(A, n_start, k, T * C), iters)
+    best = torch.argmin(dist.sum(-1), dim=1)  # [A]; first minimum -> earlier start on ties
+    rows = torch.arange(A, device=x.device)
+    centres, assign = centres[rows, best] + mean, assign[rows, best]
+    counts = torch.nn.functional.one_hot(assign, k).to(dtype).sum(1)
     return centres.reshape(A, k, T, C).to(candidates.dtype), assign, counts.to(candidates.dtype)
 
 
@@ -131,7 +192,10 @@ def cluster_candidates(
     if share not in ("pi", "count"):
         raise ValueError(f"share must be 'pi' or 'count', got {share!r}")
     A, M, T, _ = candidates.shape
-    centres, assign, counts = kmeans_trajectories(candidates, cand_pi, k, iters=iters)
+    init_sets = None
+    if M == num_sources * k and num_sources > 1:  # every source's own k modes are a natural start
+        init_sets = torch.arange(M, device=candidates.device).view(num_sources, k)
+    centres, assign, counts = kmeans_trajectories(candidates, cand_pi, k, iters=iters, init_sets=init_sets)
     onehot = torch.nn.functional.one_hot(assign, k).to(candidates.dtype)  # [A, M, k]
     if share == "pi":
         pi = torch.einsum("amk,am->ak", onehot, cand_pi.to(candidates.dtype)) / float(num_sources)

@@ -150,3 +150,26 @@ def test_ensemble_of_identical_members_reproduces_the_single_model(tiny):
         torch.testing.assert_close(res.loc[a][perm], ref.loc[a], rtol=1e-5, atol=1e-5)
         torch.testing.assert_close(res.pi[a][perm], ref.pi[a], rtol=1e-5, atol=1e-6)
     assert float(res.u_agent.abs().max()) < 1e-6  # identical members: no spread
+
+
+def test_multi_start_never_worse_than_farthest_point_and_often_better():
+    # 5 "members" x 3 modes: two plausible manoeuvres around (0, 0) and (0, 8) per step plus one
+    # low-probability junk mode far away, different for every member (farthest-point seeds on junk)
+    g = torch.Generator().manual_seed(0)
+    A, N, K, T = 60, 5, 3, 4
+    t = torch.arange(1, T + 1, dtype=torch.float64)[:, None]
+    good = torch.stack([t * torch.tensor([1.0, 0.0]), t * torch.tensor([1.0, 2.0])])  # [2, T, 2]
+    cand = torch.empty(A, N, K, T, 2, dtype=torch.float64)
+    cand[:, :, :2] = good + 0.3 * torch.randn(A, N, 2, T, 2, generator=g, dtype=torch.float64)
+    cand[:, :, 2] = 15 * torch.randn(A, N, 1, 2, generator=g, dtype=torch.float64) * t
+    pi = torch.tensor([0.45, 0.45, 0.1], dtype=torch.float64).expand(A, N, K).reshape(A, N * K)
+    cand = cand.reshape(A, N * K, T, 2)
+
+    def inertia(centres, assign):
+        c = torch.gather(centres, 1, assign[:, :, None, None].expand(-1, -1, T, 2))
+        return ((cand - c) ** 2).sum((-1, -2)).sum(1)
+
+    fp = inertia(*kmeans_trajectories(cand, pi, K)[:2])
+    multi = inertia(*kmeans_trajectories(cand, pi, K, init_sets=torch.arange(N * K).view(N, K))[:2])
+    assert (multi <= fp + 1e-9).all()
+    assert (multi < fp - 1e-6).sum() >= 5
