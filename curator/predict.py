@@ -44,6 +44,45 @@ def check_horizon(lm: LoadedModel, scn: Scenario, where=None) -> None:
                         f"{scn.scenario_id} has {scn.num_observed}+{scn.num_future}")
 
 
+def _prefetch(it: Iterator, depth: int = 2) -> Iterator:
+    """Run ``it`` (shard reading + feature building, numpy) in a background thread, ``depth`` items
+    ahead, so it overlaps with the model's forward pass. Exceptions surface in the caller."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done = object()
+    stop = threading.Event()
+
+    def work() -> None:
+        try:
+            for item in it:
+                if stop.is_set():
+                    return
+                q.put((True, item))
+            q.put((True, done))
+        except BaseException as exc:  # re-raised in the consumer
+            q.put((False, exc))
+
+    t = threading.Thread(target=work, daemon=True, name="curator-prefetch")
+    t.start()
+    try:
+        while True:
+            ok, item = q.get()
+            if not ok:
+                raise item
+            if item is done:
+                return
+            yield item
+    finally:
+        stop.set()
+        while t.is_alive():  # unblock a producer waiting on a full queue
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                t.join(0.05)
+
+
 @torch.no_grad()
 def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: int = 32,
                    include_modes: bool = True, scored_only: bool = False,
@@ -55,11 +94,13 @@ def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: i
     """
     model = lm.model
     k = lm.model_config.num_modes
-    for chunk in _chunks(scenarios, batch_size):
+
+    def prepare(chunk: list[Scenario]):
         for s in chunk:
             check_horizon(lm, s)
-        feats = [build_features(s, lm.feature_config) for s in chunk]
-        b = collate(feats)
+        return chunk, collate([build_features(s, lm.feature_config) for s in chunk])
+
+    for chunk, b in _prefetch(map(prepare, _chunks(scenarios, batch_size))):
         local_embed, global_embed = model.encode(b)
         out = model.decode(b, local_embed, global_embed)
         unc = compute_uncertainty(out)
