@@ -186,6 +186,30 @@ def predict(
 
 
 @app.command()
+def evaluate(
+    data: Path = typer.Option(..., "--data", help="Test corpus."),
+    model: list[Path] = typer.Option(..., "--model", help="Checkpoint or ensemble run dir (repeatable; one row each)."),
+    baselines: str = typer.Option("", "--baselines", help="Comma list: mc-dropout, ensemble, error-regression."),
+    train_data: Optional[Path] = typer.Option(None, "--train-data", help="Corpus to fit Error Regression on."),
+    out: Path = typer.Option(..., "--out", help="Report folder (metrics.json, table.md, table.csv, PNGs)."),
+    mc_passes: int = typer.Option(5, "--mc-passes"),
+    error_target: str = typer.Option("minADE", "--error-target", help="Error Regression target: minADE or wADE."),
+    seed: int = typer.Option(0, "--seed"),
+    batch_size: int = typer.Option(32, "--batch-size"),
+) -> None:
+    """The paper's table: every model (and baseline) is a row; writes the report folder."""
+    from curator.evaluate import evaluate as run_evaluate
+
+    res = run_evaluate(data, list(model), baselines, train_data, out, mc_passes=mc_passes, error_target=error_target,
+                       seed=seed, batch_size=batch_size, progress=True)
+    table = Path(out) / "table.md"
+    if table.exists():
+        typer.echo(table.read_text())
+    else:
+        _print_json(res)
+
+
+@app.command()
 def score(
     model: Optional[Path] = typer.Option(None, "--model", help="Checkpoint to score with."),
     shards: Optional[list[int]] = typer.Option(None, "--shards", help="Shard ids (default: every registered shard)."),

@@ -21,9 +21,10 @@ def last_json(stdout: str) -> dict:
     return json.loads(stdout[stdout.index("{"):])
 
 
-@pytest.mark.parametrize("sub", ["", "generate", "ingest", "inspect", "demo"])
+@pytest.mark.parametrize("sub", ["", "generate", "ingest", "inspect", "demo", "train", "predict", "evaluate", "score",
+                                 "select", "report", "shards", "shards add", "shards list"])
 def test_help_on_every_subcommand(sub):
-    proc = run(*([sub] if sub else []), "--help")
+    proc = run(*sub.split(), "--help")
     assert "Usage" in proc.stdout
 
 

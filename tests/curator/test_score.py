@@ -127,3 +127,19 @@ def test_cli_shards_score_select_report(setup, tmp_path):
     p = run("train", "--data", d / "corpus", "--head", "evidential", "--out", tmp_path / "r2", "--epochs", 1,
             "--embed-dim", 16, "--subset", tmp_path / "uncertainty.parquet")
     assert json.loads(p.stdout)["num_train"] + json.loads(p.stdout)["num_val"] == 9
+
+
+def test_cli_evaluate_writes_the_table(setup, tmp_path):
+    d, model = setup
+    p = subprocess.run([sys.executable, "-m", "curator.cli", "evaluate", "--data", str(d / "corpus"), "--model",
+                        str(model), "--baselines", "mc-dropout", "--out", str(tmp_path / "rep")],
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert "MC Dropout" in p.stdout and "minADE" in p.stdout
+    m = json.loads((tmp_path / "rep" / "metrics.json").read_text())
+    assert len(m["rows"] if "rows" in m else m) >= 2
+    assert (tmp_path / "rep" / "table.csv").exists()
+    bad = subprocess.run([sys.executable, "-m", "curator.cli", "evaluate", "--data", str(d / "corpus"), "--model",
+                          str(model), "--baselines", "ensemble", "--out", str(tmp_path / "rep2")],
+                         capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "ensemble" in bad.stderr
