@@ -36,6 +36,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
+from model.embedding import init_weights  # noqa: E402  (one HiVT initialisation for the whole model)
+
 HEADS = ("laplace", "evidential-reg", "evidential")
 
 
@@ -82,18 +84,6 @@ class DecoderOutput:
     @property
     def num_modes(self) -> int:
         return self.loc.shape[1]
-
-
-def init_weights(m: nn.Module) -> None:
-    """HiVT's initialisation for the layers used here: Xavier-uniform Linear weights, zero bias,
-    LayerNorm weight 1 / bias 0."""
-    if isinstance(m, nn.Linear):
-        nn.init.xavier_uniform_(m.weight)
-        if m.bias is not None:
-            nn.init.zeros_(m.bias)
-    elif isinstance(m, nn.LayerNorm):
-        nn.init.ones_(m.weight)
-        nn.init.zeros_(m.bias)
 
 
 def _mlp2(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:

@@ -11,14 +11,6 @@ from model.losses import TrajectoryLoss, mode_l2
 A, D, K, T = 7, 32, 6, 12
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """These tensors are tiny: intra-op threading only adds overhead, and on a busy 2-core machine
-    OpenMP contention made the learning check ~50x slower. Restore the setting afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _inputs(scale=1.0, seed=0):

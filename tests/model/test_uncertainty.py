@@ -11,14 +11,6 @@ from model.decoder import DecoderOutput, MultiModalDecoder
 from model.uncertainty import compute_uncertainty, nig_uncertainty, normalized_entropy
 
 
-@pytest.fixture(autouse=True)
-def _single_thread():
-    """These tensors are tiny: intra-op threading only adds overhead, and on a busy 2-core machine
-    OpenMP contention made the learning check ~50x slower. Restore the setting afterwards."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def d(x):
