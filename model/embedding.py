@@ -52,7 +52,9 @@ def _mkldnn_linear_works() -> bool:
         y = torch.ops.mkldnn._linear_pointwise(x, w, b, "relu", [], "")
         z = torch.ops.mkldnn._linear_pointwise.binary(x, y, w, b, "add")
         ref = F.relu(F.linear(x, w, b))
-        return bool(torch.allclose(y, ref, atol=1e-5) and torch.allclose(z, F.linear(x, w, b) + ref, atol=1e-5))
+        return bool(
+            torch.allclose(y, ref, atol=1e-5) and torch.allclose(z, F.linear(x, w, b) + ref, atol=1e-5)
+        )
     except Exception:  # noqa: BLE001 - any failure means: fall back to F.linear
         return False
 
