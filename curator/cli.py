@@ -154,12 +154,13 @@ def train(
     lambda3: Optional[float] = typer.Option(None, "--lambda3", help="Dirichlet KL weight."),
 ) -> None:
     """Train a predictor; prints the run summary as JSON."""
-    from curator.train import LossConfig, TrainConfig, read_subset, train as run_train, train_ensemble
+    from curator.select import read_subset_ids
+    from curator.train import LossConfig, TrainConfig, train as run_train, train_ensemble
 
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, patience=patience)
     loss_kw = {k: v for k, v in (("lambda1", lambda1), ("lambda3", lambda3)) if v is not None}
     kw = dict(head=head, config=cfg, model_overrides={"embed_dim": embed_dim, "num_modes": modes},
-              loss_config=LossConfig(**loss_kw), init=init, subset=read_subset(subset) if subset else None,
+              loss_config=LossConfig(**loss_kw), init=init, subset=read_subset_ids(subset) if subset else None,
               val=val or None)
     data_arg = data[0] if len(data) == 1 else data
     if ensemble > 0:

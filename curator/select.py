@@ -52,7 +52,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from storage.errors import CorruptFileError, EmptyInputError, NotFoundError, SchemaError, ValueRangeError
+from storage.errors import CorruptFileError, DataError, EmptyInputError, NotFoundError, SchemaError, ValueRangeError
 from storage.scores import ScoreFilters, ScoreStore
 from storage.shards import atomic_write_bytes
 
@@ -234,15 +234,32 @@ class Manifest:
 
 
 def read_subset_ids(path: str | Path) -> list[str]:
-    """Scenario ids of a ``write_parquet_ids`` file (or a manifest JSON)."""
+    """Scenario ids for ``train --subset``: a ``write_parquet_ids`` file, a manifest JSON (hash
+    checked), a JSON list (or an object with ``selected_ids`` / ``ids`` / ``scenario_ids``), or text
+    with one id per line."""
     path = Path(path)
+    if not path.exists():
+        raise DataError(path, "subset file does not exist")
+    if path.suffix == ".parquet":
+        try:
+            t = pq.read_table(path, columns=["scenario_id"])
+        except (pa.ArrowException, OSError) as e:
+            raise CorruptFileError(path, f"not a subset file with a scenario_id column ({e})") from None
+        return [str(x) for x in t.column("scenario_id").to_pylist()]
+    text = path.read_text()
     if path.suffix == ".json":
-        return Manifest.read_json(path).scenario_ids
-    try:
-        t = pq.read_table(path, columns=["scenario_id"])
-    except (pa.ArrowException, OSError) as e:
-        raise CorruptFileError(path, f"not a subset file with a scenario_id column ({e})") from None
-    return t.column("scenario_id").to_pylist()
+        try:
+            obj = json.loads(text)
+        except ValueError as exc:
+            raise DataError(path, f"subset JSON does not parse ({exc})") from None
+        if isinstance(obj, dict) and "content_sha256" in obj:
+            return Manifest.read_json(path).scenario_ids
+        if isinstance(obj, dict):
+            obj = obj.get("selected_ids", obj.get("ids", obj.get("scenario_ids")))
+        if not isinstance(obj, list):
+            raise SchemaError(path, "expected a list of scenario ids (or an object with selected_ids)")
+        return [str(x) for x in obj]
+    return [line.strip() for line in text.splitlines() if line.strip()]
 
 
 # --------------------------------------------------------------------------------------------

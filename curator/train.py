@@ -9,7 +9,6 @@ and ``history.json`` (human-readable).
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import random
 import sys
@@ -19,7 +18,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 import torch
 from torch import nn
 
@@ -29,7 +27,7 @@ from model.features import Batch, FeatureConfig, SceneFeatures, build_features, 
 from model.hivt import HiVT, ModelConfig
 from model.losses import LossConfig, TrajectoryLoss
 from model.metrics import agent_metrics
-from storage.errors import DataError, EmptyInputError, SchemaError
+from storage.errors import DataError, EmptyInputError
 from storage.shards import atomic_write_json, iter_corpus
 
 
@@ -68,31 +66,6 @@ class TrainResult:
 # ---------------------------------------------------------------------------------------------
 # data
 # ---------------------------------------------------------------------------------------------
-def read_subset(path: Path) -> list[str]:
-    """Scenario ids from a Parquet id list (``scenario_id`` column), a JSON list / manifest, or text."""
-    path = Path(path)
-    if not path.exists():
-        raise DataError(path, "subset file does not exist")
-    if path.suffix == ".parquet":
-        try:
-            t = pq.read_table(path, columns=["scenario_id"])
-        except Exception as exc:
-            raise SchemaError(path, f"expected a Parquet file with a scenario_id column ({exc})", "scenario_id")
-        return [str(x) for x in t.column("scenario_id").to_pylist()]
-    text = path.read_text()
-    if path.suffix == ".json":
-        try:
-            obj = json.loads(text)
-        except ValueError as exc:
-            raise DataError(path, f"subset JSON does not parse ({exc})") from None
-        if isinstance(obj, dict):
-            obj = obj.get("selected_ids", obj.get("ids", obj.get("scenario_ids")))
-        if not isinstance(obj, list):
-            raise SchemaError(path, "expected a list of scenario ids (or an object with selected_ids)")
-        return [str(x) for x in obj]
-    return [line.strip() for line in text.splitlines() if line.strip()]
-
-
 def load_scene_features(data: Path | Iterable[Path], cfg: FeatureConfig, ids: set[str] | None = None,
                         progress: bool = False) -> list[SceneFeatures]:
     """Build features for every scenario of one or more corpora (optionally only ``ids``)."""
@@ -425,5 +398,5 @@ def train_ensemble(n: int, data, out: Path, head: str = "evidential", config: Tr
                        parameters=sum(r.parameters for r in results), members=members)
 
 
-__all__ = ["TrainConfig", "TrainResult", "train", "train_ensemble", "read_subset", "load_model",
+__all__ = ["TrainConfig", "TrainResult", "train", "train_ensemble", "load_model",
            "load_scene_features", "evaluate_features"]

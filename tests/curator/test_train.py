@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from curator.train import TrainConfig, evaluate_features, load_scene_features, read_subset, train
+from curator.select import read_subset_ids
+from curator.train import TrainConfig, evaluate_features, load_scene_features, train
 from model.checkpoint import load_model
 from model.features import FeatureConfig, build_features, collate
 from storage.shards import write_corpus
@@ -134,7 +135,7 @@ def test_warm_start_and_subset(tmp_path, small_corpus):
                  model_overrides={"embed_dim": 32}, progress=False)
     ids = [f"test-{i:05d}" for i in range(0, 24, 2)]
     (tmp_path / "ids.txt").write_text("\n".join(ids))
-    assert read_subset(tmp_path / "ids.txt") == ids
+    assert read_subset_ids(tmp_path / "ids.txt") == ids
     res = train(small_corpus, tmp_path / "warm", head="evidential", config=TrainConfig(epochs=1, **FAST),
                 init=base.model_path, subset=ids, progress=False)
     assert res.num_train + res.num_val == 12
