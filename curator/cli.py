@@ -284,6 +284,93 @@ def demo(
     run_demo(out, scenarios=scenarios, seed=seed)
 
 
+# -- service: the API server, job workers, API keys ------------------------------------------------
+# The CLI is the composition root: these commands import jobs/ and api/ lazily; nothing else in
+# curator/ does (imports flow api -> jobs -> curator).
+@app.command()
+def serve(
+    host: str = typer.Option("127.0.0.1", "--host", help="Bind address (loopback by default)."),
+    port: int = typer.Option(8000, "--port"),
+    workers: int = typer.Option(1, "--workers", help="Embedded job-worker threads (0: run `curator worker` "
+                                                     "processes instead)."),
+    log_level: str = typer.Option("info", "--log-level"),
+) -> None:
+    """Run the REST API (uvicorn) with an embedded job worker, on the catalogue of CURATOR_CATALOGUE."""
+    import uvicorn
+
+    from api.app import create_app
+    from curator.settings import catalogue_url, data_roots, runs_root, scores_root
+
+    application = create_app(catalogue_url=catalogue_url(), scores_root=scores_root(), data_roots=data_roots(),
+                             runs_root=runs_root(), workers=workers)
+    uvicorn.run(application, host=host, port=port, log_level=log_level)
+
+
+@app.command()
+def worker(
+    concurrency: int = typer.Option(1, "--concurrency", help="Jobs run at once by this process."),
+    poll: float = typer.Option(0.5, "--poll", help="Seconds between queue polls when idle."),
+) -> None:
+    """Run queued jobs (train, score, retrain, evaluate, experiments) until interrupted."""
+    import logging
+    import signal
+
+    from curator.settings import catalogue_url, data_roots, runs_root, scores_root
+    from jobs.worker import Worker
+    from storage.catalogue import Catalogue
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cat = Catalogue(catalogue_url(), data_roots=data_roots())
+    w = Worker(cat, scores_root(), runs_root(), concurrency=concurrency, poll_s=poll)
+    signal.signal(signal.SIGTERM, lambda *_: w._stop.set())
+    typer.echo(f"worker {w.id} on {cat!r}", err=True)
+    try:
+        w.run_forever()
+    finally:
+        cat.close()
+
+
+keys_app = typer.Typer(help="Manage API keys (stored hashed; the secret is printed once).", no_args_is_help=True)
+app.add_typer(keys_app, name="keys")
+
+
+@keys_app.command("create")
+def keys_create(
+    scope: str = typer.Option(..., "--scope", help="read | write | admin"),
+    name: str = typer.Option("", "--name", help="Who or what the key is for."),
+) -> None:
+    """Create a key and print it (the only time it is shown)."""
+    from curator.settings import catalogue_url
+    from storage.catalogue import Catalogue
+    from storage.keys import create_key
+
+    with Catalogue(catalogue_url()) as cat:
+        rec, key = create_key(cat, scope, name)
+    _print_json({**rec.to_dict(), "key": key})
+
+
+@keys_app.command("list")
+def keys_list(all_keys: bool = typer.Option(False, "--all", help="Include revoked keys.")) -> None:
+    """List keys (ids, names, scopes, prefixes; never the secrets)."""
+    from curator.settings import catalogue_url
+    from storage.catalogue import Catalogue
+    from storage.keys import list_keys
+
+    with Catalogue(catalogue_url()) as cat:
+        _print_json([k.to_dict() for k in list_keys(cat, include_revoked=all_keys)])
+
+
+@keys_app.command("revoke")
+def keys_revoke(key_id: int = typer.Argument(..., help="The key's id (from `keys list`).")) -> None:
+    """Revoke a key; requests with it get 401 from then on."""
+    from curator.settings import catalogue_url
+    from storage.catalogue import Catalogue
+    from storage.keys import revoke_key
+
+    with Catalogue(catalogue_url()) as cat:
+        _print_json(revoke_key(cat, key_id).to_dict())
+
+
 def main() -> None:
     try:
         app()

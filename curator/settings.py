@@ -3,6 +3,7 @@
 - ``CURATOR_CATALOGUE``: SQLAlchemy URL of the catalogue (default ``sqlite:///./curator.db``)
 - ``CURATOR_SCORES``: root directory of the score store (default ``./scores``)
 - ``CURATOR_DATA_ROOTS``: ``:``-separated directories shards may be registered from (default: any)
+- ``CURATOR_RUNS``: root of job working directories (default ``./runs``)
 """
 
 from __future__ import annotations
@@ -26,3 +27,8 @@ def data_roots(roots: list[str] | None = None) -> list[Path] | None:
         return [Path(r) for r in roots]
     env = os.environ.get("CURATOR_DATA_ROOTS")
     return [Path(r) for r in env.split(os.pathsep) if r] if env else None
+
+
+def runs_root(root: str | Path | None = None) -> Path:
+    """Where jobs keep their working directories (training runs, reports): ``$CURATOR_RUNS`` or ./runs."""
+    return Path(root or os.environ.get("CURATOR_RUNS") or "runs")

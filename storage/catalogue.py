@@ -184,8 +184,15 @@ class JobORM(Base):
     started_at: Mapped[datetime | None] = mapped_column(TS)
     finished_at: Mapped[datetime | None] = mapped_column(TS)
     heartbeat_at: Mapped[datetime | None] = mapped_column(TS)
+    max_attempts: Mapped[int] = mapped_column(sa.Integer, nullable=False, default=3, server_default="3")
+    cancel_requested: Mapped[bool] = mapped_column(sa.Boolean, nullable=False, default=False,
+                                                   server_default=sa.false())
+    worker_id: Mapped[str | None] = mapped_column(sa.String(255))  # holder of the lease while running
+    error: Mapped[str | None] = mapped_column(sa.Text)
+    request_hash: Mapped[str | None] = mapped_column(sa.String(64))  # payload digest, for idempotent submit
+    checkpoint: Mapped[dict | None] = mapped_column(Json)  # what a re-queued attempt resumes from
     __table_args__ = (sa.CheckConstraint(f"status IN {JOB_STATUSES}", name="ck_jobs_status"),
-                      sa.Index("ix_jobs_status", "status"))
+                      sa.Index("ix_jobs_status", "status"), sa.Index("ix_jobs_status_id", "status", "id"))
 
 
 class ApiKeyORM(Base):
@@ -196,6 +203,27 @@ class ApiKeyORM(Base):
     scope: Mapped[str] = mapped_column(sa.String(255), nullable=False)
     created_at: Mapped[datetime] = mapped_column(TS, nullable=False)
     revoked_at: Mapped[datetime | None] = mapped_column(TS)
+    prefix: Mapped[str] = mapped_column(sa.String(32), nullable=False, default="", server_default="")
+    last_used_at: Mapped[datetime | None] = mapped_column(TS)
+
+
+class IdempotencyORM(Base):
+    """One ``Idempotency-Key`` per principal (API key): the request digest and the stored response.
+
+    ``status_code`` is NULL while the first request is still being handled."""
+    __tablename__ = "idempotency_keys"
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    principal: Mapped[str] = mapped_column(sa.String(64), nullable=False)
+    key: Mapped[str] = mapped_column(sa.String(255), nullable=False)
+    method: Mapped[str] = mapped_column(sa.String(16), nullable=False)
+    path: Mapped[str] = mapped_column(sa.Text, nullable=False)
+    request_hash: Mapped[str] = mapped_column(sa.String(64), nullable=False)
+    status_code: Mapped[int | None] = mapped_column(sa.Integer)
+    response_body: Mapped[bytes | None] = mapped_column(sa.LargeBinary)
+    response_headers: Mapped[dict | None] = mapped_column(Json)
+    created_at: Mapped[datetime] = mapped_column(TS, nullable=False)
+    completed_at: Mapped[datetime | None] = mapped_column(TS)
+    __table_args__ = (sa.UniqueConstraint("principal", "key", name="uq_idempotency_principal_key"),)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1016,7 +1044,8 @@ class Catalogue:
 
     # -- health --------------------------------------------------------------------------------
     def counts(self) -> dict[str, int]:
-        tables = [ShardORM, ModelORM, ScoringRunORM, RunShardORM, SelectionORM, JobORM, ApiKeyORM]
+        tables = [ShardORM, ModelORM, ScoringRunORM, RunShardORM, SelectionORM, JobORM, ApiKeyORM,
+                  IdempotencyORM]
 
         def fn(s: Session) -> dict[str, int]:
             return {t.__tablename__: int(s.scalar(sa.select(sa.func.count()).select_from(t))) for t in tables}

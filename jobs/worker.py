@@ -1,0 +1,218 @@
+"""The job worker: claims jobs from the catalogue queue and runs their handlers.
+
+``Worker(...).start()`` runs ``concurrency`` threads in this process (what ``curator serve`` embeds);
+``curator worker`` runs the same class in the foreground of its own process. Threads are enough: the
+heavy lifting is torch / Arrow / DuckDB, which release the GIL, and the default concurrency is 1 on a
+2-core box (one training job saturates it). Run more ``curator worker`` processes to scale out.
+
+Each running job has a heartbeat thread renewing its lease every ``lease_s / 4`` seconds, so a long
+epoch never looks like a dead worker; a handler reports progress and checks for cancellation through
+its :class:`JobContext` at batch/epoch boundaries.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import threading
+import traceback
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from curator.score import Cancelled
+from jobs.queue import DEFAULT_LEASE_S, JobQueue, JobRecord, LeaseLost
+from storage.catalogue import Catalogue
+from storage.errors import DataError
+
+log = logging.getLogger("curator.jobs")
+
+
+@dataclass
+class JobContext:
+    """What a handler sees of the queue: progress, log lines, cancellation, its checkpoint."""
+
+    queue: JobQueue
+    job: JobRecord
+    worker_id: str
+    catalogue: Catalogue
+    scores_root: Path
+    runs_root: Path
+    _cancel: threading.Event = field(default_factory=threading.Event)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+    _pending_log: list[str] = field(default_factory=list)
+
+    @property
+    def job_id(self) -> int:
+        return self.job.id
+
+    @property
+    def checkpoint(self) -> dict:
+        return dict(self.job.checkpoint or {})
+
+    @property
+    def work_dir(self) -> Path:
+        """This job's own directory (stable across attempts, so a re-queued job resumes there)."""
+        d = self.runs_root / "jobs" / f"job-{self.job.id}"
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+    def log(self, line: str) -> None:
+        with self._lock:
+            self._pending_log.append(line.rstrip("\n") + "\n")
+        log.info("job %s: %s", self.job.id, line)
+
+    def _take_log(self) -> str | None:
+        with self._lock:
+            text, self._pending_log = "".join(self._pending_log), []
+        return text or None
+
+    def progress(self, fraction: float, message: str | None = None, checkpoint: dict | None = None) -> None:
+        """Record progress (0..1) and, optionally, resume state; notes a requested cancel."""
+        if checkpoint:
+            self.job = JobRecord(**{**self.job.to_dict(), "checkpoint": {**self.checkpoint, **checkpoint}})
+        if self.queue.heartbeat(self.job.id, self.worker_id, fraction, message, self._take_log(), checkpoint):
+            self._cancel.set()
+
+    def should_cancel(self) -> bool:
+        return self._cancel.is_set()
+
+    def check_cancel(self) -> None:
+        if self._cancel.is_set():
+            raise Cancelled(f"job {self.job.id} cancelled")
+
+
+Handler = Callable[[JobContext], dict]
+
+
+class Worker:
+    """Polls the queue and runs jobs in ``concurrency`` threads until :meth:`stop`."""
+
+    def __init__(self, catalogue: Catalogue, scores_root: Path, runs_root: Path, concurrency: int = 1,
+                 poll_s: float = 0.5, lease_s: float = DEFAULT_LEASE_S, worker_id: str | None = None,
+                 handlers: dict[str, Handler] | None = None):
+        from jobs.handlers import HANDLERS
+
+        self.cat = catalogue
+        self.queue = JobQueue(catalogue, lease_s)
+        self.scores_root, self.runs_root = Path(scores_root), Path(runs_root)
+        self.concurrency, self.poll_s, self.lease_s = int(concurrency), float(poll_s), float(lease_s)
+        self.id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.handlers = dict(handlers or HANDLERS)
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._running: dict[int, JobContext] = {}
+        self._lock = threading.Lock()
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> "Worker":
+        self.queue.requeue_expired()
+        for i in range(self.concurrency):
+            t = threading.Thread(target=self._loop, name=f"curator-worker-{i}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Ask running handlers to stop at their next boundary; re-queue what does not finish in time."""
+        self._stop.set()
+        with self._lock:
+            running = list(self._running.values())
+        for ctx in running:
+            ctx._cancel.set()
+        for t in self._threads:
+            t.join(timeout)
+
+    def run_forever(self) -> None:
+        self.start()
+        try:
+            while not self._stop.wait(1.0):
+                pass
+        finally:
+            self.stop()
+
+    @property
+    def running_jobs(self) -> list[int]:
+        with self._lock:
+            return sorted(self._running)
+
+    # -- the loop --------------------------------------------------------------------------------
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.queue.requeue_expired()
+                job = self.queue.claim(self.id, kinds=list(self.handlers))
+            except Exception:  # database briefly unavailable: keep polling
+                log.exception("worker %s: claim failed", self.id)
+                job = None
+            if job is None:
+                self._stop.wait(self.poll_s)
+                continue
+            self.run_job(job)
+
+    def run_job(self, job: JobRecord) -> JobRecord | None:
+        ctx = JobContext(self.queue, job, self.id, self.cat, self.scores_root, self.runs_root)
+        with self._lock:
+            self._running[job.id] = ctx
+        beat_stop = threading.Event()
+        beat = threading.Thread(target=self._heartbeat, args=(ctx, beat_stop), daemon=True,
+                                name=f"curator-heartbeat-{job.id}")
+        beat.start()
+        try:
+            ctx.log(f"attempt {job.attempts}/{job.max_attempts} on {self.id}")
+            ctx.progress(job.progress, f"running ({job.kind})")
+            result = self.handlers[job.kind](ctx)
+            return self._finish(ctx, "succeeded", result=result, message="done")
+        except Cancelled:
+            if self._stop.is_set() and not self._cancel_requested(job.id):
+                return self._release(ctx)  # shutting down, not a user cancel: resume later
+            return self._finish(ctx, "cancelled", message="cancelled")
+        except LeaseLost:
+            log.warning("worker %s lost job %s", self.id, job.id)
+            return None
+        except DataError as e:  # bad input: retrying cannot help
+            ctx.log(f"error: {e}")
+            return self._finish(ctx, "failed", error=str(e), message="failed")
+        except Exception as e:  # a bug or an environment failure: record it whole
+            ctx.log(traceback.format_exc(limit=8))
+            return self._finish(ctx, "failed", error=f"{type(e).__name__}: {e}", message="failed")
+        finally:
+            beat_stop.set()
+            beat.join(5)
+            with self._lock:
+                self._running.pop(job.id, None)
+
+    def _cancel_requested(self, job_id: int) -> bool:
+        try:
+            return self.queue.get(job_id).cancel_requested
+        except Exception:
+            return False
+
+    def _finish(self, ctx: JobContext, status: str, **kw) -> JobRecord | None:
+        try:
+            tail = ctx._take_log()
+            if tail:
+                self.queue.heartbeat(ctx.job_id, self.id, log=tail)
+            return self.queue.finish(ctx.job_id, self.id, status, **kw)
+        except LeaseLost:
+            return None
+
+    def _release(self, ctx: JobContext) -> JobRecord | None:
+        try:
+            return self.queue.release(ctx.job_id, self.id)
+        except LeaseLost:
+            return None
+
+    def _heartbeat(self, ctx: JobContext, stop: threading.Event) -> None:
+        every = max(self.lease_s / 4, 0.2)
+        while not stop.wait(every):
+            try:
+                if self.queue.heartbeat(ctx.job_id, self.id, log=ctx._take_log()):
+                    ctx._cancel.set()
+            except LeaseLost:
+                ctx._cancel.set()
+                return
+            except Exception:  # transient database error: the next beat retries
+                log.exception("heartbeat for job %s failed", ctx.job_id)
