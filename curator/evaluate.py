@@ -305,6 +305,26 @@ class _RowData:
     extra: dict = field(default_factory=dict)
 
 
+def _clustered_row(
+    name: str, method: str, spec: _Spec, res: dict, latent: np.ndarray | None, extra: dict
+) -> _RowData:
+    """A row from ``_run_clustered`` output (MC Dropout or Deep Ensemble: cluster variance as U)."""
+    return _RowData(
+        name=name,
+        method=method,
+        spec=spec,
+        loc=res["loc"],
+        pi=res["pi"],
+        u=res["u"],
+        seconds=res["seconds"],
+        parameters=spec.parameters,
+        uncertainty="cluster variance",
+        alt_u={"slot_variance": res["pass_var"]},
+        latent=latent,
+        extra=extra,
+    )
+
+
 @torch.no_grad()
 def _run_single(lm: LoadedModel, fs: _FeatureSet) -> dict:
     """Forward + uncertainty per batch (timed), latent features (timed separately)."""
@@ -739,6 +759,12 @@ def evaluate(
             if progress:
                 print(f"[evaluate {time.perf_counter() - t_start:7.1f}s] {msg}", file=sys.stderr, flush=True)
 
+        def add(row: _RowData, fs: _FeatureSet) -> None:
+            row.name = _unique(row.name, used)
+            rows.append(row)
+            fs_by_row[row.name] = fs
+            log(f"{row.name}: {row.seconds:.2f}s")
+
         for spec in specs:
             fs = fs_for(spec)
             if fs.y.shape[0] != n_eval:
@@ -748,45 +774,31 @@ def evaluate(
             if spec.kind == "single":
                 lm = spec.first
                 base = _run_single(lm, fs)
-                name = _unique(f"{lm.head} ({spec.label})", used)
-                rows.append(
+                add(
                     _RowData(
-                        name,
-                        "model",
-                        spec,
-                        base["loc"],
-                        base["pi"],
-                        base["u"],
-                        base["seconds"],
-                        spec.parameters,
-                        "u_agent",
-                        {"u_agent_prob": base["u_prob"]},
-                        base["latent"],
-                    )
+                        name=f"{lm.head} ({spec.label})",
+                        method="model",
+                        spec=spec,
+                        loc=base["loc"],
+                        pi=base["pi"],
+                        u=base["u"],
+                        seconds=base["seconds"],
+                        parameters=spec.parameters,
+                        uncertainty="u_agent",
+                        alt_u={"u_agent_prob": base["u_prob"]},
+                        latent=base["latent"],
+                    ),
+                    fs,
                 )
-                fs_by_row[name] = fs
-                log(f"{name}: {base['seconds']:.2f}s")
                 if "mc-dropout" in names:
                     res = _run_clustered(fs, spec.num_modes, mc_model=lm.model, passes=mc_passes, seed=seed)
-                    mname = _unique(f"MC Dropout N={mc_passes} ({spec.label})", used)
-                    rows.append(
-                        _RowData(
-                            mname,
-                            "mc-dropout",
-                            spec,
-                            res["loc"],
-                            res["pi"],
-                            res["u"],
-                            res["seconds"],
-                            spec.parameters,
-                            "cluster variance",
-                            {"slot_variance": res["pass_var"]},
-                            None,
-                            {"passes": mc_passes},
-                        )
+                    add(
+                        _clustered_row(
+                            f"MC Dropout N={mc_passes} ({spec.label})", "mc-dropout", spec, res,
+                            latent=None, extra={"passes": mc_passes},
+                        ),
+                        fs,
                     )
-                    fs_by_row[mname] = fs
-                    log(f"{mname}: {res['seconds']:.2f}s")
                 if "error-regression" in names:
                     tfs = None
                     if train_scenarios is not None:
@@ -795,47 +807,31 @@ def evaluate(
                             train_fsets[key] = _feature_set(train_scenarios, spec.feature_config, batch_size)
                         tfs = train_fsets[key]
                     pred, sec, n_mlp, info = _fit_error_regression(lm, base, fs, tfs, error_target, seed)
-                    ename = _unique(f"Error Regression {error_target} ({spec.label})", used)
-                    rows.append(
-                        _RowData(
-                            ename,
-                            "error-regression",
-                            spec,
-                            base["loc"],
-                            base["pi"],
-                            pred,
-                            base["seconds"] + sec,
-                            spec.parameters + n_mlp,
-                            f"predicted {error_target}",
-                            {},
-                            None,
-                            {**info, "mlp_parameters": n_mlp, "target": error_target},
-                        )
+                    add(
+                        _RowData(  # the model's predictions; only U (and the cost of the MLP) differ
+                            name=f"Error Regression {error_target} ({spec.label})",
+                            method="error-regression",
+                            spec=spec,
+                            loc=base["loc"],
+                            pi=base["pi"],
+                            u=pred,
+                            seconds=base["seconds"] + sec,
+                            parameters=spec.parameters + n_mlp,
+                            uncertainty=f"predicted {error_target}",
+                            extra={**info, "mlp_parameters": n_mlp, "target": error_target},
+                        ),
+                        fs,
                     )
-                    fs_by_row[ename] = fs
-                    log(f"{ename}: fitted")
             else:
                 members = [m.model for m in spec.members]
                 res = _run_clustered(fs, spec.num_modes, members=members)
-                ename = _unique(f"Deep Ensemble N={len(members)} {spec.head} ({spec.label})", used)
-                rows.append(
-                    _RowData(
-                        ename,
-                        "ensemble",
-                        spec,
-                        res["loc"],
-                        res["pi"],
-                        res["u"],
-                        res["seconds"],
-                        spec.parameters,
-                        "cluster variance",
-                        {"slot_variance": res["pass_var"]},
-                        res["latent"],
-                        {"members": [m.path for m in spec.members]},
-                    )
+                add(
+                    _clustered_row(
+                        f"Deep Ensemble N={len(members)} {spec.head} ({spec.label})", "ensemble", spec, res,
+                        latent=res["latent"], extra={"members": [m.path for m in spec.members]},
+                    ),
+                    fs,
                 )
-                fs_by_row[ename] = fs
-                log(f"{ename}: {res['seconds']:.2f}s")
 
         # -- 3. metrics
         report_rows = []
