@@ -1,0 +1,92 @@
+"""The REST API application factory (``curator serve`` runs it under uvicorn).
+
+``create_app(catalogue_url, scores_root, data_roots, runs_root, workers)`` builds the FastAPI app; its
+lifespan opens the catalogue (migrating it), the score store and the job queue, re-queues jobs whose
+worker died, and starts the embedded :class:`jobs.worker.Worker` with ``workers`` threads (0: none;
+run ``curator worker`` processes instead). Shutdown stops the worker (running jobs are handed back to
+the queue at their next batch/epoch boundary) and closes the stores.
+
+Layout: ``api/routers/*`` one router per resource, ``api/schemas.py`` the bodies, ``api/deps.py``
+state + auth, ``api/problems.py`` errors, ``api/idempotency.py`` and ``api/metrics.py`` middlewares.
+"""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+
+from api import problems
+from api.deps import AppState
+from api.idempotency import IdempotencyMiddleware
+from api.metrics import Metrics, MetricsMiddleware
+from api.routers import (evaluations, experiments, health, jobs, keys, models, scores, scoring, selections,
+                         shards, training)
+
+log = logging.getLogger("curator.api")
+
+DESCRIPTION = """Uncertainty-driven data curation over HTTP: register shards, train and score models,
+rank agents by uncertainty, select scenarios under a budget and retrain on them.
+
+* Every endpoint but `/healthz` needs `Authorization: Bearer <key>` (`curator keys create --scope
+  read|write|admin`): GETs need `read`, POSTs `write`, key management `admin`.
+* Long work (training, scoring, evaluation, experiments) runs as jobs: the POST answers `202` with
+  `Location: /v1/jobs/{id}`; poll the job for progress, its log tail and its result.
+* POSTs accept `Idempotency-Key`: a retry with the same body replays the first response; the same key
+  with another body is a `422`.
+* Errors are `application/problem+json` (RFC 9457).
+* Listings are cursor-paginated: pass `next_page_token` back as `page_token`.
+"""
+
+
+def create_app(catalogue_url: str | None = None, scores_root: str | Path | None = None,
+               data_roots: list[str | Path] | None = None, runs_root: str | Path | None = None,
+               workers: int = 1) -> FastAPI:
+    from curator import settings
+
+    url = settings.catalogue_url(catalogue_url)
+    sroot = Path(settings.scores_root(scores_root))
+    rroot = Path(settings.runs_root(runs_root))
+    roots = settings.data_roots([str(r) for r in data_roots] if data_roots else None)
+    roots = [Path(r).expanduser().resolve() for r in roots] if roots else None
+    n_workers = int(workers or 0)
+    metrics = Metrics(lambda: getattr(getattr(app.state, "curator", None), "queue", None))
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        from jobs.queue import JobQueue
+        from storage.catalogue import Catalogue
+        from storage.scores import ScoreStore
+
+        cat = Catalogue(url, data_roots=roots)
+        store = ScoreStore(sroot)
+        queue = JobQueue(cat)
+        state = AppState(catalogue=cat, store=store, queue=queue, scores_root=sroot, runs_root=rroot,
+                         data_roots=roots)
+        state.metrics = metrics
+        requeued = queue.requeue_expired()
+        if requeued:
+            log.warning("re-queued %d jobs of dead workers: %s", len(requeued), [j.id for j in requeued])
+        if n_workers > 0:
+            from jobs.worker import Worker
+
+            state.worker = Worker(cat, sroot, rroot, concurrency=n_workers).start()
+        app.state.curator = state
+        try:
+            yield
+        finally:
+            if state.worker is not None:
+                state.worker.stop()
+            store.close()
+            cat.close()
+
+    app = FastAPI(title="curator", version="1", description=DESCRIPTION, lifespan=lifespan,
+                  openapi_url="/openapi.json", docs_url="/docs", redoc_url="/redoc")
+    problems.install(app)
+    for r in (health, shards, models, scoring, scores, selections, training, evaluations, experiments, jobs, keys):
+        app.include_router(r.router)
+    app.add_middleware(IdempotencyMiddleware)
+    app.add_middleware(MetricsMiddleware, metrics=metrics)  # outermost: times everything, replays included
+    return app

@@ -1,0 +1,120 @@
+"""Dependencies shared by the routers: the application state (catalogue, score store, job queue) and
+API-key authentication.
+
+Auth: ``Authorization: Bearer <key>`` on every endpoint but ``/healthz``. A missing, malformed, unknown
+or revoked key is a 401 with ``WWW-Authenticate: Bearer``; a key whose scope is below the endpoint's
+(``read`` < ``write`` < ``admin``: GETs need read, POSTs write, key management admin) is a 403.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import Depends, Header, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from api.problems import Problem
+from jobs.queue import JobQueue
+from storage.catalogue import Catalogue
+from storage.keys import ApiKeyRecord, scope_allows, verify_key
+from storage.scores import ScoreStore
+
+MAX_ID = 2**63 - 1
+
+
+@dataclass
+class AppState:
+    catalogue: Catalogue
+    store: ScoreStore
+    queue: JobQueue
+    scores_root: Path
+    runs_root: Path
+    data_roots: list[Path] | None
+    worker: Any = None  # jobs.worker.Worker when embedded
+    metrics: Any = None  # api.metrics.Metrics
+    cache: "LRU" = field(default_factory=lambda: LRU(256))
+    models: "LRU" = field(default_factory=lambda: LRU(4))  # loaded checkpoints for scene plots
+    plot_lock: threading.Lock = field(default_factory=threading.Lock)
+
+
+class LRU:
+    """A small thread-safe LRU map (response caches keyed by immutable snapshots)."""
+
+    def __init__(self, size: int):
+        self.size = size
+        self._d: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            v = self._d.get(key)
+            if v is not None:
+                self._d.move_to_end(key)
+            return v
+
+    def put(self, key, value) -> None:
+        with self._lock:
+            self._d[key] = value
+            self._d.move_to_end(key)
+            while len(self._d) > self.size:
+                self._d.popitem(last=False)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._d.clear()
+
+
+def get_state(request: Request) -> AppState:
+    return request.app.state.curator
+
+
+State = Annotated[AppState, Depends(get_state)]
+
+_bearer = HTTPBearer(auto_error=False, description="An API key: `curator keys create --scope read|write|admin`.")
+
+
+def _unauthorized(detail: str) -> Problem:
+    return Problem(401, detail, headers={"WWW-Authenticate": 'Bearer realm="curator"'})
+
+
+def authenticate(request: Request, creds: HTTPAuthorizationCredentials | None) -> ApiKeyRecord:
+    if creds is None:
+        raise _unauthorized("missing API key: send Authorization: Bearer <key>")
+    rec = verify_key(request.app.state.curator.catalogue, creds.credentials)
+    if rec is None:
+        raise _unauthorized("invalid or revoked API key")
+    request.state.principal = rec
+    return rec
+
+
+def require(scope: str):
+    """A dependency: the caller's key, which must allow ``scope``."""
+
+    def dep(request: Request,
+            creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> ApiKeyRecord:
+        rec = authenticate(request, creds)
+        if not scope_allows(rec.scope, scope):
+            raise Problem(403, f"this endpoint needs a {scope} key; yours is {rec.scope}")
+        return rec
+
+    dep.__name__ = f"require_{scope}"
+    return dep
+
+
+Reader = Annotated[ApiKeyRecord, Depends(require("read"))]
+Writer = Annotated[ApiKeyRecord, Depends(require("write"))]
+Admin = Annotated[ApiKeyRecord, Depends(require("admin"))]
+
+IdempotencyKey = Annotated[str | None, Header(
+    alias="Idempotency-Key", max_length=255, pattern=r"^[\x21-\x7e]{1,255}$",
+    description="Retry-safe POST: the same key with the same body replays the first response; with another "
+                "body it is a 422.", examples=["3f1c2a9e-run-42"])]
+
+
+def job_key(principal: ApiKeyRecord, key: str | None) -> str | None:
+    """The job queue's idempotency key for this caller's ``Idempotency-Key`` (namespaced per API key)."""
+    return None if key is None else f"k{principal.id}:{key}"

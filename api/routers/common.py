@@ -1,0 +1,51 @@
+"""Bits shared by the routers: problem responses for the OpenAPI docs, limits, job responses."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Path, Query, Response
+
+from api.schemas import Job, Problem
+from jobs.queue import JobRecord
+
+MAX_ID = 2**63 - 1
+PathId = Annotated[int, Path(ge=1, le=MAX_ID)]
+Limit = Annotated[int, Query(ge=1, le=1000, description="Page size.")]
+Token = Annotated[str | None, Query(max_length=2000, description="The previous page's next_page_token.")]
+
+
+def problems(*codes: int) -> dict:
+    desc = {400: "Bad request", 401: "Missing or invalid API key", 403: "The key's scope is too low",
+            404: "Not found", 409: "Conflict (state, or an Idempotency-Key still in progress)",
+            422: "Invalid request", 503: "Unavailable"}
+    return {c: {"model": Problem, "description": desc.get(c, "Error"),
+                "content": {"application/problem+json": {}}} for c in codes}
+
+
+READ = problems(401, 403, 422)
+WRITE = problems(401, 403, 404, 409, 422)
+
+
+def job_out(rec: JobRecord) -> Job:
+    d = rec.to_dict()
+    return Job(**{k: d[k] for k in Job.model_fields})
+
+
+def accepted(response: Response, rec: JobRecord) -> None:
+    response.status_code = 202
+    response.headers["Location"] = f"/v1/jobs/{rec.id}"
+
+
+def submit(st, who, kind: str, payload: dict, idempotency_key: str | None) -> JobRecord:
+    """Queue a job under the caller's namespaced idempotency key (a reused key with another payload: 422)."""
+    from api.deps import job_key
+    from api.problems import Problem
+    from jobs.queue import IdempotencyConflict, job_payload_jsonable
+
+    try:
+        rec, _ = st.queue.submit(kind, job_payload_jsonable(payload), idempotency_key=job_key(who, idempotency_key))
+    except IdempotencyConflict:
+        raise Problem(422, "Idempotency-Key reused with a different request", slug="idempotency-key-reused",
+                      field="Idempotency-Key") from None
+    return rec

@@ -1,0 +1,71 @@
+from __future__ import annotations
+
+from typing import Annotated
+
+import sqlalchemy as sa
+from fastapi import APIRouter, Query, Response
+
+from api import pagination
+from api.deps import IdempotencyKey, Reader, State, Writer, job_key
+from api.routers.common import READ, WRITE, Limit, PathId, Token, accepted, job_out, problems
+from api.schemas import ScoringRun, ScoringRunAccepted, ScoringRunCreate, ScoringRunPage
+from jobs.queue import JobRecord
+from storage.catalogue import JobORM
+
+router = APIRouter(prefix="/v1/scoring-runs", tags=["scoring"])
+
+
+def find_job(cat, key: str | None) -> JobRecord | None:
+    """The job already submitted under this (namespaced) idempotency key, if any."""
+    if key is None:
+        return None
+
+    def fn(s):
+        row = s.scalar(sa.select(JobORM).where(JobORM.idempotency_key == key))
+        return None if row is None else JobRecord.of(row)
+
+    return cat._tx(fn, readonly=True)
+
+
+def all_shard_ids(cat) -> list[int]:
+    out, after = [], None
+    while True:
+        page = cat.list_shards(limit=1000, after_id=after)
+        if not page:
+            return out
+        out.extend(s.id for s in page)
+        after = page[-1].id
+
+
+@router.post("", status_code=202, response_model=ScoringRunAccepted, responses=WRITE,
+             summary="Score shards with a model (creates the run, queues a score job)")
+def create_run(body: ScoringRunCreate, st: State, who: Writer, response: Response,
+               idempotency_key: IdempotencyKey = None) -> ScoringRunAccepted:
+    """Creates a queued scoring run in the catalogue and a ``score`` job for it: 202 with
+    ``Location: /v1/jobs/{id}``; the run's rows appear under ``GET /v1/scores?run=`` shard by shard."""
+    cat = st.catalogue
+    key = job_key(who, idempotency_key)
+    prior = find_job(cat, key)
+    if prior is not None and prior.kind == "score" and "run_id" in prior.payload:
+        accepted(response, prior)
+        return ScoringRunAccepted(job=job_out(prior), scoring_run_id=int(prior.payload["run_id"]))
+    shard_ids = list(body.shard_ids) if body.shard_ids else all_shard_ids(cat)
+    run = cat.create_scoring_run(body.model_id, shard_ids)
+    job, _ = st.queue.submit("score", {"run_id": run.id, "batch_size": body.batch_size}, idempotency_key=key)
+    accepted(response, job)
+    return ScoringRunAccepted(job=job_out(job), scoring_run_id=int(job.payload["run_id"]))
+
+
+@router.get("", response_model=ScoringRunPage, responses=READ, summary="List scoring runs (by id)")
+def list_runs(st: State, who: Reader, limit: Limit = 100, page_token: Token = None,
+              model_id: Annotated[int | None, Query(ge=1, le=2**63 - 1)] = None) -> ScoringRunPage:
+    after = pagination.decode("scoring-runs", page_token)
+    rows = st.catalogue.list_runs(model_id=model_id, limit=limit + 1, after_id=after)
+    rows, nxt = pagination.page("scoring-runs", rows, limit)
+    return ScoringRunPage(items=[ScoringRun(**r.to_dict()) for r in rows], next_page_token=nxt)
+
+
+@router.get("/{run_id}", response_model=ScoringRun, responses=problems(401, 403, 404, 422),
+            summary="One scoring run with its per-shard status")
+def get_run(run_id: PathId, st: State, who: Reader) -> ScoringRun:
+    return ScoringRun(**st.catalogue.get_run(run_id).to_dict())

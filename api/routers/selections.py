@@ -1,0 +1,95 @@
+from __future__ import annotations
+
+import io
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Header, Query, Request, Response
+
+from api import pagination
+from api.deps import IdempotencyKey, Reader, State, Writer
+from api.routers.common import READ, WRITE, Limit, PathId, Token, problems
+from api.schemas import Selection, SelectionCreate, SelectionIds, SelectionManifest, SelectionPage
+from curator.select import MANIFEST_VERSION, select
+
+router = APIRouter(prefix="/v1/selections", tags=["selections"])
+
+PARQUET = "application/vnd.apache.parquet"
+
+
+def _out(rec: dict) -> dict:
+    d = {k: v for k, v in rec.items() if k not in ("scenario_ids", "created")}
+    d["ids_url"] = f"/v1/selections/{d['id']}/ids"
+    return d
+
+
+@router.post("", status_code=201, response_model=SelectionManifest, responses=WRITE,
+             summary="Select scenarios from a scoring run under a budget")
+def create_selection(body: SelectionCreate, st: State, who: Writer, response: Response,
+                     idempotency_key: IdempotencyKey = None) -> SelectionManifest:
+    """Runs the strategy (``uncertainty``, ``random``, ``error``, ``uncertainty-diverse``) over the run's
+    per-scenario scores and stores the manifest in the catalogue. The same request over the same score
+    files gives the same manifest (same ``content_sha256``): 200 with ``created: false``; else 201."""
+    filters = body.filters.model_dump(exclude_none=True) if body.filters else None
+    cat = st.catalogue
+    man = select(st.store, cat, body.run_id, body.strategy, body.budget, body.seed, filters, body.agg, record=False)
+    rec = cat.create_selection(strategy=body.strategy, budget=man.inputs["budget"], seed=body.seed,
+                               inputs=man.inputs, scenario_ids=man.scenario_ids, content_sha256=man.content_sha256,
+                               scoring_run_id=body.run_id, model_id=man.inputs.get("model_id"),
+                               bytes=man.bytes["selected"])
+    if not rec.created:
+        response.status_code = 200
+    response.headers["Location"] = f"/v1/selections/{rec.id}"
+    return SelectionManifest(**_out(rec.to_dict()), version=MANIFEST_VERSION, counts=man.counts,
+                             bytes_detail=man.bytes, created=rec.created,
+                             scenario_ids=man.scenario_ids if body.include_ids else None)
+
+
+@router.get("", response_model=SelectionPage, responses=READ, summary="List selections (by id)")
+def list_selections(st: State, who: Reader, limit: Limit = 100, page_token: Token = None,
+                    run_id: Annotated[int | None, Query(ge=1, le=2**63 - 1)] = None) -> SelectionPage:
+    after = pagination.decode("selections", page_token)
+    rows = st.catalogue.list_selections(scoring_run_id=run_id, limit=limit + 1, after_id=after)
+    rows, nxt = pagination.page("selections", rows, limit)
+    return SelectionPage(items=[Selection(**_out(r.to_dict())) for r in rows], next_page_token=nxt)
+
+
+@router.get("/{selection_id}", response_model=Selection, responses=problems(401, 403, 404, 422),
+            summary="One selection (its request, counts and content hash)")
+def get_selection(selection_id: PathId, st: State, who: Reader) -> Selection:
+    return Selection(**_out(st.catalogue.get_selection(selection_id, include_ids=False).to_dict()))
+
+
+@router.get("/{selection_id}/ids", response_model=SelectionIds,
+            responses={**problems(401, 403, 404, 422),
+                       200: {"content": {PARQUET: {}}, "description": "The ids (JSON page, or a Parquet file)."}},
+            summary="The selected scenario ids, in selection order: paginated JSON or a Parquet download")
+def selection_ids(selection_id: PathId, st: State, who: Reader, request: Request, limit: Limit = 1000,
+                  page_token: Token = None,
+                  format: Annotated[Literal["json", "parquet"] | None, Query(
+                      description="parquet: one scenario_id column (also: Accept: " + PARQUET + ")")] = None,
+                  ) -> Response:
+    accept = request.headers.get("accept", "")
+    want_parquet = format == "parquet" or (format is None and PARQUET in accept)
+    key = ("selection-ids", selection_id)
+    ids = st.cache.get(key)
+    rec = None
+    if ids is None:
+        rec = st.catalogue.get_selection(selection_id, include_ids=True)
+        ids = (rec.content_sha256, rec.scenario_ids or [])
+        st.cache.put(key, ids)
+    sha, id_list = ids
+    if want_parquet:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        buf = io.BytesIO()
+        t = pa.table({"scenario_id": pa.array(id_list, pa.string())}).replace_schema_metadata(
+            {b"curator.selection": f'{{"content_sha256":"{sha}","selection_id":{selection_id}}}'.encode()})
+        pq.write_table(t, buf, compression="zstd")
+        return Response(buf.getvalue(), media_type=PARQUET, headers={
+            "Content-Disposition": f'attachment; filename="selection-{selection_id}.parquet"'})
+    start = pagination.decode("selection-ids", page_token) or 0
+    items = id_list[start:start + limit]
+    nxt = pagination.encode("selection-ids", start + limit) if start + limit < len(id_list) else None
+    return Response(SelectionIds(selection_id=selection_id, count=len(id_list), items=items,
+                                 next_page_token=nxt).model_dump_json(), media_type="application/json")

@@ -1,0 +1,56 @@
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+
+from api import pagination
+from api.deps import IdempotencyKey, Reader, State, Writer
+from api.problems import Problem
+from api.routers.common import READ, WRITE, Limit, PathId, Token, problems
+from api.schemas import Shard, ShardPage, ShardRegister, ShardsRegistered
+from storage.catalogue import _roots
+
+router = APIRouter(prefix="/v1/shards", tags=["shards"])
+
+
+@router.post("", status_code=201, response_model=ShardsRegistered, responses=WRITE,
+             summary="Register a shard file or every shard of a corpus directory")
+def register(body: ShardRegister, st: State, who: Writer, response: Response,
+             idempotency_key: IdempotencyKey = None) -> ShardsRegistered:
+    """Idempotent: a shard already registered (same real path and SHA-256) is returned as is. Only paths
+    under the server's data roots (``CURATOR_DATA_ROOTS``) are accepted, after resolving ``..`` and
+    symlinks."""
+    from pathlib import Path
+
+    roots = st.data_roots if st.data_roots is not None else _roots(None)
+    if not roots:
+        raise Problem(403, "this server has no data roots configured (CURATOR_DATA_ROOTS): shard registration "
+                           "is disabled", slug="no-data-roots")
+    if "\x00" in body.path:
+        raise Problem(422, "path contains a NUL byte", field="path")
+    p = Path(body.path).expanduser()
+    cat = st.catalogue
+    # a directory is a corpus; test that only inside the roots (nothing outside is even stat'ed)
+    rows = cat.register_corpus(p, roots) if _inside_any(p, roots) and p.resolve().is_dir() else \
+        [cat.register_shard(p, roots)]
+    if len(rows) == 1:
+        response.headers["Location"] = f"/v1/shards/{rows[0].id}"
+    return ShardsRegistered(shards=[Shard(**r.to_dict()) for r in rows],
+                            scenarios=sum(r.scenario_count for r in rows), bytes=sum(r.bytes for r in rows))
+
+
+def _inside_any(p, roots) -> bool:
+    real = p.resolve()
+    return any(real == r or real.is_relative_to(r) for r in roots)
+
+
+@router.get("", response_model=ShardPage, responses=READ, summary="List shards (by id, cursor-paginated)")
+def list_shards(st: State, who: Reader, limit: Limit = 100, page_token: Token = None) -> ShardPage:
+    after = pagination.decode("shards", page_token)
+    rows = st.catalogue.list_shards(limit=limit + 1, after_id=after)
+    rows, nxt = pagination.page("shards", rows, limit)
+    return ShardPage(items=[Shard(**r.to_dict()) for r in rows], next_page_token=nxt)
+
+
+@router.get("/{shard_id}", response_model=Shard, responses=problems(401, 403, 404, 422), summary="One shard")
+def get_shard(shard_id: PathId, st: State, who: Reader) -> Shard:
+    return Shard(**st.catalogue.get_shard(shard_id).to_dict())

@@ -1,0 +1,49 @@
+from __future__ import annotations
+
+from dataclasses import fields
+
+from fastapi import APIRouter, Response
+
+from api.deps import IdempotencyKey, State, Writer
+from api.problems import Problem
+from api.routers.common import WRITE, accepted, job_out, submit
+from api.schemas import JobAccepted, TrainingJobCreate
+
+router = APIRouter(prefix="/v1/training-jobs", tags=["training"])
+
+
+def _model_fields() -> set[str]:
+    from model.hivt import ModelConfig
+
+    return {f.name for f in fields(ModelConfig)} - {"head"}
+
+
+@router.post("", status_code=202, response_model=JobAccepted, responses=WRITE,
+             summary="Train a model from scratch, or retrain one on a selection")
+def create_training_job(body: TrainingJobCreate, st: State, who: Writer, response: Response,
+                        idempotency_key: IdempotencyKey = None) -> JobAccepted:
+    """From scratch (``train`` job), or from ``init_model``'s weights on the scenarios of ``selection`` /
+    ``selections`` (``retrain`` job). The new model is registered in the catalogue with its parent and
+    training selection (its lineage); the job's ``result.model_id`` names it."""
+    cat = st.catalogue
+    bad = sorted(set(body.model) - _model_fields())
+    if bad:
+        raise Problem(422, f"unknown model option(s) {bad} (ModelConfig fields: {sorted(_model_fields())})",
+                      field="model")
+    sel_ids = list(dict.fromkeys(([body.selection] if body.selection else []) + list(body.selections or [])))
+    if body.init_model is not None:
+        cat.get_model(body.init_model)
+    for sid in sel_ids:
+        cat.get_selection(sid, include_ids=False)
+    for shid in body.shard_ids or []:
+        cat.get_shard(shid)
+    if body.shard_ids is None and not cat.list_shards(limit=1):
+        raise Problem(409, "no shards registered: register data first (POST /v1/shards)", field="shard_ids")
+    kind = "retrain" if body.init_model is not None and sel_ids else "train"
+    payload = {"head": body.head, "shard_ids": body.shard_ids, "init_model_id": body.init_model,
+               "selection_ids": sel_ids or None, "epochs": body.epochs, "batch_size": body.batch_size, "lr": body.lr,
+               "weight_decay": body.weight_decay, "patience": body.patience, "seed": body.seed,
+               "val_fraction": body.val_fraction, "threads": body.threads, "model": dict(body.model)}
+    rec = submit(st, who, kind, payload, idempotency_key)
+    accepted(response, rec)
+    return JobAccepted(job=job_out(rec))

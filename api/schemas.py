@@ -1,0 +1,373 @@
+"""Request and response bodies of the REST API (pydantic 2), with examples for the OpenAPI docs."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Id = Annotated[int, Field(ge=1, le=2**63 - 1)]
+PageToken = Annotated[str | None, Field(description="Opaque cursor: pass the previous page's next_page_token.")]
+
+STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
+OPEN = ConfigDict(extra="allow")
+
+
+class Problem(BaseModel):
+    """An error (RFC 9457 ``application/problem+json``)."""
+
+    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [{
+        "type": "https://curator.dev/problems/not-found", "title": "Not found", "status": 404,
+        "detail": "catalogue sqlite:///curator.db [shard_id]: shard 7 does not exist", "instance": "/v1/shards/7",
+        "field": "shard_id"}]})
+    type: str
+    title: str
+    status: int
+    detail: str | None = None
+    instance: str | None = None
+    field: str | None = None
+    errors: list[dict] | None = None
+
+
+class Health(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "status": "ok", "database": "ok", "revision": "0002", "worker": {"threads": 1, "running_jobs": [3]}}]})
+    status: Literal["ok", "unavailable"]
+    database: str
+    revision: str | None = None
+    worker: dict | None = None
+
+
+# -- shards ------------------------------------------------------------------------------------------
+class ShardRegister(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"path": "/data/corpus"}, {"path": "/data/corpus/shard-00000.tracks.parquet"}]})
+    path: str = Field(min_length=1, max_length=2000,
+                      description="A shard (*.tracks.parquet) or a corpus directory, under a configured data root.")
+
+
+class Shard(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": 1, "uri": "file:///data/corpus/shard-00000.tracks.parquet", "name": "shard-00000", "format":
+        "curator-shard-v1", "source": "synthetic", "scenario_count": 1000, "agent_count": 23817,
+        "scored_agent_count": 4120, "bytes": 5012345, "checksum": "9b0c...", "num_observed": 50, "num_future": 60,
+        "sample_rate_hz": 10.0, "registered_at": "2025-01-01T12:00:00+00:00"}]})
+    id: int
+    uri: str
+    name: str
+    format: str
+    source: str
+    scenario_count: int
+    agent_count: int
+    scored_agent_count: int
+    bytes: int
+    checksum: str
+    num_observed: int | None
+    num_future: int | None
+    sample_rate_hz: float | None
+    registered_at: str
+
+
+class ShardsRegistered(BaseModel):
+    shards: list[Shard]
+    scenarios: int
+    bytes: int
+
+
+class ShardPage(BaseModel):
+    items: list[Shard]
+    next_page_token: str | None = None
+
+
+# -- models ------------------------------------------------------------------------------------------
+class Model(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": 2, "uri": "/srv/runs/jobs/job-4/run/model.pt", "head": "evidential",
+        "config": {"model": {"embed_dim": 64, "num_modes": 6}, "train": {"epochs": 8}}, "metrics": {"best": {
+            "minFDE": 1.8}}, "parent_id": 1, "training_selection_id": 3, "stage": "candidate",
+        "created_at": "2025-01-01T12:00:00+00:00"}]})
+    id: int
+    uri: str
+    head: str
+    config: dict
+    metrics: dict
+    parent_id: int | None
+    training_selection_id: int | None
+    stage: str
+    created_at: str
+
+
+class LineageStep(BaseModel):
+    id: int
+    parent_id: int | None
+    training_selection_id: int | None
+    head: str
+    stage: str
+    created_at: str
+
+
+class ModelDetail(Model):
+    lineage: list[LineageStep] = Field(description="Parent chain: this model's parent first, the root last.")
+    training_selection: dict | None = Field(None, description="The selection it was trained on (no id list).")
+
+
+class ModelPage(BaseModel):
+    items: list[Model]
+    next_page_token: str | None = None
+
+
+# -- jobs --------------------------------------------------------------------------------------------
+class Job(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": 7, "kind": "score", "status": "running", "progress": 0.42, "message": "run 3: 2/5 shards",
+        "payload": {"run_id": 3}, "result": None, "error": None, "log_tail": "attempt 1/3 on host:123\n",
+        "attempts": 1, "max_attempts": 3, "cancel_requested": False, "created_at": "2025-01-01T12:00:00+00:00",
+        "started_at": "2025-01-01T12:00:01+00:00", "finished_at": None,
+        "heartbeat_at": "2025-01-01T12:00:09+00:00"}]})
+    id: int
+    kind: str
+    status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
+    progress: float
+    message: str | None
+    payload: dict
+    result: dict | None
+    error: str | None
+    log_tail: str | None
+    attempts: int
+    max_attempts: int
+    cancel_requested: bool
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+    heartbeat_at: str | None
+
+
+class JobPage(BaseModel):
+    items: list[Job]
+    next_page_token: str | None = None
+
+
+class JobAccepted(BaseModel):
+    """A queued job (follow ``Location`` / ``GET /v1/jobs/{id}``)."""
+
+    job: Job
+
+
+# -- scoring -----------------------------------------------------------------------------------------
+class ScoringRunCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"model_id": 2}, {"model_id": 2, "shard_ids": [1, 2, 3], "batch_size": 32}]})
+    model_id: Id
+    shard_ids: list[Id] | None = Field(None, min_length=1, max_length=100_000,
+                                       description="Default: every registered shard.")
+    batch_size: int = Field(32, ge=1, le=4096)
+
+
+class RunShard(BaseModel):
+    shard_id: int
+    status: str
+    rows: int | None
+    error: str | None
+    score_uri: str | None
+    updated_at: str
+
+
+class ScoringRun(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": 3, "model_id": 2, "status": "succeeded", "shard_count": 2, "shards_done": 2, "shards_failed": 0,
+        "rows": 912, "error": None, "created_at": "2025-01-01T12:00:00+00:00",
+        "started_at": "2025-01-01T12:00:01+00:00", "finished_at": "2025-01-01T12:00:09+00:00", "shards": []}]})
+    id: int
+    model_id: int
+    status: str
+    shard_count: int
+    shards_done: int
+    shards_failed: int
+    rows: int
+    error: str | None
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+    shards: list[RunShard] = []
+
+
+class ScoringRunAccepted(JobAccepted):
+    scoring_run_id: int
+
+
+class ScoringRunPage(BaseModel):
+    items: list[ScoringRun]
+    next_page_token: str | None = None
+
+
+# -- scores ------------------------------------------------------------------------------------------
+class AgentScore(BaseModel):
+    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [{
+        "scenario_id": "syn-000042", "track_id": "a3", "agent_index": 3, "shard_id": 1, "scored": True,
+        "focal": False, "behaviour": "u_turn", "u_agent": 4.2, "u_agent_prob": 3.9, "aleatoric": 1.2,
+        "epistemic": 0.8, "u_cls": 0.7, "minADE": 2.1, "minFDE": 4.4, "wADE": 2.6, "wFDE": 5.0}]})
+    scenario_id: str
+    track_id: str
+    agent_index: int
+    shard_id: int
+    scored: bool
+    focal: bool
+    behaviour: str | None
+    u_agent: float
+    u_agent_prob: float
+    aleatoric: float
+    epistemic: float
+    u_cls: float
+    minADE: float | None
+    minFDE: float | None
+    wADE: float | None
+    wFDE: float | None
+
+
+class ScorePage(BaseModel):
+    run: int
+    order: Literal["desc", "asc"]
+    field: str
+    items: list[AgentScore]
+    next_page_token: str | None = None
+
+
+class ScenarioScores(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "scenario_id": "syn-000042", "run": 3, "model_id": 2, "shard_id": 1, "score_max": 4.2, "agents": []}]})
+    scenario_id: str
+    run: int
+    model_id: int
+    shard_id: int
+    score_max: float | None = Field(description="max u_agent over the scenario's scored agents")
+    agents: list[AgentScore]
+
+
+# -- selections --------------------------------------------------------------------------------------
+class SelectionFilters(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    source: list[Annotated[str, Field(max_length=255)]] | None = Field(None, min_length=1, max_length=1000)
+    shard: list[Id] | None = Field(None, min_length=1, max_length=100_000)
+    behaviour: list[Annotated[str, Field(max_length=255)]] | None = Field(None, min_length=1, max_length=1000)
+    scored_only: bool = True
+    focal_only: bool = False
+
+
+class SelectionCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [
+        {"run_id": 3, "strategy": "uncertainty", "budget": "25%", "seed": 0},
+        {"run_id": 3, "strategy": "uncertainty-diverse", "budget": 500, "filters": {"behaviour": ["u_turn"]}},
+        {"run_id": 3, "strategy": "random", "budget": "200MB", "seed": 7}]})
+    run_id: Id = Field(description="Scoring run to select from.")
+    strategy: Literal["uncertainty", "random", "error", "uncertainty-diverse"]
+    budget: Annotated[str, Field(min_length=1, max_length=64)] | Annotated[int, Field(ge=1, le=2**63 - 1)] = Field(
+        description="A count (500), a fraction of the pool (\"0.25\" or \"25%\") or bytes (\"200MB\").")
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    agg: Literal["max", "mean", "focal"] = "max"
+    filters: SelectionFilters | None = None
+    include_ids: bool = Field(False, description="Return the id list inline (else: GET .../ids).")
+
+
+class Selection(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": 4, "strategy": "uncertainty", "budget": {"kind": "fraction", "value": "0.25"}, "seed": 0,
+        "inputs": {"scoring_run": 3, "strategy": "uncertainty"}, "scoring_run_id": 3, "model_id": 2, "count": 250,
+        "bytes": 123456, "content_sha256": "5d41402abc4b2a76b9719d911017c592" * 2, "manifest_uri": None,
+        "created_at": "2025-01-01T12:00:00+00:00", "ids_url": "/v1/selections/4/ids"}]})
+    id: int
+    strategy: str
+    budget: dict
+    seed: int | None
+    inputs: dict
+    scoring_run_id: int | None
+    model_id: int | None
+    count: int
+    bytes: int | None
+    content_sha256: str
+    manifest_uri: str | None
+    created_at: str
+    ids_url: str
+
+
+class SelectionManifest(Selection):
+    """The manifest of a new selection: the request, counts, bytes and the content hash."""
+
+    version: int
+    counts: dict
+    bytes_detail: dict = Field(description="selected / pool bytes (null when sizes are unknown)")
+    created: bool = Field(description="false when an identical selection already existed")
+    scenario_ids: list[str] | None = None
+
+
+class SelectionPage(BaseModel):
+    items: list[Selection]
+    next_page_token: str | None = None
+
+
+class SelectionIds(BaseModel):
+    selection_id: int
+    count: int
+    items: list[str]
+    next_page_token: str | None = None
+
+
+# -- training / evaluation / experiments -------------------------------------------------------------
+class TrainingJobCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [
+        {"epochs": 8, "model": {"embed_dim": 64}},
+        {"init_model": 2, "selection": 4, "epochs": 4, "lr": 2e-4}]})
+    head: Literal["evidential", "evidential-reg", "laplace"] = "evidential"
+    shard_ids: list[Id] | None = Field(None, min_length=1, max_length=100_000,
+                                       description="Training data (default: every registered shard).")
+    init_model: Id | None = Field(None, description="Start from this model's weights.")
+    selection: Id | None = Field(None, description="Train only on this selection's scenarios.")
+    selections: list[Id] | None = Field(None, min_length=1, max_length=100,
+                                        description="Several selections (their union).")
+    epochs: int = Field(8, ge=1, le=10_000)
+    batch_size: int = Field(32, ge=1, le=4096)
+    lr: float = Field(5e-4, gt=0, le=10)
+    weight_decay: float | None = Field(None, ge=0, le=10)
+    patience: int | None = Field(None, ge=1, le=10_000)
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    val_fraction: float | None = Field(None, gt=0, lt=1)
+    threads: int | None = Field(None, ge=1, le=256, description="torch threads for this job")
+    model: dict[str, Any] = Field(default_factory=dict, description="ModelConfig overrides, e.g. {\"embed_dim\": 32}.")
+
+
+class EvaluationCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [
+        {"data": "/data/test_corpus", "model_ids": [2, 5], "baselines": ["mc-dropout"], "mc_passes": 5}]})
+    data: str = Field(min_length=1, max_length=2000, description="Test corpus under a data root.")
+    model_ids: list[Id] = Field(min_length=1, max_length=100)
+    baselines: list[Literal["mc-dropout", "ensemble", "error-regression"]] = Field(default_factory=list, max_length=3)
+    mc_passes: int = Field(5, ge=1, le=1000)
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+
+
+class ExperimentAccepted(JobAccepted):
+    pass
+
+
+# -- keys --------------------------------------------------------------------------------------------
+class KeyCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"scope": "read", "name": "dashboards"}]})
+    scope: Literal["read", "write", "admin"]
+    name: str = Field("", max_length=255)
+
+
+class ApiKey(BaseModel):
+    id: int
+    name: str
+    scope: str
+    prefix: str
+    created_at: str
+    revoked_at: str | None
+    last_used_at: str | None
+
+
+class ApiKeyCreated(ApiKey):
+    key: str = Field(description="The secret: shown once, stored only as its SHA-256.")
+
+
+class ApiKeyList(BaseModel):
+    items: list[ApiKey]
