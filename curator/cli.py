@@ -152,10 +152,11 @@ def train(
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run from last.pt."),
     lambda1: Optional[float] = typer.Option(None, "--lambda1", help="NIG evidence-regulariser weight."),
     lambda3: Optional[float] = typer.Option(None, "--lambda3", help="Dirichlet KL weight."),
+    nproc: int = typer.Option(1, "--nproc", help="Data-parallel processes on this machine (PyTorch DDP, gloo)."),
 ) -> None:
     """Train a predictor; prints the run summary as JSON."""
     from curator.select import read_subset_ids
-    from curator.train import LossConfig, TrainConfig, train as run_train, train_ensemble
+    from curator.train import LossConfig, TrainConfig, train as run_train, train_distributed, train_ensemble
 
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, patience=patience)
     loss_kw = {k: v for k, v in (("lambda1", lambda1), ("lambda3", lambda3)) if v is not None}
@@ -165,6 +166,8 @@ def train(
     data_arg = data[0] if len(data) == 1 else data
     if ensemble > 0:
         res = train_ensemble(ensemble, data_arg, out, **kw)
+    elif nproc > 1:
+        res = train_distributed(nproc, data_arg, out, resume=resume, progress=True, **kw)
     else:
         res = run_train(data_arg, out, resume=resume, **kw)
     typer.echo(f"parameters: {res.parameters}", err=True)
@@ -216,14 +219,26 @@ def score(
     shards: Optional[list[int]] = typer.Option(None, "--shards", help="Shard ids (default: every registered shard)."),
     run: Optional[int] = typer.Option(None, "--run", help="Resume this scoring run (scores only missing shards)."),
     batch_size: int = typer.Option(32, "--batch-size"),
+    engine: str = typer.Option("local", "--engine", help="local (this process) or ray (a Ray cluster)."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (ray://host:10001, "
+                                                                   "auto); default: a local Ray instance."),
+    actors: Optional[int] = typer.Option(None, "--actors", help="Ray actor-pool size (default: one per CPU/GPU)."),
 ) -> None:
     """Score shards by U_agent into the score store; prints the scoring run id as the last line."""
     from curator.score import score as run_score
     from curator.settings import catalogue_url
     from storage.catalogue import Catalogue
 
+    if engine not in ("local", "ray"):
+        raise DataError(None, f"unknown engine {engine!r} (local or ray)", "engine")
+    executor = None
+    if engine == "ray":
+        from jobs.ray_engine import RayExecutor  # composition root: see `serve`
+
+        executor = RayExecutor(address=address, num_actors=actors)
     with Catalogue(catalogue_url()) as cat:
-        rec = run_score(cat, model_path=model, shard_ids=shards or None, run_id=run, batch_size=batch_size)
+        rec = run_score(cat, model_path=model, shard_ids=shards or None, run_id=run, batch_size=batch_size,
+                        executor=executor)
     d = rec.to_dict()
     _print_json({k: d[k] for k in ("id", "model_id", "status", "shard_count", "shards_done", "shards_failed", "rows",
                                    "error")} | {"failed": [s for s in d["shards"] if s["status"] == "failed"]})
@@ -272,16 +287,77 @@ def report(
         _print_json(run_report(store, run, out, top_fraction))
 
 
+# -- experiments ------------------------------------------------------------------------------------
+experiment_app = typer.Typer(help="Experiments (the paper's importance-sampling table).", no_args_is_help=True)
+app.add_typer(experiment_app, name="experiment")
+
+
+@experiment_app.command("importance-sampling")
+def experiment_importance_sampling(
+    data: list[Path] = typer.Option(..., "--data", help="Corpus directory of the training pool (repeatable)."),
+    out: Path = typer.Option(..., "--out", help="Experiment directory (re-running with the same --out resumes)."),
+    val_data: Optional[list[Path]] = typer.Option(None, "--val-data", help="Validation corpus (default: held out of --data)."),
+    test_data: Optional[Path] = typer.Option(None, "--test-data", help="Test corpus (default: held out of --data)."),
+    seeds: int = typer.Option(3, "--seeds", help="Seeds (each: its own seed split, Base, selections, models)."),
+    first_seed: int = typer.Option(0, "--first-seed"),
+    seed_fraction: float = typer.Option(0.5, "--seed-fraction", help="Labelled share of the training pool."),
+    add_fraction: float = typer.Option(0.25, "--add-fraction", help="Share of the pool each strategy adds."),
+    strategies: str = typer.Option("random,error,uncertainty,uncertainty-diverse", "--strategies"),
+    full: str = typer.Option("scratch,base", "--full", help="Full-data rows: from scratch and/or from the Base."),
+    epochs: int = typer.Option(8, "--epochs", help="Epoch budget of every training."),
+    finetune_epochs: Optional[int] = typer.Option(None, "--finetune-epochs", help="Default: --epochs."),
+    patience: int = typer.Option(10, "--patience"),
+    batch_size: int = typer.Option(32, "--batch-size"),
+    lr: float = typer.Option(5e-4, "--lr"),
+    embed_dim: Optional[int] = typer.Option(None, "--embed-dim"),
+    modes: Optional[int] = typer.Option(None, "--modes"),
+    max_pool: Optional[int] = typer.Option(None, "--max-pool", help="Cap the training pool (seeded subsample)."),
+    max_val: Optional[int] = typer.Option(None, "--max-val", help="Cap the validation set (seeded subsample)."),
+    test_fraction: float = typer.Option(0.2, "--test-fraction"),
+    val_fraction: float = typer.Option(0.1, "--val-fraction"),
+    config: Optional[Path] = typer.Option(None, "--config", help="JSON ExperimentConfig; options given here override it."),
+    workers: int = typer.Option(1, "--workers", help="Processes for the trainings after the Base (1 thread each)."),
+) -> None:
+    """Table II: Base / Random / Error / Uncertainty / Uncertainty-diverse / Full, mean +- std and paired CIs."""
+    from curator.experiment import ExperimentConfig, run_importance_sampling, table_markdown
+
+    d = json.loads(config.read_text()) if config else {}
+    model = dict(d.get("model", {}))
+    if embed_dim is not None:
+        model["embed_dim"] = embed_dim
+    if modes is not None:
+        model["num_modes"] = modes
+    d.update(data=[str(p) for p in data], val_data=[str(p) for p in val_data] if val_data else None,
+             test_data=[str(test_data)] if test_data else None, seeds=seeds, first_seed=first_seed,
+             seed_fraction=seed_fraction, add_fraction=add_fraction, strategies=strategies, full=full,
+             epochs=epochs, finetune_epochs=finetune_epochs, patience=patience, batch_size=batch_size, lr=lr,
+             model=model, max_pool=max_pool, max_val=max_val, test_fraction=test_fraction,
+             val_fraction=val_fraction, workers=workers, progress=True)
+    cfg = ExperimentConfig.from_dict(d)
+    import os
+
+    t0 = time.perf_counter()
+    # --catalogue / --scores (or their variables) point it at a service's stores; default: inside --out
+    res = run_importance_sampling(cfg, out, catalogue_url=os.environ.get("CURATOR_CATALOGUE") or None,
+                                  scores_root=Path(os.environ["CURATOR_SCORES"]) if os.environ.get("CURATOR_SCORES")
+                                  else None)
+    typer.echo(table_markdown(res))
+    typer.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
+
+
 @app.command()
 def demo(
-    out: Path = typer.Option(Path("demo_out"), "--out", help="Where the demo writes its corpus and report."),
-    scenarios: int = typer.Option(1000, "--scenarios", help="Synthetic scenarios to generate."),
-    seed: int = typer.Option(0, "--seed"),
+    out: Path = typer.Option(Path("demo_out"), "--out", help="Where the demo writes its corpus, catalogue and report."),
+    paper_scale: bool = typer.Option(False, "--paper-scale", help="A larger run (HiVT-64, AV2 horizons; hours)."),
+    fresh: bool = typer.Option(False, "--fresh", help="Delete --out first (default: resume a finished/partial run)."),
+    seeds: Optional[int] = typer.Option(None, "--seeds", help="Default: 3 (paper scale: 3)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Training processes (default: 2 if 2+ cores)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the generated corpus."),
 ) -> None:
-    """The main job: build the synthetic corpus, ingest the real samples if present, summarise."""
+    """The main job: the importance-sampling experiment on a freshly generated synthetic corpus."""
     from curator.demo import run_demo
 
-    run_demo(out, scenarios=scenarios, seed=seed)
+    run_demo(out, paper_scale=paper_scale, fresh=fresh, seeds=seeds, workers=workers, corpus_seed=seed)
 
 
 # -- service: the API server, job workers, API keys ------------------------------------------------

@@ -1,6 +1,8 @@
 """The scoring pipeline: registered shards -> model -> immutable per-shard score files + catalogue.
 
-One shard at a time (memory is flat in the number of shards): scenarios stream out of the shard,
+One shard is one task (:class:`ShardTask`; memory is flat in the number of shards), run by an
+executor — in this process (:class:`LocalExecutor`) or on a Ray cluster (``jobs.ray_engine``):
+scenarios stream out of the shard,
 through the model in batches, into one Parquet score file written atomically; then the catalogue
 marks the shard done. A crash between the two is harmless: on resume a shard whose score file
 already exists is adopted (its row count read back) rather than scored again, so no row is ever
@@ -11,7 +13,7 @@ run after the shard is fixed scores only what is missing.
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +23,7 @@ import pyarrow.parquet as pq
 from curator.predict import predict_tables
 from curator.settings import scores_root as default_scores_root
 from model.checkpoint import LoadedModel, load_model
-from storage.catalogue import Catalogue, ModelRecord, RunRecord
+from storage.catalogue import Catalogue, ModelRecord, RunRecord, _uri_to_path
 from storage.errors import CorruptFileError, DataError, NotFoundError
 from storage.scores import ScoreStore, score_path
 from storage.shards import ShardReader, sha256_file
@@ -98,6 +100,68 @@ def score_shard(lm: LoadedModel, shard_path: Path, shard_id: int, batch_size: in
     return pa.concat_tables(tables)
 
 
+@dataclass(frozen=True)
+class ShardTask:
+    """One unit of scoring work: everything an executor (local loop or a Ray actor) needs, as plain data."""
+
+    run_id: int
+    model_id: int
+    model_uri: str
+    shard_id: int
+    shard_uri: str
+    checksum: str
+    scenario_count: int
+    scores_root: str
+    batch_size: int = 32
+    with_latent: bool = True
+
+
+@dataclass(frozen=True)
+class ShardOutcome:
+    shard_id: int
+    rows: int | None = None
+    path: str | None = None
+    error: str | None = None  # a DataError's message: the shard is marked failed, the run goes on
+    adopted: bool = False  # the score file existed already (written before a crash)
+
+
+def run_shard_task(task: ShardTask, lm: LoadedModel | None = None, should_cancel: Callable[[], bool] | None = None,
+                   on_batch: Callable[[int], None] | None = None) -> ShardOutcome:
+    """Score one shard into its immutable score file; adopt a file that already exists (never rewrite)."""
+    path = score_path(Path(task.scores_root), task.run_id, task.shard_id)
+    if path.exists():
+        return ShardOutcome(task.shard_id, pq.ParquetFile(path).metadata.num_rows, str(path), adopted=True)
+    shard_path = _uri_to_path(task.shard_uri)
+    try:
+        if sha256_file(shard_path) != task.checksum:
+            raise CorruptFileError(shard_path, "checksum differs from the one registered (file changed or "
+                                               "corrupted since `shards add`)")
+        lm = lm or load_model(Path(task.model_uri))
+        table = score_shard(lm, shard_path, task.shard_id, task.batch_size, should_cancel, on_batch, task.with_latent)
+        if not table.num_rows:
+            raise DataError(shard_path, "no agents scored")
+        info = ScoreStore(Path(task.scores_root)).write(task.run_id, task.shard_id, table,
+                                                        {"model_id": task.model_id})
+    except DataError as exc:
+        return ShardOutcome(task.shard_id, error=str(exc))
+    return ShardOutcome(task.shard_id, info["rows"], info["path"])
+
+
+class LocalExecutor:
+    """Scores shard tasks one after another in this process (the default engine)."""
+
+    name = "local"
+
+    def run(self, tasks: Sequence[ShardTask], should_cancel: Callable[[], bool] | None = None,
+            on_batch: Callable[[ShardTask, int], None] | None = None) -> Iterator[ShardOutcome]:
+        lm = None
+        for t in tasks:
+            if lm is None and not score_path(Path(t.scores_root), t.run_id, t.shard_id).exists():
+                lm = load_model(Path(t.model_uri))
+            yield run_shard_task(t, lm, should_cancel,
+                                 None if on_batch is None else (lambda n, t=t: on_batch(t, n)))
+
+
 def score(
     catalogue: Catalogue,
     model_path: Path | None = None,
@@ -109,13 +173,17 @@ def score(
     on_progress: Callable[[ScoreProgress], None] | None = None,
     should_cancel: Callable[[], bool] | None = None,
     with_latent: bool = True,
+    executor=None,
 ) -> RunRecord:
     """Create (or resume, with ``run_id``) a scoring run and score its pending shards.
 
-    Returns the final run record; failed shards are listed in it with their error.
+    ``executor`` runs the per-shard tasks: :class:`LocalExecutor` (default) or a distributed one
+    (``jobs.ray_engine.RayExecutor``); either way this process alone writes the catalogue, one shard
+    at a time as outcomes arrive. Returns the final run record; failed shards are listed in it with
+    their error. A cancelled run stays ``running`` (resumable).
     """
     root = default_scores_root(scores_root)
-    store = ScoreStore(root)
+    executor = executor or LocalExecutor()
     if run_id is None:
         if model_path is None:
             raise DataError(None, "score needs --model (or --run to resume a run)", "model")
@@ -129,54 +197,47 @@ def score(
     else:
         run = catalogue.reopen_run(run_id)
         model = catalogue.get_model(run.model_id)
-    lm = load_model(model.uri)
+    load_model(Path(model.uri))  # fail fast (bad checkpoint) before any shard is touched
     run = catalogue.start_run(run.id)
-    pending = [rs.shard_id for rs in run.shards if rs.status == "pending"]
-    total = run.shard_count
-    done = run.shards_done
+    tasks = []
+    for rs in run.shards:
+        if rs.status != "pending":
+            continue
+        shard = catalogue.get_shard(rs.shard_id)
+        tasks.append(ShardTask(run.id, model.id, model.uri, shard.id, shard.uri, shard.checksum, shard.scenario_count,
+                               str(root), batch_size, with_latent))
+    total, done = run.shard_count, run.shards_done
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=sum(catalogue.get_shard(i).scenario_count for i in pending), desc=f"score run {run.id}",
+        bar = tqdm(total=sum(t.scenario_count for t in tasks), desc=f"score run {run.id} ({executor.name})",
                    unit="scn", file=sys.stderr, dynamic_ncols=True)
-    scenarios_done = 0
+    finished_scenarios = 0
+
+    def on_batch(task: ShardTask, n: int) -> None:
+        if bar is not None:
+            bar.update(finished_scenarios + n - bar.n)
+        if on_progress is not None:
+            on_progress(ScoreProgress(run.id, done, total, finished_scenarios + n, task.shard_id,
+                                      f"shard {task.shard_id}"))
+
+    by_id = {t.shard_id: t for t in tasks}
     try:
-        for shard_id in pending:
-            shard = catalogue.get_shard(shard_id)
-            path = score_path(root, run.id, shard_id)
-            if path.exists():  # written before a crash, not yet recorded: adopt, never rewrite
-                rows = pq.ParquetFile(path).metadata.num_rows
-                catalogue.mark_shard_done(run.id, shard_id, rows, str(path))
+        for outcome in executor.run(tasks, should_cancel, on_batch):
+            if outcome.error is not None:
+                catalogue.mark_shard_failed(run.id, outcome.shard_id, outcome.error)
+            else:
+                catalogue.mark_shard_done(run.id, outcome.shard_id, outcome.rows, outcome.path)
                 done += 1
-                if bar is not None:
-                    bar.update(shard.scenario_count)
-                continue
-            base = scenarios_done
-
-            def on_batch(n: int, base=base, shard_id=shard_id) -> None:
-                if bar is not None:
-                    bar.update(base + n - bar.n)
-                if on_progress is not None:
-                    on_progress(ScoreProgress(run.id, done, total, base + n, shard_id, f"shard {shard_id}"))
-
-            try:
-                if sha256_file(shard.path) != shard.checksum:
-                    raise CorruptFileError(shard.path, "checksum differs from the one registered (file changed or "
-                                                       "corrupted since `shards add`)")
-                table = score_shard(lm, shard.path, shard_id, batch_size, should_cancel, on_batch, with_latent)
-                if not table.num_rows:
-                    raise DataError(shard.path, "no agents scored")
-                info = store.write(run.id, shard_id, table, {"model_id": model.id})
-            except DataError as exc:
-                catalogue.mark_shard_failed(run.id, shard_id, str(exc))
-                scenarios_done += shard.scenario_count
-                continue
-            catalogue.mark_shard_done(run.id, shard_id, info["rows"], info["path"])
-            done += 1
-            scenarios_done += shard.scenario_count
+            finished_scenarios += by_id[outcome.shard_id].scenario_count
+            if bar is not None:
+                bar.update(finished_scenarios - bar.n)
             if on_progress is not None:
-                on_progress(ScoreProgress(run.id, done, total, scenarios_done, shard_id, f"shard {shard_id} done"))
+                on_progress(ScoreProgress(run.id, done, total, finished_scenarios, outcome.shard_id,
+                                          f"shard {outcome.shard_id} {'failed' if outcome.error else 'done'}"))
+            if should_cancel is not None and should_cancel():
+                raise Cancelled(f"cancelled after shard {outcome.shard_id}")
     except Cancelled:
         if bar is not None:
             bar.close()

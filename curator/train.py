@@ -275,6 +275,14 @@ def train(
     if init_payload:
         model.load_state_dict(init_payload["state_dict"])
     n_params = sum(p.numel() for p in model.parameters())
+    # Distributed data parallel when this process is one rank of a process group (train_distributed):
+    # every rank draws the same batches (same generator seed) and trains on its slice of each; DDP
+    # averages the gradients, so all ranks hold the same weights and rank 0 alone writes files.
+    rank, world = _dist_rank_world()
+    # find_unused_parameters: some embeddings (e.g. agent types absent from a batch) get no gradient
+    forward = nn.parallel.DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model
+    writer = rank == 0
+    progress = progress and writer
     loss_fn = TrajectoryLoss(head, loss_config or LossConfig())
     opt = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr)
     if cfg.schedule == "cosine":
@@ -311,7 +319,9 @@ def train(
         gen.set_state(ts["generator"])
         _set_rng_state(ts["rng"])
         history, best, bad_epochs, start_epoch = ts["history"], ts["best"], ts["bad_epochs"], ts["epoch"] + 1
-    atomic_write_json(out / "config.json", {"model": mcfg.to_dict(), "features": asdict(fcfg), **meta_base})
+    if writer:
+        atomic_write_json(out / "config.json", {"model": mcfg.to_dict(), "features": asdict(fcfg), **meta_base,
+                                                "world_size": world})
 
     bar = None
     if progress:
@@ -328,8 +338,12 @@ def train(
         sums: dict[str, float] = {}
         n_batches = 0
         for chunk in batches(train_items, cfg.batch_size, gen):
+            if world > 1:
+                if len(chunk) < world:  # every rank sees the same chunk, so all skip it together
+                    continue
+                chunk = chunk[rank::world]
             b: Batch = collate(chunk)
-            outp = model(b)
+            outp = forward(b)
             losses = loss_fn(outp, b.y, b.y_valid, epoch=epoch)
             loss = losses["loss"]
             if not torch.isfinite(loss):
@@ -346,6 +360,8 @@ def train(
                 bar.update(1)
                 bar.set_postfix(epoch=epoch, loss=f"{float(loss):.3f}")
         sched.step()
+        if world > 1:  # log the mean over ranks, as one process would see it
+            sums = _all_reduce_mean(sums)
         train_time = time.perf_counter() - t0
         row = {"epoch": epoch, **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()},
                "lr": opt.param_groups[0]["lr"], "seconds": round(train_time, 3),
@@ -362,21 +378,94 @@ def train(
         row["best_epoch"] = best["epoch"]
         history.append(row)
         meta = {**meta_base, "history": history, "best": best}
-        if improved:
-            save_checkpoint(model_path, model, mcfg, fcfg, meta)
-        save_checkpoint(last_path, model, mcfg, fcfg, meta, training_state={
-            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "generator": gen.get_state(),
-            "rng": _rng_state(), "history": history, "best": best, "bad_epochs": bad_epochs, "epoch": epoch,
-            "data_hash": meta_base["data_hash"]})
-        atomic_write_json(out / "history.json", {"history": history, "best": best})
-        if on_epoch is not None:
+        if writer:
+            if improved:
+                save_checkpoint(model_path, model, mcfg, fcfg, meta)
+            save_checkpoint(last_path, model, mcfg, fcfg, meta, training_state={
+                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "generator": gen.get_state(),
+                "rng": _rng_state(), "history": history, "best": best, "bad_epochs": bad_epochs, "epoch": epoch,
+                "data_hash": meta_base["data_hash"]})
+            atomic_write_json(out / "history.json", {"history": history, "best": best})
+        if on_epoch is not None and writer:
             on_epoch(row)
     if bar is not None:
         bar.close()
-    if not model_path.exists():  # no epoch ran (e.g. epochs=0): keep the initial weights
+    if writer and not model_path.exists():  # no epoch ran (e.g. epochs=0): keep the initial weights
         save_checkpoint(model_path, model, mcfg, fcfg, {**meta_base, "history": history, "best": best})
     return TrainResult(run_dir=out, model_path=model_path, history=history, best=best, num_train=len(train_items),
                        num_val=len(val_items), parameters=n_params)
+
+
+def _dist_rank_world() -> tuple[int, int]:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _all_reduce_mean(sums: dict[str, float]) -> dict[str, float]:
+    import torch.distributed as dist
+
+    keys = sorted(sums)
+    t = torch.tensor([sums[k] for k in keys], dtype=torch.float64)
+    dist.all_reduce(t)
+    t /= dist.get_world_size()
+    return dict(zip(keys, t.tolist()))
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_rank(rank: int, world: int, port: int, threads: int, args: tuple, kwargs: dict) -> None:
+    import torch.distributed as dist
+
+    torch.set_num_threads(threads)
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
+    try:
+        train(*args, **kwargs)
+    finally:
+        dist.destroy_process_group()
+
+
+def train_distributed(world_size: int, data: Path | list[Path], out: Path, threads_per_rank: int = 1,
+                      **kwargs) -> TrainResult:
+    """:func:`train` on ``world_size`` processes of this machine (PyTorch DDP over gloo, loopback).
+
+    The checkpoints are the ones a single-process run writes (rank 0 writes them). For several
+    machines, run the same ``train`` under ``torchrun`` (it sets up the process group) or Ray Train's
+    TorchTrainer; nothing here is specific to one host but the loopback rendezvous. ``on_epoch`` and
+    in-memory ``train_items`` are not available across processes: pass corpus paths.
+    """
+    import torch.multiprocessing as tmp
+
+    if world_size < 1:
+        raise DataError(None, "world_size must be >= 1", "world_size")
+    if kwargs.get("on_epoch") or kwargs.get("train_items") is not None:
+        raise DataError(None, "distributed training takes corpus paths, not in-memory items or callbacks")
+    if world_size == 1:
+        return train(data, out, **kwargs)
+    kwargs = {**kwargs, "progress": kwargs.get("progress", False)}
+    cfg = kwargs.get("config") or TrainConfig()
+    kwargs["config"] = TrainConfig(**{**cfg.to_dict(), "threads": threads_per_rank})
+    tmp.start_processes(_ddp_rank, args=(world_size, _free_port(), threads_per_rank, (data, out), kwargs),
+                        nprocs=world_size, join=True, start_method="spawn")
+    return _result_from_run_dir(Path(out))
+
+
+def _result_from_run_dir(out: Path) -> TrainResult:
+    import json
+
+    hist = json.loads((out / "history.json").read_text()) if (out / "history.json").exists() else {}
+    conf = json.loads((out / "config.json").read_text())
+    return TrainResult(run_dir=out, model_path=out / "model.pt", history=hist.get("history", []),
+                       best=hist.get("best", {}), num_train=conf["num_train"], num_val=conf["num_val"],
+                       parameters=conf["parameters"])
 
 
 def train_ensemble(n: int, data, out: Path, head: str = "evidential", config: TrainConfig | None = None,
@@ -398,5 +487,5 @@ def train_ensemble(n: int, data, out: Path, head: str = "evidential", config: Tr
                        parameters=sum(r.parameters for r in results), members=members)
 
 
-__all__ = ["TrainConfig", "TrainResult", "train", "train_ensemble", "load_model",
+__all__ = ["TrainConfig", "TrainResult", "train", "train_distributed", "train_ensemble", "load_model",
            "load_scene_features", "evaluate_features"]

@@ -5,7 +5,8 @@ or in its work directory (the training run's ``last.pt``), so an attempt after a
 the last one stopped. Payload schemas (the API validates them with pydantic first):
 
 ``score``      ``{"run_id": int}`` (a queued scoring run) or ``{"model_id": int, "shard_ids": [int] | null}``;
-               optional ``batch_size``. Result: ``{"scoring_run_id", "rows", "shards_done", "shards_failed"}``.
+               optional ``batch_size``, ``engine`` (``local`` | ``ray``), ``ray_address``, ``ray_actors``.
+               Result: ``{"scoring_run_id", "rows", "shards_done", "shards_failed"}``.
 ``train`` / ``retrain``
                ``{"head": "evidential", "shard_ids": [int] | null, "init_model_id": int | null,
                "selection_ids": [int] | null, "epochs", "batch_size", "lr", "seed", "model": {...}}``.
@@ -70,8 +71,15 @@ def score_job(ctx: JobContext) -> dict:
         ctx.progress(0.99 * sp.scenarios / total if sp.scenarios else sp.fraction,
                      f"run {run_id}: {sp.shards_done}/{sp.shards_total} shards ({sp.message})")
 
+    executor = None
+    if p.get("engine", "local") == "ray":
+        from jobs.ray_engine import RayExecutor
+
+        executor = RayExecutor(address=p.get("ray_address"), num_actors=p.get("ray_actors"))
+    elif p.get("engine", "local") != "local":
+        raise ValueRangeError("engine", f"unknown engine {p['engine']!r} (local or ray)", "engine")
     rec = score(cat, run_id=int(run_id), scores_root=ctx.scores_root, batch_size=int(p.get("batch_size", 32)),
-                progress=False, on_progress=on_progress, should_cancel=ctx.should_cancel)
+                progress=False, on_progress=on_progress, should_cancel=ctx.should_cancel, executor=executor)
     if rec.status == "running":  # score() returns a still-running run when it was cancelled
         raise Cancelled(f"scoring run {run_id} interrupted")
     ctx.log(f"scoring run {rec.id}: {rec.status}, {rec.rows} rows, {rec.shards_failed} shards failed")

@@ -1,0 +1,81 @@
+"""Scoring on Ray (local cluster, 2 CPUs) writes exactly the score files of the local pipeline,
+resumes like it, and runs through the CLI and the score job."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from curator.score import register_model, score
+from curator.train import TrainConfig, train
+from storage.catalogue import Catalogue
+from storage.shards import write_corpus
+from storage.synthetic import SyntheticConfig, generate_scenarios
+
+ray = pytest.importorskip("ray")  # the [ray] extra; `make test` installs it
+REPO = Path(__file__).resolve().parents[2]
+CFG = SyntheticConfig(num_observed=20, num_future=30, min_agents=6, max_agents=10)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ray")
+    write_corpus(d / "corpus", generate_scenarios(48, seed=9, config=CFG), source="synthetic", shard_size=12)
+    res = train(d / "corpus", d / "run", head="evidential", progress=False,
+                config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
+    from jobs.ray_engine import RayExecutor
+
+    ex = RayExecutor(num_cpus=2)
+    yield d, res.model_path, ex
+    RayExecutor.shutdown()
+
+
+def _tables(root: Path, run_id: int) -> dict[str, object]:
+    return {p.name: pq.read_table(p) for p in sorted((root / f"run={run_id}").glob("*.parquet"))}
+
+
+@pytest.mark.slow
+def test_ray_scoring_equals_local_and_resumes(setup, tmp_path):
+    d, model_path, ex = setup
+    cat = Catalogue(f"sqlite:///{tmp_path / 'cat.db'}")
+    shards = cat.register_corpus(d / "corpus")
+    local = score(cat, model_path, scores_root=tmp_path / "local", progress=False)
+    # a run whose first shard was scored before a crash (file written, catalogue not told)
+    model = register_model(cat, model_path)
+    run = cat.create_scoring_run(model.id, [s.id for s in shards])
+    from curator.score import ShardTask, run_shard_task
+
+    first = shards[0]
+    run_shard_task(ShardTask(run.id, model.id, model.uri, first.id, first.uri, first.checksum, first.scenario_count,
+                             str(tmp_path / "ray")))
+    pre = (tmp_path / "ray" / f"run={run.id}" / f"shard={first.id}.parquet").stat().st_mtime_ns
+    done = score(cat, run_id=run.id, scores_root=tmp_path / "ray", progress=False, executor=ex)
+    assert done.status == "succeeded" and done.shards_done == 4 and done.rows == local.rows
+    assert len(ex.worker_pids) >= 1 and os.getpid() not in ex.worker_pids  # scored in Ray actors
+    assert (tmp_path / "ray" / f"run={run.id}" / f"shard={first.id}.parquet").stat().st_mtime_ns == pre  # adopted
+    a, b = _tables(tmp_path / "local", local.id), _tables(tmp_path / "ray", run.id)
+    assert list(a) == list(b)
+    for name in a:
+        assert a[name].equals(b[name])  # same rows, same values, same order
+
+
+@pytest.mark.slow
+def test_ray_engine_from_the_cli(setup, tmp_path):
+    d, model_path, _ = setup
+    env = {**os.environ, "CURATOR_CATALOGUE": f"sqlite:///{tmp_path / 'cat.db'}",
+           "CURATOR_SCORES": str(tmp_path / "scores"), "PYTHONPATH": str(REPO)}
+    subprocess.run([sys.executable, "-m", "curator.cli", "shards", "add", str(d / "corpus")], env=env, check=True,
+                   capture_output=True)
+    p = subprocess.run([sys.executable, "-m", "curator.cli", "score", "--model", str(model_path), "--engine", "ray",
+                        "--actors", "2"], env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    run_id = int(p.stdout.strip().splitlines()[-1])
+    assert len(_tables(tmp_path / "scores", run_id)) == 4
+    bad = subprocess.run([sys.executable, "-m", "curator.cli", "score", "--model", str(model_path), "--engine",
+                          "spark"], env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and "unknown engine 'spark'" in bad.stderr
