@@ -1,0 +1,247 @@
+"""The importance-sampling experiment with real components at tiny sizes (the file runs in about a
+minute on one thread): end to end, reproducibility of the selections, resume after a cancel
+(mid-training), bad input, and the paired confidence interval against hand-worked numbers."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from curator.experiment import ExperimentConfig, paired_ci, run_importance_sampling
+from curator.score import Cancelled
+from storage.errors import DataError, ValueRangeError
+
+TINY = {
+    "seeds": 2, "epochs": 2, "patience": 5, "batch_size": 16, "lr": 1e-3, "test_fraction": 0.2, "val_fraction": 0.15,
+    "model": {"embed_dim": 16, "num_temporal_layers": 1, "num_global_layers": 1, "num_heads": 2},
+    "features": {"lane_radius": 25.0, "max_lane_vectors": 96}, "shard_size": 12, "score_batch_size": 16,
+    "eval_batch_size": 16,
+}
+
+
+def _cfg(corpus: Path, **kw) -> ExperimentConfig:
+    return ExperimentConfig.from_dict({"data": [str(corpus)], **TINY, **kw})
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory) -> Path:
+    from curator.corpus import generate_corpus
+    from storage.synthetic import SyntheticConfig
+
+    path = tmp_path_factory.mktemp("exp") / "corpus"
+    generate_corpus(path, 60, 2, seed=7, config=SyntheticConfig(num_observed=20, num_future=30, min_agents=5,
+                                                                 max_agents=8), workers=1)
+    return path
+
+
+@pytest.fixture(scope="module")
+def finished(corpus, tmp_path_factory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("exp") / "run"
+    progress: list[float] = []
+    res = run_importance_sampling(_cfg(corpus), out, on_progress=lambda f, m: progress.append(f))
+    assert progress and progress == sorted(progress) and progress[-1] == pytest.approx(1.0)
+    return out, res
+
+
+# ------------------------------------------------------------------------------------------------
+# statistics
+# ------------------------------------------------------------------------------------------------
+def test_paired_ci_matches_hand_worked_examples():
+    # x - y = [0.5, 1.0, 1.5]: mean 1.0; sd = sqrt(((-0.5)^2 + 0^2 + 0.5^2) / 2) = 0.5;
+    # se = 0.5 / sqrt(3) = 0.288675; t_{0.975, 2} = 4.302653 (t table); half width = 4.302653 * 0.288675
+    # = 1.242069 -> [-0.242069, 2.242069]
+    c = paired_ci([1.0, 2.0, 3.0], [0.5, 1.0, 1.5])
+    assert c["n"] == 3 and c["mean"] == pytest.approx(1.0) and c["sd"] == pytest.approx(0.5)
+    assert c["t_crit"] == pytest.approx(4.302653, abs=1e-6)
+    assert c["ci_low"] == pytest.approx(-0.242069, abs=1e-6) and c["ci_high"] == pytest.approx(2.242069, abs=1e-6)
+    # five seeds, d = [0.10, -0.05, 0.20, 0.05, 0.15]: mean 0.45 / 5 = 0.09; squared deviations
+    # 0.0001 + 0.0196 + 0.0121 + 0.0016 + 0.0036 = 0.037, / 4 = 0.00925 -> sd 0.0961769;
+    # se = 0.0961769 / sqrt(5) = 0.0430116; t_{0.975, 4} = 2.776445; half = 0.119419 -> [-0.029419, 0.209419]
+    d = np.array([0.10, -0.05, 0.20, 0.05, 0.15])
+    c = paired_ci(d + 1.0, np.ones(5))
+    assert c["mean"] == pytest.approx(0.09) and c["sd"] == pytest.approx(0.0961769, abs=1e-6)
+    assert c["ci_low"] == pytest.approx(-0.029419, abs=1e-6) and c["ci_high"] == pytest.approx(0.209419, abs=1e-6)
+    one = paired_ci([1.0], [0.0])  # one seed: a difference but no interval
+    assert one["mean"] == 1.0 and one["ci_low"] is None and one["ci_high"] is None
+
+
+# ------------------------------------------------------------------------------------------------
+# configuration / bad input
+# ------------------------------------------------------------------------------------------------
+def test_config_round_trips_and_names_the_bad_field(corpus):
+    cfg = _cfg(corpus)
+    d = json.loads(json.dumps(cfg.to_dict()))
+    assert ExperimentConfig.from_dict(d) == cfg
+    for key, value in (("seeds", 0), ("add_fraction", 0.0), ("seed_fraction", 1.0), ("strategies", ["magic"]),
+                       ("epochs", "ten"), ("model", {"embed_dims": 8}), ("add_fraction", 0.6), ("bogus", 1),
+                       ("full", ["sometimes"]), ("lr", float("nan"))):
+        with pytest.raises(ValueRangeError) as e:
+            ExperimentConfig.from_dict({**d, key: value})
+        assert e.value.field == key, (key, str(e.value))
+
+
+def test_pool_smaller_than_the_requested_fraction(corpus, tmp_path):
+    from curator.corpus import generate_corpus
+    from storage.synthetic import SyntheticConfig
+
+    small = tmp_path / "small"
+    generate_corpus(small, 10, 1, seed=3, config=SyntheticConfig(num_observed=20, num_future=30, max_agents=8),
+                    workers=1)
+    # 10 scenarios: 2 test, 1 validation, pool 7 -> seed split round(3.5) = 4, unlabelled 3 < round(3.5) = 4 added
+    cfg = ExperimentConfig.from_dict({"data": [str(small)], **TINY, "val_fraction": 0.1, "seed_fraction": 0.5,
+                                      "add_fraction": 0.5})
+    with pytest.raises(DataError, match="fewer than the 4 requested") as e:
+        run_importance_sampling(cfg, tmp_path / "out")
+    assert e.value.field == "add_fraction"
+    assert not list((tmp_path / "out").glob("seed-*"))  # nothing trained
+
+
+def test_seed_split_without_scored_agents_is_a_clear_error(tmp_path):
+    from storage.scenario import TrackCategory
+    from storage.shards import write_corpus
+    from tests.helpers import make_scenario
+
+    scns = []
+    for i in range(12):
+        s = make_scenario(i, n_agents=4, steps=50, observed=20)
+        s.category[:] = TrackCategory.UNSCORED
+        scns.append(s)
+    write_corpus(tmp_path / "c", scns, source="test", shard_size=6)
+    cfg = ExperimentConfig.from_dict({"data": [str(tmp_path / "c")], **TINY})
+    with pytest.raises(DataError, match="no scored agent") as e:
+        run_importance_sampling(cfg, tmp_path / "out")
+    assert e.value.field == "seed_split"
+
+
+def test_a_different_config_in_the_same_out_is_refused(corpus, finished):
+    out, _ = finished
+    with pytest.raises(DataError, match="different configuration"):
+        run_importance_sampling(_cfg(corpus, epochs=3), out)
+
+
+def test_cli_bad_value_is_one_line_exit_2(corpus, tmp_path):
+    p = subprocess.run([sys.executable, "-m", "curator.cli", "experiment", "importance-sampling", "--data",
+                        str(corpus), "--out", str(tmp_path / "o"), "--add-fraction", "0.75"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().count("\n") == 0 and "add_fraction" in p.stderr
+
+
+# ------------------------------------------------------------------------------------------------
+# the end-to-end run
+# ------------------------------------------------------------------------------------------------
+def test_end_to_end_report_has_every_row(finished):
+    out, res = finished
+    for f in ("report.md", "results.json", "table.md", "learning_curves.png", "behaviour_mix.png", "state.json",
+              "catalogue.db"):
+        assert (out / f).exists(), f
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk["row_order"] == ["Base (50%)", "Random 75%", "Error 75%", "Uncertainty 75%",
+                                    "Uncertainty-diverse 75%", "Full 100% (scratch)", "Full 100% (from Base)"]
+    for label in on_disk["row_order"]:
+        for m in ("minADE", "wADE", "minFDE", "wFDE", "MR", "minADE_RAUC", "wADE_RAUC"):
+            ms = on_disk["rows"][label]["metrics"][m]
+            assert ms["n"] == 2 and math.isfinite(ms["mean"]) and math.isfinite(ms["std"]), (label, m)
+    vr = on_disk["paired"]["vs Random"]
+    assert set(vr) == set(on_disk["row_order"]) - {"Random 75%"}
+    c = vr["Uncertainty 75%"]["minADE"]
+    assert c["ci_low"] <= c["mean"] <= c["ci_high"]
+    report = (out / "report.md").read_text()
+    for label in on_disk["row_order"]:
+        assert f"| {label} |" in report
+    assert "Spearman" in report and "Behaviour mix" in report
+    # behaviour mix against the pool, and the investigation numbers
+    bm = on_disk["behaviour_mix"]
+    assert bm and abs(sum(bm["pool"].values()) - 1.0) < 1e-6
+    assert set(bm["selections"]) == {"random", "error", "uncertainty", "uncertainty-diverse"}
+    assert on_disk["investigation"]["picks"]["error"]["overlap_with_error_picks"]["mean"] == pytest.approx(1.0)
+    # the selections went through the catalogue, sized 25 % of the training pool
+    from storage.catalogue import Catalogue
+
+    n_add = on_disk["splits"]["n_add"]
+    assert n_add == round(0.25 * on_disk["splits"]["n_pool"])
+    with Catalogue(on_disk["catalogue"]) as cat:
+        sels = cat.list_selections()
+        assert len(sels) == 2 * 4 and all(s.count == n_add for s in sels)
+        assert len(cat.list_runs()) == 2
+    for seed in ("0", "1"):
+        for strat, info in on_disk["per_seed"][seed]["selections"].items():
+            man = json.loads((out / f"seed-{seed}" / "selections" / f"{strat}.json").read_text())
+            assert man["content_sha256"] == info["content_sha256"]
+            split = json.loads((out / f"seed-{seed}" / "split.json").read_text())
+            assert set(man["scenario_ids"]) <= set(split["unlabelled"])  # never from the seed split ...
+            splits = json.loads((out / "splits.json").read_text())
+            assert not set(man["scenario_ids"]) & (set(splits["test"]) | set(splits["val"]))  # ... or held-out sets
+
+
+def test_rerunning_a_finished_experiment_redoes_nothing(corpus, finished):
+    out, res = finished
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*.pt")}
+    state = json.loads((out / "state.json").read_text())
+    again = run_importance_sampling(_cfg(corpus), out)
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*.pt")} == before
+    after = json.loads((out / "state.json").read_text())
+    for step, info in state["steps"].items():
+        if step != "report":
+            assert after["steps"][step]["finished_at"] == info["finished_at"], step
+    assert again["rows"] == res["rows"]
+
+
+def test_cancel_mid_training_then_resume_reproduces_the_uninterrupted_run(corpus, finished, tmp_path):
+    """Same seed -> the same manifests (content_sha256); a cancel after the first epoch of seed 0's
+    Random training, then a rerun that finishes without redoing the finished steps."""
+    ref_out, ref = finished
+    out = tmp_path / "run"
+    flag = {"hit": False}
+
+    def on_progress(frac, msg):
+        if "random epoch 1/2" in msg:
+            flag["hit"] = True
+
+    with pytest.raises(Cancelled):
+        run_importance_sampling(_cfg(corpus), out, on_progress=on_progress, should_cancel=lambda: flag["hit"])
+    state = json.loads((out / "state.json").read_text())
+    assert "seed0/train/base" in state["steps"] and "seed0/train/random" not in state["steps"]
+    assert len(json.loads((out / "seed-0/models/random/history.json").read_text())["history"]) == 1
+    for strat in ("random", "error", "uncertainty", "uncertainty-diverse"):  # reproducible selections
+        a = json.loads((out / "seed-0" / "selections" / f"{strat}.json").read_text())
+        b = json.loads((ref_out / "seed-0" / "selections" / f"{strat}.json").read_text())
+        assert a["content_sha256"] == b["content_sha256"], strat
+    base_mtime = (out / "seed-0/models/base/model.pt").stat().st_mtime_ns
+    finished_at = {k: v["finished_at"] for k, v in state["steps"].items()}
+    res = run_importance_sampling(_cfg(corpus), out)
+    assert (out / "seed-0/models/base/model.pt").stat().st_mtime_ns == base_mtime
+    after = json.loads((out / "state.json").read_text())["steps"]
+    assert all(after[k]["finished_at"] == v for k, v in finished_at.items())
+    assert len(json.loads((out / "seed-0/models/random/history.json").read_text())["history"]) == 2
+    for label in ref["row_order"]:  # the resumed training continued exactly where it stopped
+        for m, ms in ref["rows"][label]["metrics"].items():
+            assert res["rows"][label]["metrics"][m]["values"] == pytest.approx(ms["values"], rel=1e-6, abs=1e-9), \
+                (label, m)
+
+
+@pytest.mark.slow
+def test_two_training_processes_give_the_same_numbers(corpus, finished, tmp_path):
+    _, ref = finished
+    res = run_importance_sampling(_cfg(corpus, workers=2), tmp_path / "par")
+    for label in ref["row_order"]:
+        assert res["rows"][label]["metrics"]["minADE"]["values"] == pytest.approx(
+            ref["rows"][label]["metrics"]["minADE"]["values"], rel=1e-6)
+
+
+@pytest.mark.slow
+def test_demo_runs_end_to_end_at_a_tiny_size(tmp_path, capsys):
+    from curator.demo import run_demo
+
+    res = run_demo(tmp_path / "demo", fresh=True, seeds=2, workers=1, scenarios=60,
+                   overrides={k: v for k, v in TINY.items() if k != "seeds"})
+    text = capsys.readouterr().out
+    assert "| Uncertainty 75% |" in text and "serve --host 127.0.0.1 --port 8000" in text
+    assert "done in" in text and (tmp_path / "demo" / "catalogue.db").exists()
+    assert len(res["row_order"]) == 7
