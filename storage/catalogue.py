@@ -16,6 +16,8 @@ Parquet files (:mod:`storage.scores`); a scoring run only records which file eac
 * Every method runs in one transaction and returns plain dataclasses (``.to_dict()`` gives JSON),
   never live ORM objects.
 * Bad input raises :class:`storage.errors.DataError` subclasses naming the path or id and the problem.
+* Shards may live on local disks or in object storage: a shard's ``uri`` is ``file://...`` or
+  ``s3://bucket/key``, and data roots may be ``s3://bucket/prefix`` URIs (see :mod:`storage.uri`).
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from sqlalchemy.dialects.postgresql import JSONB
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
+from storage import uri as _uri
 from storage.errors import DataError, NotFoundError, SchemaError, ValueRangeError
 from storage.shards import MAP_SUFFIX, TRACKS_SUFFIX, ShardReader, sha256_file, shard_paths
 
@@ -260,8 +263,14 @@ class ShardRecord(_Record):
     registered_at: str
 
     @property
-    def path(self) -> Path:
+    def path(self) -> Path | str:
+        """The shard's tracks file: a local Path for ``file://`` shards, the ``s3://`` URI string for remote
+        ones (every ``storage`` reader takes either)."""
         return _uri_to_path(self.uri)
+
+    @property
+    def is_remote(self) -> bool:
+        return _uri.is_remote(self.uri)
 
     @staticmethod
     def of(r: ShardORM) -> "ShardRecord":
@@ -361,9 +370,13 @@ def _decode_ids(blob: bytes) -> list[str]:
     return json.loads(zlib.decompress(blob))
 
 
-def _uri_to_path(uri: str) -> Path:
+def _uri_to_path(uri: str) -> Path | str:
+    """A shard URI as a location: ``file://`` -> local Path; ``s3://`` -> the (normalised) URI string, which
+    ShardReader / sha256_file / shard_paths accept; anything else -> Path (legacy plain paths)."""
     from urllib.parse import unquote, urlparse
 
+    if _uri.is_remote(uri):
+        return _uri.normalize(uri)
     p = urlparse(uri)
     return Path(unquote(p.path)) if p.scheme == "file" else Path(uri)
 
@@ -434,29 +447,41 @@ def _transient(e: BaseException) -> bool:
 # --------------------------------------------------------------------------------------------
 # path checks
 # --------------------------------------------------------------------------------------------
-def _roots(data_roots: Iterable[str | Path] | None) -> list[Path] | None:
+def _roots(data_roots: Iterable[str | Path] | None) -> list[Path | str] | None:
+    """Data roots, local ones resolved to real Paths, ``s3://`` ones as normalised URI strings."""
     if data_roots is None:
         env = os.environ.get(ENV_DATA_ROOTS)
         if not env:
             return None
-        data_roots = [p for p in env.split(os.pathsep) if p]
-    roots = [Path(r).expanduser().resolve() for r in data_roots]
+        data_roots = _uri.split_roots(env)  # os.pathsep-separated, s3:// URIs kept whole
+    roots: list[Path | str] = []
+    for r in data_roots:
+        n = _uri.normalize(r)
+        roots.append(n if isinstance(n, str) else n.expanduser().resolve())
     return roots
 
 
-def _inside(path: Path, roots: list[Path] | None) -> bool:
-    return roots is None or any(path == r or path.is_relative_to(r) for r in roots)
+def _inside(path: Path | str, roots: list[Path | str] | None) -> bool:
+    """``path`` (a real local Path, or a normalised s3:// URI) is at or below one of ``roots`` of its kind."""
+    if roots is None:
+        return True
+    if isinstance(path, str):
+        return any(isinstance(r, str) and _uri.is_inside(path, r) for r in roots)
+    return any(isinstance(r, Path) and (path == r or path.is_relative_to(r)) for r in roots)
 
 
-def resolve_shard_path(path: str | Path, data_roots: Iterable[str | Path] | None = None) -> Path:
+def resolve_shard_path(path: str | Path, data_roots: Iterable[str | Path] | None = None) -> Path | str:
     """The real (symlink-free, absolute) tracks file of shard ``path``, or a DataError.
 
     Refuses: a path outside the data roots (after resolving symlinks and ``..``; no file outside the
     roots is opened or even tested for existence), a missing path, a directory, a map file, or any
-    file that is not named ``*.tracks.parquet``.
+    file that is not named ``*.tracks.parquet``. An ``s3://`` shard is checked the same way against
+    the ``s3://`` roots, its key normalised first (``..`` applied); the result is then its URI.
     """
     roots = _roots(data_roots)
-    raw = Path(path).expanduser()
+    if _uri.is_remote(path):
+        return _resolve_remote_shard(str(path), roots)
+    raw = Path(_uri.normalize(path)).expanduser()
     if len(str(raw)) > 2000:
         raise ValueRangeError(str(raw)[:80] + "...", "path is too long", "path")
     if "\x00" in str(raw):
@@ -479,9 +504,32 @@ def resolve_shard_path(path: str | Path, data_roots: Iterable[str | Path] | None
     return real
 
 
+def _resolve_remote_shard(path: str, roots: list[Path | str] | None) -> str:
+    if len(path) > 2000:
+        raise ValueRangeError(path[:80] + "...", "path is too long", "path")
+    if "\x00" in path:
+        raise ValueRangeError(repr(path), "path contains a NUL byte", "path")
+    real = _uri.normalize(path)
+    if not _inside(real, roots):
+        shown = ", ".join(map(str, roots or []))
+        raise DataError(path, f"resolves to {real}, outside the data roots ({shown})", "path")
+    if not _uri.is_file(real):
+        cand = real + TRACKS_SUFFIX
+        if not real.endswith(TRACKS_SUFFIX) and _uri.is_file(cand):
+            return cand
+        if _uri.is_dir(real):
+            raise SchemaError(path, "is a prefix (directory), not a shard (register a corpus with register_corpus)")
+        raise NotFoundError(path, "no such shard object")
+    if real.endswith(MAP_SUFFIX):
+        raise SchemaError(path, f"is a shard's map file; register its {TRACKS_SUFFIX} object")
+    if not real.endswith(TRACKS_SUFFIX):
+        raise SchemaError(path, f"not a shard: expected a *{TRACKS_SUFFIX} object")
+    return real
+
+
 @dataclass
 class _ShardFacts:
-    path: Path
+    path: Path | str  # a real local Path, or an s3:// URI
     name: str
     source: str
     scenarios: int
@@ -502,7 +550,7 @@ def _read_shard_facts(path: str | Path, data_roots) -> _ShardFacts:
         raise
     except (KeyError, IndexError, ValueError, TypeError) as e:  # e.g. a Parquet file without shard columns
         raise SchemaError(path, f"not a curator shard ({type(e).__name__}: {e})") from None
-    map_real = reader.map_path.resolve()
+    map_real = _uri.normalize(reader.map_path) if isinstance(real, str) else reader.map_path.resolve()
     if not _inside(map_real, _roots(data_roots)):
         raise DataError(reader.map_path, f"map file resolves to {map_real}, outside the data roots", "path")
     idx = reader.index
@@ -519,7 +567,7 @@ def _read_shard_facts(path: str | Path, data_roots) -> _ShardFacts:
     return _ShardFacts(
         path=real, name=reader.name, source=",".join(sources), scenarios=len(idx),
         agents=sum(int(m["num_agents"]) for m in idx), scored=sum(int(m.get("num_scored", 0)) for m in idx),
-        bytes=real.stat().st_size + map_real.stat().st_size, checksum=sha256_file(real),
+        bytes=_uri.size(real) + _uri.size(map_real), checksum=sha256_file(real),
         num_observed=None if obs is None else int(obs), num_future=None if fut is None else int(fut),
         sample_rate_hz=None if rate is None else float(rate))
 
@@ -535,7 +583,7 @@ class Catalogue:
         self.url = resolve_url(url)
         self.engine = make_engine(self.url)
         self.dialect = self.engine.dialect.name
-        self.data_roots = None if data_roots is None else [Path(p) for p in data_roots]
+        self.data_roots = None if data_roots is None else [_uri.normalize(p) for p in data_roots]
         self._session = sessionmaker(self.engine, expire_on_commit=False)
         self._ro_session = sessionmaker(self.engine.execution_options(curator_readonly=True),
                                         expire_on_commit=False)
@@ -638,7 +686,7 @@ class Catalogue:
             out: list[ShardRecord] = []
             now = _now()
             for f in facts:
-                uri = f.path.as_uri()
+                uri = _uri.to_uri(f.path)
                 row = s.scalars(sa.select(ShardORM).where(ShardORM.uri == uri)).one_or_none()
                 if row is not None:
                     if row.checksum != f.checksum:
@@ -669,7 +717,16 @@ class Catalogue:
                         data_roots: Iterable[str | Path] | None = None) -> list[ShardRecord]:
         """Register every shard of a corpus directory (manifest order) in one transaction."""
         roots = data_roots if data_roots is not None else self.data_roots
-        d = Path(corpus_dir).expanduser()
+        if _uri.is_remote(corpus_dir):
+            real = _uri.normalize(corpus_dir)
+            if not _inside(real, _roots(roots)):
+                raise DataError(corpus_dir, f"resolves to {real}, outside the data roots", "path")
+            if not _uri.is_dir(real):
+                if _uri.is_file(real):
+                    raise SchemaError(corpus_dir, "not a prefix (register a single shard with register_shard)")
+                raise NotFoundError(corpus_dir, "no such corpus prefix")
+            return self._upsert_shards([_read_shard_facts(p, roots) for p in shard_paths(real)])
+        d = Path(_uri.normalize(corpus_dir)).expanduser()
         real = d.resolve()
         if not _inside(real, _roots(roots)):
             raise DataError(d, f"resolves to {real}, outside the data roots", "path")

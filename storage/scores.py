@@ -21,6 +21,12 @@ Pagination (:meth:`ScoreStore.page`) is keyset-based: rows are ordered by
 of the query (run, order, direction, filters), so a token cannot be replayed against another query.
 Rows that exist when paging starts are visited exactly once; rows of files added meanwhile appear
 if they sort after the cursor.
+
+The root may be an ``s3://bucket/prefix`` URI (:mod:`storage.uri`). A score file is then written
+locally and uploaded as one object (visible whole or not at all; immutability is checked before
+the upload — S3 has no exclusive create here, so two writers racing on one name is last-wins), and
+queries scan the objects through a ``pyarrow.dataset`` registered with DuckDB (no httpfs extension
+needed); column projection and row-group statistics pruning still apply. Local roots are unchanged.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import json
 import math
 import os
 import re
+import tempfile
 import threading
 import uuid
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -43,8 +50,10 @@ import duckdb
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
+from storage import uri as _uri
 from storage.errors import CorruptFileError, DataError, NotFoundError, SchemaError, ValueRangeError
 
 SCORES_SCHEMA_VERSION = 1
@@ -94,8 +103,22 @@ AGENT_COLUMNS = ("scenario_id", "track_id", "agent_index", "shard_id", "scored",
 # --------------------------------------------------------------------------------------------
 # writing
 # --------------------------------------------------------------------------------------------
-def score_path(root: str | Path, run_id: int, shard_id: int) -> Path:
-    return Path(root) / f"run={_check_id(run_id, 'run_id')}" / f"shard={_check_id(shard_id, 'shard_id')}.parquet"
+def score_path(root: str | Path, run_id: int, shard_id: int) -> Path | str:
+    """``<root>/run=<id>/shard=<id>.parquet``: a Path under a local root, an ``s3://`` URI under a remote one."""
+    base = _uri.normalize(root) if _uri.is_remote(root) else Path(root)
+    return base / f"run={_check_id(run_id, 'run_id')}" / f"shard={_check_id(shard_id, 'shard_id')}.parquet"
+
+
+def score_file_rows(path: str | Path) -> int | None:
+    """Row count of an existing score file (local or ``s3://``), None when there is none."""
+    if not _uri.exists(path):
+        return None
+    try:
+        if _uri.is_remote(path):
+            return pq.ParquetFile(_uri.open_input(path)).metadata.num_rows
+        return pq.ParquetFile(path).metadata.num_rows
+    except (pa.ArrowException, OSError) as e:
+        raise CorruptFileError(path, f"not a readable score file ({e})") from None
 
 
 def _check_id(v: Any, name: str) -> int:
@@ -223,10 +246,11 @@ def write_score_file(path: str | Path, table: pa.Table, metadata: Mapping[str, A
     """Validate ``table`` and write it to ``path`` atomically, never replacing an existing file.
 
     When ``path`` is named ``shard=<id>.parquet`` every row's shard_id must equal ``<id>``.
-    Returns ``{"path", "rows", "bytes", "sha256"}``.
+    Returns ``{"path", "rows", "bytes", "sha256"}``. ``path`` may be an ``s3://`` URI.
     """
-    path = Path(path)
-    if path.exists():
+    remote = _uri.is_remote(path)
+    path = _uri.normalize(path) if remote else Path(path)
+    if _uri.exists(path):
         raise DataError(path, "score file already exists; score files are immutable (write a new run)")
     table = validate_score_table(table, path)
     m = _FILE_RE.match(path.name)
@@ -239,11 +263,12 @@ def write_score_file(path: str | Path, table: pa.Table, metadata: Mapping[str, A
     md = {"schema_version": SCORES_SCHEMA_VERSION, "rows": table.num_rows, "sorted_by": _LAYOUT,
           **(metadata or {})}
     table = table.replace_schema_metadata({SCORES_KEY: json.dumps(md, sort_keys=True, default=str).encode()})
+    if remote:
+        return _write_remote(path, table)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
     try:
-        pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP_ROWS,
-                       use_dictionary=["scenario_id", "behaviour", "source", "city", "rarity"])
+        _write_parquet(table, tmp)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         try:
@@ -259,6 +284,26 @@ def write_score_file(path: str | Path, table: pa.Table, metadata: Mapping[str, A
         tmp.unlink(missing_ok=True)
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     return {"path": str(path), "rows": table.num_rows, "bytes": path.stat().st_size, "sha256": digest}
+
+
+def _write_parquet(table: pa.Table, where) -> None:
+    pq.write_table(table, where, compression="zstd", row_group_size=ROW_GROUP_ROWS,
+                   use_dictionary=["scenario_id", "behaviour", "source", "city", "rarity"])
+
+
+def _write_remote(path: str, table: pa.Table) -> dict:
+    """Write the file locally, then upload it as one object (see :func:`storage.uri.put_file`)."""
+    fd, tmp = tempfile.mkstemp(prefix=".curator-score-", suffix=".parquet")
+    os.close(fd)
+    try:
+        _write_parquet(table, tmp)
+        if _uri.exists(path):  # re-check right before the upload (no exclusive create on S3)
+            raise DataError(path, "score file already exists; score files are immutable")
+        _uri.put_file(tmp, path)
+        data = Path(tmp).read_bytes()
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    return {"path": str(path), "rows": table.num_rows, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
 
 
 _LAYOUT = "scenario max u_agent desc, scenario_id, u_agent desc, track_id"
@@ -394,7 +439,7 @@ class _Query:
     params: dict[str, Any]
     columns: frozenset[str]
     meta_columns: tuple[str, ...]
-    register: dict[str, pa.Table] = field(default_factory=dict)
+    register: dict[str, Any] = field(default_factory=dict)  # Arrow tables / datasets DuckDB scans by name
 
 
 def _as_arrow(meta: Any) -> pa.Table | None:
@@ -409,10 +454,12 @@ def _as_arrow(meta: Any) -> pa.Table | None:
 
 
 class ScoreStore:
-    """DuckDB queries over ``<root>/run=<id>/shard=<id>.parquet``. Thread-safe (a cursor per query)."""
+    """DuckDB queries over ``<root>/run=<id>/shard=<id>.parquet``. Thread-safe (a cursor per query).
+    ``root`` may be an ``s3://`` URI (then :attr:`root` is a :class:`storage.uri.RemotePath`)."""
 
     def __init__(self, root: str | Path, threads: int | None = None, memory_limit: str | None = None):
-        self.root = Path(root)
+        self.remote = _uri.is_remote(root)
+        self.root = _uri.normalize(root) if self.remote else Path(root)
         self._con = duckdb.connect(":memory:")
         self._con.execute("SET preserve_insertion_order = false")
         if threads:
@@ -422,6 +469,7 @@ class ScoreStore:
                 raise ValueRangeError("memory_limit", f"{memory_limit!r} is not a size like '4GB'", "memory_limit")
             self._con.execute(f"SET memory_limit = '{memory_limit}'")
         self._schema_cache: dict[str, frozenset[str]] = {}
+        self._arrow_schemas: dict[str, pa.Schema] = {}  # remote files: full schemas for the dataset
         self._lock = threading.Lock()
 
     def close(self) -> None:
@@ -442,12 +490,29 @@ class ScoreStore:
         return write_score_file(self.path(run_id, shard_id), table, md)
 
     def runs(self) -> list[int]:
+        if self.remote:
+            return sorted(int(m.group(1)) for name, _, is_file in _uri.list_dir(self.root)
+                          if not is_file and (m := _RUN_RE.match(name)))
         if not self.root.is_dir():
             return []
         return sorted(int(m.group(1)) for p in self.root.iterdir() if (m := _RUN_RE.match(p.name)) and p.is_dir())
 
+    def _remote_snapshot(self, run_id: int) -> Snapshot:
+        d = self.root / f"run={run_id}"
+        found = sorted((int(m.group(1)), name, size) for name, size, is_file in _uri.list_dir(d)
+                       if is_file and (m := _FILE_RE.match(name)))
+        if not found:
+            raise NotFoundError(d, f"scoring run {run_id} has no score files under {self.root}")
+        h = hashlib.sha256()
+        for _, name, size in found:
+            h.update(f"{name} {size}\n".encode())
+        return Snapshot(run_id, tuple(str(d / name) for _, name, _ in found), tuple(i for i, _, _ in found),
+                        h.hexdigest())
+
     def snapshot(self, run_id: int) -> Snapshot:
         run_id = _check_id(run_id, "run_id")
+        if self.remote:
+            return self._remote_snapshot(run_id)
         d = self.root / f"run={run_id}"
         if not d.is_dir():
             raise NotFoundError(d, f"scoring run {run_id} has no score files under {self.root}")
@@ -470,13 +535,31 @@ class ScoreStore:
             c = self._schema_cache.get(f)
             if c is None:
                 try:
-                    c = frozenset(pq.read_schema(f).names)
+                    if self.remote:
+                        fs, p = _uri.filesystem(f)
+                        schema = pq.read_schema(p, filesystem=fs)
+                        c = frozenset(schema.names)
+                        with self._lock:
+                            self._arrow_schemas[f] = schema
+                    else:
+                        c = frozenset(pq.read_schema(f).names)
                 except (pa.ArrowException, OSError) as e:
                     raise CorruptFileError(f, f"not a readable score file ({e})") from None
                 with self._lock:
                     self._schema_cache[f] = c
             cols |= c
         return frozenset(cols)
+
+    def _dataset(self, files: Sequence[str]) -> pads.Dataset:
+        """The remote score files as one Arrow dataset (columns unified by name, like union_by_name)."""
+        self._columns(files)
+        try:
+            schema = pa.unify_schemas([self._arrow_schemas[f].remove_metadata() for f in files])
+        except (pa.ArrowException, KeyError) as e:
+            raise SchemaError(self.root, f"score files of this run have incompatible schemas ({e})") from None
+        fs = _uri.filesystem(files[0])[0]
+        return pads.FileSystemDataset.from_paths([_uri.filesystem(f)[1] for f in files], schema=schema,
+                                                 format=pads.ParquetFileFormat(), filesystem=fs)
 
     @contextmanager
     def _cursor(self, register: Mapping[str, pa.Table] | None = None) -> Iterator[duckdb.DuckDBPyConnection]:
@@ -502,6 +585,8 @@ class ScoreStore:
                 raise CorruptFileError(self.root, f"cannot read score files ({e})") from None
             except duckdb.InvalidInputException as e:
                 raise CorruptFileError(self.root, f"score files are not valid Parquet ({e})") from None
+            except (pa.ArrowException, OSError) as e:  # remote scans surface Arrow / network errors
+                raise CorruptFileError(self.root, f"cannot read score files ({e})") from None
 
     def _query(self, run: int | Snapshot, filters: ScoreFilters | Mapping | None = None, meta: Any = None) -> _Query:
         """The FROM clause + WHERE conditions for the agent rows of ``run`` that pass ``filters``."""
@@ -521,6 +606,10 @@ class ScoreStore:
                        "NULL::INTEGER AS agent_index, NULL::BIGINT AS shard_id, NULL::BOOLEAN AS scored, " \
                        "NULL::BOOLEAN AS focal, NULL::VARCHAR AS behaviour, " + \
                        ", ".join(f"NULL::DOUBLE AS {c}" for c in SCORE_FIELDS) + ") WHERE false) s"
+        elif self.remote:  # no httpfs: DuckDB scans an Arrow dataset that reads through pyarrow's S3 client
+            name = f"scores_{uuid.uuid4().hex[:12]}"
+            register[name] = self._dataset(files)
+            sql_from = f"{name} s"
         else:
             params["files"] = files
             sql_from = "read_parquet($files, union_by_name = true) s"
@@ -768,7 +857,7 @@ class ScoreStore:
                    f"{self._scenario_sql(q, agg, field, has_bytes, details=False, latent=latent)}")
             try:
                 cur.execute(sql, _used(q.params, sql)).fetchall()
-            except duckdb.IOException as e:
+            except (duckdb.IOException, pa.ArrowException, OSError) as e:
                 raise CorruptFileError(self.root, f"cannot read score files ({e})") from None
             try:
                 yield ScenarioPool(self, cur, name, q, snap, agg, field, has_bytes, latent)

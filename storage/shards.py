@@ -17,13 +17,18 @@ never leaves a shard that looks complete. Output is byte-identical for identical
 
 A corpus directory holds shards and ``manifest.json`` (shard list, counts, bytes, schema version,
 source), also replaced atomically.
+
+Every path argument may also be an ``s3://bucket/key`` URI (see :mod:`storage.uri`): a shard is then
+written to local temporary files and uploaded map first, tracks last (each object appears whole or
+not at all, so the tracks object is still the commit point); readers fetch footers and row groups
+with ranged reads. Remote locations are returned as URI strings, local ones as Paths.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
@@ -33,8 +38,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from storage import uri as _uri
 from storage.errors import CorruptFileError, DataError, EmptyInputError, NotFoundError, SchemaError
 from storage.scenario import AGENT_TYPE_CODE, AGENT_TYPES, Scenario, VectorMap
+from storage.uri import atomic_write_bytes, sha256_file  # noqa: F401  (re-exported: their home is storage.uri)
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
@@ -80,34 +87,28 @@ _DICT_COLUMNS = ["scenario_id", "track_id", "object_type", "behaviour", "focal_t
 
 
 # --------------------------------------------------------------------------------------------
-# atomic file helpers
+# atomic file helpers (atomic_write_bytes and sha256_file live in storage.uri)
 # --------------------------------------------------------------------------------------------
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same directory + rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: Path, obj: object) -> None:
+def atomic_write_json(path: Path | str, obj: object) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
+def _open_parquet(loc: Path | str, dictionary_columns: list[str] | None = None) -> pq.ParquetFile:
+    """A ParquetFile over a local path (as before) or a remote object (ranged reads, pre-buffered),
+    decoding ``dictionary_columns`` (those present) as dictionaries; CorruptFileError when unreadable."""
+    try:
+        if not _uri.is_remote(loc):
+            if dictionary_columns is None:
+                return pq.ParquetFile(loc)
+            names = set(pq.read_schema(loc).names)
+            return pq.ParquetFile(loc, read_dictionary=[c for c in dictionary_columns if c in names])
+        src = _uri.open_input(loc)
+        md = pq.read_metadata(src)
+        names = set(md.schema.to_arrow_schema().names)
+        rd = None if dictionary_columns is None else [c for c in dictionary_columns if c in names]
+        return pq.ParquetFile(src, metadata=md, read_dictionary=rd, pre_buffer=True)
+    except (pa.ArrowException, OSError) as exc:
+        raise CorruptFileError(loc, f"not a readable Parquet file ({exc})") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -311,13 +312,22 @@ class ShardInfo:
     behaviours: dict[str, int] = field(default_factory=dict)
 
 
-def write_shard(path_prefix: Path, scenarios: Iterable[Scenario], row_group_rows: int = ROW_GROUP_ROWS) -> ShardInfo:
+def write_shard(path_prefix: Path | str, scenarios: Iterable[Scenario],
+                row_group_rows: int = ROW_GROUP_ROWS) -> ShardInfo:
     """Write ``scenarios`` as shard ``path_prefix`` (``<prefix>.tracks.parquet`` + ``.map.parquet``).
 
     Atomic: nothing is visible under the final names until every scenario has been written.
     Raises EmptyInputError when ``scenarios`` is empty (no empty shard is left behind).
+    ``path_prefix`` may be an ``s3://`` URI: the files are written locally, then uploaded (tracks last).
     """
-    path_prefix = Path(path_prefix)
+    if _uri.is_remote(path_prefix):
+        dest = _uri.normalize(path_prefix)
+        work = Path(tempfile.mkdtemp(prefix=".curator-shard-"))
+        try:
+            return _write_shard_remote(dest, work / _uri.name(dest), scenarios, row_group_rows)
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+    path_prefix = Path(_uri.normalize(path_prefix))
     directory, name = path_prefix.parent, path_prefix.name
     directory.mkdir(parents=True, exist_ok=True)
     tracks_path, map_path = directory / f"{name}{TRACKS_SUFFIX}", directory / f"{name}{MAP_SUFFIX}"
@@ -399,6 +409,20 @@ def write_shard(path_prefix: Path, scenarios: Iterable[Scenario], row_group_rows
     )
 
 
+def _write_shard_remote(dest_prefix: str, local_prefix: Path, scenarios: Iterable[Scenario],
+                        row_group_rows: int) -> ShardInfo:
+    """Write the shard under the local scratch prefix, then upload map, then tracks (the commit point)."""
+    try:
+        info = write_shard(local_prefix, scenarios, row_group_rows)
+    except DataError as e:  # name the destination, not the scratch file
+        raise type(e)(dest_prefix, e.problem, e.field) from None
+    dest_dir = _uri.parent(dest_prefix)
+    local_dir = local_prefix.parent
+    _uri.put_file(local_dir / info.map, _uri.join(dest_dir, info.map))
+    _uri.put_file(local_dir / info.tracks, _uri.join(dest_dir, info.tracks))  # commit point
+    return info
+
+
 # --------------------------------------------------------------------------------------------
 # reader
 # --------------------------------------------------------------------------------------------
@@ -406,20 +430,22 @@ class ShardReader:
     """Read scenarios from one shard: by id (decodes one row group) or streaming, group by group."""
 
     def __init__(self, tracks_path: str | Path):
-        path = Path(tracks_path)
-        if path.is_dir() or not path.name.endswith(TRACKS_SUFFIX):
-            candidate = Path(str(path) + TRACKS_SUFFIX)
-            if candidate.exists():
-                path = candidate
-        if not path.exists():
-            raise NotFoundError(path, "shard file does not exist")
+        """``tracks_path``: a ``*.tracks.parquet`` file or shard prefix; local, ``file://`` or ``s3://``
+        (then :attr:`path` and :attr:`map_path` are URI strings)."""
+        if _uri.is_remote(tracks_path):
+            path = self._locate_remote(_uri.normalize(tracks_path))
+        else:
+            path = Path(_uri.normalize(tracks_path))
+            if path.is_dir() or not path.name.endswith(TRACKS_SUFFIX):
+                candidate = Path(str(path) + TRACKS_SUFFIX)
+                if candidate.exists():
+                    path = candidate
+            if not path.exists():
+                raise NotFoundError(path, "shard file does not exist")
         self.path = path
-        self.name = path.name[: -len(TRACKS_SUFFIX)] if path.name.endswith(TRACKS_SUFFIX) else path.stem
-        try:
-            names = set(pq.read_schema(path).names)
-            self._tracks = pq.ParquetFile(path, read_dictionary=[c for c in _DICT_COLUMNS if c in names])
-        except (pa.ArrowException, OSError) as exc:
-            raise CorruptFileError(path, f"not a readable Parquet file ({exc})") from None
+        base = _uri.name(path)
+        self.name = base[: -len(TRACKS_SUFFIX)] if base.endswith(TRACKS_SUFFIX) else Path(base).stem
+        self._tracks = _open_parquet(path, _DICT_COLUMNS)
         kv = self._tracks.metadata.metadata or {}
         if INDEX_KEY not in kv:
             raise SchemaError(path, "no curator.index in the footer: not a curator shard")
@@ -433,16 +459,24 @@ class ShardReader:
         missing = [c for c in TRACK_SCHEMA.names if c not in names]
         if missing:
             raise SchemaError(path, f"missing columns {missing}", missing[0])
-        self.map_path = path.parent / idx["map_file"]
-        if not self.map_path.exists():
+        self.map_path = _uri.join(_uri.parent(path), idx["map_file"]) if isinstance(path, str) else \
+            path.parent / idx["map_file"]
+        if not _uri.exists(self.map_path):
             raise NotFoundError(self.map_path, "map file of the shard is missing")
-        try:
-            self._map = pq.ParquetFile(self.map_path)
-        except (pa.ArrowException, OSError) as exc:
-            raise CorruptFileError(self.map_path, f"not a readable Parquet file ({exc})") from None
+        self._map = _open_parquet(self.map_path)
         self.index: list[dict] = idx["scenarios"]
         self._assign_sizes()
         self._by_id = {m["scenario_id"]: i for i, m in enumerate(self.index)}
+
+    @staticmethod
+    def _locate_remote(path: str) -> str:
+        if not path.endswith(TRACKS_SUFFIX):
+            candidate = path + TRACKS_SUFFIX
+            if _uri.is_file(candidate):
+                return candidate
+        if not _uri.is_file(path):
+            raise NotFoundError(path, "shard object does not exist")
+        return path
 
     def _assign_sizes(self) -> None:
         """Per-scenario bytes on disk: its share (by rows) of its row groups' compressed sizes."""
@@ -559,18 +593,18 @@ class CorpusManifest:
             "extra": self.extra,
         }
 
-    def write(self, corpus_dir: Path) -> Path:
-        path = Path(corpus_dir) / MANIFEST_NAME
+    def write(self, corpus_dir: Path | str) -> Path | str:
+        path = _uri.join(corpus_dir, MANIFEST_NAME)
         atomic_write_json(path, self.to_dict())
         return path
 
     @staticmethod
-    def load(corpus_dir: Path) -> "CorpusManifest":
-        path = Path(corpus_dir) / MANIFEST_NAME
-        if not path.exists():
+    def load(corpus_dir: Path | str) -> "CorpusManifest":
+        path = _uri.join(corpus_dir, MANIFEST_NAME)
+        if not _uri.exists(path):
             raise NotFoundError(path, "corpus manifest not found (is this a corpus directory?)")
         try:
-            d = json.loads(path.read_text())
+            d = json.loads(_uri.read_bytes(path).decode())
             if d.get("schema_version") != SCHEMA_VERSION:
                 raise SchemaError(path, f"schema version {d.get('schema_version')} != {SCHEMA_VERSION}",
                                   "schema_version")
@@ -584,15 +618,16 @@ def shard_name(i: int) -> str:
     return f"shard-{i:05d}"
 
 
-def write_corpus(out_dir: Path, scenarios: Iterable[Scenario], source: str, shard_size: int = 1000,
+def write_corpus(out_dir: Path | str, scenarios: Iterable[Scenario], source: str, shard_size: int = 1000,
                  extra: dict | None = None, progress=None) -> CorpusManifest:
     """Stream ``scenarios`` into shards of ``shard_size`` scenarios under ``out_dir``, then the manifest.
 
     Memory holds one shard's pending row group at a time. ``progress`` is called with the number of
-    scenarios written so far after each shard.
+    scenarios written so far after each shard. ``out_dir`` may be an ``s3://`` prefix.
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = _uri.normalize(out_dir)
+    if isinstance(out_dir, Path):
+        out_dir.mkdir(parents=True, exist_ok=True)
     it = iter(scenarios)
     infos: list[ShardInfo] = []
     written = 0
@@ -609,7 +644,7 @@ def write_corpus(out_dir: Path, scenarios: Iterable[Scenario], source: str, shar
                     return
                 yield nxt
 
-        info = write_shard(out_dir / shard_name(len(infos)), chunk())
+        info = write_shard(_uri.join(out_dir, shard_name(len(infos))), chunk())
         infos.append(info)
         written += info.scenarios
         if progress:
@@ -621,9 +656,12 @@ def write_corpus(out_dir: Path, scenarios: Iterable[Scenario], source: str, shar
     return manifest
 
 
-def shard_paths(path: Path) -> list[Path]:
-    """Tracks files of a shard path, or of every shard of a corpus directory (manifest order)."""
-    path = Path(path)
+def shard_paths(path: Path | str) -> list[Path] | list[str]:
+    """Tracks files of a shard path, or of every shard of a corpus directory (manifest order).
+    For an ``s3://`` location: URI strings (a "directory" is a key prefix)."""
+    if _uri.is_remote(path):
+        return _remote_shard_paths(_uri.normalize(path))
+    path = Path(_uri.normalize(path))
     if path.is_dir():
         if (path / MANIFEST_NAME).exists():
             man = CorpusManifest.load(path)
@@ -640,13 +678,31 @@ def shard_paths(path: Path) -> list[Path]:
     raise NotFoundError(path, "no such shard or corpus directory")
 
 
-def iter_corpus(path: Path) -> Iterator[Scenario]:
+def _remote_shard_paths(path: str) -> list[str]:
+    if path.endswith(TRACKS_SUFFIX) and _uri.is_file(path):
+        return [path]
+    if _uri.is_file(_uri.join(path, MANIFEST_NAME)):
+        man = CorpusManifest.load(path)
+        return [_uri.join(path, s.tracks) for s in man.shards]
+    listing = _uri.list_dir(path)
+    if listing:
+        found = [_uri.join(path, n) for n, _, is_file in listing
+                 if is_file and n.endswith(TRACKS_SUFFIX) and not n.startswith(".")]
+        if not found:
+            raise EmptyInputError(path, "prefix holds no shards (no manifest.json, no *.tracks.parquet)")
+        return found
+    if _uri.is_file(path + TRACKS_SUFFIX):
+        return [path + TRACKS_SUFFIX]
+    raise NotFoundError(path, "no such shard or corpus prefix")
+
+
+def iter_corpus(path: Path | str) -> Iterator[Scenario]:
     """Stream every scenario of a corpus directory (or one shard) in stored order."""
     for p in shard_paths(path):
         yield from ShardReader(p)
 
 
-def read_scenario(path: Path, scenario_id: str) -> Scenario:
+def read_scenario(path: Path | str, scenario_id: str) -> Scenario:
     for p in shard_paths(path):
         r = ShardReader(p)
         if scenario_id in r._by_id:
