@@ -164,6 +164,9 @@ def train(
               loss_config=LossConfig(**loss_kw), init=init, subset=read_subset_ids(subset) if subset else None,
               val=val or None)
     data_arg = data[0] if len(data) == 1 else data
+    from curator.train import init_from_launcher_env
+
+    init_from_launcher_env()  # under torchrun: this process is one DDP rank
     if ensemble > 0:
         res = train_ensemble(ensemble, data_arg, out, **kw)
     elif nproc > 1:

@@ -13,19 +13,19 @@ run after the shard is fixed scores only what is missing.
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from curator.predict import predict_tables
 from curator.settings import scores_root as default_scores_root
 from model.checkpoint import LoadedModel, load_model
 from storage.catalogue import Catalogue, ModelRecord, RunRecord, _uri_to_path
 from storage.errors import CorruptFileError, DataError, NotFoundError
-from storage.scores import ScoreStore, score_path
+from storage.scores import ScoreStore, score_file_rows, score_path
 from storage.shards import ShardReader, sha256_file
 
 
@@ -123,15 +123,17 @@ class ShardOutcome:
     path: str | None = None
     error: str | None = None  # a DataError's message: the shard is marked failed, the run goes on
     adopted: bool = False  # the score file existed already (written before a crash)
+    seconds: float | None = None  # wall time of scoring this shard (benchmarks, capacity planning)
 
 
 def run_shard_task(task: ShardTask, lm: LoadedModel | None = None, should_cancel: Callable[[], bool] | None = None,
                    on_batch: Callable[[int], None] | None = None) -> ShardOutcome:
     """Score one shard into its immutable score file; adopt a file that already exists (never rewrite)."""
     path = score_path(Path(task.scores_root), task.run_id, task.shard_id)
-    if path.exists():
-        return ShardOutcome(task.shard_id, pq.ParquetFile(path).metadata.num_rows, str(path), adopted=True)
+    if (adopted_rows := score_file_rows(path)) is not None:  # local or s3:// score root
+        return ShardOutcome(task.shard_id, adopted_rows, str(path), adopted=True)
     shard_path = _uri_to_path(task.shard_uri)
+    t0 = time.perf_counter()
     try:
         if sha256_file(shard_path) != task.checksum:
             raise CorruptFileError(shard_path, "checksum differs from the one registered (file changed or "
@@ -144,7 +146,7 @@ def run_shard_task(task: ShardTask, lm: LoadedModel | None = None, should_cancel
                                                         {"model_id": task.model_id})
     except DataError as exc:
         return ShardOutcome(task.shard_id, error=str(exc))
-    return ShardOutcome(task.shard_id, info["rows"], info["path"])
+    return ShardOutcome(task.shard_id, info["rows"], info["path"], seconds=time.perf_counter() - t0)
 
 
 class LocalExecutor:
@@ -156,7 +158,7 @@ class LocalExecutor:
             on_batch: Callable[[ShardTask, int], None] | None = None) -> Iterator[ShardOutcome]:
         lm = None
         for t in tasks:
-            if lm is None and not score_path(Path(t.scores_root), t.run_id, t.shard_id).exists():
+            if lm is None and score_file_rows(score_path(Path(t.scores_root), t.run_id, t.shard_id)) is None:
                 lm = load_model(Path(t.model_uri))
             yield run_shard_task(t, lm, should_cancel,
                                  None if on_batch is None else (lambda n, t=t: on_batch(t, n)))

@@ -414,6 +414,19 @@ def _all_reduce_mean(sums: dict[str, float]) -> dict[str, float]:
     return dict(zip(keys, t.tolist()))
 
 
+def init_from_launcher_env() -> bool:
+    """Join the process group a launcher described in the environment (``torchrun`` sets RANK,
+    WORLD_SIZE, MASTER_ADDR, MASTER_PORT); True when this process is one rank of several."""
+    import os
+
+    import torch.distributed as dist
+
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or dist.is_initialized():
+        return dist.is_initialized()
+    dist.init_process_group("gloo")
+    return True
+
+
 def _free_port() -> int:
     import socket
 

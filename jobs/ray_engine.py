@@ -111,7 +111,8 @@ class RayExecutor:
         for row in ds.iter_rows():
             self.worker_pids.add(int(row["worker_pid"]))
             yield ShardOutcome(int(row["shard_id"]), None if row["rows"] is None else int(row["rows"]),
-                               row["path"], row["error"], bool(row["adopted"]))
+                               row["path"], row["error"], bool(row["adopted"]),
+                               None if row["seconds"] is None else float(row["seconds"]))
             if should_cancel is not None and should_cancel():
                 raise Cancelled("cancelled (Ray scoring stops after the shards in flight)")
 
