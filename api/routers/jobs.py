@@ -19,8 +19,11 @@ Kind = Literal["train", "score", "retrain", "evaluate", "importance-sampling"]
 def list_jobs(st: State, who: Reader, status: Annotated[Status | None, Query()] = None,
               kind: Annotated[Kind | None, Query()] = None, limit: Limit = 100, page_token: Token = None) -> JobPage:
     before = pagination.decode("jobs", page_token)
-    rows = st.queue.list(status=status, kind=kind, limit=limit + 1, before_id=before)
+    # the queue lists at most 1000: a full page of 1000 gets a token (the next page may be empty)
+    rows = st.queue.list(status=status, kind=kind, limit=min(limit + 1, 1000), before_id=before)
     rows, nxt = pagination.page("jobs", rows, limit)
+    if nxt is None and len(rows) == 1000:
+        nxt = pagination.encode("jobs", rows[-1].id)
     return JobPage(items=[job_out(r) for r in rows], next_page_token=nxt)
 
 
