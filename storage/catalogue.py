@@ -104,6 +104,8 @@ class ShardORM(Base):
     num_future: Mapped[int | None] = mapped_column(sa.Integer)
     sample_rate_hz: Mapped[float | None] = mapped_column(sa.Float)
     registered_at: Mapped[datetime] = mapped_column(TS, nullable=False)
+    state: Mapped[str] = mapped_column(sa.String(16), nullable=False, default="active",
+                                       server_default="active")  # "archived" while a retention plan holds it
 
 
 class ModelORM(Base):
@@ -210,6 +212,68 @@ class ApiKeyORM(Base):
     last_used_at: Mapped[datetime | None] = mapped_column(TS)
 
 
+class ModelEventORM(Base):
+    """Every stage change of a model (promotion, rejection, rollback) with its reason."""
+    __tablename__ = "model_events"
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    model_id: Mapped[int] = mapped_column(sa.BigInteger, sa.ForeignKey("models.id", name="fk_model_events_model"),
+                                          nullable=False, index=True)
+    from_stage: Mapped[str | None] = mapped_column(sa.String(16))
+    to_stage: Mapped[str] = mapped_column(sa.String(16), nullable=False)
+    reason: Mapped[str] = mapped_column(sa.Text, nullable=False)
+    actor: Mapped[str] = mapped_column(sa.String(255), nullable=False)
+    created_at: Mapped[datetime] = mapped_column(TS, nullable=False)
+
+
+class PolicyORM(Base):
+    __tablename__ = "policies"
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(sa.String(255), nullable=False)
+    spec: Mapped[dict] = mapped_column(Json, nullable=False)
+    enabled: Mapped[bool] = mapped_column(sa.Boolean, nullable=False)
+    created_at: Mapped[datetime] = mapped_column(TS, nullable=False)
+    updated_at: Mapped[datetime] = mapped_column(TS, nullable=False)
+    __table_args__ = (sa.UniqueConstraint("name", name="uq_policies_name"),)
+
+
+class PolicyRoundORM(Base):
+    """One scheduled run of a policy; (policy, scheduled_for) is unique, so a round never runs twice."""
+    __tablename__ = "policy_rounds"
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    policy_id: Mapped[int] = mapped_column(sa.BigInteger, sa.ForeignKey("policies.id", name="fk_policy_rounds_policy"),
+                                           nullable=False)
+    scheduled_for: Mapped[datetime] = mapped_column(TS, nullable=False)
+    status: Mapped[str] = mapped_column(sa.String(16), nullable=False)
+    job_id: Mapped[int | None] = mapped_column(sa.BigInteger)
+    report: Mapped[dict | None] = mapped_column(Json)
+    error: Mapped[str | None] = mapped_column(sa.Text)
+    created_at: Mapped[datetime] = mapped_column(TS, nullable=False)
+    finished_at: Mapped[datetime | None] = mapped_column(TS)
+    __table_args__ = (sa.CheckConstraint("status IN ('queued', 'running', 'succeeded', 'failed')",
+                                         name="ck_policy_rounds_status"),
+                      sa.UniqueConstraint("policy_id", "scheduled_for", name="uq_policy_rounds_policy_time"))
+
+
+class RetentionPlanORM(Base):
+    __tablename__ = "retention_plans"
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    spec: Mapped[dict] = mapped_column(Json, nullable=False)
+    status: Mapped[str] = mapped_column(sa.String(16), nullable=False)
+    budget_bytes: Mapped[int] = mapped_column(sa.BigInteger, nullable=False)
+    kept_bytes: Mapped[int] = mapped_column(sa.BigInteger, nullable=False)
+    dropped_bytes: Mapped[int] = mapped_column(sa.BigInteger, nullable=False)
+    keep_count: Mapped[int] = mapped_column(sa.Integer, nullable=False)
+    drop_count: Mapped[int] = mapped_column(sa.Integer, nullable=False)
+    ids_blob: Mapped[bytes] = mapped_column(sa.LargeBinary, nullable=False)  # zlib(JSON {"keep": [...], "drop": [...]})
+    moves: Mapped[list | None] = mapped_column(Json)
+    archive_dir: Mapped[str | None] = mapped_column(sa.Text)
+    created_at: Mapped[datetime] = mapped_column(TS, nullable=False)
+    applied_at: Mapped[datetime | None] = mapped_column(TS)
+    reverted_at: Mapped[datetime | None] = mapped_column(TS)
+    __table_args__ = (sa.CheckConstraint("status IN ('planned', 'applied', 'reverted')",
+                                         name="ck_retention_plans_status"),)
+
+
 class IdempotencyORM(Base):
     """One ``Idempotency-Key`` per principal (API key): the request digest and the stored response.
 
@@ -261,6 +325,7 @@ class ShardRecord(_Record):
     num_future: int | None
     sample_rate_hz: float | None
     registered_at: str
+    state: str = "active"  # "archived": moved out by an applied retention plan
 
     @property
     def path(self) -> Path | str:
@@ -276,7 +341,7 @@ class ShardRecord(_Record):
     def of(r: ShardORM) -> "ShardRecord":
         return ShardRecord(r.id, r.uri, r.name, r.format, r.source, r.scenario_count, r.agent_count,
                            r.scored_agent_count, r.bytes, r.checksum, r.num_observed, r.num_future,
-                           r.sample_rate_hz, _iso(r.registered_at))
+                           r.sample_rate_hz, _iso(r.registered_at), r.state or "active")
 
 
 @dataclass(frozen=True)
@@ -1102,7 +1167,7 @@ class Catalogue:
     # -- health --------------------------------------------------------------------------------
     def counts(self) -> dict[str, int]:
         tables = [ShardORM, ModelORM, ScoringRunORM, RunShardORM, SelectionORM, JobORM, ApiKeyORM,
-                  IdempotencyORM]
+                  IdempotencyORM, ModelEventORM, PolicyORM, PolicyRoundORM, RetentionPlanORM]
 
         def fn(s: Session) -> dict[str, int]:
             return {t.__tablename__: int(s.scalar(sa.select(sa.func.count()).select_from(t))) for t in tables}

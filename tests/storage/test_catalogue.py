@@ -55,7 +55,8 @@ def test_migrations_create_the_orm_schema_and_are_idempotent(catalogue):
         diff = compare_metadata(MigrationContext.configure(c, opts={"compare_type": True}), Base.metadata)
     assert diff == []
     assert catalogue.counts() == {t: 0 for t in ("shards", "models", "scoring_runs", "scoring_run_shards",
-                                                 "selections", "jobs", "api_keys", "idempotency_keys")}
+                                                 "selections", "jobs", "api_keys", "idempotency_keys",
+                                                 "model_events", "policies", "policy_rounds", "retention_plans")}
     assert catalogue.integrity_check() == []
 
 
