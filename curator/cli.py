@@ -31,6 +31,11 @@ def _global(
                                             help="Catalogue SQLAlchemy URL (default sqlite:///./curator.db)."),
     scores: Optional[Path] = typer.Option(None, "--scores", envvar="CURATOR_SCORES",
                                           help="Score store root directory (default ./scores)."),
+    server: Optional[str] = typer.Option(None, "--server", envvar="CURATOR_SERVER",
+                                         help="A curator API server (http://host:8000): shards add/list, score, "
+                                              "select, train and jobs then go over HTTP."),
+    api_key: Optional[str] = typer.Option(None, "--api-key", envvar="CURATOR_API_KEY",
+                                          help="API key for --server (default $CURATOR_API_KEY)."),
 ) -> None:
     """Global options are exported to the environment so every layer reads the same settings."""
     import os
@@ -39,6 +44,33 @@ def _global(
         os.environ["CURATOR_CATALOGUE"] = catalogue
     if scores:
         os.environ["CURATOR_SCORES"] = str(scores)
+    if server:
+        os.environ["CURATOR_SERVER"] = server
+    if api_key:
+        os.environ["CURATOR_API_KEY"] = api_key
+
+
+def _remote():
+    """A :class:`curator.client.CuratorClient` when ``--server`` / ``$CURATOR_SERVER`` is set, else None."""
+    import os
+
+    url = os.environ.get("CURATOR_SERVER")
+    if not url:
+        return None
+    from curator.client import CuratorClient
+
+    return CuratorClient(url, api_key=os.environ.get("CURATOR_API_KEY"))
+
+
+def _api_call(fn, *args, **kw):
+    """Run a client call; an API error prints its problem detail and exits 2 (like a DataError)."""
+    from curator.client import CuratorAPIError
+
+    try:
+        return fn(*args, **kw)
+    except CuratorAPIError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
 
 
 shards_app = typer.Typer(help="Register and list shards in the catalogue.", no_args_is_help=True)
@@ -48,6 +80,10 @@ app.add_typer(shards_app, name="shards")
 @shards_app.command("add")
 def shards_add(path: Path = typer.Argument(..., help="A shard file or a corpus directory.")) -> None:
     """Register a shard or every shard of a corpus (idempotent)."""
+    if (c := _remote()) is not None:  # a path on the server, under its data roots
+        with c:
+            _print_json(_api_call(c.register_shards, str(path)))
+        return
     from curator.settings import catalogue_url, data_roots
     from storage.catalogue import catalogue_register
 
@@ -57,6 +93,10 @@ def shards_add(path: Path = typer.Argument(..., help="A shard file or a corpus d
 @shards_app.command("list")
 def shards_list(limit: int = typer.Option(100, "--limit"), after: Optional[int] = typer.Option(None, "--after")) -> None:
     """List registered shards (paginated by id)."""
+    if (c := _remote()) is not None:
+        with c:
+            _print_json(_api_call(c.list_shards, limit=min(limit, 1000)))
+        return
     from curator.settings import catalogue_url
     from storage.catalogue import catalogue_list_shards
 
@@ -135,9 +175,10 @@ def inspect(path: Path = typer.Argument(..., help="A shard (*.tracks.parquet) or
 
 @app.command()
 def train(
-    data: list[Path] = typer.Option(..., "--data", help="Corpus directory (repeatable)."),
+    data: Optional[list[Path]] = typer.Option(None, "--data", help="Corpus directory (repeatable; required locally)."),
     head: str = typer.Option("evidential", "--head", help="laplace, evidential-reg or evidential."),
-    out: Path = typer.Option(..., "--out", help="Run directory (model.pt, last.pt, config.json, history.json)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Run directory (model.pt, last.pt, config.json, "
+                                                           "history.json; required locally)."),
     epochs: int = typer.Option(64, "--epochs"),
     batch_size: int = typer.Option(32, "--batch-size"),
     lr: float = typer.Option(5e-4, "--lr"),
@@ -153,8 +194,24 @@ def train(
     lambda1: Optional[float] = typer.Option(None, "--lambda1", help="NIG evidence-regulariser weight."),
     lambda3: Optional[float] = typer.Option(None, "--lambda3", help="Dirichlet KL weight."),
     nproc: int = typer.Option(1, "--nproc", help="Data-parallel processes on this machine (PyTorch DDP, gloo)."),
+    init_model_id: Optional[int] = typer.Option(None, "--init-model-id", help="--server: start from this model."),
+    selection: Optional[list[int]] = typer.Option(None, "--selection", help="--server: train on these selections."),
+    shard_ids: Optional[list[int]] = typer.Option(None, "--shards", help="--server: shard ids (default: all)."),
+    wait: bool = typer.Option(True, "--wait/--no-wait", help="--server: wait for the job to finish."),
 ) -> None:
-    """Train a predictor; prints the run summary as JSON."""
+    """Train a predictor; prints the run summary as JSON (--server: queues a training job)."""
+    if (c := _remote()) is not None:
+        with c:
+            res = _api_call(c.create_training_job, epochs=epochs, init_model=init_model_id, selections=selection,
+                            shard_ids=shard_ids, head=head, batch_size=batch_size, lr=lr, seed=seed,
+                            patience=patience, model={"embed_dim": embed_dim, "num_modes": modes})
+            job = _api_call(c.wait_for_job, res["job"]["id"], timeout=None) if wait else res["job"]
+        _print_json(job)
+        if job["status"] in ("failed", "cancelled"):
+            raise typer.Exit(1)
+        return
+    if not data or out is None:
+        raise typer.BadParameter("--data and --out are required (unless --server is given)")
     from curator.select import read_subset_ids
     from curator.train import LossConfig, TrainConfig, train as run_train, train_distributed, train_ensemble
 
@@ -226,8 +283,24 @@ def score(
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (ray://host:10001, "
                                                                    "auto); default: a local Ray instance."),
     actors: Optional[int] = typer.Option(None, "--actors", help="Ray actor-pool size (default: one per CPU/GPU)."),
+    model_id: Optional[int] = typer.Option(None, "--model-id", help="--server: the catalogue id of the model."),
+    wait: bool = typer.Option(True, "--wait/--no-wait", help="--server: wait for the scoring job to finish."),
 ) -> None:
     """Score shards by U_agent into the score store; prints the scoring run id as the last line."""
+    if (c := _remote()) is not None:
+        if model_id is None:
+            raise typer.BadParameter("--server needs --model-id (a model registered on the server)")
+        with c:
+            res = _api_call(c.create_scoring_run, model_id, shards or None, batch_size)
+            job = _api_call(c.wait_for_job, res["job"]["id"], timeout=None) if wait else res["job"]
+            d = _api_call(c.get_scoring_run, res["scoring_run_id"])
+        _print_json({"job": {k: job[k] for k in ("id", "status", "progress", "message", "error")}} |
+                    {k: d[k] for k in ("id", "model_id", "status", "shard_count", "shards_done", "shards_failed",
+                                       "rows", "error")})
+        typer.echo(d["id"])
+        if job["status"] in ("failed", "cancelled") or d["status"] == "failed":
+            raise typer.Exit(1)
+        return
     from curator.score import score as run_score
     from curator.settings import catalogue_url
     from storage.catalogue import Catalogue
@@ -264,6 +337,18 @@ def select(
     ids_out: Optional[Path] = typer.Option(None, "--ids-out", help="Write the Parquet id list (for train --subset)."),
 ) -> None:
     """Select scenarios under a budget; prints the manifest JSON including its SHA-256."""
+    if (c := _remote()) is not None:
+        filt = {k: v for k, v in (("source", [source] if source else None), ("shard", shard),
+                                  ("behaviour", [behaviour] if behaviour else None)) if v}
+        with c:
+            man = _api_call(c.create_selection, run, strategy, budget, seed, filt or None, agg, include_ids=True)
+            if ids_out is not None:
+                Path(ids_out).write_bytes(_api_call(c.selection_parquet, man["id"]))
+        if out is not None:
+            Path(out).write_text(json.dumps(man, indent=2, sort_keys=True) + "\n")
+        typer.echo(f"selection {man['id']}: {man['count']} scenarios, sha256 {man['content_sha256']}", err=True)
+        _print_json(man)
+        return
     from curator.select import run_select
     from curator.settings import catalogue_url, scores_root
 
@@ -407,6 +492,64 @@ def worker(
         w.run_forever()
     finally:
         cat.close()
+
+
+jobs_app = typer.Typer(help="Background jobs: list, show, cancel (over --server, or the local catalogue).",
+                       no_args_is_help=True)
+app.add_typer(jobs_app, name="jobs")
+
+
+def _local_queue():
+    from curator.settings import catalogue_url
+    from jobs.queue import JobQueue
+    from storage.catalogue import Catalogue
+
+    cat = Catalogue(catalogue_url())
+    return cat, JobQueue(cat)
+
+
+@jobs_app.command("list")
+def jobs_list(
+    status: Optional[str] = typer.Option(None, "--status", help="queued, running, succeeded, failed, cancelled."),
+    kind: Optional[str] = typer.Option(None, "--kind", help="train, score, retrain, evaluate, importance-sampling."),
+    limit: int = typer.Option(50, "--limit"),
+) -> None:
+    """Jobs, newest first (id, kind, status, progress, message)."""
+    keep = ("id", "kind", "status", "progress", "message", "created_at", "finished_at")
+    if (c := _remote()) is not None:
+        with c:
+            items = _api_call(c.list_jobs, status=status, kind=kind, limit=min(limit, 1000))["items"]
+    else:
+        cat, q = _local_queue()
+        with cat:
+            items = [j.to_dict() for j in q.list(status=status, kind=kind, limit=min(limit, 1000))]
+    _print_json([{k: j.get(k) for k in keep} for j in items])
+
+
+@jobs_app.command("show")
+def jobs_show(job_id: int = typer.Argument(..., help="Job id.")) -> None:
+    """One job: status, progress, message, log tail, result."""
+    if (c := _remote()) is not None:
+        with c:
+            _print_json(_api_call(c.get_job, job_id))
+        return
+    cat, q = _local_queue()
+    with cat:
+        d = q.get(job_id).to_dict()
+    _print_json({k: v for k, v in d.items() if k != "idempotency_key"})
+
+
+@jobs_app.command("cancel")
+def jobs_cancel(job_id: int = typer.Argument(..., help="Job id.")) -> None:
+    """Cancel a job (queued: at once; running: at its next batch/epoch). Exit 2 if it already finished."""
+    if (c := _remote()) is not None:
+        with c:
+            _print_json(_api_call(c.cancel_job, job_id))
+        return
+    cat, q = _local_queue()
+    with cat:
+        d = q.cancel(job_id).to_dict()
+    _print_json({k: v for k, v in d.items() if k != "idempotency_key"})
 
 
 keys_app = typer.Typer(help="Manage API keys (stored hashed; the secret is printed once).", no_args_is_help=True)
