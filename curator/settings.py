@@ -1,8 +1,9 @@
 """Where curator keeps its state, from the environment (one place, so CLI, jobs and API agree).
 
 - ``CURATOR_CATALOGUE``: SQLAlchemy URL of the catalogue (default ``sqlite:///./curator.db``)
-- ``CURATOR_SCORES``: root directory of the score store (default ``./scores``)
-- ``CURATOR_DATA_ROOTS``: ``:``-separated directories shards may be registered from (default: any)
+- ``CURATOR_SCORES``: root directory of the score store (default ``./scores``; may be ``s3://bucket/prefix``)
+- ``CURATOR_DATA_ROOTS``: ``:``-separated directories (or ``s3://`` prefixes) shards may be registered from
+  (default: any)
 - ``CURATOR_RUNS``: root of job working directories (default ``./runs``)
 """
 
@@ -22,11 +23,14 @@ def scores_root(root: str | Path | None = None) -> Path:
     return Path(root or os.environ.get("CURATOR_SCORES") or "scores")
 
 
-def data_roots(roots: list[str] | None = None) -> list[Path] | None:
+def data_roots(roots: list[str] | None = None) -> list[Path | str] | None:
+    """Local roots as Paths, ``s3://bucket/prefix`` roots as URI strings (kept whole when splitting the env)."""
+    from storage.uri import normalize, split_roots
+
     if roots:
-        return [Path(r) for r in roots]
+        return [normalize(r) for r in roots]
     env = os.environ.get("CURATOR_DATA_ROOTS")
-    return [Path(r) for r in env.split(os.pathsep) if r] if env else None
+    return [normalize(r) for r in split_roots(env)] if env else None
 
 
 def runs_root(root: str | Path | None = None) -> Path:
