@@ -1,0 +1,350 @@
+"""Model registry, curation policies and retention plans: the catalogue rows behind them.
+
+* **Stages**: ``candidate`` -> ``production`` (one at a time) -> ``archived``. Every change is a
+  ``model_events`` row with its reason and actor; :func:`rollback` re-promotes the model that was in
+  production before the current one.
+* **Policies**: a name and a JSON spec (validated by :mod:`curator.policy`); **rounds** are unique per
+  (policy, scheduled time), so a scheduler that restarts cannot run the same round twice.
+* **Retention plans**: keep/drop scenario lists under a byte budget plus the record of what applying
+  them moved where (see :mod:`curator.retention`).
+"""
+
+from __future__ import annotations
+
+import json
+import zlib
+from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
+
+import sqlalchemy as sa
+from sqlalchemy import exc
+
+from storage.catalogue import (
+    MODEL_STAGES,
+    Catalogue,
+    ConflictError,
+    ModelEventORM,
+    ModelORM,
+    ModelRecord,
+    PolicyORM,
+    PolicyRoundORM,
+    RetentionPlanORM,
+    StateError,
+    _demote_production,
+    _iso,
+)
+from storage.errors import NotFoundError, ValueRangeError
+
+
+def _now() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+# -- model stages --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ModelEvent:
+    id: int
+    model_id: int
+    from_stage: str | None
+    to_stage: str
+    reason: str
+    actor: str
+    created_at: str
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _event(r: ModelEventORM) -> ModelEvent:
+    return ModelEvent(r.id, r.model_id, r.from_stage, r.to_stage, r.reason, r.actor, _iso(r.created_at))
+
+
+def set_stage(cat: Catalogue, model_id: int, stage: str, reason: str, actor: str = "") -> ModelRecord:
+    """Move a model to ``stage`` recording why; promoting archives the current production model."""
+    if stage not in MODEL_STAGES:
+        raise ValueRangeError("stage", f"unknown stage {stage!r} (one of {', '.join(MODEL_STAGES)})", "stage")
+    if not reason or len(reason) > 4000:
+        raise ValueRangeError("reason", "a stage change needs a reason (1..4000 characters)", "reason")
+
+    def fn(s) -> ModelRecord:
+        row = s.get(ModelORM, model_id)
+        if row is None:
+            raise NotFoundError(f"model {model_id}", "no such model", "model_id")
+        now = _now()
+        if stage == "production" and row.stage != "production":
+            for old in s.scalars(sa.select(ModelORM).where(ModelORM.stage == "production")):
+                s.add(ModelEventORM(model_id=old.id, from_stage="production", to_stage="archived",
+                                    reason=f"superseded by model {model_id}: {reason}", actor=actor, created_at=now))
+            _demote_production(s)
+        if row.stage != stage:
+            s.add(ModelEventORM(model_id=row.id, from_stage=row.stage, to_stage=stage, reason=reason, actor=actor,
+                                created_at=now))
+            row.stage = stage
+        s.flush()
+        return ModelRecord.of(row)
+
+    return cat._tx(fn)
+
+
+def production_model(cat: Catalogue) -> ModelRecord | None:
+    found = cat.list_models(stage="production", limit=1)
+    return found[0] if found else None
+
+
+def model_events(cat: Catalogue, model_id: int | None = None, limit: int = 100) -> list[ModelEvent]:
+    def fn(s) -> list[ModelEvent]:
+        q = sa.select(ModelEventORM).order_by(ModelEventORM.id.desc()).limit(limit)
+        if model_id is not None:
+            q = q.where(ModelEventORM.model_id == model_id)
+        return [_event(r) for r in s.scalars(q)]
+
+    return cat._tx(fn, readonly=True)
+
+
+def rollback(cat: Catalogue, reason: str, actor: str = "") -> ModelRecord:
+    """Re-promote the model that production had before the current one (from the event history)."""
+    def previous(s) -> int:
+        current = s.scalar(sa.select(ModelORM).where(ModelORM.stage == "production"))
+        if current is None:
+            raise StateError("models", "no production model to roll back from", "stage")
+        q = (sa.select(ModelEventORM).where(ModelEventORM.to_stage == "production",
+                                            ModelEventORM.model_id != current.id)
+             .order_by(ModelEventORM.id.desc()).limit(1))
+        ev = s.scalar(q)
+        if ev is None:
+            raise StateError("models", f"model {current.id} has no earlier production model to roll back to",
+                             "stage")
+        return ev.model_id
+
+    target = cat._tx(previous, readonly=True)
+    return set_stage(cat, target, "production", f"rollback: {reason}", actor)
+
+
+# -- policies and rounds -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PolicyRecord:
+    id: int
+    name: str
+    spec: dict
+    enabled: bool
+    created_at: str
+    updated_at: str
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class RoundRecord:
+    id: int
+    policy_id: int
+    scheduled_for: str
+    status: str
+    job_id: int | None
+    report: dict | None
+    error: str | None
+    created_at: str
+    finished_at: str | None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _policy(r: PolicyORM) -> PolicyRecord:
+    return PolicyRecord(r.id, r.name, dict(r.spec), bool(r.enabled), _iso(r.created_at), _iso(r.updated_at))
+
+
+def _round(r: PolicyRoundORM) -> RoundRecord:
+    return RoundRecord(r.id, r.policy_id, _iso(r.scheduled_for), r.status, r.job_id,
+                       None if r.report is None else dict(r.report), r.error, _iso(r.created_at), _iso(r.finished_at))
+
+
+def create_policy(cat: Catalogue, name: str, spec: dict, enabled: bool = True) -> PolicyRecord:
+    if not name or len(name) > 255:
+        raise ValueRangeError("name", "a policy name has 1..255 characters", "name")
+
+    def fn(s) -> PolicyRecord:
+        if s.scalar(sa.select(PolicyORM).where(PolicyORM.name == name)) is not None:
+            raise ConflictError(f"policy {name!r}", "a policy with this name exists", "name")
+        now = _now()
+        row = PolicyORM(name=name, spec=spec, enabled=enabled, created_at=now, updated_at=now)
+        s.add(row)
+        s.flush()
+        return _policy(row)
+
+    return cat._tx(fn)
+
+
+def get_policy(cat: Catalogue, policy_id: int) -> PolicyRecord:
+    def fn(s) -> PolicyRecord:
+        row = s.get(PolicyORM, policy_id)
+        if row is None:
+            raise NotFoundError(f"policy {policy_id}", "no such policy", "policy_id")
+        return _policy(row)
+
+    return cat._tx(fn, readonly=True)
+
+
+def list_policies(cat: Catalogue, enabled_only: bool = False) -> list[PolicyRecord]:
+    def fn(s) -> list[PolicyRecord]:
+        q = sa.select(PolicyORM).order_by(PolicyORM.id)
+        if enabled_only:
+            q = q.where(PolicyORM.enabled.is_(True))
+        return [_policy(r) for r in s.scalars(q)]
+
+    return cat._tx(fn, readonly=True)
+
+
+def set_policy_enabled(cat: Catalogue, policy_id: int, enabled: bool) -> PolicyRecord:
+    def fn(s) -> PolicyRecord:
+        row = s.get(PolicyORM, policy_id)
+        if row is None:
+            raise NotFoundError(f"policy {policy_id}", "no such policy", "policy_id")
+        row.enabled, row.updated_at = bool(enabled), _now()
+        return _policy(row)
+
+    return cat._tx(fn)
+
+
+def claim_round(cat: Catalogue, policy_id: int, scheduled_for: datetime) -> RoundRecord | None:
+    """Create the round of ``policy_id`` due at ``scheduled_for``; None when it already exists (it ran,
+    or another scheduler took it): the unique key is what makes a round happen at most once."""
+    when = scheduled_for.astimezone(timezone.utc).replace(microsecond=0)
+
+    def fn(s) -> RoundRecord:
+        row = PolicyRoundORM(policy_id=policy_id, scheduled_for=when, status="queued", created_at=_now())
+        s.add(row)
+        s.flush()
+        return _round(row)
+
+    try:
+        return cat._tx(fn)
+    except exc.IntegrityError:
+        return None
+
+
+def update_round(cat: Catalogue, round_id: int, **fields) -> RoundRecord:
+    allowed = {"status", "job_id", "report", "error"}
+    bad = set(fields) - allowed
+    if bad:
+        raise ValueRangeError("fields", f"cannot set {sorted(bad)} on a round", "fields")
+
+    def fn(s) -> RoundRecord:
+        row = s.get(PolicyRoundORM, round_id)
+        if row is None:
+            raise NotFoundError(f"round {round_id}", "no such round", "round_id")
+        for k, v in fields.items():
+            setattr(row, k, v)
+        if fields.get("status") in ("succeeded", "failed"):
+            row.finished_at = _now()
+        return _round(row)
+
+    return cat._tx(fn)
+
+
+def get_round(cat: Catalogue, round_id: int) -> RoundRecord:
+    def fn(s) -> RoundRecord:
+        row = s.get(PolicyRoundORM, round_id)
+        if row is None:
+            raise NotFoundError(f"round {round_id}", "no such round", "round_id")
+        return _round(row)
+
+    return cat._tx(fn, readonly=True)
+
+
+def list_rounds(cat: Catalogue, policy_id: int | None = None) -> list[RoundRecord]:
+    def fn(s) -> list[RoundRecord]:
+        q = sa.select(PolicyRoundORM).order_by(PolicyRoundORM.scheduled_for, PolicyRoundORM.id)
+        if policy_id is not None:
+            q = q.where(PolicyRoundORM.policy_id == policy_id)
+        return [_round(r) for r in s.scalars(q)]
+
+    return cat._tx(fn, readonly=True)
+
+
+def last_round_time(cat: Catalogue, policy_id: int) -> datetime | None:
+    def fn(s):
+        return s.scalar(sa.select(sa.func.max(PolicyRoundORM.scheduled_for)).where(
+            PolicyRoundORM.policy_id == policy_id))
+
+    t = cat._tx(fn, readonly=True)
+    if t is not None and t.tzinfo is None:
+        t = t.replace(tzinfo=timezone.utc)
+    return t
+
+
+# -- retention plans -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PlanRecord:
+    id: int
+    spec: dict
+    status: str
+    budget_bytes: int
+    kept_bytes: int
+    dropped_bytes: int
+    keep_count: int
+    drop_count: int
+    moves: list | None
+    archive_dir: str | None
+    created_at: str
+    applied_at: str | None
+    reverted_at: str | None
+    keep: list[str] | None = None
+    drop: list[str] | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _plan(r: RetentionPlanORM, with_ids: bool) -> PlanRecord:
+    ids = json.loads(zlib.decompress(r.ids_blob)) if with_ids else {}
+    return PlanRecord(r.id, dict(r.spec), r.status, r.budget_bytes, r.kept_bytes, r.dropped_bytes, r.keep_count,
+                      r.drop_count, None if r.moves is None else list(r.moves), r.archive_dir, _iso(r.created_at),
+                      _iso(r.applied_at), _iso(r.reverted_at), ids.get("keep"), ids.get("drop"))
+
+
+def create_plan(cat: Catalogue, spec: dict, budget_bytes: int, keep: list[str], drop: list[str], kept_bytes: int,
+                dropped_bytes: int) -> PlanRecord:
+    blob = zlib.compress(json.dumps({"keep": keep, "drop": drop}, separators=(",", ":")).encode(), 6)
+
+    def fn(s) -> PlanRecord:
+        row = RetentionPlanORM(spec=spec, status="planned", budget_bytes=int(budget_bytes), kept_bytes=int(kept_bytes),
+                               dropped_bytes=int(dropped_bytes), keep_count=len(keep), drop_count=len(drop),
+                               ids_blob=blob, created_at=_now())
+        s.add(row)
+        s.flush()
+        return _plan(row, True)
+
+    return cat._tx(fn)
+
+
+def get_plan(cat: Catalogue, plan_id: int, with_ids: bool = True) -> PlanRecord:
+    def fn(s) -> PlanRecord:
+        row = s.get(RetentionPlanORM, plan_id)
+        if row is None:
+            raise NotFoundError(f"retention plan {plan_id}", "no such retention plan", "plan_id")
+        return _plan(row, with_ids)
+
+    return cat._tx(fn, readonly=True)
+
+
+def set_plan_state(cat: Catalogue, plan_id: int, status: str, moves: list | None = None,
+                   archive_dir: str | None = None, expect: str | None = None) -> PlanRecord:
+    def fn(s) -> PlanRecord:
+        row = s.get(RetentionPlanORM, plan_id, with_for_update=True)
+        if row is None:
+            raise NotFoundError(f"retention plan {plan_id}", "no such retention plan", "plan_id")
+        if expect is not None and row.status != expect:
+            raise StateError(f"retention plan {plan_id}", f"plan is {row.status}, expected {expect}", "status")
+        row.status = status
+        if moves is not None:
+            row.moves = moves
+        if archive_dir is not None:
+            row.archive_dir = archive_dir
+        if status == "applied":
+            row.applied_at = _now()
+        elif status == "reverted":
+            row.reverted_at = _now()
+        return _plan(row, False)
+
+    return cat._tx(fn)
