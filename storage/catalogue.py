@@ -1248,8 +1248,13 @@ def catalogue_register(path: str | Path, url: str | None = None,
                        data_roots: Sequence[str | Path] | None = None) -> dict:
     """Register a shard file or every shard of a corpus directory."""
     with Catalogue(url, data_roots=data_roots) as cat:
-        p = Path(path).expanduser()
-        rows = cat.register_corpus(p) if p.is_dir() else [cat.register_shard(p)]
+        if _uri.is_remote(path):  # a prefix is a corpus; nothing outside the roots is probed
+            p = _uri.normalize(path)
+            corpus = _inside(p, _roots(cat.data_roots)) and not p.endswith(TRACKS_SUFFIX) and _uri.is_dir(p)
+        else:
+            p = Path(_uri.normalize(path)).expanduser()
+            corpus = p.is_dir()
+        rows = cat.register_corpus(p) if corpus else [cat.register_shard(p)]
         return {"catalogue": safe_url(cat.url), "shards": [r.to_dict() for r in rows],
                 "scenarios": sum(r.scenario_count for r in rows), "bytes": sum(r.bytes for r in rows)}
 

@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from storage import uri
-from storage.catalogue import Catalogue
+from storage.catalogue import Catalogue, catalogue_register
 from storage.errors import DataError, NotFoundError, ValueRangeError
 from storage.scores import ScoreStore, score_file_rows, synthetic_score_table, write_score_file
 from storage.shards import (CorpusManifest, ShardReader, iter_corpus, read_scenario, shard_paths, write_corpus,
@@ -172,6 +172,11 @@ def test_catalogue_registers_s3_shards_inside_the_roots_only(s3, corpora, tmp_pa
         cat.register_shard(f"{remote}/shard-00000.map.parquet")
     with pytest.raises(NotFoundError):
         cat.register_shard(f"{s3}/data/corpus/shard-00009")
+    # the CLI's entry point: a prefix is a corpus, a shard URI one shard; Path() mangling is tolerated
+    reg = catalogue_register(Path(remote), f"sqlite:///{tmp_path / 'cat.db'}", [f"{s3}/data"])
+    assert [r["id"] for r in reg["shards"]] == [r.id for r in rows] and reg["scenarios"] == 36
+    with pytest.raises(DataError, match="outside the data roots"):
+        catalogue_register(f"{s3}/loose", f"sqlite:///{tmp_path / 'cat.db'}", [f"{s3}/data"])
     # local shards keep working beside s3 roots; CURATOR_DATA_ROOTS may mix both
     monkeypatch.setenv("CURATOR_DATA_ROOTS", f"{s3}/data:{d}")
     cat2 = Catalogue(f"sqlite:///{tmp_path / 'cat2.db'}")
