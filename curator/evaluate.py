@@ -561,13 +561,17 @@ def _gallery_entries(
 ) -> list:
     from curator.plots import _percentile_rank
 
-    entries, seen = [], set()
+    entries, seen, seen_tracks = [], set(), set()
     pct = _percentile_rank(row.u)
     for i in order:
         s = int(fs.scene[i])
-        if s in seen:
+        # one panel per scene and per track: overlapping ETH/UCY windows (stride 0.4 s) would
+        # otherwise show the same pedestrian several times
+        track = (scenarios[s].source, scenarios[s].city, str(scenarios[s].track_ids[int(fs.agent_row[i])]))
+        if s in seen or track in seen_tracks:
             continue
         seen.add(s)
+        seen_tracks.add(track)
         idx = np.flatnonzero(fs.scene == s)
         pred = {
             "agent_index": fs.agent_row[idx],

@@ -20,6 +20,7 @@ LANE_COLOUR = "#d0d0d0"
 HIST_COLOUR = "black"
 GT_COLOUR = "#2ca02c"
 PRED_COLOUR = "#d62728"
+CONTEXT_COLOUR = "#999999"
 U_CMAP = "viridis"
 ERR_CMAP = "magma_r"
 
@@ -115,10 +116,14 @@ def _draw_scene(
     norm,
     cmap: str,
     focus: int | None = None,
-    window: float | None = 45.0,
+    window: float | None = None,
     context: bool = True,
 ):
-    """Draw one panel; returns the scatter (for a colour bar)."""
+    """Draw one panel; returns the scatter (for a colour bar).
+
+    With a ``focus`` agent the view is zoomed on it: a square around its history, ground truth and
+    modes (plus a margin), at least ``window`` metres wide; ``window=None`` takes 15 % of the
+    scene's extent (one number for metres-scale pedestrians and 100-metre road scenes alike)."""
     obs = scn.num_observed
     _draw_lanes(ax, scn)
     predicted = set(pred["agent_index"].tolist())
@@ -131,7 +136,7 @@ def _draw_scene(
                 ax.plot(
                     scn.positions[i, :obs][v, 0],
                     scn.positions[i, :obs][v, 1],
-                    color="#999999",
+                    color=CONTEXT_COLOUR,
                     lw=0.6,
                     alpha=0.6,
                     zorder=1,
@@ -191,13 +196,18 @@ def _draw_scene(
         zorder=4.5,
         plotnonfinite=True,
     )
-    if focus is not None and focus in predicted and window:
+    if focus is not None and focus in predicted:
         j = int(np.flatnonzero(pred["agent_index"] == focus)[0])
         v = scn.valid[focus]
         traj = np.concatenate([scn.positions[focus][v], pred["modes"][j].reshape(-1, 2)])
         lo, hi = traj.min(0), traj.max(0)
         c = (lo + hi) / 2
-        half = max(window / 2, float((hi - lo).max()) / 2 + 5.0)
+        if window is None:
+            everything = scn.positions[scn.valid]
+            scene_extent = float((everything.max(0) - everything.min(0)).max()) if len(everything) else 0.0
+            window = max(0.15 * scene_extent, 4.0)
+        extent = float((hi - lo).max())
+        half = max(window / 2, 0.6 * extent + 0.5)
         ax.set_xlim(c[0] - half, c[0] + half)
         ax.set_ylim(c[1] - half, c[1] + half)
     else:
@@ -220,6 +230,7 @@ def _legend_handles():
         Line2D([], [], color=HIST_COLOUR, label="history"),
         Line2D([], [], color=GT_COLOUR, label="ground truth"),
         Line2D([], [], color=PRED_COLOUR, label="predicted modes (opacity = p)"),
+        Line2D([], [], color=CONTEXT_COLOUR, lw=0.6, label="other agents (history)"),
         Line2D([], [], color=LANE_COLOUR, label="lanes"),
     ]
 
@@ -254,7 +265,7 @@ def plot_scene(
     axes[0].set_title("coloured by uncertainty", fontsize=9)
     axes[1].set_title("coloured by error", fontsize=9)
     fig.suptitle(title or f"scenario {scenario.scenario_id}", fontsize=10)
-    fig.legend(handles=_legend_handles(), loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.legend(handles=_legend_handles(), loc="lower center", ncol=5, fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.07, 1, 0.96))
     path = Path(path)
     fig.savefig(path, dpi=110)
@@ -282,7 +293,7 @@ def plot_agent_gallery(
         for ax in row:
             ax.axis("off")
     fig.suptitle(title, fontsize=11)
-    fig.legend(handles=_legend_handles(), loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.legend(handles=_legend_handles(), loc="lower center", ncol=5, fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.03 if n > 1 else 0.06, 1, 1 - 0.04 / n))
     path = Path(path)
     fig.savefig(path, dpi=100)
