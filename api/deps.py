@@ -9,6 +9,7 @@ or revoked key is a 401 with ``WWW-Authenticate: Bearer``; a key whose scope is 
 from __future__ import annotations
 
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,11 +17,12 @@ from typing import Annotated, Any
 
 from fastapi import Depends, Header, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.concurrency import run_in_threadpool
 
 from api.problems import Problem
 from jobs.queue import JobQueue
 from storage.catalogue import Catalogue
-from storage.keys import ApiKeyRecord, scope_allows, verify_key
+from storage.keys import ApiKeyRecord, digest, scope_allows, verify_key
 from storage.scores import ScoreStore
 
 MAX_ID = 2**63 - 1
@@ -39,6 +41,8 @@ class AppState:
     cache: "LRU" = field(default_factory=lambda: LRU(256))
     models: "LRU" = field(default_factory=lambda: LRU(4))  # loaded checkpoints for scene plots
     plot_lock: threading.Lock = field(default_factory=threading.Lock)
+    keys: "LRU" = field(default_factory=lambda: LRU(1024))  # key digest -> (record, expiry): see authenticate
+    known_runs: set = field(default_factory=set)  # scoring run ids seen to exist (runs are never deleted)
 
 
 class LRU:
@@ -68,7 +72,7 @@ class LRU:
             self._d.clear()
 
 
-def get_state(request: Request) -> AppState:
+async def get_state(request: Request) -> AppState:
     return request.app.state.curator
 
 
@@ -81,10 +85,25 @@ def _unauthorized(detail: str) -> Problem:
     return Problem(401, detail, headers={"WWW-Authenticate": 'Bearer realm="curator"'})
 
 
-def authenticate(request: Request, creds: HTTPAuthorizationCredentials | None) -> ApiKeyRecord:
+KEY_TTL_S = 5.0  # a key revoked by another process (the CLI) stops working within this; via the API at once
+
+
+async def authenticate(request: Request, creds: HTTPAuthorizationCredentials | None) -> ApiKeyRecord:
+    """The live key record. Verified keys are remembered for KEY_TTL_S (by digest, never the secret), so
+    the hot path costs no database round trip and no thread hop."""
     if creds is None:
         raise _unauthorized("missing API key: send Authorization: Bearer <key>")
-    rec = verify_key(request.app.state.curator.catalogue, creds.credentials)
+    st: AppState = request.app.state.curator
+    token = creds.credentials
+    d = digest(token) if len(token) <= 200 else None
+    hit = st.keys.get(d) if d else None
+    now = time.monotonic()
+    if hit is not None and hit[1] > now:
+        rec = hit[0]
+    else:
+        rec = await run_in_threadpool(verify_key, st.catalogue, token)
+        if rec is not None and d:
+            st.keys.put(d, (rec, now + KEY_TTL_S))
     if rec is None:
         raise _unauthorized("invalid or revoked API key")
     request.state.principal = rec
@@ -94,9 +113,9 @@ def authenticate(request: Request, creds: HTTPAuthorizationCredentials | None) -
 def require(scope: str):
     """A dependency: the caller's key, which must allow ``scope``."""
 
-    def dep(request: Request,
-            creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> ApiKeyRecord:
-        rec = authenticate(request, creds)
+    async def dep(request: Request,
+                  creds: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]) -> ApiKeyRecord:
+        rec = await authenticate(request, creds)
         if not scope_allows(rec.scope, scope):
             raise Problem(403, f"this endpoint needs a {scope} key; yours is {rec.scope}")
         return rec

@@ -27,4 +27,6 @@ def create_api_key(body: KeyCreate, st: State, who: Admin) -> ApiKeyCreated:
 @router.post("/{key_id}/revoke", response_model=ApiKey, responses=problems(401, 403, 404, 422),
              summary="Revoke an API key (admin)")
 def revoke_api_key(key_id: PathId, st: State, who: Admin) -> ApiKey:
-    return ApiKey(**revoke_key(st.catalogue, key_id).to_dict())
+    rec = revoke_key(st.catalogue, key_id)
+    st.keys.clear()  # this process stops accepting it now (others: within KEY_TTL_S)
+    return ApiKey(**rec.to_dict())

@@ -1,12 +1,13 @@
 from __future__ import annotations
 
-import io
-import json
 import tempfile
+import time
 from pathlib import Path as FsPath
 from typing import Annotated, Literal
 
+import orjson
 from fastapi import APIRouter, Path, Query, Response
+from starlette.concurrency import run_in_threadpool
 
 from api.deps import AppState, Reader, State
 from api.problems import Problem
@@ -22,21 +23,56 @@ Field = Literal[SCORE_FIELDS]  # type: ignore[valid-type]
 
 
 def _json(obj) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False, default=str).encode()
+    return orjson.dumps(obj, default=str)
 
 
 def _snapshot(st: AppState, run: int):
     """The run's current score files (None while it has none), after checking the run exists."""
-    st.catalogue.get_run(run)
+    if run not in st.known_runs:
+        st.catalogue.get_run(run)  # NotFoundError -> 404
+        st.known_runs.add(run)
     try:
         return st.store.snapshot(run)
     except NotFoundError:
         return None
 
 
+SAFE_AFTER_NS = 50_000_000  # a snapshot taken this long after the directory's last change is reusable
+
+
+def cached_snapshot(st: AppState, run: int):
+    """``store.snapshot(run)``, reused while the run directory is unchanged (one stat instead of a listing
+    plus a stat per file). Score files are only ever added (hard-linked into the directory), which bumps
+    its mtime; a snapshot taken within SAFE_AFTER_NS of the last change is not reused, so a change in
+    the same clock tick cannot be missed."""
+    d = st.store.root / f"run={int(run)}"
+    try:
+        mtime = d.stat().st_mtime_ns
+    except OSError:
+        return st.store.snapshot(run)  # raises NotFoundError
+    hit = st.cache.get(("snapshot", run))
+    if hit is not None and hit[0] == mtime:
+        return hit[1]
+    taken = time.time_ns()
+    snap = st.store.snapshot(run)
+    if taken - mtime > SAFE_AFTER_NS:
+        st.cache.put(("snapshot", run), (mtime, snap))
+    return snap
+
+
+async def _snapshot_async(st: AppState, run: int):
+    if run not in st.known_runs:
+        await run_in_threadpool(st.catalogue.get_run, run)
+        st.known_runs.add(run)
+    try:
+        return cached_snapshot(st, run)  # one stat: cheap enough for the event loop
+    except NotFoundError:
+        return None
+
+
 @router.get("/v1/scores", response_model=ScorePage, responses=problems(401, 403, 404, 422),
             summary="Agent scores of a run, best first (cursor-paginated)")
-def list_scores(
+async def list_scores(
     st: State, who: Reader, run: RunId,
     order: Annotated[Literal["desc", "asc"], Query(description="desc: most uncertain first.")] = "desc",
     field: Annotated[Field, Query(description="The score to order by.")] = "u_agent",
@@ -49,8 +85,9 @@ def list_scores(
 ) -> Response:
     """Keyset pagination over ``(score, scenario_id, track_id, shard_id)``: rows present when paging
     starts are visited exactly once, whatever is written meanwhile. The first pages of each query are
-    cached per score-file snapshot (score files are immutable; a new file changes the snapshot)."""
-    snap = _snapshot(st, run)
+    cached per score-file snapshot (score files are immutable; a new file changes the snapshot): a cache
+    hit runs on the event loop without a database round trip."""
+    snap = await _snapshot_async(st, run)
     if snap is None:
         return Response(_json({"run": run, "order": order, "field": field, "items": [], "next_page_token": None}),
                         media_type="application/json")
@@ -59,9 +96,9 @@ def list_scores(
     key = ("scores", snap.digest, run, order, field, limit, page_token, beh, sh)
     body = st.cache.get(key)
     if body is None:
-        res = st.store.page(run, order=field, limit=limit, page_token=page_token or None,
-                            behaviour=list(beh) if beh else None, shard=list(sh) if sh else None,
-                            ascending=order == "asc")
+        res = await run_in_threadpool(st.store.page, run, order=field, limit=limit, page_token=page_token or None,
+                                      behaviour=list(beh) if beh else None, shard=list(sh) if sh else None,
+                                      ascending=order == "asc")
         body = _json({"run": run, "order": order, "field": field, "items": res["items"],
                       "next_page_token": res["next_page_token"]})
         st.cache.put(key, body)
