@@ -16,6 +16,8 @@ the last one stopped. Payload schemas (the API validates them with pydantic firs
                Result: ``{"report_dir", "rows": [...]}``.
 ``importance-sampling``
                :class:`curator.experiment.ExperimentConfig` as a dict. Result: ``{"report_dir", ...}``.
+``curation-round``
+               ``{"round_id": int}`` (made by the policy scheduler). Result: the round report.
 """
 
 from __future__ import annotations
@@ -149,10 +151,21 @@ def importance_sampling_job(ctx: JobContext) -> dict:
     return {"report_dir": str(out), "summary": results.get("summary", {})}
 
 
+def curation_round_job(ctx: JobContext) -> dict:
+    from curator.policy import round_job
+
+    round_id = int(ctx.job.payload["round_id"])
+    state = ctx.checkpoint.get("round_state") or {}
+    return round_job(ctx.catalogue, round_id, ctx.scores_root, ctx.work_dir, state,
+                     save_state=lambda st: ctx.progress(None, None, checkpoint={"round_state": st}),
+                     on_progress=lambda f, m: ctx.progress(f, m), should_cancel=ctx.should_cancel)
+
+
 HANDLERS = {
     "score": score_job,
     "train": train_job,
     "retrain": train_job,
     "evaluate": evaluate_job,
     "importance-sampling": importance_sampling_job,
+    "curation-round": curation_round_job,
 }

@@ -45,7 +45,7 @@ from sqlalchemy import exc
 from storage.catalogue import JOB_STATUSES, Catalogue, ConflictError, JobORM, StateError, _iso
 from storage.errors import NotFoundError, ValueRangeError
 
-JOB_KINDS = ("train", "score", "retrain", "evaluate", "importance-sampling")
+JOB_KINDS = ("train", "score", "retrain", "evaluate", "importance-sampling", "curation-round")
 FINISHED = ("succeeded", "failed", "cancelled")
 DEFAULT_LEASE_S = float(os.environ.get("CURATOR_JOB_LEASE_S", "30"))
 LOG_TAIL_CHARS = 8000  # the log kept in the row: enough for the last ~100 lines

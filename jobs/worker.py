@@ -69,8 +69,8 @@ class JobContext:
             text, self._pending_log = "".join(self._pending_log), []
         return text or None
 
-    def progress(self, fraction: float, message: str | None = None, checkpoint: dict | None = None) -> None:
-        """Record progress (0..1) and, optionally, resume state; notes a requested cancel."""
+    def progress(self, fraction: float | None, message: str | None = None, checkpoint: dict | None = None) -> None:
+        """Record progress (0..1; None keeps it) and, optionally, resume state; notes a requested cancel."""
         if checkpoint:
             self.job = JobRecord(**{**self.job.to_dict(), "checkpoint": {**self.checkpoint, **checkpoint}})
         if self.queue.heartbeat(self.job.id, self.worker_id, fraction, message, self._take_log(), checkpoint):

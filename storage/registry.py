@@ -195,6 +195,18 @@ def list_policies(cat: Catalogue, enabled_only: bool = False) -> list[PolicyReco
     return cat._tx(fn, readonly=True)
 
 
+def update_policy(cat: Catalogue, policy_id: int, spec: dict) -> PolicyRecord:
+    """Replace a policy's spec (the next round uses it; finished rounds keep their reports)."""
+    def fn(s) -> PolicyRecord:
+        row = s.get(PolicyORM, policy_id)
+        if row is None:
+            raise NotFoundError(f"policy {policy_id}", "no such policy", "policy_id")
+        row.spec, row.updated_at = spec, _now()
+        return _policy(row)
+
+    return cat._tx(fn)
+
+
 def set_policy_enabled(cat: Catalogue, policy_id: int, enabled: bool) -> PolicyRecord:
     def fn(s) -> PolicyRecord:
         row = s.get(PolicyORM, policy_id)
