@@ -552,6 +552,195 @@ def jobs_cancel(job_id: int = typer.Argument(..., help="Job id.")) -> None:
     _print_json({k: v for k, v in d.items() if k != "idempotency_key"})
 
 
+policy_app = typer.Typer(help="Curation policies: scheduled score -> select -> retrain -> promote rounds.",
+                         no_args_is_help=True)
+app.add_typer(policy_app, name="policy")
+
+
+@policy_app.command("create")
+def policy_create(
+    name: str = typer.Option(..., "--name"),
+    spec: Path = typer.Option(..., "--spec", help="JSON file with the policy spec (see README: Curation policies)."),
+    disabled: bool = typer.Option(False, "--disabled", help="Create it without scheduling it."),
+) -> None:
+    """Create a policy from a JSON spec (validated; errors name the field)."""
+    from curator.policy import PolicySpec
+    from curator.settings import catalogue_url
+    from storage.catalogue import Catalogue
+    from storage.registry import create_policy
+
+    try:
+        raw = json.loads(Path(spec).read_text())
+    except (OSError, ValueError) as e:
+        raise DataError(spec, f"cannot read the policy spec ({e})") from None
+    with Catalogue(catalogue_url()) as cat:
+        _print_json(create_policy(cat, name, PolicySpec.parse(raw).model_dump(), enabled=not disabled).to_dict())
+
+
+@policy_app.command("list")
+def policy_list() -> None:
+    """Policies and their rounds (status, decision)."""
+    from curator.settings import catalogue_url
+    from storage.catalogue import Catalogue
+    from storage.registry import list_policies, list_rounds
+
+    with Catalogue(catalogue_url()) as cat:
+        _print_json([{**p.to_dict(), "rounds": [
+            {"id": r.id, "scheduled_for": r.scheduled_for, "status": r.status, "job_id": r.job_id,
+             "decision": (r.report or {}).get("decision"), "error": r.error} for r in list_rounds(cat, p.id)]}
+            for p in list_policies(cat)])
+
+
+@policy_app.command("run")
+def policy_run(policy_id: int = typer.Argument(...)) -> None:
+    """Run one round of a policy now, in this process (outside the schedule); prints its report."""
+    from datetime import datetime, timezone
+
+    from curator.policy import run_round
+    from curator.settings import catalogue_url, data_roots, runs_root, scores_root
+    from storage.catalogue import Catalogue
+    from storage.registry import claim_round, get_policy, update_round
+
+    with Catalogue(catalogue_url(), data_roots=data_roots()) as cat:
+        pol = get_policy(cat, policy_id)
+        rnd = claim_round(cat, pol.id, datetime.now(timezone.utc))
+        if rnd is None:
+            raise DataError(None, "a round for this second exists already; retry", "scheduled_for")
+        try:
+            report = run_round(cat, pol, rnd.id, scores_root(), runs_root() / "rounds" / f"round-{rnd.id}",
+                               on_progress=lambda f, m: typer.echo(f"[{f:4.0%}] {m}", err=True))
+        except Exception as e:
+            update_round(cat, rnd.id, status="failed", error=f"{type(e).__name__}: {e}")
+            raise
+        update_round(cat, rnd.id, status="succeeded", report=json.loads(json.dumps(report, default=str)))
+    _print_json(report)
+
+
+@app.command()
+def scheduler(
+    workers: int = typer.Option(1, "--workers", help="Job-worker threads in this process (0: none)."),
+) -> None:
+    """Run the policy scheduler (and a worker) in the foreground; `curator serve` embeds the same."""
+    import logging
+    import signal
+    import threading
+
+    from curator.settings import catalogue_url, data_roots, runs_root, scores_root
+    from jobs.scheduler import PolicyScheduler
+    from jobs.worker import Worker
+    from storage.catalogue import Catalogue
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cat = Catalogue(catalogue_url(), data_roots=data_roots())
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    sched = PolicyScheduler(cat).start()
+    w = Worker(cat, scores_root(), runs_root(), concurrency=workers).start() if workers else None
+    typer.echo(f"scheduler on {cat!r}", err=True)
+    try:
+        while not stop.wait(1.0):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        sched.stop()
+        if w is not None:
+            w.stop()
+        cat.close()
+
+
+models_app = typer.Typer(help="The model registry: stages, promotion, rollback.", no_args_is_help=True)
+app.add_typer(models_app, name="models")
+
+
+@models_app.command("list")
+def models_list(stage: Optional[str] = typer.Option(None, "--stage", help="candidate | production | archived")) -> None:
+    """Models with their stage and lineage."""
+    from curator.settings import catalogue_url
+    from storage.catalogue import Catalogue
+
+    with Catalogue(catalogue_url()) as cat:
+        _print_json([{k: v for k, v in m.to_dict().items() if k != "config"} for m in cat.list_models(stage=stage)])
+
+
+@models_app.command("promote")
+def models_promote(model_id: int = typer.Argument(...), reason: str = typer.Option(..., "--reason")) -> None:
+    """Make a model the production model (the previous one is archived); the reason is recorded."""
+    from curator.settings import catalogue_url
+    from storage.catalogue import Catalogue
+    from storage.registry import set_stage
+
+    with Catalogue(catalogue_url()) as cat:
+        _print_json(set_stage(cat, model_id, "production", reason, actor="cli").to_dict())
+
+
+@models_app.command("rollback")
+def models_rollback(reason: str = typer.Option(..., "--reason")) -> None:
+    """Re-promote the model that was in production before the current one."""
+    from curator.settings import catalogue_url
+    from storage.catalogue import Catalogue
+    from storage.registry import rollback
+
+    with Catalogue(catalogue_url()) as cat:
+        _print_json(rollback(cat, reason, actor="cli").to_dict())
+
+
+retention_app = typer.Typer(help="Storage-budget retention plans (plan, apply, revert).", no_args_is_help=True)
+app.add_typer(retention_app, name="retention")
+
+
+@retention_app.command("plan")
+def retention_plan(
+    budget: str = typer.Option(..., "--budget", help="Bytes to keep, e.g. 200MB or 1.5GiB."),
+    run: Optional[int] = typer.Option(None, "--run", help="Scoring run whose U ranks scenarios."),
+    strategy: str = typer.Option("uncertainty", "--strategy", help="uncertainty or random."),
+    protect_selection: Optional[list[int]] = typer.Option(None, "--protect-selection"),
+    protect_shard: Optional[list[int]] = typer.Option(None, "--protect-shard"),
+    protect_source: Optional[list[str]] = typer.Option(None, "--protect-source"),
+    seed: int = typer.Option(0, "--seed"),
+    out: Path = typer.Option(Path("retention"), "--out", help="Where the plan JSON and PNG go."),
+) -> None:
+    """Rank every stored scenario by value and list keep / drop under the budget (deletes nothing)."""
+    from curator.retention import RetentionSpec, plan_retention
+    from curator.select import parse_budget
+    from curator.settings import catalogue_url, scores_root
+    from storage.catalogue import Catalogue
+
+    b = parse_budget(budget)
+    if b.kind != "bytes":
+        raise DataError(None, f"--budget {budget!r} must be a byte size (e.g. 200MB)", "budget")
+    spec = RetentionSpec(budget_bytes=int(b.value), strategy=strategy, run_id=run, seed=seed,
+                         protected_selections=protect_selection or [], protected_shards=protect_shard or [],
+                         protected_sources=protect_source or [])
+    with Catalogue(catalogue_url()) as cat:
+        s = plan_retention(cat, scores_root(), spec, out_dir=out)
+    s.pop("curve")
+    _print_json(s)
+
+
+@retention_app.command("apply")
+def retention_apply(plan_id: int = typer.Argument(...),
+                    archive: Path = typer.Option(..., "--archive", help="Where dropped shards are moved.")) -> None:
+    """Apply a plan: move / rewrite shards that lose scenarios (reversible with `revert`)."""
+    from curator.retention import apply_plan
+    from curator.settings import catalogue_url
+    from storage.catalogue import Catalogue
+
+    with Catalogue(catalogue_url()) as cat:
+        _print_json(apply_plan(cat, plan_id, archive).to_dict())
+
+
+@retention_app.command("revert")
+def retention_revert(plan_id: int = typer.Argument(...)) -> None:
+    """Undo an applied plan: every shard back byte for byte."""
+    from curator.retention import revert_plan
+    from curator.settings import catalogue_url
+    from storage.catalogue import Catalogue
+
+    with Catalogue(catalogue_url()) as cat:
+        _print_json(revert_plan(cat, plan_id).to_dict())
+
+
 keys_app = typer.Typer(help="Manage API keys (stored hashed; the secret is printed once).", no_args_is_help=True)
 app.add_typer(keys_app, name="keys")
 
