@@ -22,8 +22,19 @@ from api import problems
 from api.deps import AppState
 from api.idempotency import IdempotencyMiddleware
 from api.metrics import Metrics, MetricsMiddleware
-from api.routers import (evaluations, experiments, health, jobs, keys, models, scores, scoring, selections,
-                         shards, training)
+from api.routers import (
+    evaluations,
+    experiments,
+    health,
+    jobs,
+    keys,
+    models,
+    scores,
+    scoring,
+    selections,
+    shards,
+    training,
+)
 
 log = logging.getLogger("curator.api")
 

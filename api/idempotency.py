@@ -124,6 +124,8 @@ class IdempotencyMiddleware:
         principal = str(rec.id)
         digest = request_digest("POST", path, scope.get("query_string", b""), body)
         outcome, stored = await run_in_threadpool(claim, cat, principal, key, "POST", path, digest, self.stale_s)
+        if outcome != "new":
+            scope["curator.route_label"] = "idempotency"  # answered here, no route ran (for /metrics)
         if outcome == "mismatch":
             return await _send_problem(send, 422, "Idempotency-Key reused with a different request: use a new key "
                                                   "for a new request", "idempotency-key-reused", path)

@@ -68,5 +68,5 @@ class MetricsMiddleware:
             await self.app(scope, receive, wrapped)
         finally:
             route = scope.get("route")
-            label = getattr(route, "path", None) or "unmatched"
+            label = getattr(route, "path", None) or scope.get("curator.route_label") or "unmatched"
             self.metrics.observe(scope.get("method", ""), label, status, time.perf_counter() - t0)

@@ -10,7 +10,8 @@ from api.schemas import Health
 router = APIRouter(tags=["service"])
 
 
-@router.get("/healthz", response_model=Health, responses=problems(503), summary="Liveness + database check (no auth)")
+@router.get("/healthz", response_model=Health, summary="Liveness + database check (no auth)",
+            responses={503: {"model": Health, "description": "The database cannot be reached"}})
 def healthz(st: State, response: Response) -> Health:
     worker = None
     if st.worker is not None:

@@ -3,9 +3,8 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from api.deps import Admin, State
-from api.routers.common import problems
+from api.routers.common import PathId, problems
 from api.schemas import ApiKey, ApiKeyCreated, ApiKeyList, KeyCreate
-from api.routers.common import PathId
 from storage.keys import create_key, list_keys, revoke_key
 
 router = APIRouter(prefix="/v1/keys", tags=["keys"])

@@ -3,7 +3,7 @@ from __future__ import annotations
 import io
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 
 from api import pagination
 from api.deps import IdempotencyKey, Reader, State, Writer

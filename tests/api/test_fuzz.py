@@ -48,3 +48,38 @@ def test_no_server_errors(case, fuzz_server):
     response = case.call(base_url=fuzz_server.base, headers={"Authorization": f"Bearer {fuzz_server.keys['write']}"},
                          timeout=30)
     _check(case, response)
+
+
+@pytest.mark.slow
+@SCHEMA.parametrize()
+@settings(max_examples=200, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much, HealthCheck.function_scoped_fixture])
+def test_no_server_errors_long(case, fuzz_server):
+    response = case.call(base_url=fuzz_server.base, headers={"Authorization": f"Bearer {fuzz_server.keys['write']}"},
+                         timeout=30)
+    _check(case, response)
+
+
+def test_evaluation_and_experiment_jobs(fuzz_server, tmp_path):
+    import httpx
+
+    h = {"Authorization": f"Bearer {fuzz_server.keys['write']}"}
+    base = fuzz_server.base
+    corpus = str(fuzz_server.data / "corpus")
+
+    def post(path, body):
+        return httpx.post(base + path, json=body, headers=h)
+
+    assert post("/v1/evaluations", {"data": str(tmp_path), "model_ids": [1]}).status_code == 422  # outside roots
+    assert post("/v1/evaluations", {"data": str(fuzz_server.data / "nope"), "model_ids": [1]}).status_code == 404
+    assert post("/v1/evaluations", {"data": corpus, "model_ids": [987654]}).status_code == 404
+    assert post("/v1/evaluations", {"data": corpus, "model_ids": []}).status_code == 422
+    r = post("/v1/experiments/importance-sampling", {"data": [corpus], "seeds": 1, "epochs": 1})
+    assert r.status_code == 202, r.text
+    job = r.json()["job"]
+    assert job["kind"] == "importance-sampling" and job["payload"]["data"] == [corpus]
+    assert r.headers["location"] == f"/v1/jobs/{job['id']}"
+    assert post("/v1/experiments/importance-sampling", {"data": [corpus], "no_such_knob": 1}).status_code == 422
+    assert post("/v1/experiments/importance-sampling", {"data": [str(tmp_path)]}).status_code == 422
+    assert post("/v1/experiments/importance-sampling", [1, 2]).status_code == 422
+    assert httpx.post(base + f"/v1/jobs/{job['id']}/cancel", headers=h).json()["status"] == "cancelled"

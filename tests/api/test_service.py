@@ -8,6 +8,7 @@ import threading
 import uuid
 
 import httpx
+
 from tests.api.conftest import client_for, wait_job
 
 PROBLEM = "application/problem+json"
