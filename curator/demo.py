@@ -22,10 +22,10 @@ from storage.errors import DataError
 from storage.shards import MANIFEST_NAME
 
 # the default demo: 20+30 steps at 10 Hz, 6-12 agents, a small HiVT (about 113K parameters)
-DEMO_CORPUS = {"scenarios": 900, "shards": 2,
+DEMO_CORPUS = {"scenarios": 700, "shards": 2,
                "synthetic": {"num_observed": 20, "num_future": 30, "min_agents": 6, "max_agents": 12}}
 DEMO_EXPERIMENT = {
-    "seeds": 3, "epochs": 6, "patience": 3, "batch_size": 16, "lr": 1e-3, "test_fraction": 0.2, "val_fraction": 0.1,
+    "seeds": 3, "epochs": 5, "patience": 4, "batch_size": 16, "lr": 1e-3, "test_fraction": 0.2, "val_fraction": 0.1,
     "model": {"embed_dim": 32, "num_temporal_layers": 2, "num_global_layers": 1},
     "features": {"lane_radius": 30.0, "max_lane_vectors": 256}, "shard_size": 250,
 }
@@ -33,6 +33,21 @@ DEMO_EXPERIMENT = {
 PAPER_CORPUS = {"scenarios": 10000, "shards": 8, "synthetic": {}}
 PAPER_EXPERIMENT = {"seeds": 3, "epochs": 32, "patience": 6, "batch_size": 32, "lr": 5e-4, "test_fraction": 0.1,
                     "val_fraction": 0.05, "model": {}, "features": {}, "shard_size": 1000}
+
+
+def default_workers() -> int:
+    """2 training processes when two cores are actually free, else 1.
+
+    Measured on the 2-core box with other jobs holding the cores (load ~6.5), one demo seed took
+    294 s with 1 process and 344 s with 2 (the same CPU time, 164 vs 170 s, plus the spawn /
+    import / feature cost of the workers): a second process only helps when a core is idle.
+    """
+    cores = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = 0.0
+    return 2 if cores >= 2 and load <= cores - 1.0 else 1
 
 
 def _say(t0: float, msg: str) -> None:
@@ -77,7 +92,7 @@ def run_demo(out: Path = Path("demo_out"), paper_scale: bool = False, fresh: boo
         spec["scenarios"] = scenarios
     corpus = _corpus(out, spec, corpus_seed, t0)
     exp = dict(PAPER_EXPERIMENT if paper_scale else DEMO_EXPERIMENT)
-    exp["workers"] = workers if workers is not None else (2 if (os.cpu_count() or 1) >= 2 else 1)
+    exp["workers"] = workers if workers is not None else default_workers()
     if seeds is not None:
         exp["seeds"] = seeds
     exp.update(overrides or {})

@@ -60,8 +60,9 @@ METRICS = ("minADE", "wADE", "minFDE", "wFDE", "MR", "minADE_RAUC", "wADE_RAUC",
 TABLE_METRICS = ("minADE", "wADE", "minFDE", "wFDE", "MR", "minADE_RAUC", "wADE_RAUC")
 METRIC_LABELS = {"minADE_RAUC": "minADE R-AUC", "wADE_RAUC": "wADE R-AUC"}
 FULL_MODES = ("scratch", "base")
-# knobs that change how fast, not what: they may differ between a run and its resumption
-RUNTIME_FIELDS = ("workers", "threads", "progress")
+# knobs that may differ between a run and its resumption: speed only, or which seeds are reported
+# (every step of a seed is keyed by the seed, so ``seeds=5`` on a finished 3-seed run adds seeds 3, 4)
+RUNTIME_FIELDS = ("workers", "threads", "progress", "seeds", "first_seed")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -451,9 +452,20 @@ _WORKER_FEATURES: dict = {}
 
 
 def _worker_init(threads: int) -> None:  # pragma: no cover - runs in a child process
+    import threading
+
     import torch
 
     torch.set_num_threads(threads)
+    parent = os.getppid()
+
+    def watchdog() -> None:  # the experiment process was killed: do not train on as an orphan
+        while True:
+            time.sleep(2.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watchdog, daemon=True, name="orphan-watchdog").start()
 
 
 def _worker_main(task: dict, features_from: dict) -> str:  # pragma: no cover - runs in a child process
@@ -1191,8 +1203,8 @@ def _plot_learning_curves(results: dict, path: Path) -> Path:
             offset = 0 if name in ("base", "full-scratch") else len(h["base"])
             ep = [offset + r["epoch"] + 1 for r in rows]
             v = [r.get("val_minFDE", np.nan) for r in rows]
-            ax.plot(ep, v, color=colours(k % 10), alpha=0.8, lw=1.6 if j == 0 else 0.8,
-                    label=label if j == 0 else None)
+            ax.plot(ep, v, color=colours(k % 10), alpha=0.8, lw=1.6 if j == 0 else 0.8, marker="o",
+                    ms=3 if j == 0 else 2, label=label if j == 0 else None)
     ax.set_xlabel("epoch (continuations start after the Base)")
     ax.set_ylabel("validation minFDE (m)")
     ax.set_title("Learning curves (every seed; thick: first seed)")
