@@ -38,7 +38,8 @@ class AppState:
     data_roots: list[Path] | None
     worker: Any = None  # jobs.worker.Worker when embedded
     metrics: Any = None  # api.metrics.Metrics
-    cache: "LRU" = field(default_factory=lambda: LRU(256))
+    cache: "LRU" = field(default_factory=lambda: LRU(256))  # score pages, scenarios, snapshots (small)
+    id_lists: "LRU" = field(default_factory=lambda: LRU(4))  # selection id lists (can be 1e5+ ids each)
     models: "LRU" = field(default_factory=lambda: LRU(4))  # loaded checkpoints for scene plots
     plot_lock: threading.Lock = field(default_factory=threading.Lock)
     keys: "LRU" = field(default_factory=lambda: LRU(1024))  # key digest -> (record, expiry): see authenticate

@@ -17,14 +17,19 @@ def check_data_path(st, raw: str, field: str = "data") -> str:
     """``raw`` resolved, which must lie under the data roots (nothing outside them is even stat'ed)."""
     if "\x00" in raw:
         raise Problem(422, "path contains a NUL byte", field=field)
+    if not Path(raw).is_absolute():  # a path on the server: no cwd-relative or ~user paths
+        raise Problem(422, f"{raw!r}: give an absolute path on the server", field=field)
     roots = st.data_roots if st.data_roots is not None else _roots(None)
     if not roots:
         raise Problem(403, "this server has no data roots configured (CURATOR_DATA_ROOTS)", slug="no-data-roots")
-    real = Path(raw).expanduser().resolve()
-    if not _inside(real, list(roots)):
-        raise Problem(422, f"{raw}: outside the data roots", field=field)
-    if not real.exists():
-        raise Problem(404, f"{raw}: no such corpus directory or shard", field=field)
+    try:
+        real = Path(raw).resolve()
+        if not _inside(real, list(roots)):
+            raise Problem(422, f"{raw}: outside the data roots", field=field)
+        if not real.exists():
+            raise Problem(404, f"{raw}: no such corpus directory or shard", field=field)
+    except OSError as e:  # e.g. a name too long for the file system
+        raise Problem(422, f"{raw!r}: {e.strerror or e}", field=field) from None
     return str(real)
 
 

@@ -34,7 +34,7 @@ def create_experiment(st: State, who: Writer, response: Response,
             cfg = ExperimentConfig.from_dict(dict(config))
         except DataError:
             raise
-        except (TypeError, ValueError, KeyError, AttributeError) as e:
+        except (TypeError, ValueError, KeyError, AttributeError, RuntimeError, OSError) as e:
             raise Problem(422, f"not a valid experiment config: {e}", field="config") from None
         for name in ("data", "val_data", "test_data"):
             v = getattr(cfg, name, None)

@@ -71,12 +71,11 @@ def selection_ids(selection_id: PathId, st: State, who: Reader, request: Request
     accept = request.headers.get("accept", "")
     want_parquet = format == "parquet" or (format is None and PARQUET in accept)
     key = ("selection-ids", selection_id)
-    ids = st.cache.get(key)
-    rec = None
+    ids = st.id_lists.get(key)
     if ids is None:
         rec = st.catalogue.get_selection(selection_id, include_ids=True)
         ids = (rec.content_sha256, rec.scenario_ids or [])
-        st.cache.put(key, ids)
+        st.id_lists.put(key, ids)
     sha, id_list = ids
     if want_parquet:
         import pyarrow as pa

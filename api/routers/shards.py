@@ -27,11 +27,16 @@ def register(body: ShardRegister, st: State, who: Writer, response: Response,
                            "is disabled", slug="no-data-roots")
     if "\x00" in body.path:
         raise Problem(422, "path contains a NUL byte", field="path")
-    p = Path(body.path).expanduser()
+    if not Path(body.path).is_absolute():  # a path on the server: no cwd-relative or ~user paths
+        raise Problem(422, f"{body.path!r}: give an absolute path on the server", field="path")
+    p = Path(body.path)
     cat = st.catalogue
     # a directory is a corpus; test that only inside the roots (nothing outside is even stat'ed)
-    rows = cat.register_corpus(p, roots) if _inside_any(p, roots) and p.resolve().is_dir() else \
-        [cat.register_shard(p, roots)]
+    try:
+        rows = cat.register_corpus(p, roots) if _inside_any(p, roots) and p.resolve().is_dir() else \
+            [cat.register_shard(p, roots)]
+    except OSError as e:  # e.g. a name too long for the file system
+        raise Problem(422, f"{body.path!r}: {e.strerror or e}", field="path") from None
     if len(rows) == 1:
         response.headers["Location"] = f"/v1/shards/{rows[0].id}"
     return ShardsRegistered(shards=[Shard(**r.to_dict()) for r in rows],

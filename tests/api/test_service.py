@@ -96,6 +96,13 @@ def test_shard_paths_confined_to_data_roots(server, http, corpus, tmp_path):
     flink.symlink_to(shard)
     is_problem(http.post("/v1/shards", json={"path": str(flink)}), 422)
     is_problem(http.post("/v1/shards", json={"path": str(server.data / "missing.tracks.parquet")}), 404)
+    # odd paths are 4xx problems, never 500s (the fuzzer found "~0": expanduser of an unknown user)
+    d = str(server.data)
+    for p in ("~0", "~", "relative/path", d + "/" + "a" * 300, d + "/" + ("b" * 200 + "/") * 9, "/" + "c" * 1999):
+        for ep, body in (("/v1/shards", {"path": p}), ("/v1/evaluations", {"data": p, "model_ids": [1]}),
+                         ("/v1/experiments/importance-sampling", {"data": [p]})):
+            r = http.post(ep, json=body)
+            assert 400 <= r.status_code < 500 and r.headers["content-type"] == PROBLEM, (ep, p[:30], r.text)
 
 
 def test_500_is_a_problem_without_traceback(tmp_path):
