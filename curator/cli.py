@@ -439,7 +439,7 @@ def demo(
     paper_scale: bool = typer.Option(False, "--paper-scale", help="A larger run (HiVT-64, AV2 horizons; hours)."),
     fresh: bool = typer.Option(False, "--fresh", help="Delete --out first (default: resume a finished/partial run)."),
     seeds: Optional[int] = typer.Option(None, "--seeds", help="Default: 3 (paper scale: 3)."),
-    workers: Optional[int] = typer.Option(None, "--workers", help="Training processes (default: 2 if 2+ cores)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Training processes (default: 2 when two cores are free, else 1)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the generated corpus."),
 ) -> None:
     """The main job: the importance-sampling experiment on a freshly generated synthetic corpus."""
