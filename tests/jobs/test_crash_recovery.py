@@ -1,0 +1,118 @@
+"""Crash recovery under SIGKILL at random points (several seeds): a `curator worker` process is
+killed and restarted until its job finishes; the result must equal an uninterrupted run — the same
+score rows (0 lost, 0 duplicated) and, for training, the same final weights (resume restores
+optimizer, schedule and RNG state, so the run is bit-for-bit the uninterrupted one)."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from curator.score import register_model, score
+from curator.train import TrainConfig, train
+from jobs.queue import JobQueue
+from storage.catalogue import Catalogue
+from storage.shards import write_corpus
+from storage.synthetic import SyntheticConfig, generate_scenarios
+
+REPO = Path(__file__).resolve().parents[2]
+CFG = SyntheticConfig(num_observed=20, num_future=30, min_agents=6, max_agents=10)
+TRAIN = {"head": "evidential", "epochs": 5, "batch_size": 8, "threads": 1, "patience": 50, "seed": 3,
+         "model": {"embed_dim": 16}}
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    d = tmp_path_factory.mktemp("crash")
+    write_corpus(d / "corpus", generate_scenarios(60, seed=13, config=CFG), source="synthetic", shard_size=6)
+    res = train(d / "corpus", d / "model", head="evidential", progress=False,
+                config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
+    return d / "corpus", res.model_path
+
+
+def _env(tmp: Path, url: str) -> dict:
+    return {**os.environ, "CURATOR_CATALOGUE": url, "CURATOR_SCORES": str(tmp / "scores"),
+            "CURATOR_RUNS": str(tmp / "runs"), "CURATOR_JOB_LEASE_S": "1.5", "PYTHONPATH": str(REPO)}
+
+
+def _run_with_kills(q: JobQueue, job_id: int, env: dict, log: Path, rng: random.Random,
+                    max_kills: int = 3, timeout: float = 300) -> tuple:
+    """Start workers, SIGKILL each after a random delay, until the job is finished. Returns (job, kills)."""
+    kills, t0 = 0, time.time()
+    while time.time() - t0 < timeout:
+        p = subprocess.Popen([sys.executable, "-m", "curator.cli", "worker", "--poll", "0.1"], cwd=REPO, env=env,
+                             stdout=log.open("ab"), stderr=subprocess.STDOUT, start_new_session=True)
+        deadline = time.time() + (rng.uniform(3.0, 7.0) if kills < max_kills else timeout)
+        while time.time() < deadline and not q.get(job_id).finished:
+            time.sleep(0.05)
+        if q.get(job_id).finished:
+            p.send_signal(signal.SIGTERM)
+            p.wait(30)
+            return q.get(job_id), kills
+        os.killpg(p.pid, signal.SIGKILL)
+        p.wait()
+        kills += 1
+    raise AssertionError(f"job {job_id} not finished: {q.get(job_id)}")
+
+
+def _rows(root: Path, run_id: int) -> list[tuple]:
+    rows = []
+    for f in sorted((root / f"run={run_id}").glob("*.parquet")):
+        t = pq.read_table(f, columns=["scenario_id", "track_id", "u_agent", "minADE"])
+        rows += list(zip(*[t.column(c).to_pylist() for c in t.column_names]))
+    return rows
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1])
+def test_scoring_survives_random_kills(corpus, tmp_path, seed):
+    corpus_dir, model_path = corpus
+    url = f"sqlite:///{tmp_path / 'cat.db'}"
+    cat = Catalogue(url)
+    cat.register_corpus(corpus_dir)
+    model = register_model(cat, model_path)
+    reference = score(cat, model_path, scores_root=tmp_path / "reference", batch_size=2, progress=False)
+    q = JobQueue(cat)
+    job, _ = q.submit("score", {"model_id": model.id, "batch_size": 2}, max_attempts=10)
+    done, kills = _run_with_kills(q, job.id, _env(tmp_path, url), tmp_path / "w.log", random.Random(seed))
+    assert done.status == "succeeded", (done.error, (tmp_path / "w.log").read_text()[-3000:])
+    run = cat.get_run(done.result["scoring_run_id"])
+    got, want = _rows(tmp_path / "scores", run.id), _rows(tmp_path / "reference", reference.id)
+    assert len(got) == len(set(got)) == len(want) == run.rows  # 0 lost, 0 duplicated
+    assert got == want  # and the same values as the uninterrupted run
+    assert 2 <= done.attempts <= kills + 1  # some kills hit a running attempt (others a starting worker)
+    print(f"seed {seed}: {kills} kills survived, {len(got)} rows compared")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0])
+def test_training_survives_random_kills_bit_for_bit(corpus, tmp_path, seed):
+    corpus_dir, _ = corpus
+    url = f"sqlite:///{tmp_path / 'cat.db'}"
+    cat = Catalogue(url)
+    cat.register_corpus(corpus_dir)
+    q = JobQueue(cat)
+    ref_job, _ = q.submit("train", TRAIN)
+    ref, _ = _run_with_kills(q, ref_job.id, _env(tmp_path, url), tmp_path / "ref.log", random.Random(0), max_kills=0)
+    assert ref.status == "succeeded", ref.error
+    job, _ = q.submit("train", {**TRAIN, "tag": "killed"}, max_attempts=10)
+    done, kills = _run_with_kills(q, job.id, _env(tmp_path, url), tmp_path / "w.log", random.Random(100 + seed))
+    assert done.status == "succeeded", (done.error, (tmp_path / "w.log").read_text()[-3000:])
+    import json
+
+    hist = json.loads((Path(done.result["run_dir"]) / "history.json").read_text())["history"]
+    assert [h["epoch"] for h in hist] == list(range(TRAIN["epochs"]))
+    a = torch.load(Path(ref.result["run_dir"]) / "last.pt", weights_only=False)["state_dict"]
+    b = torch.load(Path(done.result["run_dir"]) / "last.pt", weights_only=False)["state_dict"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # bit for bit
+    assert done.attempts >= 2
+    print(f"seed {seed}: {kills} kills survived, resumed {done.attempts - 1} times")
