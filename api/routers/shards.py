@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from pathlib import Path
+
 from fastapi import APIRouter, Response
 
 from api import pagination
@@ -7,7 +9,9 @@ from api.deps import IdempotencyKey, Reader, State, Writer
 from api.problems import Problem
 from api.routers.common import READ, WRITE, Limit, PathId, Token, problems
 from api.schemas import Shard, ShardPage, ShardRegister, ShardsRegistered
-from storage.catalogue import _roots
+from storage import uri as _uri
+from storage.catalogue import _inside, _roots
+from storage.shards import TRACKS_SUFFIX
 
 router = APIRouter(prefix="/v1/shards", tags=["shards"])
 
@@ -19,33 +23,30 @@ def register(body: ShardRegister, st: State, who: Writer, response: Response,
     """Idempotent: a shard already registered (same real path and SHA-256) is returned as is. Only paths
     under the server's data roots (``CURATOR_DATA_ROOTS``) are accepted, after resolving ``..`` and
     symlinks."""
-    from pathlib import Path
-
     roots = st.data_roots if st.data_roots is not None else _roots(None)
     if not roots:
         raise Problem(403, "this server has no data roots configured (CURATOR_DATA_ROOTS): shard registration "
                            "is disabled", slug="no-data-roots")
     if "\x00" in body.path:
         raise Problem(422, "path contains a NUL byte", field="path")
-    if not Path(body.path).is_absolute():  # a path on the server: no cwd-relative or ~user paths
-        raise Problem(422, f"{body.path!r}: give an absolute path on the server", field="path")
-    p = Path(body.path)
     cat = st.catalogue
-    # a directory is a corpus; test that only inside the roots (nothing outside is even stat'ed)
     try:
-        rows = cat.register_corpus(p, roots) if _inside_any(p, roots) and p.resolve().is_dir() else \
-            [cat.register_shard(p, roots)]
+        if _uri.is_remote(body.path):  # s3://: a prefix is a corpus; nothing outside the roots is probed
+            p = _uri.normalize(body.path)
+            corpus = _inside(p, roots) and not p.endswith(TRACKS_SUFFIX) and _uri.is_dir(p)
+        else:
+            if not Path(body.path).is_absolute():  # a path on the server: no cwd-relative or ~user paths
+                raise Problem(422, f"{body.path!r}: give an absolute path on the server", field="path")
+            p = Path(body.path)
+            # a directory is a corpus; test that only inside the roots (nothing outside is even stat'ed)
+            corpus = _inside(p.resolve(), roots) and p.resolve().is_dir()
+        rows = cat.register_corpus(p, roots) if corpus else [cat.register_shard(p, roots)]
     except OSError as e:  # e.g. a name too long for the file system
         raise Problem(422, f"{body.path!r}: {e.strerror or e}", field="path") from None
     if len(rows) == 1:
         response.headers["Location"] = f"/v1/shards/{rows[0].id}"
     return ShardsRegistered(shards=[Shard(**r.to_dict()) for r in rows],
                             scenarios=sum(r.scenario_count for r in rows), bytes=sum(r.bytes for r in rows))
-
-
-def _inside_any(p, roots) -> bool:
-    real = p.resolve()
-    return any(real == r or real.is_relative_to(r) for r in roots)
 
 
 @router.get("", response_model=ShardPage, responses=READ, summary="List shards (by id, cursor-paginated)")
