@@ -499,12 +499,22 @@ class ShardReader:
     def scenario_ids(self) -> list[str]:
         return [m["scenario_id"] for m in self.index]
 
+    # Parquet has no page checksums: flipped bytes can decode into invalid UTF-8, offsets past the
+    # end, wrong lengths. Whatever breaks while decoding a row group is reported as a corrupt file.
+    _DECODE_ERRORS = (pa.ArrowException, OSError, UnicodeDecodeError, ValueError, KeyError, IndexError, TypeError)
+
     def _decode_group(self, g: int) -> tuple[dict, dict]:
         try:
-            tt = self._tracks.read_row_group(g)
-            mt = self._map.read_row_group(g) if g < self._map.metadata.num_row_groups else MAP_SCHEMA.empty_table()
-        except (pa.ArrowException, OSError) as exc:
-            raise CorruptFileError(self.path, f"row group {g} cannot be decoded ({exc})") from None
+            return self._decode_group_unchecked(g)
+        except DataError:
+            raise
+        except self._DECODE_ERRORS as exc:
+            raise CorruptFileError(self.path, f"row group {g} cannot be decoded ({type(exc).__name__}: "
+                                              f"{str(exc)[:200]})") from None
+
+    def _decode_group_unchecked(self, g: int) -> tuple[dict, dict]:
+        tt = self._tracks.read_row_group(g)
+        mt = self._map.read_row_group(g) if g < self._map.metadata.num_row_groups else MAP_SCHEMA.empty_table()
         tc: dict = {}
         for name in ("agent_index", "timestep", "object_category", "position_x", "position_y",
                      "heading", "velocity_x", "velocity_y"):
@@ -530,10 +540,16 @@ class ShardReader:
         m = self.index[i]
         lo = m["row_offset"]
         vmap = None
-        if m["has_map"]:
-            vmap = _map_from_rows(mc, m["map_offset"], m["map_offset"] + m["map_rows"]) if m["map_rows"] else \
-                VectorMap.from_polylines([])
-        scn = _tracks_to_scenario(tc, lo, lo + m["num_rows"], m, vmap, self.name, self.path)
+        try:
+            if m["has_map"]:
+                vmap = _map_from_rows(mc, m["map_offset"], m["map_offset"] + m["map_rows"]) if m["map_rows"] else \
+                    VectorMap.from_polylines([])
+            scn = _tracks_to_scenario(tc, lo, lo + m["num_rows"], m, vmap, self.name, self.path)
+        except DataError:
+            raise
+        except self._DECODE_ERRORS as exc:
+            raise CorruptFileError(self.path, f"scenario {m['scenario_id']} cannot be decoded "
+                                              f"({type(exc).__name__}: {str(exc)[:200]})") from None
         try:
             return scn.validate()
         except DataError as exc:  # Parquet has no page checksums: catch decoded garbage here
