@@ -107,8 +107,8 @@ def _open_parquet(loc: Path | str, dictionary_columns: list[str] | None = None) 
         names = set(md.schema.to_arrow_schema().names)
         rd = None if dictionary_columns is None else [c for c in dictionary_columns if c in names]
         return pq.ParquetFile(src, metadata=md, read_dictionary=rd, pre_buffer=True)
-    except (pa.ArrowException, OSError) as exc:
-        raise CorruptFileError(loc, f"not a readable Parquet file ({exc})") from None
+    except (pa.ArrowException, OSError, ValueError) as exc:  # ValueError: e.g. a schema name that is not UTF-8
+        raise CorruptFileError(loc, f"not a readable Parquet file ({type(exc).__name__}: {str(exc)[:200]})") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -453,6 +453,8 @@ class ShardReader:
             idx = json.loads(kv[INDEX_KEY])
         except ValueError as exc:
             raise CorruptFileError(path, f"scenario index does not parse ({exc})") from None
+        if not isinstance(idx, dict) or not isinstance(idx.get("map_file"), str):
+            raise CorruptFileError(path, "scenario index is not an object naming its map file", INDEX_KEY)
         if idx.get("schema_version") != SCHEMA_VERSION:
             raise SchemaError(path, f"schema version {idx.get('schema_version')} != {SCHEMA_VERSION}")
         names = set(self._tracks.schema_arrow.names)
@@ -464,9 +466,13 @@ class ShardReader:
         if not _uri.exists(self.map_path):
             raise NotFoundError(self.map_path, "map file of the shard is missing")
         self._map = _open_parquet(self.map_path)
-        self.index: list[dict] = idx["scenarios"]
-        self._assign_sizes()
-        self._by_id = {m["scenario_id"]: i for i, m in enumerate(self.index)}
+        try:
+            self.index: list[dict] = idx["scenarios"]
+            self._assign_sizes()
+            self._by_id = {m["scenario_id"]: i for i, m in enumerate(self.index)}
+        except self._DECODE_ERRORS as exc:
+            raise CorruptFileError(path, f"scenario index is malformed ({type(exc).__name__}: {str(exc)[:200]})",
+                                   INDEX_KEY) from None
 
     @staticmethod
     def _locate_remote(path: str) -> str:
