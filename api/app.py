@@ -23,6 +23,7 @@ from api.deps import AppState
 from api.idempotency import IdempotencyMiddleware
 from api.metrics import Metrics, MetricsMiddleware
 from api.routers import (
+    curation,
     evaluations,
     experiments,
     health,
@@ -54,7 +55,7 @@ rank agents by uncertainty, select scenarios under a budget and retrain on them.
 
 def create_app(catalogue_url: str | None = None, scores_root: str | Path | None = None,
                data_roots: list[str | Path] | None = None, runs_root: str | Path | None = None,
-               workers: int = 1) -> FastAPI:
+               workers: int = 1, scheduler: bool = True) -> FastAPI:
     from curator import settings
 
     url = settings.catalogue_url(catalogue_url)
@@ -86,10 +87,17 @@ def create_app(catalogue_url: str | None = None, scores_root: str | Path | None 
             from jobs.worker import Worker
 
             state.worker = Worker(cat, sroot, rroot, concurrency=n_workers).start()
+        policy_scheduler = None
+        if scheduler:  # curation policies' rounds (a no-op until a policy exists)
+            from jobs.scheduler import PolicyScheduler
+
+            policy_scheduler = PolicyScheduler(cat, queue).start()
         app.state.curator = state
         try:
             yield
         finally:
+            if policy_scheduler is not None:
+                policy_scheduler.stop()
             if state.worker is not None:
                 state.worker.stop()
             store.close()
@@ -98,8 +106,10 @@ def create_app(catalogue_url: str | None = None, scores_root: str | Path | None 
     app = FastAPI(title="curator", version="1", description=DESCRIPTION, lifespan=lifespan,
                   openapi_url="/openapi.json", docs_url="/docs", redoc_url="/redoc")
     problems.install(app)
-    for r in (health, shards, models, scoring, scores, selections, training, evaluations, experiments, jobs, keys):
+    for r in (health, shards, models, scoring, scores, selections, training, evaluations, experiments, jobs, keys,
+              curation):
         app.include_router(r.router)
+    app.include_router(__import__("api.routers.ui", fromlist=["router"]).router)  # /ui dashboard (+ its /v1 reads)
     app.add_middleware(IdempotencyMiddleware)
     app.add_middleware(MetricsMiddleware, metrics=metrics)  # outermost: times everything, replays included
     return app

@@ -371,3 +371,99 @@ class ApiKeyCreated(ApiKey):
 
 class ApiKeyList(BaseModel):
     items: list[ApiKey]
+
+
+# -- curation: policies, rounds, registry events, retention plans -------------------------------------
+from curator.policy import PolicySpec  # noqa: E402  (the one definition of a policy spec)
+
+
+class PolicyCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(min_length=1, max_length=255, examples=["nightly"])
+    spec: PolicySpec
+    enabled: bool = True
+
+
+class Policy(BaseModel):
+    id: int
+    name: str
+    spec: dict
+    enabled: bool
+    created_at: str
+    updated_at: str
+
+
+class PolicyList(BaseModel):
+    items: list[Policy]
+
+
+class Round(BaseModel):
+    id: int
+    policy_id: int
+    scheduled_for: str
+    status: Literal["queued", "running", "succeeded", "failed"]
+    job_id: int | None
+    report: dict | None = Field(None, description="arrived, selection (behaviour mix), metrics, decision")
+    error: str | None
+    created_at: str
+    finished_at: str | None
+
+
+class RoundList(BaseModel):
+    items: list[Round]
+
+
+class RoundStarted(BaseModel):
+    round: Round
+    job: Job
+
+
+class StageChange(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    reason: str = Field(min_length=1, max_length=4000, examples=["minADE 0.81 vs 0.86 on the fixed val set"])
+
+
+class ModelEvent(BaseModel):
+    id: int
+    model_id: int
+    from_stage: str | None
+    to_stage: str
+    reason: str
+    actor: str
+    created_at: str
+
+
+class ModelEventList(BaseModel):
+    items: list[ModelEvent]
+
+
+class RetentionPlanCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{
+        "budget": "200MB", "strategy": "uncertainty", "run_id": 3, "protected_selections": [5]}]})
+    budget: str | int = Field(description="bytes to keep: an integer or a size like '200MB', '1.5GiB'")
+    strategy: Literal["uncertainty", "random"] = "uncertainty"
+    run_id: int | None = Field(None, ge=1, description="scoring run whose U ranks scenarios (uncertainty)")
+    agg: Literal["max", "mean", "focal"] = "max"
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    protected_selections: list[int] = Field(default_factory=list, max_length=1000)
+    protected_shards: list[int] = Field(default_factory=list, max_length=100000)
+    protected_sources: list[str] = Field(default_factory=list, max_length=100)
+
+
+class RetentionPlan(BaseModel):
+    plan_id: int
+    status: Literal["planned", "applied", "reverted"]
+    budget_bytes: int
+    kept_bytes: int
+    dropped_bytes: int
+    keep_count: int
+    drop_count: int
+    protected_count: int | None = None
+    total_bytes: int | None = None
+    kept_value_fraction: float | None = None
+    curve: dict | None = Field(None, description="cumulative bytes and value in rank order")
+    plot_url: str | None = None
+    moves: list | None = None
+    archive_dir: str | None = None
+    keep: list[str] | None = None
+    drop: list[str] | None = None
