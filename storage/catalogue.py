@@ -803,6 +803,8 @@ class Catalogue:
         return self._upsert_shards(facts)
 
     def get_shard(self, shard_id: int) -> ShardRecord:
+        shard_id = _id_arg(shard_id, 'shard_id')
+
         def fn(s: Session) -> ShardRecord:
             row = s.get(ShardORM, shard_id)
             if row is None:
@@ -872,6 +874,8 @@ class Catalogue:
         return self._tx(fn)
 
     def get_model(self, model_id: int) -> ModelRecord:
+        model_id = _id_arg(model_id, 'model_id')
+
         def fn(s: Session) -> ModelRecord:
             row = s.get(ModelORM, model_id)
             if row is None:
@@ -1080,6 +1084,8 @@ class Catalogue:
         return RunRecord.of(run, shards)
 
     def get_run(self, run_id: int) -> RunRecord:
+        run_id = _id_arg(run_id, 'run_id')
+
         def fn(s: Session) -> RunRecord:
             run = s.get(ScoringRunORM, run_id)
             if run is None:
@@ -1134,6 +1140,8 @@ class Catalogue:
         return self._tx(fn, retry_integrity=True)
 
     def get_selection(self, selection_id: int, include_ids: bool = True) -> SelectionRecord:
+        selection_id = _id_arg(selection_id, 'selection_id')
+
         def fn(s: Session) -> SelectionRecord:
             row = s.get(SelectionORM, selection_id)
             if row is None:
@@ -1216,6 +1224,17 @@ def _model_horizon(config: dict) -> tuple[int | None, int | None]:
         if isinstance(d, dict) and ("num_observed" in d or "num_future" in d):
             return d.get("num_observed"), d.get("num_future")
     return None, None
+
+
+def _id_arg(value: Any, name: str) -> int:
+    """Record ids are positive integers; anything else is refused before it reaches SQL."""
+    import numbers
+
+    if isinstance(value, str) and value.isascii() and value.isdigit():
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 1 <= int(value) <= 2**63 - 1:
+        raise ValueRangeError(name, f"{name}={str(value)[:40]!r} is not a record id (a positive integer)", name)
+    return int(value)
 
 
 def _check_choice(value: str, choices: Sequence[str], name: str) -> None:
