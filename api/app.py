@@ -21,6 +21,7 @@ from fastapi import FastAPI
 from api import problems
 from api.deps import AppState
 from api.idempotency import IdempotencyMiddleware
+from api.limits import BodyLimitMiddleware
 from api.metrics import Metrics, MetricsMiddleware
 from api.routers import (
     curation,
@@ -109,7 +110,8 @@ def create_app(catalogue_url: str | None = None, scores_root: str | Path | None 
     for r in (health, shards, models, scoring, scores, selections, training, evaluations, experiments, jobs, keys,
               curation):
         app.include_router(r.router)
-    app.include_router(__import__("api.routers.ui", fromlist=["router"]).router)  # /ui dashboard (+ its /v1 reads)
+    app.include_router(__import__("api.routers.ui", fromlist=["router"]).router)  # /ui + its /v1 reads
     app.add_middleware(IdempotencyMiddleware)
+    app.add_middleware(BodyLimitMiddleware)  # before the idempotency layer buffers a body
     app.add_middleware(MetricsMiddleware, metrics=metrics)  # outermost: times everything, replays included
     return app

@@ -74,3 +74,17 @@ def test_retention_plan_apply_revert(http, admin, server, scored):
     assert r.status_code == 200 and r.json()["status"] == "reverted"
     assert _digests(corpus) == before  # byte for byte
     assert admin.post(f"/v1/retention-plans/{plan['plan_id']}/revert").status_code == 409
+
+
+def test_request_body_limit(http, server):
+    big = {"name": "x", "spec": {"source": "/x" * 600_000}}  # ~1.2 MB of JSON
+    r = http.post("/v1/policies", json=big)
+    assert r.status_code == 413 and r.headers["content-type"].startswith("application/problem+json")
+
+    def chunks():
+        for _ in range(40):
+            yield b"x" * 65536  # 2.6 MB, no Content-Length (chunked)
+
+    r = http.post("/v1/policies", content=chunks(), headers={"Content-Type": "application/json"})
+    assert r.status_code == 413
+    assert http.get("/healthz").status_code == 200  # the server is fine afterwards
