@@ -1,0 +1,926 @@
+/* curator dashboard: plain JavaScript over the public /v1 API (no build step, no framework).
+ *
+ * The API key is asked for once per browser session and kept in sessionStorage; every request sends it
+ * as "Authorization: Bearer <key>". Pages are hash routes: #/catalogue, #/ranking, #/scene/<id>?run=,
+ * #/selections, #/jobs[/<id>]. All text goes in through textContent (never innerHTML).
+ */
+"use strict";
+
+const KEY_STORE = "curator.apiKey";
+const POLL_MS = 1000;
+
+// ---------------------------------------------------------------------------------------------------
+// small helpers
+// ---------------------------------------------------------------------------------------------------
+const $ = (sel, root = document) => root.querySelector(sel);
+
+function el(tag, attrs = {}, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs || {})) {
+    if (v === null || v === undefined || v === false) continue;
+    if (k === "class") e.className = v;
+    else if (k === "text") e.textContent = v;
+    else if (k.startsWith("on")) e.addEventListener(k.slice(2), v);
+    else if (k === "dataset") Object.assign(e.dataset, v);
+    else e.setAttribute(k, v === true ? "" : String(v));
+  }
+  for (const c of children.flat()) {
+    if (c === null || c === undefined || c === false) continue;
+    e.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  }
+  return e;
+}
+
+const SVG_NS = "http://www.w3.org/2000/svg";
+function svg(tag, attrs = {}, ...children) {
+  const e = document.createElementNS(SVG_NS, tag);
+  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, String(v));
+  for (const c of children) e.append(c instanceof Node ? c : document.createTextNode(String(c)));
+  return e;
+}
+
+function fmtNum(v, digits = 3) {
+  if (v === null || v === undefined || Number.isNaN(v)) return "–";
+  if (typeof v !== "number") return String(v);
+  if (Number.isInteger(v)) return v.toLocaleString("en-US");
+  return v.toFixed(digits);
+}
+
+function fmtBytes(n) {
+  if (n === null || n === undefined) return "–";
+  const units = ["B", "KB", "MB", "GB", "TB"];
+  let i = 0;
+  let v = Number(n);
+  while (v >= 1000 && i < units.length - 1) { v /= 1000; i++; }
+  return (i === 0 ? String(v) : v.toFixed(v < 10 ? 2 : 1)) + " " + units[i];
+}
+
+function fmtPct(v, digits = 1) {
+  return v === null || v === undefined ? "–" : (100 * v).toFixed(digits) + " %";
+}
+
+function fmtTime(iso) {
+  if (!iso) return "–";
+  const d = new Date(iso);
+  if (Number.isNaN(d.getTime())) return iso;
+  return d.toLocaleString("en-GB", { dateStyle: "short", timeStyle: "medium" });
+}
+
+function statusBadge(status) {
+  return el("span", { class: "badge badge-" + String(status || "unknown"), text: status || "unknown" });
+}
+
+function clear(node) { while (node.firstChild) node.removeChild(node.firstChild); return node; }
+
+function rowsOrEmpty(tbody, rows, cols, emptyText) {
+  clear(tbody);
+  if (!rows.length) tbody.append(el("tr", {}, el("td", { colspan: cols, class: "empty", text: emptyText })));
+  else tbody.append(...rows);
+}
+
+function td(content, cls) { return el("td", cls ? { class: cls } : {}, content); }
+function tdNum(v, digits) { return el("td", { class: "num" }, fmtNum(v, digits)); }
+
+function saveBlob(blob, filename) {
+  const url = URL.createObjectURL(blob);
+  const a = el("a", { href: url, download: filename, class: "visually-hidden" });
+  document.body.append(a);
+  a.click();
+  setTimeout(() => { a.remove(); URL.revokeObjectURL(url); }, 1000);
+}
+
+// ---------------------------------------------------------------------------------------------------
+// the API client
+// ---------------------------------------------------------------------------------------------------
+class ApiError extends Error {
+  constructor(status, problem) {
+    const detail = (problem && (problem.detail || problem.title)) || "request failed";
+    super(`${detail} (HTTP ${status})`);
+    this.status = status;
+    this.problem = problem || {};
+  }
+}
+
+function apiKey() { return sessionStorage.getItem(KEY_STORE); }
+
+async function api(path, { method = "GET", body, raw = false, key, accept } = {}) {
+  const headers = { Authorization: "Bearer " + (key !== undefined ? key : apiKey() || "") };
+  if (body !== undefined) headers["Content-Type"] = "application/json";
+  if (accept) headers.Accept = accept;
+  let res;
+  try {
+    res = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body),
+                              cache: "no-store" });
+  } catch (e) {
+    throw new ApiError(0, { detail: "cannot reach the server: " + e.message });
+  }
+  if (!res.ok) {
+    let problem;
+    try { problem = await res.json(); } catch (e) { problem = { detail: res.statusText }; }
+    const err = new ApiError(res.status, problem);
+    if (res.status === 401 && key === undefined) signedOut(err.message);
+    throw err;
+  }
+  return raw ? res : res.json();
+}
+
+/** Every page of a cursor-paginated listing (capped). */
+async function listAll(path, cap = 2000) {
+  const out = [];
+  let token = null;
+  do {
+    const sep = path.includes("?") ? "&" : "?";
+    const page = await api(path + sep + "limit=100" + (token ? "&page_token=" + encodeURIComponent(token) : ""));
+    out.push(...page.items);
+    token = page.next_page_token;
+  } while (token && out.length < cap);
+  return out;
+}
+
+// ---------------------------------------------------------------------------------------------------
+// alerts and session
+// ---------------------------------------------------------------------------------------------------
+function showAlert(message, kind = "error") {
+  const box = $("#alert");
+  box.className = "alert alert-" + kind;
+  $("#alert-text").textContent = message;
+  box.hidden = false;
+}
+function hideAlert() { $("#alert").hidden = true; }
+
+function fail(e) {
+  console.error(e);
+  showAlert(e instanceof ApiError ? e.message : String(e && e.message ? e.message : e));
+}
+
+function signedOut(message) {
+  sessionStorage.removeItem(KEY_STORE);
+  stopPolling();
+  state.cache = {};
+  showPage("login");
+  const err = $("#login-error");
+  if (message) { err.textContent = "Signed out: " + message; err.hidden = false; }
+}
+
+async function signIn(ev) {
+  ev.preventDefault();
+  const input = $("#api-key");
+  const err = $("#login-error");
+  const key = input.value.trim();
+  err.hidden = true;
+  if (!key) {
+    err.textContent = "Enter an API key.";
+    err.hidden = false;
+    input.setAttribute("aria-invalid", "true");
+    input.focus();
+    return;
+  }
+  $("#login-submit").disabled = true;
+  try {
+    await api("/v1/shards?limit=1", { key });  // any read endpoint checks the key
+    sessionStorage.setItem(KEY_STORE, key);
+    input.value = "";
+    input.removeAttribute("aria-invalid");
+    hideAlert();
+    if (!location.hash || location.hash === "#/login") location.hash = "#/catalogue";
+    else route();
+  } catch (e) {
+    err.textContent = e.status === 401
+      ? "That API key was not accepted: " + (e.problem.detail || "invalid or revoked") + "."
+      : "Sign-in failed: " + e.message;
+    err.hidden = false;
+    input.setAttribute("aria-invalid", "true");
+    input.focus();
+  } finally {
+    $("#login-submit").disabled = false;
+  }
+}
+
+// ---------------------------------------------------------------------------------------------------
+// routing
+// ---------------------------------------------------------------------------------------------------
+const state = { cache: {}, poll: null, rank: null, manifest: null, jobId: null, runsLoaded: false };
+const PAGES = ["login", "catalogue", "ranking", "scene", "selections", "jobs"];
+
+function showPage(name) {
+  for (const p of PAGES) $("#page-" + p).hidden = p !== name;
+  const signedIn = name !== "login";
+  $("#nav").hidden = !signedIn;
+  $("#session").hidden = !signedIn;
+  const navName = name === "scene" ? "ranking" : name;
+  for (const a of document.querySelectorAll("#nav a")) {
+    if (a.dataset.page === navName) a.setAttribute("aria-current", "page");
+    else a.removeAttribute("aria-current");
+  }
+  const title = { login: "Sign in", catalogue: "Catalogue", ranking: "Ranked scenarios", scene: "Scenario",
+                  selections: "Selections", jobs: "Jobs" }[name];
+  document.title = title + " · curator dashboard";
+  if (name === "login") $("#api-key").focus();
+}
+
+function parseHash() {
+  const h = location.hash.replace(/^#\/?/, "");
+  const [path, query = ""] = h.split("?");
+  const parts = path.split("/").filter(Boolean).map(decodeURIComponent);
+  return { parts, params: new URLSearchParams(query) };
+}
+
+async function route() {
+  stopPolling();
+  hideAlert();
+  if (!apiKey()) { showPage("login"); return; }
+  const { parts, params } = parseHash();
+  const page = parts[0] || "catalogue";
+  try {
+    if (page === "ranking") { showPage("ranking"); await pageRanking(params); }
+    else if (page === "scene" && parts[1]) { showPage("scene"); await pageScene(parts[1], params); }
+    else if (page === "selections") { showPage("selections"); await pageSelections(params); }
+    else if (page === "jobs") { showPage("jobs"); await pageJobs(parts[1] ? Number(parts[1]) : null); }
+    else { showPage("catalogue"); await pageCatalogue(); }
+  } catch (e) {
+    if (!(e instanceof ApiError && e.status === 401)) fail(e);
+  }
+}
+
+// ---------------------------------------------------------------------------------------------------
+// shared data
+// ---------------------------------------------------------------------------------------------------
+async function shards(refresh = false) {
+  if (refresh || !state.cache.shards) state.cache.shards = await listAll("/v1/shards");
+  return state.cache.shards;
+}
+
+async function runs(refresh = true) {
+  if (refresh || !state.cache.runs) state.cache.runs = await listAll("/v1/scoring-runs");
+  return state.cache.runs;
+}
+
+function fillRunSelect(select, runList, selected) {
+  const keep = selected || select.value;
+  clear(select);
+  const usable = runList.slice().reverse();  // newest first
+  if (!usable.length) select.append(el("option", { value: "", text: "no scoring runs yet" }));
+  for (const r of usable) {
+    select.append(el("option", { value: r.id, text: `run ${r.id} · model ${r.model_id} · ${r.status}` +
+                                                    ` · ${fmtNum(r.rows)} rows` }));
+  }
+  if (keep && [...select.options].some((o) => o.value === String(keep))) select.value = String(keep);
+  else {
+    const done = usable.find((r) => r.status === "succeeded" && r.rows > 0) || usable[0];
+    if (done) select.value = String(done.id);
+  }
+}
+
+function fillSelect(select, values, allLabel, selected) {
+  const keep = selected !== undefined ? selected : select.value;
+  clear(select);
+  select.append(el("option", { value: "", text: allLabel }));
+  for (const v of values) select.append(el("option", { value: v.value, text: v.label }));
+  if ([...select.options].some((o) => o.value === String(keep))) select.value = String(keep);
+}
+
+async function behaviours(run) {
+  const k = "beh-" + run;
+  if (!state.cache[k]) {
+    const mix = await api(`/v1/scoring-runs/${run}/behaviour-mix?top_fraction=1`);
+    state.cache[k] = mix.behaviours.map((b) => b.behaviour).filter((b) => b !== "");
+  }
+  return state.cache[k];
+}
+
+// ---------------------------------------------------------------------------------------------------
+// catalogue
+// ---------------------------------------------------------------------------------------------------
+async function pageCatalogue() {
+  const [sh, rs] = await Promise.all([shards(true), runs(true)]);
+  const tbody = $("#shards-table tbody");
+  rowsOrEmpty(tbody, sh.map((s) => el("tr", {},
+    td(String(s.id)), td(el("span", { title: s.uri, text: s.name })), td(s.source),
+    tdNum(s.scenario_count), tdNum(s.agent_count), tdNum(s.scored_agent_count),
+    el("td", { class: "num", text: fmtBytes(s.bytes) }), td(fmtTime(s.registered_at)))), 8,
+  "No shards registered yet (POST /v1/shards).");
+  const tot = sh.reduce((a, s) => ({ n: a.n + s.scenario_count, ag: a.ag + s.agent_count, b: a.b + s.bytes }),
+                        { n: 0, ag: 0, b: 0 });
+  $("#shards-summary").textContent = `${sh.length} shards · ${fmtNum(tot.n)} scenarios · ${fmtNum(tot.ag)} agents` +
+    ` · ${fmtBytes(tot.b)}`;
+
+  const rbody = $("#runs-table tbody");
+  rowsOrEmpty(rbody, rs.slice().reverse().map((r) => el("tr", {},
+    td(String(r.id)), td("model " + r.model_id), td(statusBadge(r.status)),
+    el("td", { class: "num", text: `${r.shards_done} / ${r.shard_count}` }), tdNum(r.shards_failed),
+    tdNum(r.rows), td(fmtTime(r.created_at)), td(fmtTime(r.finished_at)),
+    td(el("button", { type: "button", class: "secondary small", text: "Histogram",
+                      "aria-label": `Show the histogram and enrichment of run ${r.id}`,
+                      onclick: () => { $("#hist-run").value = String(r.id); updateRunCharts(); } })))), 9,
+  "No scoring runs yet.");
+
+  fillRunSelect($("#hist-run"), rs);
+  await updateRunCharts();
+}
+
+async function updateRunCharts() {
+  const run = $("#hist-run").value;
+  if (!run) {
+    clear($("#histogram")).append(el("p", { class: "muted", text: "No scoring run to plot." }));
+    return;
+  }
+  await Promise.all([drawHistogram(run, $("#hist-field").value), drawMix(run)]);
+}
+
+async function drawHistogram(run, field) {
+  const fig = clear($("#histogram"));
+  fig.append(el("p", { class: "muted", text: "Loading…" }));
+  const h = await api(`/v1/scoring-runs/${run}/histogram?field=${encodeURIComponent(field)}&bins=30`);
+  clear(fig);
+  if (!h.agents) {
+    fig.append(el("p", { class: "muted", text: `Run ${run} has no ${field} values yet.` }));
+    return;
+  }
+  const W = 560, H = 260, L = 52, R = 12, T = 12, B = 44;
+  const maxC = Math.max(...h.counts);
+  const bw = (W - L - R) / h.counts.length;
+  const y = (c) => T + (H - T - B) * (1 - c / maxC);
+  const label = `Histogram of ${field} over ${h.agents} scored agents of run ${run}, from ${fmtNum(h.min)} ` +
+    `to ${fmtNum(h.max)}; the fullest bin holds ${maxC} agents.`;
+  const chart = svg("svg", { viewBox: `0 0 ${W} ${H}`, role: "img", "aria-labelledby": "hist-title",
+                             class: "histogram", preserveAspectRatio: "xMidYMid meet" });
+  chart.append(svg("title", { id: "hist-title" }, label));
+  // y grid + ticks
+  for (const f of [0, 0.5, 1]) {
+    const c = Math.round(maxC * f);
+    chart.append(svg("line", { x1: L, x2: W - R, y1: y(c), y2: y(c), class: "grid" }));
+    chart.append(svg("text", { x: L - 6, y: y(c) + 4, "text-anchor": "end", class: "tick" }, String(c)));
+  }
+  h.counts.forEach((c, i) => {
+    const rect = svg("rect", { x: L + i * bw + 1, y: y(c), width: Math.max(bw - 2, 1), height: H - B - y(c),
+                               class: "bar" });
+    rect.append(svg("title", {}, `${fmtNum(h.edges[i])} – ${fmtNum(h.edges[i + 1])}: ${c} agents`));
+    chart.append(rect);
+  });
+  chart.append(svg("line", { x1: L, x2: W - R, y1: H - B, y2: H - B, class: "axis" }));
+  const ticks = [0, Math.floor(h.counts.length / 2), h.counts.length];
+  for (const i of ticks) {
+    chart.append(svg("text", { x: L + i * bw, y: H - B + 16, "text-anchor": "middle", class: "tick" },
+                     fmtNum(h.edges[i], 2)));
+  }
+  chart.append(svg("text", { x: (L + W - R) / 2, y: H - 6, "text-anchor": "middle", class: "axis-label" },
+                   field === "u_agent" ? "U_agent" : field));
+  chart.append(svg("text", { x: 12, y: (T + H - B) / 2, "text-anchor": "middle", class: "axis-label",
+                             transform: `rotate(-90 12 ${(T + H - B) / 2})` }, "agents"));
+  fig.append(chart, el("figcaption", { class: "muted", text: `${fmtNum(h.agents)} scored agents` +
+    (h.missing ? ` (${fmtNum(h.missing)} without a value)` : "") + ` · run ${run}` }));
+}
+
+async function drawMix(run) {
+  const pct = Number($("#mix-top").value);
+  const tbody = $("#mix-table tbody");
+  if (!(pct > 0 && pct <= 100)) { showAlert("The top fraction must be between 0 and 100 %."); return; }
+  const mix = await api(`/v1/scoring-runs/${run}/behaviour-mix?top_fraction=${pct / 100}`);
+  $("#mix-summary").textContent = `Top ${pct} % = ${fmtNum(mix.top_agents)} of ${fmtNum(mix.agents)} scored ` +
+    `agents of run ${run}, ranked by U_agent. Lift = top share / pool share.`;
+  const rows = mix.behaviours.slice().sort((a, b) => (b.lift || 0) - (a.lift || 0)).map((b) => {
+    const lift = b.lift === null ? "–" : "×" + b.lift.toFixed(2);
+    const cls = b.lift === null ? "" : b.lift >= 1.25 ? "up" : b.lift <= 0.8 ? "down" : "";
+    return el("tr", {}, td(b.behaviour || "(none)"), tdNum(b.all), el("td", { class: "num", text: fmtPct(b.share_all) }),
+              tdNum(b.top), el("td", { class: "num", text: fmtPct(b.share_top) }),
+              el("td", { class: "num lift " + cls, text: lift }));
+  });
+  rowsOrEmpty(tbody, rows, 6, "No scored agents.");
+}
+
+// ---------------------------------------------------------------------------------------------------
+// ranking: scenes ordered by their max U_agent = first appearance in the agent ranking (desc)
+// ---------------------------------------------------------------------------------------------------
+async function pageRanking(params) {
+  const [sh, rs] = await Promise.all([shards(), runs(!state.runsLoaded)]);
+  state.runsLoaded = true;
+  fillRunSelect($("#rank-run"), rs, params.get("run"));
+  fillSelect($("#rank-shard"), sh.map((s) => ({ value: s.id, label: `${s.id} · ${s.name}` })), "All shards",
+             params.get("shard") || "");
+  const sources = [...new Set(sh.map((s) => s.source))].sort();
+  fillSelect($("#rank-source"), sources.map((s) => ({ value: s, label: s })), "All sources",
+             params.get("source") || "");
+  const run = $("#rank-run").value;
+  if (run) {
+    const beh = await behaviours(run);
+    fillSelect($("#rank-behaviour"), beh.map((b) => ({ value: b, label: b })), "All behaviours",
+               params.get("behaviour") || "");
+  }
+  if (params.get("size")) $("#rank-size").value = params.get("size");
+  const key = JSON.stringify(rankQuery());
+  if (!state.rank || state.rank.key !== key) resetRanking();
+  await showRankPage(state.rank.page);
+}
+
+function rankQuery() {
+  return { run: $("#rank-run").value, shard: $("#rank-shard").value, behaviour: $("#rank-behaviour").value,
+           source: $("#rank-source").value, size: Number($("#rank-size").value) };
+}
+
+function resetRanking() {
+  const q = rankQuery();
+  // the source filter maps to the shards of that source (agent rows carry a shard id, shards a source)
+  let shardIds = q.shard ? [Number(q.shard)] : null;
+  if (q.source) {
+    const ofSource = (state.cache.shards || []).filter((s) => s.source === q.source).map((s) => s.id);
+    shardIds = shardIds ? shardIds.filter((id) => ofSource.includes(id)) : ofSource;
+  }
+  state.rank = { key: JSON.stringify(q), q, shardIds, pages: [], page: 0, token: null, done: false,
+                 seen: new Set(), buffer: [] };
+}
+
+function rankUrl(token) {
+  const r = state.rank;
+  const p = new URLSearchParams({ run: r.q.run, order: "desc", field: "u_agent", limit: "200" });
+  for (const id of r.shardIds || []) p.append("shard", id);
+  if (r.q.behaviour) p.append("behaviour", r.q.behaviour);
+  if (token) p.set("page_token", token);
+  return "/v1/scores?" + p.toString();
+}
+
+async function fillRankPage(n) {
+  const r = state.rank;
+  while (r.pages.length <= n) {
+    if (r.shardIds && r.shardIds.length === 0) { r.done = true; }
+    while (r.buffer.length < r.q.size && !r.done) {
+      const page = await api(rankUrl(r.token));
+      for (const a of page.items) {
+        if (r.seen.has(a.scenario_id)) continue;
+        r.seen.add(a.scenario_id);
+        r.buffer.push(a);
+      }
+      r.token = page.next_page_token;
+      if (!r.token) r.done = true;
+    }
+    if (!r.buffer.length) break;
+    r.pages.push(r.buffer.splice(0, r.q.size));
+  }
+}
+
+async function showRankPage(n) {
+  const r = state.rank;
+  const tbody = $("#rank-table tbody");
+  if (!r.q.run) {
+    rowsOrEmpty(tbody, [], 10, "No scoring run yet: score some shards first.");
+    $("#rank-status").textContent = "";
+    return;
+  }
+  $("#rank-status").textContent = "Loading…";
+  await fillRankPage(n);
+  n = Math.max(0, Math.min(n, r.pages.length - 1));
+  r.page = n;
+  const shardById = new Map((state.cache.shards || []).map((s) => [s.id, s]));
+  const rows = (r.pages[n] || []).map((a, i) => {
+    const rank = n * r.q.size + i + 1;
+    const sh = shardById.get(a.shard_id);
+    const href = `#/scene/${encodeURIComponent(a.scenario_id)}?run=${r.q.run}`;
+    return el("tr", {},
+      el("td", { class: "num", text: String(rank) }),
+      td(el("a", { href, class: "scene-link", dataset: { scenario: a.scenario_id },
+                   "aria-label": `Open scenario ${a.scenario_id} (rank ${rank})` }, a.scenario_id)),
+      tdNum(a.u_agent), td(`${a.track_id}${a.focal ? " (focal)" : ""}`), td(a.behaviour || "–"),
+      tdNum(a.aleatoric), tdNum(a.epistemic), tdNum(a.u_cls),
+      td(sh ? `${sh.id} · ${sh.name}` : String(a.shard_id)), td(sh ? sh.source : "–"));
+  });
+  rowsOrEmpty(tbody, rows, 10, "No scored scenarios match these filters.");
+  const more = n + 1 < r.pages.length || r.buffer.length > 0 || !r.done;
+  $("#rank-prev").disabled = n === 0;
+  $("#rank-next").disabled = !more;
+  $("#rank-page").textContent = rows.length ? `Page ${n + 1}` + (r.done && !more ? " (last)" : "") : "";
+  $("#rank-status").textContent = rows.length
+    ? `Scenarios ${n * r.q.size + 1}–${n * r.q.size + rows.length} of run ${r.q.run}` : "";
+}
+
+// ---------------------------------------------------------------------------------------------------
+// one scene
+// ---------------------------------------------------------------------------------------------------
+async function pageScene(scenarioId, params) {
+  const run = params.get("run");
+  $("#scene-h").textContent = "Scenario " + scenarioId;
+  $("#scene-back").href = "#/ranking" + (run ? "?run=" + run : "");
+  const img = $("#scene-plot");
+  const status = $("#scene-plot-status");
+  img.hidden = true;
+  if (img.src) URL.revokeObjectURL(img.src);
+  img.removeAttribute("src");
+  status.hidden = false;
+  status.textContent = "Rendering the trajectory plot…";
+  const base = `/v1/scenarios/${encodeURIComponent(scenarioId)}?run=${encodeURIComponent(run || "")}`;
+  const info = await api(base);
+  $("#scene-meta").textContent = `Run ${info.run} · model ${info.model_id} · shard ${info.shard_id} · ` +
+    `max U_agent ${fmtNum(info.score_max)} · ${info.agents.length} agents`;
+  const tbody = $("#scene-agents tbody");
+  const maxU = info.score_max;
+  rowsOrEmpty(tbody, info.agents.map((a) => el("tr", { class: a.scored && a.u_agent === maxU ? "hot" : "" },
+    el("td", { class: "num", text: String(a.agent_index) }),
+    td(a.track_id + (a.focal ? " (focal)" : "") + (a.scored ? "" : " (not scored)")), td(a.behaviour || "–"),
+    tdNum(a.u_agent), tdNum(a.aleatoric), tdNum(a.epistemic), tdNum(a.u_cls), tdNum(a.minADE), tdNum(a.minFDE))),
+  9, "No agents.");
+  try {
+    const res = await api(base + "&plot=png", { raw: true, accept: "image/png" });
+    const blob = await res.blob();
+    if (parseHash().parts[1] !== scenarioId) return;  // navigated away meanwhile
+    img.src = URL.createObjectURL(blob);
+    img.alt = `Trajectory plot of scenario ${scenarioId}: observed history, ground truth, predicted modes ` +
+      `with probabilities and agents coloured by uncertainty, over the lane map.`;
+    await img.decode().catch(() => {});
+    img.hidden = false;
+    status.hidden = true;
+  } catch (e) {
+    status.textContent = "The plot could not be rendered: " + e.message;
+    if (!(e instanceof ApiError && e.status === 401)) throw e;
+  }
+}
+
+// ---------------------------------------------------------------------------------------------------
+// selections
+// ---------------------------------------------------------------------------------------------------
+const BUDGET_LABELS = { count: ["Number of scenarios", "e.g. 500"], fraction: ["Percent of the pool", "e.g. 25 (%)"],
+                        bytes: ["Bytes", "e.g. 200MB, 1.5GB or 1000000"] };
+
+function budgetKind() { return document.querySelector("input[name=budget-kind]:checked").value; }
+
+function updateBudgetLabel() {
+  const [label, hint] = BUDGET_LABELS[budgetKind()];
+  $("#sel-budget-label").textContent = label;
+  $("#sel-budget-hint").textContent = hint;
+}
+
+function budgetValue() {
+  const raw = $("#sel-budget").value.trim();
+  const kind = budgetKind();
+  if (kind === "count") {
+    if (!/^\d+$/.test(raw) || Number(raw) < 1) throw new Error("The budget must be a whole number of scenarios ≥ 1.");
+    return Number(raw);
+  }
+  if (kind === "fraction") {
+    const v = Number(raw.replace(/%$/, ""));
+    if (!(v > 0 && v <= 100)) throw new Error("The budget must be a percentage in (0, 100].");
+    return v + "%";
+  }
+  if (!/^\d+(\.\d+)?\s*([kKmMgGtT]i?[bB]?|[bB])?$/.test(raw)) throw new Error("The budget must be a size like 200MB.");
+  return raw.replace(/\s+/g, "");
+}
+
+async function pageSelections(params) {
+  const rs = await runs(true);
+  fillRunSelect($("#sel-run"), rs, params.get("run"));
+  const run = $("#sel-run").value;
+  if (run) {
+    const beh = await behaviours(run);
+    fillSelect($("#sel-behaviour"), beh.map((b) => ({ value: b, label: b })), "Any behaviour");
+  }
+  await listSelections();
+  if (state.manifest) showManifest(state.manifest);
+}
+
+async function listSelections() {
+  const sels = await listAll("/v1/selections");
+  rowsOrEmpty($("#sel-table tbody"), sels.slice().reverse().map((s) => el("tr", {},
+    td(String(s.id)), td(s.scoring_run_id === null ? "–" : String(s.scoring_run_id)), td(s.strategy),
+    td(budgetText(s.budget)), tdNum(s.count), el("td", { class: "num", text: fmtBytes(s.bytes) }),
+    td(el("code", { title: s.content_sha256, text: s.content_sha256.slice(0, 12) + "…" })), td(fmtTime(s.created_at)),
+    td(el("button", { type: "button", class: "secondary small", text: "Open",
+                      "aria-label": `Open selection ${s.id}`, onclick: () => openSelection(s.id) })))),
+  9, "No selections yet.");
+}
+
+function budgetText(b) {
+  if (!b) return "–";
+  if (b.kind === "fraction") return fmtPct(Number(b.value), 2);
+  if (b.kind === "bytes") return fmtBytes(Number(b.value));
+  return `${b.value} scenarios`;
+}
+
+async function createSelection(ev) {
+  ev.preventDefault();
+  const btn = $("#sel-create");
+  let body;
+  try {
+    body = { run_id: Number($("#sel-run").value), strategy: $("#sel-strategy").value, budget: budgetValue(),
+             seed: Number($("#sel-seed").value || 0) };
+  } catch (e) { showAlert(e.message); $("#sel-budget").focus(); return; }
+  if (!body.run_id) { showAlert("Pick a scoring run first."); return; }
+  const beh = $("#sel-behaviour").value;
+  if (beh) body.filters = { behaviour: [beh] };
+  btn.disabled = true;
+  btn.textContent = "Selecting…";
+  try {
+    const man = await api("/v1/selections", { method: "POST", body });
+    hideAlert();
+    state.manifest = man;
+    showManifest(man);
+    await listSelections();
+  } catch (e) {
+    if (!(e instanceof ApiError && e.status === 401)) fail(e);
+  } finally {
+    btn.disabled = false;
+    btn.textContent = "Create selection";
+  }
+}
+
+async function openSelection(id) {
+  try {
+    state.manifest = await api(`/v1/selections/${id}`);
+    showManifest(state.manifest);
+    $("#manifest-h").focus();
+  } catch (e) { fail(e); }
+}
+
+function showManifest(m) {
+  $("#manifest-empty").hidden = true;
+  $("#manifest").hidden = false;
+  $("#manifest-id").textContent = `#${m.id}` + (m.created === false ? " (an identical selection already existed)" : "") +
+    ` · run ${m.scoring_run_id} · model ${m.model_id}`;
+  $("#manifest-strategy").textContent = `${m.strategy} · budget ${budgetText(m.budget)} · seed ${m.seed}`;
+  $("#manifest-count").textContent = fmtNum(m.count);
+  $("#manifest-bytes").textContent = m.bytes === null ? "unknown" : fmtBytes(m.bytes);
+  $("#manifest-hash").textContent = m.content_sha256;
+  $("#manifest-json").textContent = JSON.stringify(m, null, 2);
+  $("#retrain-status").textContent = "";
+  $("#manifest-h").setAttribute("tabindex", "-1");
+}
+
+async function downloadIds(format) {
+  const m = state.manifest;
+  if (!m) return;
+  try {
+    if (format === "parquet") {
+      const res = await api(`/v1/selections/${m.id}/ids?format=parquet`, { raw: true });
+      saveBlob(await res.blob(), `selection-${m.id}.parquet`);
+    } else {
+      const ids = [];
+      let token = null;
+      do {
+        const page = await api(`/v1/selections/${m.id}/ids?limit=1000` +
+                               (token ? "&page_token=" + encodeURIComponent(token) : ""));
+        ids.push(...page.items);
+        token = page.next_page_token;
+      } while (token);
+      saveBlob(new Blob([ids.join("\n") + "\n"], { type: "text/plain" }), `selection-${m.id}.txt`);
+    }
+  } catch (e) { fail(e); }
+}
+
+async function launchRetrain(ev) {
+  ev.preventDefault();
+  const m = state.manifest;
+  if (!m) return;
+  const epochs = Number($("#retrain-epochs").value);
+  if (!(epochs >= 1)) { showAlert("Epochs must be at least 1."); return; }
+  const body = { selection: m.id, epochs };
+  if (m.model_id) body.init_model = m.model_id;
+  try {
+    const res = await api("/v1/training-jobs", { method: "POST", body });
+    const st = $("#retrain-status");
+    clear(st).append(`Queued ${res.job.kind} job `,
+                     el("a", { href: `#/jobs/${res.job.id}`, text: `#${res.job.id}` }),
+                     ` from selection ${m.id}` + (m.model_id ? ` (warm start from model ${m.model_id})` : "") + ".");
+  } catch (e) { if (!(e instanceof ApiError && e.status === 401)) fail(e); }
+}
+
+// ---------------------------------------------------------------------------------------------------
+// jobs
+// ---------------------------------------------------------------------------------------------------
+function stopPolling() {
+  if (state.poll) clearTimeout(state.poll);
+  state.poll = null;
+}
+
+async function pageJobs(jobId) {
+  state.jobId = jobId;
+  $("#job-detail").hidden = !jobId;
+  state.reportFor = null;
+  await pollJobs();
+}
+
+async function pollJobs() {
+  stopPolling();
+  const gen = (state.pollGen = (state.pollGen || 0) + 1);
+  try {
+    await refreshJobs();
+  } catch (e) {
+    if (e instanceof ApiError && e.status === 401) return;
+    fail(e);
+  }
+  if (gen === state.pollGen && !$("#page-jobs").hidden && apiKey()) state.poll = setTimeout(pollJobs, POLL_MS);
+}
+
+function progressCell(j) {
+  const pct = Math.round(100 * (j.progress || 0));
+  const id = `job-progress-${j.id}`;
+  return el("td", { class: "progress-col" },
+    el("div", { class: "progress-line" },
+      el("progress", { id, max: "100", value: String(pct), "aria-label": `Job ${j.id} progress` }),
+      el("span", { class: "pct", dataset: { testid: "progress-text" }, text: pct + " %" })));
+}
+
+async function refreshJobs() {
+  const status = $("#jobs-status").value;
+  const page = await api("/v1/jobs?limit=50" + (status ? "&status=" + status : ""));
+  const tbody = $("#jobs-table tbody");
+  rowsOrEmpty(tbody, page.items.map((j) => {
+    const live = j.status === "queued" || j.status === "running";
+    return el("tr", { dataset: { job: j.id, status: j.status }, class: j.id === state.jobId ? "selected" : "" },
+      td(el("a", { href: `#/jobs/${j.id}`, text: `#${j.id}`, "aria-label": `Details of job ${j.id}` })),
+      td(j.kind), td(statusBadge(j.status + (j.cancel_requested && live ? " (cancelling)" : ""))), progressCell(j),
+      td(el("span", { class: "message", text: j.error ? "error: " + j.error : j.message || "" })),
+      td(fmtTime(j.created_at)),
+      td(live ? el("button", { type: "button", class: "danger small", text: "Cancel", disabled: j.cancel_requested,
+                               "aria-label": `Cancel job ${j.id}`, onclick: (ev) => cancelJob(j.id, ev.target) }) : ""));
+  }), 7, "No jobs.");
+  $("#jobs-updated").textContent = "Updated " + new Date().toLocaleTimeString("en-GB");
+  if (state.jobId) await refreshJobDetail(state.jobId);
+}
+
+async function cancelJob(id, button) {
+  button.disabled = true;
+  try {
+    await api(`/v1/jobs/${id}/cancel`, { method: "POST" });
+    await pollJobs();
+  } catch (e) {
+    if (!(e instanceof ApiError && e.status === 401)) fail(e);
+    button.disabled = false;
+  }
+}
+
+async function refreshJobDetail(id) {
+  const j = await api(`/v1/jobs/${id}`);
+  $("#job-detail").hidden = false;
+  $("#job-h").textContent = `Job #${j.id} · ${j.kind}`;
+  clear($("#job-status")).append(statusBadge(j.status));
+  const pct = Math.round(100 * (j.progress || 0));
+  clear($("#job-progress")).append(el("progress", { max: "100", value: String(pct), "aria-label": "Progress" }),
+                                   " " + pct + " %");
+  $("#job-message").textContent = j.message || "–";
+  $("#job-attempts").textContent = `${j.attempts} of ${j.max_attempts}`;
+  $("#job-times").textContent = `${fmtTime(j.started_at)} / ${fmtTime(j.finished_at)}`;
+  const err = $("#job-error");
+  err.hidden = !j.error;
+  err.textContent = j.error ? "Error: " + j.error : "";
+  const log = $("#job-log");
+  const atBottom = log.scrollTop + log.clientHeight >= log.scrollHeight - 4;
+  log.textContent = j.log_tail || "(empty)";
+  if (atBottom) log.scrollTop = log.scrollHeight;
+  $("#job-result").textContent = j.result ? JSON.stringify(j.result, null, 2) : "(none yet)";
+  if (j.result && j.result.report_dir && state.reportFor !== j.id) {
+    state.reportFor = j.id;
+    await showReport(j.id);
+  } else if (!(j.result && j.result.report_dir)) {
+    $("#job-report").hidden = true;
+  }
+}
+
+async function artifactBlobUrl(jobId, name) {
+  const res = await api(`/v1/jobs/${jobId}/artifacts/${encodeURIComponent(name)}`, { raw: true });
+  return URL.createObjectURL(await res.blob());
+}
+
+async function showReport(jobId) {
+  const list = await api(`/v1/jobs/${jobId}/artifacts`);
+  const section = $("#job-report");
+  const files = clear($("#report-files"));
+  const body = clear($("#report-body"));
+  section.hidden = false;
+  if (!list.items.length) {
+    body.append(el("p", { class: "muted", text: "The job's report directory has no files to show." }));
+    return;
+  }
+  const byName = new Map(list.items.map((a) => [a.name, a]));
+  for (const a of list.items) {
+    files.append(el("li", {}, el("button", {
+      type: "button", class: "link", text: `${a.name} (${fmtBytes(a.bytes)})`,
+      "aria-label": `Download ${a.name}`,
+      onclick: async () => {
+        try { saveBlob(await (await api(a.url, { raw: true })).blob(), a.name); } catch (e) { fail(e); }
+      } })));
+  }
+  const mdName = byName.has("report.md") ? "report.md" : byName.has("table.md") ? "table.md" : null;
+  const shown = new Set();
+  if (mdName) {
+    const text = await (await api(byName.get(mdName).url, { raw: true })).text();
+    await renderMarkdown(text, body, jobId, byName, shown);
+  }
+  const pngs = list.items.filter((a) => a.name.endsWith(".png") && !shown.has(a.name));
+  for (const a of pngs) {
+    body.append(el("figure", { class: "report-figure" },
+      el("img", { src: await artifactBlobUrl(jobId, a.name), alt: `Report plot ${a.name}` }),
+      el("figcaption", { text: a.name })));
+  }
+}
+
+/** A small, safe Markdown subset (headings, paragraphs, lists, tables, images, `code`, **bold**). */
+async function renderMarkdown(text, root, jobId, byName, shown) {
+  const lines = text.split(/\r?\n/);
+  let i = 0;
+  const inline = (s) => {
+    const out = [];
+    const re = /(`[^`]+`|\*\*[^*]+\*\*)/g;
+    let last = 0, m;
+    while ((m = re.exec(s))) {
+      if (m.index > last) out.push(s.slice(last, m.index));
+      const t = m[0];
+      out.push(t.startsWith("`") ? el("code", { text: t.slice(1, -1) }) : el("strong", { text: t.slice(2, -2) }));
+      last = m.index + t.length;
+    }
+    if (last < s.length) out.push(s.slice(last));
+    return out;
+  };
+  const cells = (line) => line.trim().replace(/^\|/, "").replace(/\|$/, "").split("|").map((c) => c.trim());
+  while (i < lines.length) {
+    const line = lines[i];
+    if (!line.trim()) { i++; continue; }
+    const hm = /^(#{1,6})\s+(.*)$/.exec(line);
+    const im = /^!\[([^\]]*)\]\(([^)\s]+)\)\s*$/.exec(line.trim());
+    if (hm) {
+      const level = Math.min(6, hm[1].length + 3);  // the report sits under an h3
+      root.append(el("h" + Math.min(level, 6), {}, inline(hm[2])));
+      i++;
+    } else if (im) {
+      const name = im[2];
+      if (byName.has(name) && name.endsWith(".png")) {
+        shown.add(name);
+        root.append(el("figure", { class: "report-figure" },
+          el("img", { src: await artifactBlobUrl(jobId, name), alt: im[1] || name }),
+          el("figcaption", { text: im[1] || name })));
+      }
+      i++;
+    } else if (line.trim().startsWith("|")) {
+      const block = [];
+      while (i < lines.length && lines[i].trim().startsWith("|")) block.push(lines[i++]);
+      const head = cells(block[0]);
+      const rest = block.slice(1).filter((l) => !/^\|?\s*:?-{2,}/.test(l.trim().replace(/^\|/, "")));
+      const table = el("table", { class: "report-table" },
+        el("thead", {}, el("tr", {}, head.map((c) => el("th", { scope: "col" }, inline(c))))),
+        el("tbody", {}, rest.map((l) => el("tr", {}, cells(l).map((c) => el("td", {}, inline(c)))))));
+      root.append(el("div", { class: "table-wrap", tabindex: "0", role: "region", "aria-label": "Report table" },
+                     table));
+    } else if (/^\s*[-*]\s+/.test(line)) {
+      const ul = el("ul");
+      while (i < lines.length && /^\s*[-*]\s+/.test(lines[i])) {
+        ul.append(el("li", {}, inline(lines[i].replace(/^\s*[-*]\s+/, ""))));
+        i++;
+      }
+      root.append(ul);
+    } else {
+      const para = [];
+      while (i < lines.length && lines[i].trim() && !/^(#|\||!\[|\s*[-*]\s)/.test(lines[i])) para.push(lines[i++]);
+      if (!para.length) { para.push(lines[i++]); }
+      root.append(el("p", {}, inline(para.join(" "))));
+    }
+  }
+}
+
+// ---------------------------------------------------------------------------------------------------
+// wiring
+// ---------------------------------------------------------------------------------------------------
+function init() {
+  $("#login-form").addEventListener("submit", signIn);
+  $("#logout").addEventListener("click", () => {
+    sessionStorage.removeItem(KEY_STORE);
+    state.cache = {};
+    state.manifest = null;
+    state.rank = null;
+    $("#login-error").hidden = true;
+    location.hash = "#/login";
+    showPage("login");
+  });
+  $("#alert-close").addEventListener("click", hideAlert);
+  $("#hist-run").addEventListener("change", () => updateRunCharts().catch(fail));
+  $("#hist-field").addEventListener("change", () => drawHistogram($("#hist-run").value, $("#hist-field").value)
+    .catch(fail));
+  $("#mix-form").addEventListener("submit", (ev) => { ev.preventDefault(); drawMix($("#hist-run").value).catch(fail); });
+  $("#rank-form").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    try {
+      const run = $("#rank-run").value;
+      if (run) {
+        const beh = await behaviours(run);
+        fillSelect($("#rank-behaviour"), beh.map((b) => ({ value: b, label: b })), "All behaviours");
+      }
+      resetRanking();
+      await showRankPage(0);
+    } catch (e) { fail(e); }
+  });
+  $("#rank-prev").addEventListener("click", () => showRankPage(state.rank.page - 1).catch(fail));
+  $("#rank-next").addEventListener("click", () => showRankPage(state.rank.page + 1).catch(fail));
+  $("#sel-form").addEventListener("submit", createSelection);
+  for (const r of document.querySelectorAll("input[name=budget-kind]")) r.addEventListener("change", updateBudgetLabel);
+  $("#sel-run").addEventListener("change", async () => {
+    try {
+      const beh = await behaviours($("#sel-run").value);
+      fillSelect($("#sel-behaviour"), beh.map((b) => ({ value: b, label: b })), "Any behaviour");
+    } catch (e) { fail(e); }
+  });
+  $("#ids-parquet").addEventListener("click", () => downloadIds("parquet"));
+  $("#ids-text").addEventListener("click", () => downloadIds("text"));
+  $("#retrain-form").addEventListener("submit", launchRetrain);
+  $("#jobs-status").addEventListener("change", () => pollJobs());
+  window.addEventListener("hashchange", route);
+  document.addEventListener("visibilitychange", () => {
+    if (!document.hidden && !$("#page-jobs").hidden) pollJobs();
+  });
+  route();
+}
+
+document.addEventListener("DOMContentLoaded", init);
