@@ -62,10 +62,10 @@ def create_app(catalogue_url: str | None = None, scores_root: str | Path | None 
     url = settings.catalogue_url(catalogue_url)
     sroot = Path(settings.scores_root(scores_root))
     rroot = Path(settings.runs_root(runs_root))
-    from storage.catalogue import _roots
+    from storage.catalogue import resolve_roots
 
     roots = settings.data_roots([str(r) for r in data_roots] if data_roots else None)
-    roots = _roots(roots) if roots else None  # local roots resolved; s3:// roots kept as URIs
+    roots = resolve_roots(roots) if roots else None  # local roots resolved; s3:// roots kept as URIs
     n_workers = int(workers or 0)
     metrics = Metrics(lambda: getattr(getattr(app.state, "curator", None), "queue", None))
 

@@ -70,7 +70,7 @@ def claim(cat: Catalogue, principal: str, key: str, method: str, path: str, dige
         return "replay", {"status": row.status_code, "body": row.response_body or b"",
                           "headers": dict(row.response_headers or {})}
 
-    return cat._tx(fn, retry_integrity=True)
+    return cat.transaction(fn, retry_integrity=True)
 
 
 def complete(cat: Catalogue, principal: str, key: str, status: int, body: bytes, headers: dict) -> None:
@@ -79,7 +79,7 @@ def complete(cat: Catalogue, principal: str, key: str, status: int, body: bytes,
                   .values(status_code=status, response_body=body, response_headers=headers,
                           completed_at=datetime.now(timezone.utc)))
 
-    cat._tx(fn)
+    cat.transaction(fn)
 
 
 def release(cat: Catalogue, principal: str, key: str) -> None:
@@ -87,7 +87,7 @@ def release(cat: Catalogue, principal: str, key: str) -> None:
         s.execute(sa.delete(IdempotencyORM).where(IdempotencyORM.principal == principal, IdempotencyORM.key == key,
                                                   IdempotencyORM.status_code.is_(None)))
 
-    cat._tx(fn)
+    cat.transaction(fn)
 
 
 class IdempotencyMiddleware:

@@ -62,7 +62,7 @@ def build(root: Path, scenarios: int, agents: int, shards: int) -> dict:
         s.flush()
         return [r.id for r in rows]
 
-    shard_ids = cat._tx(fn)
+    shard_ids = cat.transaction(fn)
     model = cat.add_model("/bench/model.pt", "evidential", config={"model": {"num_observed": 50, "num_future": 60}})
     run = cat.create_scoring_run(model.id, shard_ids)
     store = ScoreStore(root / "scores")

@@ -55,7 +55,7 @@ def build(root: Path, url: str, scenarios: int, shards: int = 8) -> dict:
         s.flush()
         return [r.id for r in rows]
 
-    shard_ids = cat._tx(fn)
+    shard_ids = cat.transaction(fn)
     model = cat.add_model(f"/soak/{root.name}/model.pt", "evidential",
                           config={"model": {"num_observed": 50, "num_future": 60}})
     run = cat.create_scoring_run(model.id, shard_ids)

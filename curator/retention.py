@@ -18,7 +18,6 @@ Remote (``s3://``) shards are planned like local ones but only local shards can 
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from dataclasses import asdict, dataclass, field
@@ -212,7 +211,7 @@ def _archive_shard(cat: Catalogue, sh, ids: list[str], drop: set[str], dest: Pat
     def read_row(s):
         return _facts(s.get(ShardORM, sh.id))
 
-    original = cat._tx(read_row, readonly=True)
+    original = cat.transaction(read_row, readonly=True)
     archived = []
     kept = [i for i in ids if i not in drop]
     scenarios = [ShardReader(tracks).read(i) for i in kept] if kept else []
@@ -233,7 +232,7 @@ def _archive_shard(cat: Catalogue, sh, ids: list[str], drop: set[str], dest: Pat
         for k, v in new.items():
             setattr(row, k, v)
 
-    cat._tx(fn)
+    cat.transaction(fn)
     return move
 
 
@@ -255,7 +254,7 @@ def _undo(cat: Catalogue, moves: list[dict]) -> None:
             for k, v in m["original"].items():
                 setattr(row, k, v)
 
-        cat._tx(fn)
+        cat.transaction(fn)
 
 
 def revert_plan(cat: Catalogue, plan_id: int) -> PlanRecord:

@@ -27,7 +27,7 @@ from pathlib import Path
 from curator.score import Cancelled, register_model, score
 from curator.train import TrainConfig, train
 from jobs.worker import JobContext
-from storage.catalogue import _inside, _roots
+from storage.catalogue import inside_roots, resolve_roots
 from storage.errors import DataError, ValueRangeError
 
 TRAIN_KEYS = ("epochs", "batch_size", "lr", "weight_decay", "patience", "seed", "val_fraction")
@@ -50,8 +50,8 @@ def _shards(ctx: JobContext, shard_ids) -> list:
 
 def _data_path(ctx: JobContext, raw: str) -> Path:
     real = Path(raw).expanduser().resolve()
-    roots = _roots(ctx.catalogue.data_roots)
-    if not _inside(real, roots):
+    roots = resolve_roots(ctx.catalogue.data_roots)
+    if not inside_roots(real, roots):
         raise DataError(raw, "outside the data roots", "data")
     if not real.exists():
         raise DataError(raw, "no such corpus directory or shard", "data")

@@ -145,7 +145,7 @@ class JobQueue:
             return JobRecord.of(row), True
 
         # a concurrent submit with the same key loses the unique-key race: retry, and find the winner
-        return self.cat._tx(fn, retry_integrity=True)
+        return self.cat.transaction(fn, retry_integrity=True)
 
     def get(self, job_id: int) -> JobRecord:
         def fn(s) -> JobRecord:
@@ -154,7 +154,18 @@ class JobQueue:
                 raise NotFoundError(f"job {job_id}", "no such job", "job_id")
             return JobRecord.of(row)
 
-        return self.cat._tx(fn, readonly=True)
+        return self.cat.transaction(fn, readonly=True)
+
+    def find_by_key(self, idempotency_key: str | None) -> JobRecord | None:
+        """The job submitted under ``idempotency_key``, if any."""
+        if idempotency_key is None:
+            return None
+
+        def fn(s) -> JobRecord | None:
+            row = s.scalar(sa.select(JobORM).where(JobORM.idempotency_key == idempotency_key))
+            return None if row is None else JobRecord.of(row)
+
+        return self.cat.transaction(fn, readonly=True)
 
     def list(self, status: str | None = None, kind: str | None = None, limit: int = 100,
              before_id: int | None = None) -> list[JobRecord]:
@@ -177,7 +188,7 @@ class JobQueue:
                 q = q.where(JobORM.id < int(before_id))
             return [JobRecord.of(r) for r in s.scalars(q)]
 
-        return self.cat._tx(fn, readonly=True)
+        return self.cat.transaction(fn, readonly=True)
 
     def counts(self) -> dict[str, int]:
         """Jobs per status (for /metrics)."""
@@ -187,7 +198,7 @@ class JobQueue:
             out.update({st: int(n) for st, n in rows})
             return out
 
-        return self.cat._tx(fn, readonly=True)
+        return self.cat.transaction(fn, readonly=True)
 
     # -- cancel ----------------------------------------------------------------------------------
     def cancel(self, job_id: int) -> JobRecord:
@@ -203,7 +214,7 @@ class JobQueue:
                 row.status, row.finished_at, row.message = "cancelled", _now(), "cancelled before it started"
             return JobRecord.of(row)
 
-        return self.cat._tx(fn)
+        return self.cat.transaction(fn)
 
     # -- worker side -----------------------------------------------------------------------------
     def claim(self, worker_id: str, kinds: Sequence[str] | None = None) -> JobRecord | None:
@@ -224,7 +235,7 @@ class JobQueue:
             row.error = None
             return JobRecord.of(row)
 
-        return self.cat._tx(fn)
+        return self.cat.transaction(fn)
 
     def _held(self, s, job_id: int, worker_id: str) -> JobORM:
         row = s.get(JobORM, job_id, with_for_update=True)
@@ -248,7 +259,7 @@ class JobQueue:
                 row.checkpoint = {**(row.checkpoint or {}), **checkpoint}
             return bool(row.cancel_requested)
 
-        return self.cat._tx(fn)
+        return self.cat.transaction(fn)
 
     def finish(self, job_id: int, worker_id: str, status: str, result: dict | None = None,
                error: str | None = None, message: str | None = None) -> JobRecord:
@@ -265,7 +276,7 @@ class JobQueue:
                 row.message = message[:2000]
             return JobRecord.of(row)
 
-        return self.cat._tx(fn)
+        return self.cat.transaction(fn)
 
     def release(self, job_id: int, worker_id: str, message: str = "worker stopped; re-queued") -> JobRecord:
         """Give a running job back to the queue (graceful shutdown): the attempt does not count."""
@@ -275,7 +286,7 @@ class JobQueue:
             row.attempts = max((row.attempts or 1) - 1, 0)
             return JobRecord.of(row)
 
-        return self.cat._tx(fn)
+        return self.cat.transaction(fn)
 
     def requeue_expired(self, lease_s: float | None = None, now: datetime | None = None) -> list[JobRecord]:
         """Re-queue running jobs whose worker stopped heartbeating (or fail them after max_attempts)."""
@@ -301,7 +312,7 @@ class JobQueue:
             return out
 
         try:
-            return self.cat._tx(fn)
+            return self.cat.transaction(fn)
         except exc.OperationalError:  # busy: the next poll tries again
             return []
 

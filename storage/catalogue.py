@@ -28,7 +28,6 @@ import threading
 import time
 import zlib
 from collections.abc import Callable, Iterable, Sequence
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -512,7 +511,7 @@ def _transient(e: BaseException) -> bool:
 # --------------------------------------------------------------------------------------------
 # path checks
 # --------------------------------------------------------------------------------------------
-def _roots(data_roots: Iterable[str | Path] | None) -> list[Path | str] | None:
+def resolve_roots(data_roots: Iterable[str | Path] | None) -> list[Path | str] | None:
     """Data roots, local ones resolved to real Paths, ``s3://`` ones as normalised URI strings."""
     if data_roots is None:
         env = os.environ.get(ENV_DATA_ROOTS)
@@ -526,7 +525,8 @@ def _roots(data_roots: Iterable[str | Path] | None) -> list[Path | str] | None:
     return roots
 
 
-def _inside(path: Path | str, roots: list[Path | str] | None) -> bool:
+
+def inside_roots(path: Path | str, roots: list[Path | str] | None) -> bool:
     """``path`` (a real local Path, or a normalised s3:// URI) is at or below one of ``roots`` of its kind."""
     if roots is None:
         return True
@@ -543,7 +543,7 @@ def resolve_shard_path(path: str | Path, data_roots: Iterable[str | Path] | None
     file that is not named ``*.tracks.parquet``. An ``s3://`` shard is checked the same way against
     the ``s3://`` roots, its key normalised first (``..`` applied); the result is then its URI.
     """
-    roots = _roots(data_roots)
+    roots = resolve_roots(data_roots)
     if _uri.is_remote(path):
         return _resolve_remote_shard(str(path), roots)
     raw = Path(_uri.normalize(path)).expanduser()
@@ -552,7 +552,7 @@ def resolve_shard_path(path: str | Path, data_roots: Iterable[str | Path] | None
     if "\x00" in str(raw):
         raise ValueRangeError(repr(str(raw)), "path contains a NUL byte", "path")
     real = raw.resolve()
-    if not _inside(real, roots):
+    if not inside_roots(real, roots):
         raise DataError(raw, f"resolves to {real}, outside the data roots "
                              f"({', '.join(map(str, roots or []))})", "path")
     if not real.exists():
@@ -575,7 +575,7 @@ def _resolve_remote_shard(path: str, roots: list[Path | str] | None) -> str:
     if "\x00" in path:
         raise ValueRangeError(repr(path), "path contains a NUL byte", "path")
     real = _uri.normalize(path)
-    if not _inside(real, roots):
+    if not inside_roots(real, roots):
         shown = ", ".join(map(str, roots or []))
         raise DataError(path, f"resolves to {real}, outside the data roots ({shown})", "path")
     if not _uri.is_file(real):
@@ -616,7 +616,7 @@ def _read_shard_facts(path: str | Path, data_roots) -> _ShardFacts:
     except (KeyError, IndexError, ValueError, TypeError) as e:  # e.g. a Parquet file without shard columns
         raise SchemaError(path, f"not a curator shard ({type(e).__name__}: {e})") from None
     map_real = _uri.normalize(reader.map_path) if isinstance(real, str) else reader.map_path.resolve()
-    if not _inside(map_real, _roots(data_roots)):
+    if not inside_roots(map_real, resolve_roots(data_roots)):
         raise DataError(reader.map_path, f"map file resolves to {map_real}, outside the data roots", "path")
     idx = reader.index
 
@@ -676,7 +676,7 @@ class Catalogue:
         """A new ORM session (use ``with cat.session() as s, s.begin(): ...``)."""
         return (self._ro_session if readonly else self._session)()
 
-    def _tx(self, fn: Callable[[Session], T], readonly: bool = False, retries: int = 8,
+    def transaction(self, fn: Callable[[Session], T], readonly: bool = False, retries: int = 8,
             retry_integrity: bool = False) -> T:
         """Run ``fn(session)`` in one transaction; retry transient lock/serialisation failures (and,
         for idempotent inserts, a unique-key race lost to a concurrent writer)."""
@@ -770,7 +770,7 @@ class Catalogue:
                 out.append(ShardRecord.of(row))
             return out
 
-        return self._tx(fn, retry_integrity=True)
+        return self.transaction(fn, retry_integrity=True)
 
     def register_shard(self, path: str | Path, data_roots: Iterable[str | Path] | None = None) -> ShardRecord:
         """Register one shard (its ``*.tracks.parquet``, or the shard prefix). Idempotent: the same file
@@ -784,7 +784,7 @@ class Catalogue:
         roots = data_roots if data_roots is not None else self.data_roots
         if _uri.is_remote(corpus_dir):
             real = _uri.normalize(corpus_dir)
-            if not _inside(real, _roots(roots)):
+            if not inside_roots(real, resolve_roots(roots)):
                 raise DataError(corpus_dir, f"resolves to {real}, outside the data roots", "path")
             if not _uri.is_dir(real):
                 if _uri.is_file(real):
@@ -793,7 +793,7 @@ class Catalogue:
             return self._upsert_shards([_read_shard_facts(p, roots) for p in shard_paths(real)])
         d = Path(_uri.normalize(corpus_dir)).expanduser()
         real = d.resolve()
-        if not _inside(real, _roots(roots)):
+        if not inside_roots(real, resolve_roots(roots)):
             raise DataError(d, f"resolves to {real}, outside the data roots", "path")
         if not real.exists():
             raise NotFoundError(d, "no such corpus directory")
@@ -811,7 +811,7 @@ class Catalogue:
                 raise NotFoundError(self._where(), f"shard {shard_id} does not exist", "shard_id")
             return ShardRecord.of(row)
 
-        return self._tx(fn, readonly=True)
+        return self.transaction(fn, readonly=True)
 
     def list_shards(self, limit: int = 100, after_id: int | None = None) -> list[ShardRecord]:
         """Shards in id order, keyset-paginated: pass the last id seen as ``after_id``."""
@@ -823,7 +823,7 @@ class Catalogue:
                 q = q.where(ShardORM.id > after_id)
             return [ShardRecord.of(r) for r in s.scalars(q)]
 
-        return self._tx(fn, readonly=True)
+        return self.transaction(fn, readonly=True)
 
     def shard_meta(self, shard_ids: Iterable[int] | None = None):
         """Shard metadata as a small Arrow table keyed by ``shard_id`` (for score-store joins/filters)."""
@@ -837,7 +837,7 @@ class Catalogue:
                 q = q.where(ShardORM.id.in_(ids))
             return list(s.scalars(q))
 
-        rows = self._tx(fn, readonly=True)
+        rows = self.transaction(fn, readonly=True)
         return pa.table({
             "shard_id": pa.array([r.id for r in rows], pa.int64()),
             "shard_name": pa.array([r.name for r in rows], pa.string()),
@@ -871,7 +871,7 @@ class Catalogue:
             s.flush()
             return ModelRecord.of(row)
 
-        return self._tx(fn)
+        return self.transaction(fn)
 
     def get_model(self, model_id: int) -> ModelRecord:
         model_id = _id_arg(model_id, 'model_id')
@@ -882,7 +882,7 @@ class Catalogue:
                 raise NotFoundError(self._where(), f"model {model_id} does not exist", "model_id")
             return ModelRecord.of(row)
 
-        return self._tx(fn, readonly=True)
+        return self.transaction(fn, readonly=True)
 
     def find_model(self, uri: str | Path) -> ModelRecord | None:
         """The most recently registered model with this checkpoint uri, if any."""
@@ -891,7 +891,7 @@ class Catalogue:
                             .limit(1)).first()
             return ModelRecord.of(row) if row is not None else None
 
-        return self._tx(fn, readonly=True)
+        return self.transaction(fn, readonly=True)
 
     def list_models(self, stage: str | None = None, limit: int = 100,
                     after_id: int | None = None) -> list[ModelRecord]:
@@ -907,7 +907,7 @@ class Catalogue:
                 q = q.where(ModelORM.id > after_id)
             return [ModelRecord.of(r) for r in s.scalars(q)]
 
-        return self._tx(fn, readonly=True)
+        return self.transaction(fn, readonly=True)
 
     def set_model_stage(self, model_id: int, stage: str) -> ModelRecord:
         """Move a model to ``stage``; promoting one to production archives the previous production model."""
@@ -923,7 +923,7 @@ class Catalogue:
             s.flush()
             return ModelRecord.of(row)
 
-        return self._tx(fn)
+        return self.transaction(fn)
 
     # -- scoring runs --------------------------------------------------------------------------
     def create_scoring_run(self, model_id: int, shard_ids: Sequence[int]) -> RunRecord:
@@ -962,7 +962,7 @@ class Catalogue:
             s.flush()
             return RunRecord.of(run, rows)
 
-        return self._tx(fn)
+        return self.transaction(fn)
 
     def _run_shard(self, s: Session, run_id: int, shard_id: int) -> tuple[ScoringRunORM, RunShardORM]:
         run = s.get(ScoringRunORM, run_id, with_for_update=self.dialect == "postgresql")
@@ -985,7 +985,7 @@ class Catalogue:
                 run.status, run.started_at = "running", _now()
             return self._run_record(s, run)
 
-        return self._tx(fn)
+        return self.transaction(fn)
 
     def mark_shard_done(self, run_id: int, shard_id: int, rows: int, uri: str | Path) -> RunRecord:
         """Record that ``shard_id`` of ``run_id`` wrote ``rows`` score rows to ``uri``. A repeat with the
@@ -1013,7 +1013,7 @@ class Catalogue:
             s.flush()
             return self._run_record(s, run)
 
-        return self._tx(fn)
+        return self.transaction(fn)
 
     def mark_shard_failed(self, run_id: int, shard_id: int, error: str) -> RunRecord:
         def fn(s: Session) -> RunRecord:
@@ -1030,7 +1030,7 @@ class Catalogue:
             s.flush()
             return self._run_record(s, run)
 
-        return self._tx(fn)
+        return self.transaction(fn)
 
     def finish_run(self, run_id: int, error: str | None = None) -> RunRecord:
         """Close a run: ``succeeded`` when every shard is done, ``failed`` when one failed or ``error`` is
@@ -1055,7 +1055,7 @@ class Catalogue:
             s.flush()
             return self._run_record(s, run)
 
-        return self._tx(fn)
+        return self.transaction(fn)
 
     def reopen_run(self, run_id: int) -> RunRecord:
         """Resume a finished or interrupted run: failed shards go back to pending and the run to running.
@@ -1076,7 +1076,7 @@ class Catalogue:
             s.flush()
             return self._run_record(s, run)
 
-        return self._tx(fn)
+        return self.transaction(fn)
 
     def _run_record(self, s: Session, run: ScoringRunORM) -> RunRecord:
         shards = s.scalars(sa.select(RunShardORM).where(RunShardORM.run_id == run.id)
@@ -1092,7 +1092,7 @@ class Catalogue:
                 raise NotFoundError(self._where(), f"scoring run {run_id} does not exist", "run_id")
             return self._run_record(s, run)
 
-        return self._tx(fn, readonly=True)
+        return self.transaction(fn, readonly=True)
 
     def list_runs(self, model_id: int | None = None, limit: int = 100,
                   after_id: int | None = None) -> list[RunRecord]:
@@ -1106,7 +1106,7 @@ class Catalogue:
                 q = q.where(ScoringRunORM.id > after_id)
             return [RunRecord.of(r) for r in s.scalars(q)]
 
-        return self._tx(fn, readonly=True)
+        return self.transaction(fn, readonly=True)
 
     # -- selections ----------------------------------------------------------------------------
     def create_selection(self, strategy: str, budget: dict, seed: int | None, inputs: dict,
@@ -1137,7 +1137,7 @@ class Catalogue:
             s.flush()
             return SelectionRecord.of(row, with_ids=False, created=True)
 
-        return self._tx(fn, retry_integrity=True)
+        return self.transaction(fn, retry_integrity=True)
 
     def get_selection(self, selection_id: int, include_ids: bool = True) -> SelectionRecord:
         selection_id = _id_arg(selection_id, 'selection_id')
@@ -1148,7 +1148,7 @@ class Catalogue:
                 raise NotFoundError(self._where(), f"selection {selection_id} does not exist", "selection_id")
             return SelectionRecord.of(row, with_ids=include_ids)
 
-        return self._tx(fn, readonly=True)
+        return self.transaction(fn, readonly=True)
 
     def find_selection(self, content_sha256: str, include_ids: bool = False) -> SelectionRecord | None:
         def fn(s: Session) -> SelectionRecord | None:
@@ -1156,7 +1156,7 @@ class Catalogue:
                             ).one_or_none()
             return None if row is None else SelectionRecord.of(row, with_ids=include_ids)
 
-        return self._tx(fn, readonly=True)
+        return self.transaction(fn, readonly=True)
 
     def list_selections(self, scoring_run_id: int | None = None, limit: int = 100,
                         after_id: int | None = None) -> list[SelectionRecord]:
@@ -1170,7 +1170,7 @@ class Catalogue:
                 q = q.where(SelectionORM.id > after_id)
             return [SelectionRecord.of(r, with_ids=False) for r in s.scalars(q)]
 
-        return self._tx(fn, readonly=True)
+        return self.transaction(fn, readonly=True)
 
     # -- health --------------------------------------------------------------------------------
     def counts(self) -> dict[str, int]:
@@ -1180,7 +1180,7 @@ class Catalogue:
         def fn(s: Session) -> dict[str, int]:
             return {t.__tablename__: int(s.scalar(sa.select(sa.func.count()).select_from(t))) for t in tables}
 
-        return self._tx(fn, readonly=True)
+        return self.transaction(fn, readonly=True)
 
     def integrity_check(self) -> list[str]:
         """Problems found (empty list = healthy): SQLite's integrity and foreign-key checks, and on every
@@ -1269,7 +1269,7 @@ def catalogue_register(path: str | Path, url: str | None = None,
     with Catalogue(url, data_roots=data_roots) as cat:
         if _uri.is_remote(path):  # a prefix is a corpus; nothing outside the roots is probed
             p = _uri.normalize(path)
-            corpus = _inside(p, _roots(cat.data_roots)) and not p.endswith(TRACKS_SUFFIX) and _uri.is_dir(p)
+            corpus = inside_roots(p, resolve_roots(cat.data_roots)) and not p.endswith(TRACKS_SUFFIX) and _uri.is_dir(p)
         else:
             p = Path(_uri.normalize(path)).expanduser()
             corpus = p.is_dir()

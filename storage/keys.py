@@ -72,7 +72,7 @@ def create_key(cat: Catalogue, scope: str, name: str = "") -> tuple[ApiKeyRecord
         s.flush()
         return ApiKeyRecord.of(row)
 
-    return cat._tx(fn), key
+    return cat.transaction(fn), key
 
 
 def verify_key(cat: Catalogue, key: str | None) -> ApiKeyRecord | None:
@@ -87,7 +87,7 @@ def verify_key(cat: Catalogue, key: str | None) -> ApiKeyRecord | None:
             return None
         return ApiKeyRecord.of(row)
 
-    rec = cat._tx(fn, readonly=True)
+    rec = cat.transaction(fn, readonly=True)
     if rec is not None:
         _touch(cat, rec)
     return rec
@@ -102,7 +102,7 @@ def _touch(cat: Catalogue, rec: ApiKeyRecord) -> None:
         s.execute(sa.update(ApiKeyORM).where(ApiKeyORM.id == rec.id).values(last_used_at=now))
 
     try:
-        cat._tx(fn, retries=1)
+        cat.transaction(fn, retries=1)
     except sa.exc.OperationalError:  # advisory only: a busy database must not fail the request
         pass
 
@@ -114,7 +114,7 @@ def list_keys(cat: Catalogue, include_revoked: bool = False) -> list[ApiKeyRecor
             q = q.where(ApiKeyORM.revoked_at.is_(None))
         return [ApiKeyRecord.of(r) for r in s.scalars(q)]
 
-    return cat._tx(fn, readonly=True)
+    return cat.transaction(fn, readonly=True)
 
 
 def revoke_key(cat: Catalogue, key_id: int) -> ApiKeyRecord:
@@ -126,4 +126,4 @@ def revoke_key(cat: Catalogue, key_id: int) -> ApiKeyRecord:
             row.revoked_at = datetime.now(timezone.utc)
         return ApiKeyRecord.of(row)
 
-    return cat._tx(fn)
+    return cat.transaction(fn)

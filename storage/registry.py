@@ -83,7 +83,7 @@ def set_stage(cat: Catalogue, model_id: int, stage: str, reason: str, actor: str
         s.flush()
         return ModelRecord.of(row)
 
-    return cat._tx(fn)
+    return cat.transaction(fn)
 
 
 def production_model(cat: Catalogue) -> ModelRecord | None:
@@ -98,7 +98,7 @@ def model_events(cat: Catalogue, model_id: int | None = None, limit: int = 100) 
             q = q.where(ModelEventORM.model_id == model_id)
         return [_event(r) for r in s.scalars(q)]
 
-    return cat._tx(fn, readonly=True)
+    return cat.transaction(fn, readonly=True)
 
 
 def rollback(cat: Catalogue, reason: str, actor: str = "") -> ModelRecord:
@@ -116,7 +116,7 @@ def rollback(cat: Catalogue, reason: str, actor: str = "") -> ModelRecord:
                              "stage")
         return ev.model_id
 
-    target = cat._tx(previous, readonly=True)
+    target = cat.transaction(previous, readonly=True)
     return set_stage(cat, target, "production", f"rollback: {reason}", actor)
 
 
@@ -172,7 +172,7 @@ def create_policy(cat: Catalogue, name: str, spec: dict, enabled: bool = True) -
         s.flush()
         return _policy(row)
 
-    return cat._tx(fn)
+    return cat.transaction(fn)
 
 
 def get_policy(cat: Catalogue, policy_id: int) -> PolicyRecord:
@@ -182,7 +182,7 @@ def get_policy(cat: Catalogue, policy_id: int) -> PolicyRecord:
             raise NotFoundError(f"policy {policy_id}", "no such policy", "policy_id")
         return _policy(row)
 
-    return cat._tx(fn, readonly=True)
+    return cat.transaction(fn, readonly=True)
 
 
 def list_policies(cat: Catalogue, enabled_only: bool = False) -> list[PolicyRecord]:
@@ -192,7 +192,7 @@ def list_policies(cat: Catalogue, enabled_only: bool = False) -> list[PolicyReco
             q = q.where(PolicyORM.enabled.is_(True))
         return [_policy(r) for r in s.scalars(q)]
 
-    return cat._tx(fn, readonly=True)
+    return cat.transaction(fn, readonly=True)
 
 
 def update_policy(cat: Catalogue, policy_id: int, spec: dict) -> PolicyRecord:
@@ -204,7 +204,7 @@ def update_policy(cat: Catalogue, policy_id: int, spec: dict) -> PolicyRecord:
         row.spec, row.updated_at = spec, _now()
         return _policy(row)
 
-    return cat._tx(fn)
+    return cat.transaction(fn)
 
 
 def set_policy_enabled(cat: Catalogue, policy_id: int, enabled: bool) -> PolicyRecord:
@@ -215,7 +215,7 @@ def set_policy_enabled(cat: Catalogue, policy_id: int, enabled: bool) -> PolicyR
         row.enabled, row.updated_at = bool(enabled), _now()
         return _policy(row)
 
-    return cat._tx(fn)
+    return cat.transaction(fn)
 
 
 def claim_round(cat: Catalogue, policy_id: int, scheduled_for: datetime) -> RoundRecord | None:
@@ -230,7 +230,7 @@ def claim_round(cat: Catalogue, policy_id: int, scheduled_for: datetime) -> Roun
         return _round(row)
 
     try:
-        return cat._tx(fn)
+        return cat.transaction(fn)
     except exc.IntegrityError:
         return None
 
@@ -251,7 +251,7 @@ def update_round(cat: Catalogue, round_id: int, **fields) -> RoundRecord:
             row.finished_at = _now()
         return _round(row)
 
-    return cat._tx(fn)
+    return cat.transaction(fn)
 
 
 def get_round(cat: Catalogue, round_id: int) -> RoundRecord:
@@ -261,7 +261,7 @@ def get_round(cat: Catalogue, round_id: int) -> RoundRecord:
             raise NotFoundError(f"round {round_id}", "no such round", "round_id")
         return _round(row)
 
-    return cat._tx(fn, readonly=True)
+    return cat.transaction(fn, readonly=True)
 
 
 def list_rounds(cat: Catalogue, policy_id: int | None = None) -> list[RoundRecord]:
@@ -271,7 +271,7 @@ def list_rounds(cat: Catalogue, policy_id: int | None = None) -> list[RoundRecor
             q = q.where(PolicyRoundORM.policy_id == policy_id)
         return [_round(r) for r in s.scalars(q)]
 
-    return cat._tx(fn, readonly=True)
+    return cat.transaction(fn, readonly=True)
 
 
 def last_round_time(cat: Catalogue, policy_id: int) -> datetime | None:
@@ -279,7 +279,7 @@ def last_round_time(cat: Catalogue, policy_id: int) -> datetime | None:
         return s.scalar(sa.select(sa.func.max(PolicyRoundORM.scheduled_for)).where(
             PolicyRoundORM.policy_id == policy_id))
 
-    t = cat._tx(fn, readonly=True)
+    t = cat.transaction(fn, readonly=True)
     if t is not None and t.tzinfo is None:
         t = t.replace(tzinfo=timezone.utc)
     return t
@@ -327,7 +327,7 @@ def create_plan(cat: Catalogue, spec: dict, budget_bytes: int, keep: list[str], 
         s.flush()
         return _plan(row, True)
 
-    return cat._tx(fn)
+    return cat.transaction(fn)
 
 
 def get_plan(cat: Catalogue, plan_id: int, with_ids: bool = True) -> PlanRecord:
@@ -337,7 +337,7 @@ def get_plan(cat: Catalogue, plan_id: int, with_ids: bool = True) -> PlanRecord:
             raise NotFoundError(f"retention plan {plan_id}", "no such retention plan", "plan_id")
         return _plan(row, with_ids)
 
-    return cat._tx(fn, readonly=True)
+    return cat.transaction(fn, readonly=True)
 
 
 def set_plan_state(cat: Catalogue, plan_id: int, status: str, moves: list | None = None,
@@ -359,4 +359,4 @@ def set_plan_state(cat: Catalogue, plan_id: int, status: str, moves: list | None
             row.reverted_at = _now()
         return _plan(row, False)
 
-    return cat._tx(fn)
+    return cat.transaction(fn)

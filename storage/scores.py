@@ -658,6 +658,14 @@ class ScoreStore:
         return _Query(sql_from, where, params, columns, meta_cols, register)
 
     # -- agent-level queries -------------------------------------------------------------------
+    def scenario_agents(self, run: int | Snapshot, scenario_id: str) -> list[dict]:
+        """Every scored row of one scenario (all its agents present at the last observed step), in agent
+        order; [] when the run has no such scenario."""
+        q = self._query(run, {"scored_only": False})
+        sql = (f"SELECT {_agent_select(q)} FROM {q.sql_from}{_where(q.where + ['s.scenario_id = $sid'])} "
+               f"ORDER BY s.agent_index, s.track_id")
+        return self._run_sql(q, sql, {"sid": str(scenario_id)})
+
     def count(self, run: int | Snapshot, filters=None, meta=None) -> int:
         q = self._query(run, filters, meta)
         return int(self._run_sql(q, f"SELECT count(*) AS n FROM {q.sql_from}{_where(q.where)}")[0]["n"])

@@ -8,7 +8,7 @@ from api.deps import IdempotencyKey, State, Writer
 from api.problems import Problem
 from api.routers.common import WRITE, accepted, job_out, submit
 from api.schemas import EvaluationCreate, JobAccepted
-from storage.catalogue import _inside, _roots
+from storage.catalogue import inside_roots, resolve_roots
 
 router = APIRouter(tags=["evaluation"])
 
@@ -19,12 +19,12 @@ def check_data_path(st, raw: str, field: str = "data") -> str:
         raise Problem(422, "path contains a NUL byte", field=field)
     if not Path(raw).is_absolute():  # a path on the server: no cwd-relative or ~user paths
         raise Problem(422, f"{raw!r}: give an absolute path on the server", field=field)
-    roots = st.data_roots if st.data_roots is not None else _roots(None)
+    roots = st.data_roots if st.data_roots is not None else resolve_roots(None)
     if not roots:
         raise Problem(403, "this server has no data roots configured (CURATOR_DATA_ROOTS)", slug="no-data-roots")
     try:
         real = Path(raw).resolve()
-        if not _inside(real, list(roots)):
+        if not inside_roots(real, list(roots)):
             raise Problem(422, f"{raw}: outside the data roots", field=field)
         if not real.exists():
             raise Problem(404, f"{raw}: no such corpus directory or shard", field=field)

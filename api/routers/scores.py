@@ -14,7 +14,7 @@ from api.problems import Problem
 from api.routers.common import problems
 from api.schemas import ScenarioScores, ScorePage
 from storage.errors import NotFoundError
-from storage.scores import SCORE_FIELDS, ScoreStore, _agent_select, _where
+from storage.scores import SCORE_FIELDS, ScoreStore
 
 router = APIRouter(tags=["scores"])
 
@@ -106,10 +106,7 @@ async def list_scores(
 
 
 def scenario_rows(store: ScoreStore, snap, scenario_id: str) -> list[dict]:
-    q = store._query(snap, {"scored_only": False})
-    sql = (f"SELECT {_agent_select(q)} FROM {q.sql_from}{_where(q.where + ['s.scenario_id = $sid'])} "
-           f"ORDER BY s.agent_index, s.track_id")
-    return store._run_sql(q, sql, {"sid": scenario_id})
+    return store.scenario_agents(snap, scenario_id)
 
 
 @router.get("/v1/scenarios/{scenario_id}", response_model=ScenarioScores,

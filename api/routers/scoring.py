@@ -2,29 +2,14 @@ from __future__ import annotations
 
 from typing import Annotated
 
-import sqlalchemy as sa
 from fastapi import APIRouter, Query, Response
 
 from api import pagination
 from api.deps import IdempotencyKey, Reader, State, Writer, job_key
 from api.routers.common import READ, WRITE, Limit, PathId, Token, accepted, job_out, problems
 from api.schemas import ScoringRun, ScoringRunAccepted, ScoringRunCreate, ScoringRunPage
-from jobs.queue import JobRecord
-from storage.catalogue import JobORM
 
 router = APIRouter(prefix="/v1/scoring-runs", tags=["scoring"])
-
-
-def find_job(cat, key: str | None) -> JobRecord | None:
-    """The job already submitted under this (namespaced) idempotency key, if any."""
-    if key is None:
-        return None
-
-    def fn(s):
-        row = s.scalar(sa.select(JobORM).where(JobORM.idempotency_key == key))
-        return None if row is None else JobRecord.of(row)
-
-    return cat._tx(fn, readonly=True)
 
 
 def all_shard_ids(cat) -> list[int]:
@@ -45,7 +30,7 @@ def create_run(body: ScoringRunCreate, st: State, who: Writer, response: Respons
     ``Location: /v1/jobs/{id}``; the run's rows appear under ``GET /v1/scores?run=`` shard by shard."""
     cat = st.catalogue
     key = job_key(who, idempotency_key)
-    prior = find_job(cat, key)
+    prior = st.queue.find_by_key(key)
     if prior is not None and prior.kind == "score" and "run_id" in prior.payload:
         accepted(response, prior)
         return ScoringRunAccepted(job=job_out(prior), scoring_run_id=int(prior.payload["run_id"]))

@@ -10,7 +10,7 @@ from api.problems import Problem
 from api.routers.common import READ, WRITE, Limit, PathId, Token, problems
 from api.schemas import Shard, ShardPage, ShardRegister, ShardsRegistered
 from storage import uri as _uri
-from storage.catalogue import _inside, _roots
+from storage.catalogue import inside_roots, resolve_roots
 from storage.shards import TRACKS_SUFFIX
 
 router = APIRouter(prefix="/v1/shards", tags=["shards"])
@@ -23,7 +23,7 @@ def register(body: ShardRegister, st: State, who: Writer, response: Response,
     """Idempotent: a shard already registered (same real path and SHA-256) is returned as is. Only paths
     under the server's data roots (``CURATOR_DATA_ROOTS``) are accepted, after resolving ``..`` and
     symlinks."""
-    roots = st.data_roots if st.data_roots is not None else _roots(None)
+    roots = st.data_roots if st.data_roots is not None else resolve_roots(None)
     if not roots:
         raise Problem(403, "this server has no data roots configured (CURATOR_DATA_ROOTS): shard registration "
                            "is disabled", slug="no-data-roots")
@@ -33,13 +33,13 @@ def register(body: ShardRegister, st: State, who: Writer, response: Response,
     try:
         if _uri.is_remote(body.path):  # s3://: a prefix is a corpus; nothing outside the roots is probed
             p = _uri.normalize(body.path)
-            corpus = _inside(p, roots) and not p.endswith(TRACKS_SUFFIX) and _uri.is_dir(p)
+            corpus = inside_roots(p, roots) and not p.endswith(TRACKS_SUFFIX) and _uri.is_dir(p)
         else:
             if not Path(body.path).is_absolute():  # a path on the server: no cwd-relative or ~user paths
                 raise Problem(422, f"{body.path!r}: give an absolute path on the server", field="path")
             p = Path(body.path)
             # a directory is a corpus; test that only inside the roots (nothing outside is even stat'ed)
-            corpus = _inside(p.resolve(), roots) and p.resolve().is_dir()
+            corpus = inside_roots(p.resolve(), roots) and p.resolve().is_dir()
         rows = cat.register_corpus(p, roots) if corpus else [cat.register_shard(p, roots)]
     except OSError as e:  # e.g. a name too long for the file system
         raise Problem(422, f"{body.path!r}: {e.strerror or e}", field="path") from None

@@ -171,7 +171,7 @@ def test_concurrent_duplicate_in_progress_is_409(server, http, scored):
                                  request_hash=request_digest("POST", "/v1/selections", b"", body),
                                  created_at=datetime.now(timezone.utc)))
 
-        cat._tx(fn)
+        cat.transaction(fn)
     r = http.post("/v1/selections", content=body, headers={"Idempotency-Key": key, "content-type": "application/json"})
     is_problem(r, 409)
     assert r.headers["retry-after"]

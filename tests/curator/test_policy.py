@@ -5,8 +5,7 @@ nor repeats a round (real SQLite catalogue, real shards, real training)."""
 from __future__ import annotations
 
 import time
-from datetime import datetime, timedelta, timezone
-from pathlib import Path
+from datetime import datetime, timedelta
 
 import pytest
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 import pyarrow as pa
 import pytest
 
-from storage.catalogue import Catalogue
 from storage.errors import DataError
 from storage.scores import ScoreStore, synthetic_score_table
 
