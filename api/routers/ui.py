@@ -28,8 +28,8 @@ CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' 
 HEADERS = {"Content-Security-Policy": CSP, "X-Content-Type-Options": "nosniff", "Referrer-Policy": "no-referrer",
            "Cache-Control": "no-cache"}
 
-router = APIRouter(include_in_schema=False)
-router.include_router(dashboard.router, include_in_schema=True)
+router = APIRouter()
+router.include_router(dashboard.router)
 
 
 def _files() -> dict[str, Path]:
@@ -40,17 +40,17 @@ def _files() -> dict[str, Path]:
     return {p.name: p for p in UI_DIR.iterdir() if p.is_file() and not p.is_symlink() and p.suffix in TYPES}
 
 
-@router.get("/ui")
+@router.get("/ui", include_in_schema=False)
 def ui_root() -> RedirectResponse:
     return RedirectResponse("/ui/", status_code=307)
 
 
-@router.get("/ui/")
+@router.get("/ui/", include_in_schema=False)
 def ui_index() -> FileResponse:
     return ui_file("index.html")
 
 
-@router.get("/ui/{name}")
+@router.get("/ui/{name}", include_in_schema=False)
 def ui_file(name: str) -> FileResponse:
     p = _files().get(name)
     if p is None:

@@ -63,7 +63,9 @@ function fmtTime(iso) {
   if (!iso) return "–";
   const d = new Date(iso);
   if (Number.isNaN(d.getTime())) return iso;
-  return d.toLocaleString("en-GB", { dateStyle: "short", timeStyle: "medium" });
+  const p = (n) => String(n).padStart(2, "0");
+  return `${d.getFullYear()}-${p(d.getMonth() + 1)}-${p(d.getDate())} ${p(d.getHours())}:${p(d.getMinutes())}:` +
+    p(d.getSeconds());
 }
 
 function statusBadge(status) {
@@ -717,7 +719,9 @@ function progressCell(j) {
 
 async function refreshJobs() {
   const status = $("#jobs-status").value;
-  const page = await api("/v1/jobs?limit=50" + (status ? "&status=" + status : ""));
+  // the list and the open job in one round, so both show the same moment
+  const [page, detail] = await Promise.all([api("/v1/jobs?limit=50" + (status ? "&status=" + status : "")),
+                                            state.jobId ? api(`/v1/jobs/${state.jobId}`) : null]);
   const tbody = $("#jobs-table tbody");
   rowsOrEmpty(tbody, page.items.map((j) => {
     const live = j.status === "queued" || j.status === "running";
@@ -730,7 +734,7 @@ async function refreshJobs() {
                                "aria-label": `Cancel job ${j.id}`, onclick: (ev) => cancelJob(j.id, ev.target) }) : ""));
   }), 7, "No jobs.");
   $("#jobs-updated").textContent = "Updated " + new Date().toLocaleTimeString("en-GB");
-  if (state.jobId) await refreshJobDetail(state.jobId);
+  if (detail) await showJobDetail(detail);
 }
 
 async function cancelJob(id, button) {
@@ -744,8 +748,7 @@ async function cancelJob(id, button) {
   }
 }
 
-async function refreshJobDetail(id) {
-  const j = await api(`/v1/jobs/${id}`);
+async function showJobDetail(j) {
   $("#job-detail").hidden = false;
   $("#job-h").textContent = `Job #${j.id} · ${j.kind}`;
   clear($("#job-status")).append(statusBadge(j.status));

@@ -74,6 +74,16 @@ def scored(ui_server, api):
 
 
 @pytest.fixture(scope="session")
+def evaluated(api, ui_server, scored):
+    """An evaluate job over the corpus: its result names a report_dir (table.md + PNGs)."""
+    r = api.post("/v1/evaluations", json={"data": str(scored["corpus"]), "model_ids": [scored["model_id"]]})
+    assert r.status_code == 202, r.text
+    job = wait_job(api, r.json()["job"]["id"], timeout=240)
+    assert job["status"] == "succeeded", job
+    return job
+
+
+@pytest.fixture(scope="session")
 def browser():
     _need_browser()
     from playwright.sync_api import sync_playwright
