@@ -774,6 +774,14 @@ async function showJobDetail(j) {
   }
 }
 
+async function reportFigure(jobId, name, caption) {
+  const url = await artifactBlobUrl(jobId, name);
+  return el("figure", { class: "report-figure" },
+    el("a", { href: url, target: "_blank", rel: "noopener", title: `Open ${name} at full size` },
+       el("img", { src: url, alt: caption })),
+    el("figcaption", { text: caption }));
+}
+
 async function artifactBlobUrl(jobId, name) {
   const res = await api(`/v1/jobs/${jobId}/artifacts/${encodeURIComponent(name)}`, { raw: true });
   return URL.createObjectURL(await res.blob());
@@ -806,9 +814,7 @@ async function showReport(jobId) {
   }
   const pngs = list.items.filter((a) => a.name.endsWith(".png") && !shown.has(a.name));
   for (const a of pngs) {
-    body.append(el("figure", { class: "report-figure" },
-      el("img", { src: await artifactBlobUrl(jobId, a.name), alt: `Report plot ${a.name}` }),
-      el("figcaption", { text: a.name })));
+    body.append(await reportFigure(jobId, a.name, a.name));
   }
 }
 
@@ -818,12 +824,14 @@ async function renderMarkdown(text, root, jobId, byName, shown) {
   let i = 0;
   const inline = (s) => {
     const out = [];
-    const re = /(`[^`]+`|\*\*[^*]+\*\*)/g;
+    const re = /(`[^`]+`|\*\*[^*]+\*\*|\[[^\]]+\]\([^)\s]+\))/g;
     let last = 0, m;
     while ((m = re.exec(s))) {
       if (m.index > last) out.push(s.slice(last, m.index));
       const t = m[0];
-      out.push(t.startsWith("`") ? el("code", { text: t.slice(1, -1) }) : el("strong", { text: t.slice(2, -2) }));
+      if (t.startsWith("`")) out.push(el("code", { text: t.slice(1, -1) }));
+      else if (t.startsWith("[")) out.push(el("span", { class: "ref", text: t.slice(1, t.indexOf("](")) }));
+      else out.push(el("strong", { text: t.slice(2, -2) }));
       last = m.index + t.length;
     }
     if (last < s.length) out.push(s.slice(last));
@@ -843,9 +851,7 @@ async function renderMarkdown(text, root, jobId, byName, shown) {
       const name = im[2];
       if (byName.has(name) && name.endsWith(".png")) {
         shown.add(name);
-        root.append(el("figure", { class: "report-figure" },
-          el("img", { src: await artifactBlobUrl(jobId, name), alt: im[1] || name }),
-          el("figcaption", { text: im[1] || name })));
+        root.append(await reportFigure(jobId, name, im[1] || name));
       }
       i++;
     } else if (line.trim().startsWith("|")) {
