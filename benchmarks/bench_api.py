@@ -80,11 +80,12 @@ def build(root: Path, scenarios: int, agents: int, shards: int) -> dict:
             "setup_s": round(time.perf_counter() - t0, 1)}
 
 
-def start_server(root: Path) -> tuple[subprocess.Popen, str]:
+def start_server(root: Path, url: str | None = None) -> tuple[subprocess.Popen, str]:
+    """``curator serve`` (no worker) on a free loopback port over ``url`` (default: root/catalogue.db)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = {**os.environ, "CURATOR_CATALOGUE": f"sqlite:///{root / 'catalogue.db'}",
+    env = {**os.environ, "CURATOR_CATALOGUE": url or f"sqlite:///{root / 'catalogue.db'}",
            "CURATOR_SCORES": str(root / "scores"), "CURATOR_DATA_ROOTS": str(root), "CURATOR_RUNS": str(root / "runs"),
            "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "curator.cli", "serve", "--host", "127.0.0.1", "--port", str(port),

@@ -18,10 +18,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
 import random
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -33,7 +30,7 @@ import psutil
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks.bench_api import ms, pct  # noqa: E402
+from benchmarks.bench_api import ms, pct, start_server  # noqa: E402
 from storage.catalogue import Catalogue, ShardORM  # noqa: E402
 from storage.keys import create_key  # noqa: E402
 from storage.scores import ScoreStore, synthetic_score_table  # noqa: E402
@@ -87,28 +84,6 @@ def db_facts(url: str, root: Path) -> dict:
         return {"bytes": size, "rows": counts}
     finally:
         cat.close()
-
-
-def start_server(root: Path, url: str) -> tuple[subprocess.Popen, str]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {**os.environ, "CURATOR_CATALOGUE": url, "CURATOR_SCORES": str(root / "scores"),
-           "CURATOR_DATA_ROOTS": str(root), "CURATOR_RUNS": str(root / "runs"), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "curator.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-                             "--workers", "0", "--log-level", "warning"], cwd=REPO, env=env,
-                            stdout=open(root / "server.log", "wb"), stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    for _ in range(600):
-        try:
-            if httpx.get(base + "/healthz", timeout=1).status_code == 200:
-                return proc, base
-        except httpx.HTTPError:
-            pass
-        if proc.poll() is not None:
-            raise RuntimeError((root / "server.log").read_text())
-        time.sleep(0.1)
-    raise RuntimeError("server did not start")
 
 
 async def soak(base: str, data: dict, clients: int, seconds: float, server: psutil.Process, seed: int) -> dict:

@@ -105,13 +105,7 @@ class PolicySpec(BaseModel):
 
 
 def _new_shard_files(cat: Catalogue, source: Path) -> list[Path]:
-    known, after = set(), None
-    while True:
-        page = cat.list_shards(limit=1000, after_id=after)
-        if not page:
-            break
-        after = page[-1].id
-        known.update(str(s.path) for s in page)
+    known = {str(s.path) for s in cat.iter_shards()}
     return [p for p in sorted(source.glob(f"*{TRACKS_SUFFIX}")) if str(p.resolve()) not in known]
 
 
@@ -225,7 +219,7 @@ def run_round(cat: Catalogue, policy: PolicyRecord, round_id: int, scores_root: 
                 train_ids.update(ShardReader(p).scenario_ids)
         for sid in _promoted_selections(cat, policy.id):
             train_ids.update(cat.get_selection(sid, include_ids=True).scenario_ids or [])
-        data.extend(sorted({Path(s.path) for s in _active_shards(cat)} - set(data)))
+        data.extend(sorted({Path(s.path) for s in cat.iter_shards(state="active")} - set(data)))
         r = spec.retrain
         init = Path(prod.uri) if r.init == "current" else None
         out = work_dir / "train"
@@ -260,16 +254,6 @@ def run_round(cat: Catalogue, policy: PolicyRecord, round_id: int, scores_root: 
         step("decided", 1.0)
     report["decision"] = {"promoted": ok, "reason": reason}
     return report
-
-
-def _active_shards(cat: Catalogue) -> list:
-    out, after = [], None
-    while True:
-        page = cat.list_shards(limit=1000, after_id=after)
-        if not page:
-            return [s for s in out if s.state == "active"]
-        out.extend(page)
-        after = page[-1].id
 
 
 def _promoted_selections(cat: Catalogue, policy_id: int) -> list[int]:

@@ -69,18 +69,11 @@ class _Item:
 
 
 def _pool(cat: Catalogue) -> tuple[list[_Item], dict[int, object]]:
-    items, shards, after = [], {}, None
-    while True:
-        page = cat.list_shards(limit=1000, after_id=after)
-        if not page:
-            break
-        after = page[-1].id
-        for sh in page:
-            if sh.state != "active":
-                continue
-            shards[sh.id] = sh
-            for m in ShardReader(sh.path).index:
-                items.append(_Item(m["scenario_id"], sh.id, int(m["size_bytes"]), 0.0, False))
+    items, shards = [], {}
+    for sh in cat.iter_shards(state="active"):
+        shards[sh.id] = sh
+        for m in ShardReader(sh.path).index:
+            items.append(_Item(m["scenario_id"], sh.id, int(m["size_bytes"]), 0.0, False))
     return items, shards
 
 
@@ -182,22 +175,13 @@ def apply_plan(cat: Catalogue, plan_id: int, archive_dir: Path) -> PlanRecord:
     dest = Path(archive_dir).resolve() / f"plan-{plan_id}"
     moves: list[dict] = []
     try:
-        after = None
-        while True:
-            page = cat.list_shards(limit=1000, after_id=after)
-            if not page:
-                break
-            after = page[-1].id
-            for sh in page:
-                if sh.state != "active":
-                    continue
-                ids = ShardReader(sh.path).scenario_ids
-                lost = [i for i in ids if i in drop]
-                if not lost:
-                    continue
-                if sh.is_remote:
-                    raise DataError(sh.uri, "applying a retention plan to remote shards is not supported", "uri")
-                moves.append(_archive_shard(cat, sh, ids, drop, dest))
+        for sh in list(cat.iter_shards(state="active")):  # listed first: apply rewrites rows as it goes
+            ids = ShardReader(sh.path).scenario_ids
+            if not any(i in drop for i in ids):
+                continue
+            if sh.is_remote:
+                raise DataError(sh.uri, "applying a retention plan to remote shards is not supported", "uri")
+            moves.append(_archive_shard(cat, sh, ids, drop, dest))
     except BaseException:
         _undo(cat, moves)
         raise

@@ -250,10 +250,4 @@ def score(
 
 
 def _all_shards(cat: Catalogue) -> list:
-    out, after = [], None
-    while True:
-        page = cat.list_shards(limit=1000, after_id=after)
-        if not page:
-            return out
-        out.extend(page)
-        after = page[-1].id
+    return list(cat.iter_shards(state="active"))

@@ -36,13 +36,7 @@ TRAIN_KEYS = ("epochs", "batch_size", "lr", "weight_decay", "patience", "seed", 
 def _shards(ctx: JobContext, shard_ids) -> list:
     if shard_ids:
         return [ctx.catalogue.get_shard(int(i)) for i in shard_ids]
-    out, after = [], None
-    while True:
-        page = ctx.catalogue.list_shards(limit=1000, after_id=after)
-        if not page:
-            break
-        out.extend(page)
-        after = page[-1].id
+    out = list(ctx.catalogue.iter_shards(state="active"))
     if not out:
         raise DataError(None, "no shards registered: register data first (POST /v1/shards)", "shard_ids")
     return out
@@ -143,7 +137,8 @@ def importance_sampling_job(ctx: JobContext) -> dict:
     from curator.experiment import ExperimentConfig, run_importance_sampling
 
     cfg = ExperimentConfig.from_dict(ctx.job.payload)
-    _data_path(ctx, str(cfg.data))
+    for p in [*cfg.data, *(cfg.val_data or []), *(cfg.test_data or [])]:
+        _data_path(ctx, str(p))  # every corpus the experiment reads must be inside the data roots
     out = ctx.work_dir / "experiment"
     results = run_importance_sampling(cfg, out, catalogue_url=ctx.catalogue.url, scores_root=ctx.scores_root,
                                       on_progress=lambda f, m: ctx.progress(0.99 * f, m),

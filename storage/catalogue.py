@@ -27,7 +27,7 @@ import os
 import threading
 import time
 import zlib
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -824,6 +824,16 @@ class Catalogue:
             return [ShardRecord.of(r) for r in s.scalars(q)]
 
         return self.transaction(fn, readonly=True)
+
+    def iter_shards(self, state: str | None = None, page_size: int = 1000) -> Iterator[ShardRecord]:
+        """Every shard in id order (``state``: only ``active`` or ``archived`` ones), page by page."""
+        after = None
+        while True:
+            page = self.list_shards(limit=page_size, after_id=after)
+            if not page:
+                return
+            after = page[-1].id
+            yield from (s for s in page if state is None or s.state == state)
 
     def shard_meta(self, shard_ids: Iterable[int] | None = None):
         """Shard metadata as a small Arrow table keyed by ``shard_id`` (for score-store joins/filters)."""

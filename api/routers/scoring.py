@@ -13,13 +13,7 @@ router = APIRouter(prefix="/v1/scoring-runs", tags=["scoring"])
 
 
 def all_shard_ids(cat) -> list[int]:
-    out, after = [], None
-    while True:
-        page = cat.list_shards(limit=1000, after_id=after)
-        if not page:
-            return out
-        out.extend(s.id for s in page)
-        after = page[-1].id
+    return [s.id for s in cat.iter_shards(state="active")]
 
 
 @router.post("", status_code=202, response_model=ScoringRunAccepted, responses=WRITE,

@@ -297,9 +297,6 @@ def test_the_importance_sampling_report_shows_its_table_and_plots(page, ui_serve
     r = api.post("/v1/experiments/importance-sampling", json=cfg)
     assert r.status_code == 202, r.text
     job = wait_job(api, r.json()["job"]["id"], timeout=600)
-    if job["status"] == "failed" and "outside the data roots" in (job["error"] or ""):
-        # jobs/handlers.py importance_sampling_job checks _data_path(ctx, str(cfg.data)) with cfg.data a list
-        pytest.xfail(f"known jobs/handlers.py bug: every importance-sampling job fails: {job['error']}")
     assert job["status"] == "succeeded", (job["error"], job["log_tail"])
     names = {a["name"] for a in api.get(f"/v1/jobs/{job['id']}/artifacts").json()["items"]}
     assert {"report.md", "table.md", "learning_curves.png"} <= names
