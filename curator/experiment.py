@@ -1152,11 +1152,10 @@ def findings(results: dict) -> list[str]:
             elif c["ci_high"] < 0:
                 tail = " More labelled data helps, so which scenarios are added can matter."
             else:
-                tail = (" Doubling the labelled data is not distinguishable from the Base: at this size and epoch "
-                        "budget the corpus is redundant (or the model is budget-limited), so no choice of the "
-                        "added scenarios can show much of a difference.")
-            out.append(f"Redundancy: {fl} vs Base (twice the labelled data), minADE {_fmt_ci(c)} m — {_verdict(c)}."
-                       + tail)
+                tail = (" With these seeds even doubling the labelled data is not resolved, so a difference between "
+                        "two choices of the added 25 % (a smaller effect) cannot be resolved either.")
+            out.append(f"Value of data: {fl} vs Base (twice the labelled data), minADE {_fmt_ci(c)} m — "
+                       f"{_verdict(c)}." + tail)
     inv = results["investigation"]
     rho = inv["spearman_u_minADE_agent"]["mean"]
     rho_s = inv["spearman_u_minADE_scenario"]["mean"]
