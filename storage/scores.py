@@ -666,6 +666,29 @@ class ScoreStore:
                f"ORDER BY s.agent_index, s.track_id")
         return self._run_sql(q, sql, {"sid": str(scenario_id)})
 
+    def histogram(self, run: int | Snapshot, field: str = "u_agent", bins: int = 30) -> dict:
+        """Equal-width histogram of ``field`` over the run's scored agents: ``{"agents", "missing",
+        "min", "max", "edges", "counts"}`` (NULLs counted as missing; one bin when all values are equal)."""
+        field = _check_field(field)
+        bins = _check_limit(bins, "bins", 10_000)
+        q = self._query(run, {"scored_only": True})
+        row = self._run_sql(q, f"SELECT count(s.{field}) AS n, count(*) - count(s.{field}) AS missing, "
+                               f"min(s.{field}) AS lo, max(s.{field}) AS hi FROM {q.sql_from}{_where(q.where)}")[0]
+        n, missing, lo, hi = int(row["n"]), int(row["missing"]), row["lo"], row["hi"]
+        if n == 0 or lo is None or not (math.isfinite(lo) and math.isfinite(hi)):
+            return {"agents": 0, "missing": missing, "min": None, "max": None, "edges": [], "counts": []}
+        lo, hi = float(lo), float(hi)
+        nb = bins if hi > lo else 1
+        width = (hi - lo) / bins if hi > lo else 1.0
+        edges = [lo + i * width for i in range(nb + 1)]
+        rows = self._run_sql(q, f"SELECT least(CAST(floor((s.{field} - $lo) / $w) AS BIGINT), {nb - 1}) AS b, "
+                                f"count(*) AS c FROM {q.sql_from}{_where(q.where + [f's.{field} IS NOT NULL'])} "
+                                f"GROUP BY 1", {"lo": lo, "w": width})
+        counts = [0] * nb
+        for r in rows:
+            counts[max(0, min(nb - 1, int(r["b"])))] += int(r["c"])
+        return {"agents": n, "missing": missing, "min": lo, "max": hi, "edges": edges, "counts": counts}
+
     def count(self, run: int | Snapshot, filters=None, meta=None) -> int:
         q = self._query(run, filters, meta)
         return int(self._run_sql(q, f"SELECT count(*) AS n FROM {q.sql_from}{_where(q.where)}")[0]["n"])

@@ -7,7 +7,6 @@ entered, exactly as any other client could.
 
 from __future__ import annotations
 
-import math
 import mimetypes
 import re
 from pathlib import Path as FsPath
@@ -21,7 +20,7 @@ from api.deps import Reader, State
 from api.problems import Problem
 from api.routers.common import PathId, problems
 from api.routers.scores import _snapshot
-from storage.scores import SCORE_FIELDS, _where
+from storage.scores import SCORE_FIELDS
 
 router = APIRouter(tags=["dashboard"])
 
@@ -86,26 +85,7 @@ def histogram(run_id: PathId, st: State, who: Reader,
     hit = st.cache.get(key)
     if hit is not None:
         return hit
-    store = st.store
-    q = store._query(snap, {"scored_only": True})
-    row = store._run_sql(q, f"SELECT count(s.{field}) AS n, count(*) - count(s.{field}) AS missing, "
-                            f"min(s.{field}) AS lo, max(s.{field}) AS hi FROM {q.sql_from}{_where(q.where)}")[0]
-    n, missing, lo, hi = int(row["n"]), int(row["missing"]), row["lo"], row["hi"]
-    if n == 0 or lo is None or not (math.isfinite(lo) and math.isfinite(hi)):
-        out = empty.model_copy(update={"missing": missing})
-    else:
-        lo, hi = float(lo), float(hi)
-        width = (hi - lo) / bins if hi > lo else 1.0
-        edges = [lo + i * width for i in range(bins + 1)] if hi > lo else [lo, lo + 1.0]
-        nb = bins if hi > lo else 1
-        conds = _where(q.where + [f"s.{field} IS NOT NULL"])
-        rows = store._run_sql(q, f"SELECT least(CAST(floor((s.{field} - $lo) / $w) AS BIGINT), {nb - 1}) AS b, "
-                                 f"count(*) AS c FROM {q.sql_from}{conds} GROUP BY 1", {"lo": lo, "w": width})
-        counts = [0] * nb
-        for r in rows:
-            counts[max(0, min(nb - 1, int(r["b"])))] += int(r["c"])
-        out = Histogram(run=run_id, field=field, agents=n, missing=missing, min=lo, max=hi, edges=edges,
-                        counts=counts)
+    out = Histogram(run=run_id, field=field, **st.store.histogram(snap, field, bins))
     st.cache.put(key, out)
     return out
 
