@@ -156,11 +156,17 @@ class JobAccepted(BaseModel):
 # -- scoring -----------------------------------------------------------------------------------------
 class ScoringRunCreate(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"model_id": 2}, {"model_id": 2, "shard_ids": [1, 2, 3], "batch_size": 32}]})
+        {"model_id": 2}, {"model_id": 2, "shard_ids": [1, 2, 3], "batch_size": 32},
+        {"model_id": 2, "engine": "ray", "ray_address": "ray://head:10001"}]})
     model_id: Id
     shard_ids: list[Id] | None = Field(None, min_length=1, max_length=100_000,
                                        description="Default: every registered shard.")
     batch_size: int = Field(32, ge=1, le=4096)
+    engine: Literal["local", "ray"] = Field("local", description="local: the worker's process; ray: a Ray "
+                                                                 "cluster (actor pool, one shard per task)")
+    ray_address: str | None = Field(None, max_length=500, pattern=r"^(auto|ray://[A-Za-z0-9.\-]+(:\d+)?)$",
+                                    description="Ray cluster to join (default: a local Ray instance)")
+    ray_actors: int | None = Field(None, ge=1, le=10_000, description="actor-pool size (default: one per CPU/GPU)")
 
 
 class RunShard(BaseModel):

@@ -538,9 +538,13 @@ class _Runner:
 
     def catalogue(self):
         if self._cat is None:
+            from curator.settings import data_roots
             from storage.catalogue import Catalogue
 
-            self._cat = Catalogue(self.catalogue_url)
+            # the experiment registers shards it wrote itself under `out`: allow that next to the
+            # configured data roots (a server restricts registration to those)
+            roots = data_roots()
+            self._cat = Catalogue(self.catalogue_url, data_roots=None if roots is None else [*roots, self.out])
         return self._cat
 
     def close(self) -> None:

@@ -55,6 +55,13 @@ def _data_path(ctx: JobContext, raw: str) -> Path:
 def score_job(ctx: JobContext) -> dict:
     p = ctx.job.payload
     cat = ctx.catalogue
+    executor = None  # checked before anything is created
+    if p.get("engine", "local") == "ray":
+        from jobs.ray_engine import RayExecutor
+
+        executor = RayExecutor(address=p.get("ray_address"), num_actors=p.get("ray_actors"))
+    elif p.get("engine", "local") != "local":
+        raise ValueRangeError("engine", f"unknown engine {p['engine']!r} (local or ray)", "engine")
     run_id = ctx.checkpoint.get("run_id") or p.get("run_id")
     if run_id is None:
         model = cat.get_model(int(p["model_id"]))
@@ -67,13 +74,6 @@ def score_job(ctx: JobContext) -> dict:
         ctx.progress(0.99 * sp.scenarios / total if sp.scenarios else sp.fraction,
                      f"run {run_id}: {sp.shards_done}/{sp.shards_total} shards ({sp.message})")
 
-    executor = None
-    if p.get("engine", "local") == "ray":
-        from jobs.ray_engine import RayExecutor
-
-        executor = RayExecutor(address=p.get("ray_address"), num_actors=p.get("ray_actors"))
-    elif p.get("engine", "local") != "local":
-        raise ValueRangeError("engine", f"unknown engine {p['engine']!r} (local or ray)", "engine")
     rec = score(cat, run_id=int(run_id), scores_root=ctx.scores_root, batch_size=int(p.get("batch_size", 32)),
                 progress=False, on_progress=on_progress, should_cancel=ctx.should_cancel, executor=executor)
     if rec.status == "running":  # score() returns a still-running run when it was cancelled

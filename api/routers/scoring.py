@@ -30,7 +30,10 @@ def create_run(body: ScoringRunCreate, st: State, who: Writer, response: Respons
         return ScoringRunAccepted(job=job_out(prior), scoring_run_id=int(prior.payload["run_id"]))
     shard_ids = list(body.shard_ids) if body.shard_ids else all_shard_ids(cat)
     run = cat.create_scoring_run(body.model_id, shard_ids)
-    job, _ = st.queue.submit("score", {"run_id": run.id, "batch_size": body.batch_size}, idempotency_key=key)
+    payload = {"run_id": run.id, "batch_size": body.batch_size}
+    if body.engine != "local":
+        payload |= {"engine": body.engine, "ray_address": body.ray_address, "ray_actors": body.ray_actors}
+    job, _ = st.queue.submit("score", payload, idempotency_key=key)
     accepted(response, job)
     return ScoringRunAccepted(job=job_out(job), scoring_run_id=int(job.payload["run_id"]))
 

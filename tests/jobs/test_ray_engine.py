@@ -79,3 +79,31 @@ def test_ray_engine_from_the_cli(setup, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "curator.cli", "score", "--model", str(model_path), "--engine",
                           "spark"], env=env, capture_output=True, text=True)
     assert bad.returncode == 2 and "unknown engine 'spark'" in bad.stderr
+
+
+@pytest.mark.slow
+def test_score_job_with_the_ray_engine(setup, tmp_path):
+    """The API's `engine: ray` reaches the worker as the job payload; the job scores through Ray."""
+    import time
+
+    from jobs.queue import JobQueue
+    from jobs.worker import Worker
+
+    d, model_path, _ = setup
+    cat = Catalogue(f"sqlite:///{tmp_path / 'cat.db'}")
+    cat.register_corpus(d / "corpus")
+    model = register_model(cat, model_path)
+    q = JobQueue(cat)
+    job, _ = q.submit("score", {"model_id": model.id, "engine": "ray", "ray_actors": 2})
+    bad, _ = q.submit("score", {"model_id": model.id, "engine": "spark"})
+    w = Worker(cat, tmp_path / "scores", tmp_path / "runs", poll_s=0.05).start()
+    try:
+        t0 = time.time()
+        while not (q.get(job.id).finished and q.get(bad.id).finished) and time.time() - t0 < 240:
+            time.sleep(0.2)
+    finally:
+        w.stop()
+    done = q.get(job.id)
+    assert done.status == "succeeded", done.error
+    assert len(_tables(tmp_path / "scores", done.result["scoring_run_id"])) == 4
+    assert q.get(bad.id).status == "failed" and "unknown engine 'spark'" in q.get(bad.id).error
