@@ -394,13 +394,13 @@ def plot_rejection_curves(methods: Mapping[str, Mapping[str, np.ndarray]], path:
     """``methods[name] = {"minADE": err, "wADE": err, "uncertainty": u}``. One panel per error; each
     method solid; random reference dotted and oracle dashed, thin, in the colour of the first row
     of each group of rows with (nearly, mean within 2 %) the same errors: rows built on one model
-    share references. Legends sit below the panels."""
+    share references. Legends sit below the panels, one entry a line."""
     from model.metrics import r_auc, rejection_curve
 
     plt = _plt()
     n = len(methods)
     colours = _colours(n)
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.2 + 0.22 * ((n + 3) // 2)))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.2 + 0.2 * (n + 2)))
     for ax, key in zip(axes, ("minADE", "wADE")):
         drawn: list[float] = []  # mean errors whose references are drawn
         for i, (name, d) in enumerate(methods.items()):
@@ -423,7 +423,8 @@ def plot_rejection_curves(methods: Mapping[str, Mapping[str, np.ndarray]], path:
         ax.set_xlim(0, 1)
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, frameon=False)
+        # one column: long row names in two columns ran into the neighbouring panel's legend
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=1, frameon=False)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
