@@ -157,8 +157,8 @@ class JobAccepted(BaseModel):
 class ScoringRunCreate(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"model_id": 2}, {"model_id": 2, "shard_ids": [1, 2, 3], "batch_size": 32},
-        {"model_id": 2, "engine": "ray", "ray_address": "ray://head:10001"}]})
-    model_id: Id
+        {"model_id": 2, "engine": "ray", "ray_address": "ray://head:10001"}, {}]})
+    model_id: Id | None = Field(None, description="Default: the production model.")
     shard_ids: list[Id] | None = Field(None, min_length=1, max_length=100_000,
                                        description="Default: every registered shard.")
     batch_size: int = Field(32, ge=1, le=4096)

@@ -136,14 +136,20 @@ async def soak(base: str, data: dict, clients: int, seconds: float, server: psut
     wall = time.perf_counter() - t0
     total = sum(len(v) for v in lat.values())
     warm = [rss for t, rss in samples if t >= 30] or [rss for _, rss in samples]
+    warm_t = [t for t, _ in samples if t >= 30] or [t for t, _ in samples]
     mib = 2**20
+    import numpy as np
+
+    # the trend, not two noisy end points: least-squares slope of RSS over time after the warm-up
+    slope = float(np.polyfit(np.asarray(warm_t) / 60.0, np.asarray(warm) / mib, 1)[0]) if len(warm) > 2 else None
     return {
         "seconds": round(wall, 1), "clients": clients, "requests": total, "req_per_s": round(total / wall, 1),
         "error_rate": round(sum(errors.values()) / max(total, 1), 5), "errors": errors,
         "latency": {k: {"n": len(v), "p50_ms": ms(pct(v, 50)), "p99_ms": ms(pct(v, 99)), "max_ms": ms(max(v))}
                     for k, v in lat.items() if v},
         "server_rss_mib": {"after_warmup": round(warm[0] / mib, 1), "last": round(warm[-1] / mib, 1),
-                           "max": round(max(warm) / mib, 1), "growth_after_warmup": round((warm[-1] - warm[0]) / mib, 1),
+                           "max": round(max(warm) / mib, 1), "min": round(min(warm) / mib, 1),
+                           "trend_mib_per_min": None if slope is None else round(slope, 2),
                            "samples": [(t, round(r / mib, 1)) for t, r in samples]},
     }
 

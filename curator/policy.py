@@ -34,7 +34,7 @@ from curator.select import select
 from curator.train import TrainConfig, train
 from storage.catalogue import Catalogue
 from storage.errors import DataError, ValueRangeError
-from storage.registry import PolicyRecord, get_round, production_model, set_stage, update_round
+from storage.registry import PolicyRecord, get_round, production_model, record_metrics, set_stage, update_round
 from storage.scores import ScoreStore
 from storage.shards import TRACKS_SUFFIX, ShardReader
 
@@ -244,6 +244,9 @@ def run_round(cat: Catalogue, policy: PolicyRecord, round_id: int, scores_root: 
         names = [r["name"] for r in rep["rows"]]
         step("evaluated", 0.9, metrics={"candidate": _metrics(rep, names[0]), "production": _metrics(rep, names[1])})
     metrics = st["metrics"]
+    gate_key = f"validation:{Path(spec.gate.validation).name}"
+    record_metrics(cat, new_id, gate_key, metrics["candidate"])  # the registry keeps both models' gate scores
+    record_metrics(cat, prod.id, gate_key, metrics["production"])
     report["metrics"] = metrics
 
     # 6. promote or reject

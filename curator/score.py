@@ -187,9 +187,14 @@ def score(
     root = default_scores_root(scores_root)
     executor = executor or LocalExecutor()
     if run_id is None:
-        if model_path is None:
-            raise DataError(None, "score needs --model (or --run to resume a run)", "model")
-        model = register_model(catalogue, model_path)
+        if model_path is None:  # the default: the registry's production model
+            prod = catalogue.list_models(stage="production", limit=1)
+            if not prod:
+                raise DataError(None, "score needs --model (or --run to resume a run): no production model is "
+                                      "registered (curator models promote ID --reason ...)", "model")
+            model = prod[0]
+        else:
+            model = register_model(catalogue, model_path)
         if shard_ids is None:
             shard_ids = [s.id for s in _all_shards(catalogue)]
         if not shard_ids:

@@ -4,7 +4,8 @@ Every handler is resumable: what it has finished is recorded in the job's checkp
 or in its work directory (the training run's ``last.pt``), so an attempt after a crash continues where
 the last one stopped. Payload schemas (the API validates them with pydantic first):
 
-``score``      ``{"run_id": int}`` (a queued scoring run) or ``{"model_id": int, "shard_ids": [int] | null}``;
+``score``      ``{"run_id": int}`` (a queued scoring run) or ``{"model_id": int | null (production),
+               "shard_ids": [int] | null}``;
                optional ``batch_size``, ``engine`` (``local`` | ``ray``), ``ray_address``, ``ray_actors``.
                Result: ``{"scoring_run_id", "rows", "shards_done", "shards_failed"}``.
 ``train`` / ``retrain``
@@ -64,7 +65,10 @@ def score_job(ctx: JobContext) -> dict:
         raise ValueRangeError("engine", f"unknown engine {p['engine']!r} (local or ray)", "engine")
     run_id = ctx.checkpoint.get("run_id") or p.get("run_id")
     if run_id is None:
-        model = cat.get_model(int(p["model_id"]))
+        prod = cat.list_models(stage="production", limit=1)
+        if p.get("model_id") is None and not prod:
+            raise ValueRangeError("model_id", "no model_id and no production model to score with", "model_id")
+        model = cat.get_model(int(p["model_id"])) if p.get("model_id") is not None else prod[0]
         run = cat.create_scoring_run(model.id, [s.id for s in _shards(ctx, p.get("shard_ids"))])
         run_id = run.id
     ctx.progress(ctx.job.progress, f"scoring run {run_id}", checkpoint={"run_id": int(run_id)})

@@ -86,6 +86,19 @@ def set_stage(cat: Catalogue, model_id: int, stage: str, reason: str, actor: str
     return cat.transaction(fn)
 
 
+def record_metrics(cat: Catalogue, model_id: int, name: str, metrics: dict) -> ModelRecord:
+    """Merge ``{name: metrics}`` into a model's metrics (e.g. its scores on a policy's validation set)."""
+    def fn(s) -> ModelRecord:
+        row = s.get(ModelORM, model_id)
+        if row is None:
+            raise NotFoundError(f"model {model_id}", "no such model", "model_id")
+        row.metrics = {**(row.metrics or {}), name: metrics}
+        s.flush()
+        return ModelRecord.of(row)
+
+    return cat.transaction(fn)
+
+
 def production_model(cat: Catalogue) -> ModelRecord | None:
     found = cat.list_models(stage="production", limit=1)
     return found[0] if found else None

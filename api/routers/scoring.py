@@ -6,6 +6,7 @@ from fastapi import APIRouter, Query, Response
 
 from api import pagination
 from api.deps import IdempotencyKey, Reader, State, Writer, job_key
+from api.problems import Problem
 from api.routers.common import READ, WRITE, Limit, PathId, Token, accepted, job_out, problems
 from api.schemas import ScoringRun, ScoringRunAccepted, ScoringRunCreate, ScoringRunPage
 
@@ -29,7 +30,14 @@ def create_run(body: ScoringRunCreate, st: State, who: Writer, response: Respons
         accepted(response, prior)
         return ScoringRunAccepted(job=job_out(prior), scoring_run_id=int(prior.payload["run_id"]))
     shard_ids = list(body.shard_ids) if body.shard_ids else all_shard_ids(cat)
-    run = cat.create_scoring_run(body.model_id, shard_ids)
+    model_id = body.model_id
+    if model_id is None:
+        prod = cat.list_models(stage="production", limit=1)
+        if not prod:
+            raise Problem(422, "no model_id given and no production model registered (promote one first)",
+                          slug="no-production-model", field="model_id")
+        model_id = prod[0].id
+    run = cat.create_scoring_run(model_id, shard_ids)
     payload = {"run_id": run.id, "batch_size": body.batch_size}
     if body.engine != "local":
         payload |= {"engine": body.engine, "ray_address": body.ray_address, "ray_actors": body.ray_actors}

@@ -27,6 +27,12 @@ def test_promote_rollback_and_events(http, reader, scored):
     assert r.status_code == 422 and r.headers["content-type"].startswith("application/problem+json")
     r = http.post("/v1/models/rollback", json={"reason": "nothing earlier"})
     assert r.status_code == 409 and "no earlier production model" in r.json()["detail"]
+    # scoring defaults to the production model
+    r = http.post("/v1/scoring-runs", json={"shard_ids": [scored["shards"][0]["id"]]})
+    assert r.status_code == 202, r.text
+    run = http.get(f"/v1/scoring-runs/{r.json()['scoring_run_id']}").json()
+    assert run["model_id"] == mid
+    assert wait_job(http, r.json()["job"]["id"])["status"] == "succeeded"
 
 
 def test_policy_create_list_and_round_now(http, server, scored):
@@ -74,6 +80,14 @@ def test_retention_plan_apply_revert(http, admin, server, scored):
     assert r.status_code == 200 and r.json()["status"] == "reverted"
     assert _digests(corpus) == before  # byte for byte
     assert admin.post(f"/v1/retention-plans/{plan['plan_id']}/revert").status_code == 409
+
+
+def test_keys_are_never_logged(http, server, scored):
+    http.get("/v1/shards")
+    http.get("/v1/shards", headers={"Authorization": "Bearer cur_wrong_key"})
+    log = server.log_text()
+    for secret in server.keys.values():
+        assert secret not in log and secret[12:] not in log
 
 
 def test_request_body_limit(http, server):

@@ -84,6 +84,9 @@ def test_two_rounds_promote_then_reject_and_restart_neither_skips_nor_repeats(tm
         assert rep1["metrics"]["candidate"]["minADE"] <= rep1["metrics"]["production"]["minADE"]
         assert production_model(cat).id == rep1["candidate_model_id"]
         assert set(rep1["selection"]["behaviour_mix"]) and rep1["train_scenarios"] == 60
+        new = cat.get_model(rep1["candidate_model_id"])  # lineage and gate metrics in the registry
+        assert new.parent_id == m0.id and new.training_selection_id == rep1["selection"]["id"]
+        assert new.metrics["validation:val"]["minADE"] == rep1["metrics"]["candidate"]["minADE"]
 
         # the scheduler process dies; night 2 (and 3) pass while it is down; a worse policy is configured:
         # from scratch, 1 epoch, on one scenario of the new arrivals -> must be rejected
