@@ -72,10 +72,13 @@ def score_job(ctx: JobContext) -> dict:
         run = cat.create_scoring_run(model.id, [s.id for s in _shards(ctx, p.get("shard_ids"))])
         run_id = run.id
     ctx.progress(ctx.job.progress, f"scoring run {run_id}", checkpoint={"run_id": int(run_id)})
-    total = max(sum(cat.get_shard(rs.shard_id).scenario_count for rs in cat.get_run(run_id).shards), 1)
+    shards = cat.get_run(run_id).shards
+    sizes = {rs.shard_id: cat.get_shard(rs.shard_id).scenario_count for rs in shards}
+    total = max(sum(sizes.values()), 1)
+    already = sum(sizes[rs.shard_id] for rs in shards if rs.status == "done")  # a resumed run keeps its progress
 
     def on_progress(sp) -> None:
-        ctx.progress(0.99 * sp.scenarios / total if sp.scenarios else sp.fraction,
+        ctx.progress(0.99 * (already + sp.scenarios) / total,
                      f"run {run_id}: {sp.shards_done}/{sp.shards_total} shards ({sp.message})")
 
     rec = score(cat, run_id=int(run_id), scores_root=ctx.scores_root, batch_size=int(p.get("batch_size", 32)),

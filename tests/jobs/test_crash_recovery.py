@@ -46,14 +46,22 @@ def _env(tmp: Path, url: str) -> dict:
 
 def _run_with_kills(q: JobQueue, job_id: int, env: dict, log: Path, rng: random.Random,
                     max_kills: int = 3, timeout: float = 300) -> tuple:
-    """Start workers, SIGKILL each after a random delay, until the job is finished. Returns (job, kills)."""
+    """Start workers and SIGKILL each at a seeded random point of the job's progress (so every kill lands
+    mid-job, on a fast box as on a slow one), until the job has finished. Returns (job, kills)."""
+    targets = sorted(rng.uniform(0.1, 0.85) for _ in range(max_kills))
     kills, t0 = 0, time.time()
     while time.time() - t0 < timeout:
         p = subprocess.Popen([sys.executable, "-m", "curator.cli", "worker", "--poll", "0.1"], cwd=REPO, env=env,
                              stdout=log.open("ab"), stderr=subprocess.STDOUT, start_new_session=True)
-        deadline = time.time() + (rng.uniform(3.0, 7.0) if kills < max_kills else timeout)
-        while time.time() < deadline and not q.get(job_id).finished:
-            time.sleep(0.05)
+        target = targets[kills] if kills < len(targets) else None
+        attempt = q.get(job_id).attempts
+        while time.time() - t0 < timeout:
+            j = q.get(job_id)
+            if j.finished:
+                break
+            if (target is not None and j.status == "running" and j.attempts > attempt and j.progress >= target):
+                break
+            time.sleep(0.02)
         if q.get(job_id).finished:
             p.send_signal(signal.SIGTERM)
             p.wait(30)
@@ -89,7 +97,7 @@ def test_scoring_survives_random_kills(corpus, tmp_path, seed):
     got, want = _rows(tmp_path / "scores", run.id), _rows(tmp_path / "reference", reference.id)
     assert len(got) == len(set(got)) == len(want) == run.rows  # 0 lost, 0 duplicated
     assert got == want  # and the same values as the uninterrupted run
-    assert 2 <= done.attempts <= kills + 1  # some kills hit a running attempt (others a starting worker)
+    assert kills >= 1 and done.attempts == kills + 1  # every kill interrupted a running attempt
     print(f"seed {seed}: {kills} kills survived, {len(got)} rows compared")
 
 
@@ -114,5 +122,5 @@ def test_training_survives_random_kills_bit_for_bit(corpus, tmp_path, seed):
     a = torch.load(Path(ref.result["run_dir"]) / "last.pt", weights_only=False)["state_dict"]
     b = torch.load(Path(done.result["run_dir"]) / "last.pt", weights_only=False)["state_dict"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # bit for bit
-    assert done.attempts >= 2
+    assert kills >= 1 and done.attempts == kills + 1
     print(f"seed {seed}: {kills} kills survived, resumed {done.attempts - 1} times")

@@ -243,8 +243,14 @@ def _open_report(page, ui_server, job_id: int):
     expect(report.locator("table.report-table").first).to_be_visible()
     imgs = report.locator("img")
     expect(imgs.first).to_be_visible()
-    page.wait_for_function("[...document.querySelectorAll('#job-report img')].every(i => i.complete && "
-                           "i.naturalWidth > 100)")
+    # poll from Python: wait_for_function evaluates a string in the page, which the dashboard's CSP
+    # (no unsafe-eval) rightly refuses; evaluate_all runs through the DevTools protocol instead
+    for _ in range(300):
+        if imgs.evaluate_all("els => els.every(i => i.complete && i.naturalWidth > 100)"):
+            break
+        page.wait_for_timeout(100)
+    else:
+        raise AssertionError("the report's images did not load")
     return report
 
 
