@@ -176,19 +176,20 @@ def apply_plan(cat: Catalogue, plan_id: int, archive_dir: Path) -> PlanRecord:
     moves: list[dict] = []
     try:
         for sh in list(cat.iter_shards(state="active")):  # listed first: apply rewrites rows as it goes
-            ids = ShardReader(sh.path).scenario_ids
+            reader = ShardReader(sh.path)
+            ids = reader.scenario_ids
             if not any(i in drop for i in ids):
                 continue
             if sh.is_remote:
                 raise DataError(sh.uri, "applying a retention plan to remote shards is not supported", "uri")
-            moves.append(_archive_shard(cat, sh, ids, drop, dest))
+            moves.append(_archive_shard(cat, sh, reader, drop, dest))
     except BaseException:
         _undo(cat, moves)
         raise
     return set_plan_state(cat, plan_id, "applied", moves=moves, archive_dir=str(dest), expect="planned")
 
 
-def _archive_shard(cat: Catalogue, sh, ids: list[str], drop: set[str], dest: Path) -> dict:
+def _archive_shard(cat: Catalogue, sh, reader: ShardReader, drop: set[str], dest: Path) -> dict:
     tracks = Path(_uri_to_path(sh.uri))
     dest.mkdir(parents=True, exist_ok=True)
 
@@ -197,8 +198,8 @@ def _archive_shard(cat: Catalogue, sh, ids: list[str], drop: set[str], dest: Pat
 
     original = cat.transaction(read_row, readonly=True)
     archived = []
-    kept = [i for i in ids if i not in drop]
-    scenarios = [ShardReader(tracks).read(i) for i in kept] if kept else []
+    kept = [i for i in reader.scenario_ids if i not in drop]
+    scenarios = [reader.read(i) for i in kept]  # one reader: read before the files move
     for f in _shard_files(tracks):
         target = dest / f.name
         shutil.move(str(f), str(target))  # same filesystem: a rename; else copy + remove
