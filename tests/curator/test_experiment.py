@@ -184,6 +184,8 @@ def test_rerunning_a_finished_experiment_redoes_nothing(corpus, finished):
     out, res = finished
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*.pt")}
     state = json.loads((out / "state.json").read_text())
+    assert {"version", "config", "steps", "created_at"} <= set(state) and state["version"] == 1  # the layout resumed
+    assert "seed0/score" in state["steps"] and "seed1/select/uncertainty" in state["steps"]
     again = run_importance_sampling(_cfg(corpus), out)
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*.pt")} == before
     after = json.loads((out / "state.json").read_text())

@@ -1,0 +1,142 @@
+"""Why uncertainty does (not) help, per seed, from the pool scored by that seed's Base: the rank
+correlation of U with the error, what each selection picked (the pool error of its picks, overlap
+with the error oracle's picks), near-duplicates among the picks (latent nearest-neighbour distances)
+and the behaviour mix of each selection against the pool."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from curator.experiment.config import ExperimentConfig
+from curator.experiment.statistics import nn_dist
+from storage.errors import DataError
+from storage.scores import ScoreStore
+
+
+def _score_table(store: ScoreStore, run_id: int):
+    """(snapshot, table of the run's score rows with the columns the investigation reads)."""
+    snap = store.snapshot(run_id)
+    cols = ["scenario_id", "scored", "behaviour", "u_agent", "minADE"]
+    t = pq.read_table(list(snap.files))
+    t = t.select([c for c in cols + ["rarity"] if c in t.column_names])
+    return snap, t
+
+
+def _column(t: pa.Table, name: str, dtype) -> np.ndarray:
+    return np.asarray(t.column(name).to_numpy(zero_copy_only=False), dtype)
+
+
+def _objects(t: pa.Table, name: str, missing: str | None = None) -> np.ndarray:
+    values = t.column(name).to_pylist()
+    return np.asarray(values if missing is None else [v or missing for v in values], dtype=object)
+
+
+def behaviour_mix(t: pa.Table, selections: dict[str, list[str]]) -> dict | None:
+    """Behaviour shares among the scored agents of each selection vs the whole unlabelled pool."""
+    if "behaviour" not in t.column_names:
+        return None
+    scored = _column(t, "scored", bool)
+    beh = _objects(t, "behaviour", "")[scored]
+    sid = _objects(t, "scenario_id")[scored]
+    if not (beh != "").any():
+        return None
+    names = sorted(set(beh) - {""})
+    pool_counts = {b: int((beh == b).sum()) for b in names}
+    n_pool = int((beh != "").sum())
+    out: dict[str, Any] = {"pool": {"agents": n_pool, "share": {b: pool_counts[b] / n_pool for b in names}}}
+    rare = None
+    if "rarity" in t.column_names:
+        r = _objects(t, "rarity", "")[scored]
+        rare = {s: v == "rare" for s, v in zip(sid, r)}
+        out["pool"]["rare_scenario_share"] = float(np.mean(list(rare.values()))) if rare else None
+    pool_share = out["pool"]["share"]
+    for strat, ids in selections.items():
+        m = np.isin(sid, np.asarray(ids, dtype=object)) & (beh != "")
+        n = int(m.sum())
+        share = {b: (int((beh[m] == b).sum()) / n if n else 0.0) for b in names}
+        lift = {b: (share[b] / pool_share[b] if pool_share[b] else None) for b in names}
+        rare_pool = 1.0 - pool_share.get("lane_keeping", 0.0)
+        rare_sel = 1.0 - share.get("lane_keeping", 0.0)
+        out[strat] = {"agents": n, "share": share, "lift": lift, "non_lane_keeping_share": rare_sel,
+                      "non_lane_keeping_lift": rare_sel / rare_pool if rare_pool else None}
+        if rare is not None:
+            out[strat]["rare_scenario_share"] = float(np.mean([rare.get(s, False) for s in ids])) if ids else None
+    return out
+
+
+def _pool_errors(t: pa.Table) -> tuple[dict[str, float], np.ndarray, int]:
+    """(per-scenario pool error: max minADE over its scored agents, like the error strategy;
+    U of the scored agents; number of scored agents)."""
+    scored = _column(t, "scored", bool)
+    sid = _objects(t, "scenario_id")[scored]
+    err = _column(t, "minADE", np.float64)[scored]
+    u = _column(t, "u_agent", np.float64)[scored]
+    scen_err: dict[str, float] = {}
+    for s, e in zip(sid, err):
+        if np.isfinite(e):
+            scen_err[s] = max(scen_err.get(s, -np.inf), e)
+    return scen_err, u, int(scored.sum())
+
+
+def _latents(store: ScoreStore, snap, agg: str, ids: list[str]) -> dict[str, np.ndarray] | None:
+    """The pooled latent vector of every scenario ``ids`` (None when the run stored no latents)."""
+    try:
+        with store.scenario_pool(snap, agg=agg, latent=True) as pool:
+            return dict(zip(ids, pool.latent(ids)))
+    except DataError:
+        return None
+
+
+def _picks(sel: dict[str, list[str]], scen_err: dict[str, float], latent: dict | None) -> dict[str, Any]:
+    """Per strategy: the pool error of its picks, overlap with the error picks, latent NN distances."""
+    pool_mean_err = float(np.mean(list(scen_err.values()))) if scen_err else None
+    err_sel = set(sel.get("error", []))
+    nn_random = None
+    if latent is not None and "random" in sel:
+        nn_random = nn_dist(np.stack([latent[i] for i in sel["random"]]))
+    picks: dict[str, Any] = {}
+    for s, ids in sel.items():
+        e = [scen_err[i] for i in ids if i in scen_err]
+        d: dict[str, Any] = {"selected": len(ids),
+                             "pool_minADE_of_picks": float(np.mean(e)) if e else None,
+                             "pool_minADE_ratio": (float(np.mean(e)) / pool_mean_err) if e and pool_mean_err else None}
+        if err_sel:
+            d["overlap_with_error_picks"] = len(set(ids) & err_sel) / max(len(ids), 1)
+        if latent is not None and len(ids) > 1:
+            nn = nn_dist(np.stack([latent[i] for i in ids]))
+            d["latent_nn_dist_mean"] = float(nn.mean())
+            if nn_random is not None:
+                d["latent_nn_dist_vs_random"] = float(nn.mean() / max(nn_random.mean(), 1e-12))
+                thr = 0.5 * float(np.median(nn_random))
+                d["near_duplicate_share"] = float((nn < thr).mean())
+        picks[s] = d
+    return picks
+
+
+def investigate(cfg: ExperimentConfig, scores_root: Path, sp: dict, seed_res: dict) -> dict:
+    """The investigation of one seed (``seed_res``: the runner's per-seed result)."""
+    run_id = seed_res["run_id"]
+    sel = {s: m.scenario_ids for s, m in seed_res["manifests"].items()}
+    out: dict[str, Any] = {}
+    with ScoreStore(scores_root) as store:
+        snap, t = _score_table(store, run_id)
+        out["spearman_agent"] = store.correlation(run_id, "u_agent", ("minADE", "minFDE"), level="agent")["spearman"]
+        out["spearman_scenario"] = store.correlation(run_id, "u_agent", ("minADE", "minFDE"), level="scenario",
+                                                     agg=cfg.agg)["spearman"]
+        scen_err, uu, n_scored = _pool_errors(t)
+        out["pool_scenario_minADE_mean"] = float(np.mean(list(scen_err.values()))) if scen_err else None
+        out["pool_agents"] = n_scored
+        out["u_agent_pool"] = {"median": float(np.median(uu)), "p90": float(np.quantile(uu, 0.9))} if uu.size else None
+        latent = _latents(store, snap, cfg.agg, sorted({i for ids in sel.values() for i in ids}))
+        out["picks"] = _picks(sel, scen_err, latent)
+        out["random_overlap_expectation"] = sp["n_add"] / max(len(seed_res["unlabelled"]), 1)
+        out["behaviour_mix"] = behaviour_mix(t, sel)
+    return out
+
+
+__all__ = ["behaviour_mix", "investigate"]

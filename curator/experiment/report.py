@@ -1,0 +1,320 @@
+"""The report of a run: Table II and the paired differences as Markdown, plain-language findings
+computed from the numbers, the learning-curve and behaviour-mix plots, and the files
+``results.json``, ``table.md``, ``report.md`` and the PNGs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from curator.experiment.config import METRIC_LABELS, STRATEGY_NAMES, TABLE_METRICS
+from curator.experiment.statistics import paired_ci
+from storage.shards import atomic_write_bytes, atomic_write_json
+
+
+# ---------------------------------------------------------------------------------------------
+# tables
+# ---------------------------------------------------------------------------------------------
+def _fmt(ms: dict, digits: int = 3) -> str:
+    if ms.get("mean") is None:
+        return "n/a"
+    return f"{ms['mean']:.{digits}f} ± {ms['std']:.{digits}f}"
+
+
+def _fmt_ci(c: dict, digits: int = 3) -> str:
+    if c.get("mean") is None:
+        return "n/a"
+    if c.get("ci_low") is None:
+        return f"{c['mean']:+.{digits}f}"
+    return f"{c['mean']:+.{digits}f} [{c['ci_low']:+.{digits}f}, {c['ci_high']:+.{digits}f}]"
+
+
+def _table_head(first: str) -> list[str]:
+    cols = TABLE_METRICS
+    return [f"| {first} | " + " | ".join(METRIC_LABELS.get(c, c) for c in cols) + " |", "|" + "---|" * (len(cols) + 1)]
+
+
+def table_markdown(results: dict) -> str:
+    """Table II: every row's test metrics, mean ± std over seeds."""
+    lines = _table_head("row")
+    for label in results["row_order"]:
+        ms = results["rows"][label]["metrics"]
+        lines.append(f"| {label} | " + " | ".join(_fmt(ms[c]) for c in TABLE_METRICS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def paired_markdown(results: dict, ref: str = "vs Random") -> str:
+    """Every row minus the reference row ``ref`` ("vs Random", "vs Base"): mean [95 % t interval]."""
+    block = results["paired"].get(ref)
+    if not block:
+        return ""
+    lines = _table_head(f"row − {ref[3:]}")
+    for label in results["row_order"]:
+        if label in block:
+            lines.append(f"| {label} | " + " | ".join(_fmt_ci(block[label][c]) for c in TABLE_METRICS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# findings
+# ---------------------------------------------------------------------------------------------
+def _verdict(c: dict) -> str:
+    if c.get("ci_low") is None:
+        return "one seed: no interval"
+    if c["ci_high"] < 0:
+        return "lower (better), the 95 % CI excludes 0"
+    if c["ci_low"] > 0:
+        return "higher (worse), the 95 % CI excludes 0"
+    return "not distinguishable (the 95 % CI contains 0)"
+
+
+def _vs_random(results: dict) -> list[str]:
+    vr = results["paired"].get("vs Random", {})
+    out = []
+    for label in results["row_order"]:
+        if label in vr and not label.startswith("Base"):
+            c = vr[label]["minADE"]
+            out.append(f"{label} vs Random, minADE: {_fmt_ci(c)} m — {_verdict(c)}; minFDE: "
+                       f"{_fmt_ci(vr[label]['minFDE'])} m — {_verdict(vr[label]['minFDE'])}.")
+    return out
+
+
+def _vs_full(results: dict) -> list[str]:
+    """Uncertainty against each Full row, and the value of data: each Full row against the Base."""
+    out = []
+    full_labels = [lb for lb in results["row_order"] if lb.startswith("Full")]
+    unc = next((lb for lb in results["row_order"] if lb.startswith("Uncertainty ")), None)
+    if unc and full_labels:
+        for fl in full_labels:
+            c = paired_ci(results["rows"][unc]["metrics"]["minADE"]["values"],
+                          results["rows"][fl]["metrics"]["minADE"]["values"])
+            out.append(f"{unc} vs {fl}, minADE: {_fmt_ci(c)} m — {_verdict(c)}.")
+    vb = results["paired"].get("vs Base", {})
+    for fl in full_labels:
+        if fl in vb:
+            c = vb[fl]["minADE"]
+            if c.get("ci_high") is None:
+                tail = ""
+            elif c["ci_high"] < 0:
+                tail = " More labelled data helps, so which scenarios are added can matter."
+            else:
+                tail = (" With these seeds even doubling the labelled data is not resolved, so a difference between "
+                        "two choices of the added 25 % (a smaller effect) cannot be resolved either.")
+            out.append(f"Value of data: {fl} vs Base (twice the labelled data), minADE {_fmt_ci(c)} m — "
+                       f"{_verdict(c)}." + tail)
+    return out
+
+
+def _investigation_findings(results: dict) -> list[str]:
+    cfg, inv = results["config"], results["investigation"]
+    out = []
+    rho = inv["spearman_u_minADE_agent"]["mean"]
+    rho_s = inv["spearman_u_minADE_scenario"]["mean"]
+    if rho is not None:
+        strength = "strong" if rho >= 0.6 else "moderate" if rho >= 0.35 else "weak"
+        out.append(f"U vs error on the pool (Base model): Spearman {rho:.2f} per agent, "
+                   f"{rho_s:.2f} per scenario ({cfg['agg']}) — a {strength} rank correlation.")
+    for s in cfg["strategies"]:
+        p = inv["picks"].get(s, {})
+        bits = []
+        if p.get("pool_minADE_ratio", {}).get("mean") is not None:
+            bits.append(f"pool error of its picks x{p['pool_minADE_ratio']['mean']:.2f} the pool mean")
+        if s != "error" and p.get("overlap_with_error_picks", {}).get("mean") is not None:
+            bits.append(f"{100 * p['overlap_with_error_picks']['mean']:.0f} % shared with the error picks "
+                        f"(random: {100 * inv['random_overlap_expectation']['mean']:.0f} %)")
+        if s != "random" and p.get("latent_nn_dist_vs_random", {}).get("mean") is not None:
+            bits.append(f"latent nearest-neighbour distance x{p['latent_nn_dist_vs_random']['mean']:.2f} of random's, "
+                        f"{100 * p['near_duplicate_share']['mean']:.0f} % near-duplicates (NN < half random's median)")
+        if bits:
+            out.append(f"{STRATEGY_NAMES[s]} picks: " + "; ".join(bits) + ".")
+    return out
+
+
+def _behaviour_findings(results: dict) -> list[str]:
+    bm = results.get("behaviour_mix")
+    if not bm:
+        return []
+    return [f"{STRATEGY_NAMES[s]}: non-lane-keeping agents x{d['non_lane_keeping_lift']:.2f} their pool "
+            f"share; rare scenes {100 * (d['rare_scenario_share'] or 0):.0f} % "
+            f"(pool {100 * (bm['pool_rare_scenario_share'] or 0):.0f} %)."
+            for s, d in bm["selections"].items() if d.get("non_lane_keeping_lift") is not None]
+
+
+def findings(results: dict) -> list[str]:
+    """Plain-language findings computed from the numbers (no hand-written claims)."""
+    return _vs_random(results) + _vs_full(results) + _investigation_findings(results) + _behaviour_findings(results)
+
+
+# ---------------------------------------------------------------------------------------------
+# plots
+# ---------------------------------------------------------------------------------------------
+def _plot_learning_curves(results: dict, path: Path) -> Path:
+    from curator.plots import _plt  # matplotlib is slow to import and only the report needs it
+
+    plt = _plt()
+    hist = results["_histories"]
+    order = [(results["rows"][lb]["model"], lb) for lb in results["row_order"]]
+    colours = plt.get_cmap("tab10")
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.6))
+    ax = axes[0]
+    for k, (name, label) in enumerate(order):
+        for j, (seed, h) in enumerate(sorted(hist.items())):
+            rows = h[name]
+            offset = 0 if name in ("base", "full-scratch") else len(h["base"])
+            ep = [offset + r["epoch"] + 1 for r in rows]
+            v = [r.get("val_minFDE", np.nan) for r in rows]
+            ax.plot(ep, v, color=colours(k % 10), alpha=0.8, lw=1.6 if j == 0 else 0.8, marker="o",
+                    ms=3 if j == 0 else 2, label=label if j == 0 else None)
+    ax.set_xlabel("epoch (continuations start after the Base)")
+    ax.set_ylabel("validation minFDE (m)")
+    ax.set_title("Learning curves (every seed; thick: first seed)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    cfg = results["config"]
+    for k, (name, label) in enumerate(order):
+        ms = results["rows"][label]["metrics"]["minADE"]
+        frac = cfg["seed_fraction"] if name == "base" else 1.0 if name.startswith("full") else \
+            cfg["seed_fraction"] + cfg["add_fraction"]
+        jitter = 0.004 * (k - len(order) / 2)
+        ax.errorbar([100 * (frac + jitter)], [ms["mean"]], yerr=[ms["std"]], fmt="o", capsize=4,
+                    color=colours(k % 10), label=label)
+    ax.set_xlabel("labelled share of the training pool (%)")
+    ax.set_ylabel("test minADE (m), mean ± std over seeds")
+    ax.set_title("Test error vs labelled data")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _plot_behaviour_mix(results: dict, path: Path) -> Path | None:
+    bm = results.get("behaviour_mix")
+    if not bm:
+        return None
+    from curator.plots import _plt  # matplotlib is slow to import and only the report needs it
+
+    plt = _plt()
+    names = sorted(bm["pool"], key=lambda b: -bm["pool"][b])
+    strats = list(bm["selections"])
+    fig, ax = plt.subplots(figsize=(12, 4.6))
+    w = 0.8 / max(len(strats), 1)
+    x = np.arange(len(names))
+    colours = plt.get_cmap("tab10")
+    for k, s in enumerate(strats):
+        lift = [bm["selections"][s]["lift"].get(b) or 0.0 for b in names]
+        ax.bar(x + (k - (len(strats) - 1) / 2) * w, lift, w, label=STRATEGY_NAMES[s], color=colours((k + 1) % 10))
+    ax.axhline(1.0, color="k", lw=1, ls="--")
+    ax.set_xticks(x)
+    ax.set_xticklabels([f"{b}\n(pool {100 * bm['pool'][b]:.1f}%)" for b in names], fontsize=8)
+    ax.set_ylabel("share in selection / share in pool")
+    ax.set_title("Behaviour mix of each selection against the unlabelled pool (scored agents, mean over seeds)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# report.md
+# ---------------------------------------------------------------------------------------------
+def _header_lines(results: dict, table: str) -> list[str]:
+    """Provenance, the setup, Table II, the paired differences and the findings."""
+    cfg, sp = results["config"], results["splits"]
+    return [
+        "# Importance-sampling experiment",
+        "",
+        f"Produced {results['date']} from commit `{results['git_commit']}`; seeds {results['seeds']}; "
+        f"training pool {sp['n_pool']} scenarios (seed split {sp['n_seed']}, "
+        f"{sp['n_add']} added per strategy = {100 * cfg['add_fraction']:g}% of the pool), validation {sp['n_val']}, "
+        f"test {results['test_agents']} agents ({', '.join(map(str, sp['test']))}).",
+        f"Model: {cfg['head']} HiVT {json.dumps(cfg['model'])}, {cfg['epochs']} epochs (continuations "
+        f"{cfg['finetune_epochs'] or cfg['epochs']}), patience {cfg['patience']}, batch {cfg['batch_size']}, "
+        f"lr {cfg['lr']:g}; features {json.dumps(cfg['features'])}; selection by per-scenario {cfg['agg']} U.",
+        "",
+        "## Table II (test set, mean ± std over seeds)",
+        "",
+        table,
+        results["table_note"],
+        "R-AUC: area under the Shifts rejection curve of the row's own U_agent (lower is better).",
+        "",
+        "## Paired difference against Random (mean over seeds [95 % t interval]; negative = better)",
+        "",
+        paired_markdown(results, "vs Random"),
+        "## Paired difference against the Base",
+        "",
+        paired_markdown(results, "vs Base"),
+        "## Findings",
+        "",
+        *[f"- {f}" for f in results["findings"]],
+        "",
+    ]
+
+
+def _behaviour_lines(results: dict) -> list[str]:
+    bm = results.get("behaviour_mix")
+    if not bm:
+        return []
+    names = sorted(bm["pool"], key=lambda b: -bm["pool"][b])
+    lines = ["## Behaviour mix of the selections (scored agents; lift = share in selection / share in pool)",
+             "", "| behaviour | pool share | " + " | ".join(STRATEGY_NAMES[s] for s in bm["selections"]) + " |",
+             "|" + "---|" * (len(bm["selections"]) + 2)]
+    for b in names:
+        cells = []
+        for s in bm["selections"]:
+            sh = bm["selections"][s]["share"][b]
+            lf = bm["selections"][s]["lift"][b]
+            cells.append(f"{100 * sh:.1f}% (x{lf:.2f})" if lf is not None else f"{100 * sh:.1f}%")
+        lines.append(f"| {b} | {100 * bm['pool'][b]:.1f}% | " + " | ".join(cells) + " |")
+    return lines + ["", "![behaviour mix](behaviour_mix.png)", ""]
+
+
+def _investigation_lines(results: dict) -> list[str]:
+    """The investigation table, the correlations, the learning curves and the list of files."""
+    inv = results["investigation"]
+    lines = ["## Investigation (pool scored by each seed's Base)", "",
+             "| strategy | pool error of picks / pool mean | shared with error picks | latent NN distance / random's "
+             "| near-duplicate share |", "|---|---|---|---|---|"]
+    for s in results["config"]["strategies"]:
+        p = inv["picks"][s]
+        lines.append(f"| {STRATEGY_NAMES[s]} | {_fmt(p['pool_minADE_ratio'], 2)} | "
+                     f"{_fmt(p['overlap_with_error_picks'], 2)} | {_fmt(p['latent_nn_dist_vs_random'], 2)} | "
+                     f"{_fmt(p['near_duplicate_share'], 2)} |")
+    return lines + [
+        "", f"Spearman(U_agent, minADE) over pool agents: {_fmt(inv['spearman_u_minADE_agent'], 2)}; per scenario: "
+            f"{_fmt(inv['spearman_u_minADE_scenario'], 2)}; Spearman(U_agent, minFDE) per agent: "
+            f"{_fmt(inv['spearman_u_minFDE_agent'], 2)}. Random overlap expectation with the error picks: "
+            f"{_fmt(inv['random_overlap_expectation'], 2)}.",
+        "", "![learning curves](learning_curves.png)", "",
+        "## Files", "",
+        "- `results.json`: every number above, per seed (metrics, scoring run, selection hashes, epochs run).",
+        "- `seed-<s>/selections/<strategy>.json`: the selection manifests (also in the catalogue).",
+        "- `seed-<s>/models/<row>/`: checkpoints and histories; `seed-<s>/eval/`: the evaluation suite's report.",
+        f"- catalogue `{results['catalogue']}`, score store `{results['scores']}`.", ""]
+
+
+def write_report(out: Path, results: dict) -> dict:
+    """results.json, table.md, report.md and the PNGs into ``out``."""
+    out = Path(out)
+    plots = [_plot_learning_curves(results, out / "learning_curves.png").name]
+    bp = _plot_behaviour_mix(results, out / "behaviour_mix.png")
+    if bp is not None:
+        plots.append(bp.name)
+    results.pop("_histories", None)
+    results["plots"] = plots
+    results["findings"] = findings(results)
+    atomic_write_json(out / "results.json", results)
+    table = table_markdown(results)
+    atomic_write_bytes(out / "table.md", table.encode())
+    lines = _header_lines(results, table) + _behaviour_lines(results) + _investigation_lines(results)
+    atomic_write_bytes(out / "report.md", "\n".join(lines).encode())
+    return results
+
+
+__all__ = ["findings", "paired_markdown", "table_markdown", "write_report"]

@@ -1,0 +1,361 @@
+"""The resumable runner: splits, then for every seed the seed split, the Base, the pool (shards in the
+catalogue), its scores, the selections, the trainings and the evaluation; then the report.
+
+Every finished step is recorded in ``out/state.json`` (a :class:`curator.steps.StepLog`), keyed
+``splits``, ``seed<s>/split``, ``seed<s>/train/base``, ``seed<s>/pool``, ``seed<s>/score``,
+``seed<s>/select/<strategy>``, ``seed<s>/train/<row>``, ``seed<s>/eval`` and ``report``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from curator.evaluate import evaluate
+from curator.experiment.config import METRICS, ExperimentConfig
+from curator.experiment.investigation import investigate
+from curator.experiment.progress import Progress
+from curator.experiment.report import write_report
+from curator.experiment.results import build_results, json_safe
+from curator.experiment.splits import plan_splits, seed_split, write_subset_corpus
+from curator.experiment.training import (TrainingPool, history_len, run_training, task_epochs, training_result,
+                                         training_task)
+from curator.score import Cancelled, register_model, score
+from curator.select import Manifest, select
+from curator.steps import StepLog
+from curator.train import load_scene_features
+from storage.catalogue import Catalogue
+from storage.errors import DataError, EmptyInputError
+from storage.scores import ScoreStore
+from storage.shards import atomic_write_json
+
+STATE_NAME = "state.json"
+STATE_VERSION = 1
+
+
+def open_state(out: Path, cfg: ExperimentConfig) -> StepLog:
+    """The step log of the experiment in ``out``; refuses one of another version or configuration."""
+    path = out / STATE_NAME
+    fp = cfg.fingerprint()
+    log = StepLog.in_file(path, {"version": STATE_VERSION, "config": fp}, label="experiment state")
+    d = log.record
+    if d.get("version") != STATE_VERSION:
+        raise DataError(path, f"experiment state version {d.get('version')} != {STATE_VERSION}")
+    if d.get("config") != fp:
+        old = d.get("config") or {}
+        diff = sorted(k for k in set(old) | set(fp) if old.get(k) != fp.get(k))
+        raise DataError(path, f"{out} holds an experiment with a different configuration "
+                              f"({', '.join(diff)} differ); use another --out or remove it", "config")
+    return log
+
+
+def _total_units(cfg: ExperimentConfig) -> float:
+    """Work units of a whole run (an epoch is one; the other steps are weighted by rough cost)."""
+    n_strat = len(cfg.strategies)
+    per_seed = cfg.epochs + 1 + 2 + 0.2 * n_strat + cfg.ft_epochs * n_strat + len(cfg.full) * cfg.epochs + 2
+    return 2 + cfg.seeds * per_seed + 1
+
+
+def _supervised(items) -> int:
+    """Scored agents with a fully valid future (what the Base can learn from)."""
+    return int(sum(int((it.scored & it.y_valid.all(-1)).sum()) for it in items))
+
+
+@dataclass
+class _Seed:
+    """One seed's share of the run: its directory and its labelled / unlabelled scenarios."""
+
+    seed: int
+    dir: Path
+    seed_ids: list[str]
+    unlabelled: list[str]
+
+    def step(self, name: str) -> str:
+        return f"seed{self.seed}/{name}"
+
+
+class _Runner:
+    def __init__(self, cfg: ExperimentConfig, out: Path, catalogue_url: str | None, scores_root: Path | None,
+                 on_progress, should_cancel, data_roots: list[str | Path] | None = None):
+        self.cfg, self.out, self.data_roots = cfg, out, data_roots
+        self.catalogue_url = catalogue_url or f"sqlite:///{(out / 'catalogue.db').resolve()}"
+        self.scores_root = Path(scores_root) if scores_root is not None else out / "scores"
+        self.state = open_state(out, cfg)
+        self.progress = Progress(_total_units(cfg), on_progress, should_cancel)
+        self._features: dict[str, Any] | None = None
+        self._cat: Catalogue | None = None
+        self._pool = TrainingPool(cfg.workers, cfg.threads)
+
+    # -- plumbing ---------------------------------------------------------------------------------
+    def catalogue(self) -> Catalogue:
+        if self._cat is None:
+            # the experiment registers shards it wrote itself under `out`: allow that next to the
+            # configured data roots (a server restricts registration to those)
+            roots = self.data_roots
+            self._cat = Catalogue(self.catalogue_url, data_roots=None if roots is None else [*roots, self.out])
+        return self._cat
+
+    def close(self) -> None:
+        self._pool.close()
+        if self._cat is not None:
+            self._cat.close()
+            self._cat = None
+
+    def features(self, sp: dict) -> dict:
+        """Features of the training pool (by id) and the validation set: built once, shared by every seed."""
+        if self._features is None:
+            fcfg = self.cfg.feature_config()
+            pool_items = load_scene_features([Path(p) for p in self.cfg.data], fcfg, set(sp["pool"]))
+            val_items = load_scene_features([Path(p) for p in sp["val_paths"]], fcfg, set(sp["val"]))
+            val_items = sorted(val_items, key=lambda it: it.scenario_id)
+            if not val_items:
+                raise EmptyInputError(sp["val_paths"][0], "the validation set holds no scenarios")
+            self._features = {"pool": {it.scenario_id: it for it in pool_items}, "val": val_items}
+        return self._features
+
+    # -- step: splits -------------------------------------------------------------------------------
+    def splits(self) -> dict:
+        cfg = self.cfg
+        f = self.out / "splits.json"
+        if self.state.done("splits") and f.exists():
+            return json.loads(f.read_text())
+        sp = plan_splits(cfg)
+        test_path = None
+        if cfg.test_data is None:
+            test_path = str(self.out / "test")
+            write_subset_corpus(cfg.data, set(sp["test"]), self.out / "test", "experiment-test", cfg.shard_size)
+        d = {"pool": sp["pool"], "val": sp["val"], "test": sp["test"], "test_paths": cfg.test_data or [test_path],
+             "val_paths": cfg.val_data or cfg.data, "n_pool": sp["n_pool"], "n_seed": sp["n_seed"],
+             "n_add": sp["n_add"]}
+        atomic_write_json(f, d)
+        self.state.finish("splits", {"n_pool": d["n_pool"], "n_seed": d["n_seed"], "n_add": d["n_add"],
+                                     "n_val": len(d["val"]), "n_test": len(d["test"]) if d["test"] else None})
+        return d
+
+    # -- trainings ------------------------------------------------------------------------------------
+    def _task(self, s: _Seed, name: str, train_ids: list[str], init: Path | None, parent: str | None) -> dict:
+        return training_task(self.cfg, s.dir / "models" / name, s.seed, name, train_ids, init, parent)
+
+    def _finish_training(self, step: str, task: dict) -> dict:
+        return self.state.finish(step, training_result(task))
+
+    def train_inprocess(self, step: str, task: dict, sp: dict) -> dict:
+        feats = self.features(sp)
+        train_items = [feats["pool"][i] for i in task["train_ids"]]
+        epochs = task_epochs(self.cfg, task)
+        done_before = history_len(Path(task["out"]))
+        progress = self.progress
+
+        def on_epoch(row: dict) -> None:
+            progress.advance(1, f"seed {task['seed']}: {task['name']} epoch {row['epoch'] + 1}/{epochs} "
+                                f"(val minFDE {row.get('val_minFDE', float('nan')):.3f})")
+            progress.check_cancel(f"after epoch {row['epoch'] + 1} of {task['name']} (seed {task['seed']})")
+
+        progress.advance(min(done_before, epochs), f"seed {task['seed']}: {task['name']} resumed")
+        res = run_training(task, train_items, feats["val"], on_epoch)
+        progress.advance(max(epochs - len(res.history), 0), f"seed {task['seed']}: {task['name']} stopped early")
+        return self._finish_training(step, task)
+
+    def train_parallel(self, jobs: list[tuple[str, dict]], sp: dict) -> None:
+        """Run independent trainings in the worker pool."""
+        paths = list(dict.fromkeys(list(self.cfg.data) + list(sp["val_paths"])))
+        features_from = {"paths": paths, "pool_ids": sp["pool"], "val_ids": sp["val"]}
+        self._pool.run(jobs, features_from, self.cfg, self.progress, self._finish_training)
+
+    # -- the steps of one seed ------------------------------------------------------------------------
+    def _write_seed_split(self, s: _Seed) -> None:
+        if not self.state.done(s.step("split")):
+            s.dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(s.dir / "split.json", {"seed": s.seed, "seed_split": s.seed_ids,
+                                                     "unlabelled": s.unlabelled})
+            self.state.finish(s.step("split"), {"seed_split": len(s.seed_ids), "unlabelled": len(s.unlabelled)})
+
+    def _train_base(self, s: _Seed, sp: dict) -> Path:
+        step = s.step("train/base")
+        if not self.state.done(step):
+            feats = self.features(sp)
+            if _supervised([feats["pool"][i] for i in s.seed_ids]) == 0:
+                raise DataError(self.cfg.data[0], f"the seed split of seed {s.seed} ({len(s.seed_ids)} scenarios) "
+                                                  f"has no scored agent with a full future: nothing to train the "
+                                                  f"Base on", "seed_split")
+            self.train_inprocess(step, self._task(s, "base", s.seed_ids, None, None), sp)
+        else:
+            self.progress.advance(self.cfg.epochs, f"seed {s.seed}: base (done)")
+        self.progress.check_cancel(f"after the Base of seed {s.seed}")
+        return Path(self.state.result(step)["model"])
+
+    def _register_pool(self, s: _Seed) -> list[int]:
+        """The unlabelled pool as shards under the seed's directory, registered in the catalogue."""
+        step = s.step("pool")
+        if not self.state.done(step):
+            info = write_subset_corpus(self.cfg.data, set(s.unlabelled), s.dir / "pool", "experiment-pool",
+                                       self.cfg.shard_size)
+            recs = self.catalogue().register_corpus(s.dir / "pool", data_roots=None)
+            info["shard_ids"] = [r.id for r in recs]
+            self.state.finish(step, info)
+        shard_ids = self.state.result(step)["shard_ids"]
+        self.progress.advance(1, f"seed {s.seed}: pool registered ({len(shard_ids)} shards)")
+        self.progress.check_cancel(f"after writing the pool of seed {s.seed}")
+        return shard_ids
+
+    def _score_pool(self, s: _Seed, base_model: Path, shard_ids: list[int]) -> int:
+        """The Base scores the pool; the scoring run is created once (kept as the step's partial value)."""
+        step = s.step("score")
+        if not self.state.done(step):
+            cat = self.catalogue()
+            run_id = self.state.partial(step)
+            if run_id is None:
+                model_id = register_model(cat, base_model, stage="candidate").id
+                run_id = self.state.keep_partial(step, cat.create_scoring_run(model_id, shard_ids).id)
+            run = score(cat, run_id=run_id, scores_root=self.scores_root, batch_size=self.cfg.score_batch_size,
+                        progress=self.cfg.progress, should_cancel=self.progress.should_cancel)
+            Cancelled.if_still_running(
+                run, f"experiment cancelled while scoring the pool of seed {s.seed} (run {run.id})")
+            if run.status != "succeeded":
+                raise DataError(s.dir / "pool", f"scoring run {run.id} {run.status}: {run.error}")
+            self.state.finish(step, {"run_id": run.id, "rows": run.rows, "model_id": run.model_id})
+        run_id = self.state.result(step)["run_id"]
+        self.progress.advance(2, f"seed {s.seed}: pool scored (run {run_id})")
+        self.progress.check_cancel(f"after scoring seed {s.seed}")
+        return run_id
+
+    def _select(self, s: _Seed, sp: dict, run_id: int) -> dict[str, Manifest]:
+        """Every strategy picks ``n_add`` scenarios of the scored pool (manifest in the catalogue and as JSON)."""
+        manifests: dict[str, Manifest] = {}
+        for strat in self.cfg.strategies:
+            step = s.step(f"select/{strat}")
+            mpath = s.dir / "selections" / f"{strat}.json"
+            if self.state.done(step) and mpath.exists():
+                manifests[strat] = Manifest.read_json(mpath)
+                continue
+            man = self._select_one(s, sp, run_id, strat, mpath)
+            man.write_json(mpath)
+            man.write_parquet_ids(mpath.with_suffix(".parquet"))
+            manifests[strat] = man
+            self.state.finish(step, {"manifest": str(mpath), "content_sha256": man.content_sha256,
+                                     "selection_id": man.selection_id, "selected": len(man.scenario_ids)})
+            self.progress.advance(0.2, f"seed {s.seed}: selected {len(man.scenario_ids)} by {strat}")
+        self.progress.check_cancel(f"after selecting for seed {s.seed}")
+        return manifests
+
+    def _select_one(self, s: _Seed, sp: dict, run_id: int, strat: str, mpath: Path) -> Manifest:
+        with ScoreStore(self.scores_root) as store:
+            try:
+                return select(store, self.catalogue(), run_id, strat, str(sp["n_add"]), seed=s.seed,
+                              agg=self.cfg.agg, manifest_uri=str(mpath.resolve()))
+            except DataError as e:
+                raise type(e)(e.path, f"selecting {sp['n_add']} scenarios ({strat}, seed {s.seed}) from the "
+                                      f"scored pool: {e.problem}", e.field) from None
+
+    def _train_rows(self, s: _Seed, sp: dict, base_model: Path, manifests: dict[str, Manifest]) -> None:
+        """The Base continued on seed split + each selection; Full on the whole training pool."""
+        cfg = self.cfg
+        jobs: list[tuple[str, dict]] = []
+        for strat in cfg.strategies:
+            man = manifests[strat]
+            jobs.append((s.step(f"train/{strat}"), self._task(s, strat, s.seed_ids + man.scenario_ids, base_model,
+                                                              f"selection {man.content_sha256[:12]}")))
+        for mode in cfg.full:
+            jobs.append((s.step(f"train/full-{mode}"),
+                         self._task(s, f"full-{mode}", s.seed_ids + s.unlabelled,
+                                    base_model if mode == "base" else None, None)))
+        todo = []
+        for step, task in jobs:
+            if self.state.done(step):
+                self.progress.advance(task_epochs(cfg, task), f"{step} (done)")
+            else:
+                todo.append((step, task))
+        if cfg.workers > 1 and len(todo) > 1:
+            self.train_parallel(todo, sp)
+        else:
+            for step, task in todo:
+                self.train_inprocess(step, task, sp)
+                self.progress.check_cancel(f"after {step}")
+
+    def _evaluate(self, s: _Seed, sp: dict, names: list[str]) -> dict:
+        """Every model of the seed on the held-out test set; the metrics by model name."""
+        cfg = self.cfg
+        step = s.step("eval")
+        if not self.state.done(step):
+            models = [Path(self.state.result(s.step(f"train/{n}"))["model"]) for n in names]
+            test = sp["test_paths"]
+            if len(test) != 1:
+                raise DataError(test[0], "evaluation needs a single test corpus directory", "test_data")
+            rep = evaluate(Path(test[0]), models, None, None, s.dir / "eval", batch_size=cfg.eval_batch_size,
+                           threads=cfg.threads, plots=cfg.eval_plots and s.seed == cfg.first_seed, seed=s.seed)
+            metrics = {n: {k: row.get(k) for k in METRICS + ("agents",)} for n, row in zip(names, rep["rows"])}
+            self.state.finish(step, {"metrics": json_safe(metrics), "agents": rep["num_agents"],
+                                     "scenarios": rep["num_scenarios"]})
+        self.progress.advance(2, f"seed {s.seed}: evaluated")
+        return self.state.result(step)["metrics"]
+
+    def run_seed(self, sp: dict, seed: int) -> dict:
+        s = _Seed(seed, self.out / f"seed-{seed}", *seed_split(sp, seed))
+        self._write_seed_split(s)
+        base_model = self._train_base(s, sp)
+        shard_ids = self._register_pool(s)
+        run_id = self._score_pool(s, base_model, shard_ids)
+        manifests = self._select(s, sp, run_id)
+        self._train_rows(s, sp, base_model, manifests)
+        names = ["base"] + list(self.cfg.strategies) + [f"full-{m}" for m in self.cfg.full]
+        metrics = self._evaluate(s, sp, names)
+        return {"seed": seed, "metrics": metrics, "run_id": run_id, "manifests": dict(manifests),
+                "seed_ids": s.seed_ids, "unlabelled": s.unlabelled,
+                "histories": {n: json.loads((s.dir / "models" / n / "history.json").read_text())["history"]
+                              for n in names}}
+
+    # -- the whole thing --------------------------------------------------------------------------------
+    def _report(self, sp: dict, per_seed: list[dict]) -> dict:
+        cfg = self.cfg
+        inv = [investigate(cfg, self.scores_root, sp, r) for r in per_seed]
+        test_agents = self.state.result(f"seed{per_seed[0]['seed']}/eval")["agents"]
+        results = build_results(cfg, sp, per_seed, inv, test_agents, catalogue=self.catalogue_url,
+                                scores_root=self.scores_root, elapsed_s=self.progress.elapsed_s)
+        write_report(self.out, results)
+        self.state.finish("report", {"results": str(self.out / "results.json")})
+        self.progress.advance(1, "report written")
+        return results
+
+    def run(self) -> dict:
+        prev = torch.get_num_threads()
+        torch.set_num_threads(self.cfg.threads)
+        try:
+            self.progress.check_cancel("before it started")
+            sp = self.splits()
+            self.progress.advance(2, f"splits: pool {sp['n_pool']}, seed split {sp['n_seed']}, add {sp['n_add']}, "
+                                     f"val {len(sp['val'])}")
+            per_seed = []
+            for seed in self.cfg.seed_values:
+                self.progress.check_cancel(f"before seed {seed}")
+                per_seed.append(self.run_seed(sp, seed))
+            self.progress.check_cancel("before the report")
+            return self._report(sp, per_seed)
+        finally:
+            torch.set_num_threads(prev)
+            self.close()
+
+
+def run_importance_sampling(cfg: ExperimentConfig, out: Path, catalogue_url: str | None = None,
+                            scores_root: Path | None = None, data_roots: list[str | Path] | None = None,
+                            on_progress: Callable[[float, str], None] | None = None,
+                            should_cancel: Callable[[], bool] | None = None) -> dict:
+    """Run (or resume) the experiment into ``out``; returns the results.json content.
+
+    The catalogue defaults to ``sqlite:///<out>/catalogue.db`` and the score store to
+    ``<out>/scores``; ``data_roots`` (the configured ones) may register shards, besides ``out``.
+    ``on_progress(fraction, message)`` is called after every step and epoch;
+    ``should_cancel()`` is polled between them and raises :class:`curator.score.Cancelled`
+    (finished steps stay recorded: running again with the same ``out`` resumes).
+    """
+    if isinstance(cfg, dict):
+        cfg = ExperimentConfig.from_dict(cfg)
+    cfg.validate()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "config.json", cfg.to_dict())
+    return _Runner(cfg, out, catalogue_url, scores_root, on_progress, should_cancel, data_roots).run()

@@ -1,0 +1,180 @@
+"""The experiment's trainings: one task dict per model (JSON-able, so it can go to a worker process),
+run in this process or in a pool of spawned worker processes.
+
+A task: ``{"config", "seed", "name", "out", "train_ids", "init", "parent"}``; ``init`` is the Base
+checkpoint a continuation starts from (None: from scratch). Every training resumes from the
+``last.pt`` in its ``out`` (``resume=True``), so an interrupted experiment loses at most an epoch.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from curator.experiment.config import ExperimentConfig
+from curator.experiment.progress import Progress
+from curator.steps import utc_now
+from curator.train import TrainConfig, load_scene_features, train
+from storage.errors import DataError
+from storage.shards import atomic_write_bytes, atomic_write_json
+
+
+def training_task(cfg: ExperimentConfig, out: Path, seed: int, name: str, train_ids: list[str],
+                  init: Path | None, parent: str | None) -> dict:
+    return {"config": cfg.to_dict(), "seed": seed, "name": name, "out": str(out), "train_ids": sorted(train_ids),
+            "init": str(init) if init else None, "parent": parent}
+
+
+def task_epochs(cfg: ExperimentConfig, task: dict) -> int:
+    """The epoch budget of ``task``: continuations get ``finetune_epochs``."""
+    return cfg.ft_epochs if task["init"] else cfg.epochs
+
+
+def _train_config(cfg: ExperimentConfig, seed: int, finetune: bool) -> TrainConfig:
+    return TrainConfig(epochs=cfg.ft_epochs if finetune else cfg.epochs, batch_size=cfg.batch_size,
+                       lr=(cfg.finetune_lr or cfg.lr) if finetune else cfg.lr, patience=cfg.patience, seed=seed,
+                       threads=cfg.threads, eval_batch_size=cfg.eval_batch_size)
+
+
+def run_training(task: dict, train_items, val_items, on_epoch: Callable[[dict], None] | None = None):
+    cfg = ExperimentConfig.from_dict(task["config"])
+    return train([Path(p) for p in cfg.data], Path(task["out"]), head=cfg.head,
+                 config=_train_config(cfg, task["seed"], task["init"] is not None),
+                 model_overrides=cfg.model or None, feature_config=cfg.feature_config(),
+                 init=Path(task["init"]) if task["init"] else None, resume=True, progress=cfg.progress,
+                 on_epoch=on_epoch, train_items=train_items, val_items=val_items, parent=task.get("parent"))
+
+
+def training_result(task: dict) -> dict:
+    """What the experiment's state records of a finished training."""
+    run = Path(task["out"])
+    hist = json.loads((run / "history.json").read_text())
+    return {"model": str(run / "model.pt"), "epochs_run": len(hist["history"]), "best": hist["best"],
+            "num_train": len(task["train_ids"])}
+
+
+def history_len(run_dir: Path) -> int:
+    """Epochs a training in ``run_dir`` has finished so far (0 before its first)."""
+    try:
+        return len(json.loads((run_dir / "history.json").read_text())["history"])
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# worker processes
+# ---------------------------------------------------------------------------------------------
+_WORKER_FEATURES: dict = {}  # per worker process: the features of the last training pool it loaded
+
+
+def _worker_init(threads: int) -> None:  # pragma: no cover - runs in a child process
+    torch.set_num_threads(threads)
+    parent = os.getppid()
+
+    def watchdog() -> None:  # the experiment process was killed: do not train on as an orphan
+        while True:
+            time.sleep(2.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watchdog, daemon=True, name="orphan-watchdog").start()
+
+
+def _worker_features(cfg: ExperimentConfig, features_from: dict) -> dict:  # pragma: no cover - child process
+    """The features of the training pool and validation set by scenario id, built once per process."""
+    key = json.dumps([features_from, cfg.features], sort_keys=True)
+    if key not in _WORKER_FEATURES:
+        _WORKER_FEATURES.clear()
+        want = set(features_from["pool_ids"]) | set(features_from["val_ids"])
+        items = load_scene_features([Path(p) for p in features_from["paths"]], cfg.feature_config(), want)
+        _WORKER_FEATURES[key] = {it.scenario_id: it for it in items}
+    return _WORKER_FEATURES[key]
+
+
+def _worker_main(task: dict, features_from: dict) -> str:  # pragma: no cover - runs in a child process
+    """Pool worker: train, leave ``done.json`` (or ``error.txt``) in the run directory."""
+    out = Path(task["out"])
+    try:
+        by_id = _worker_features(ExperimentConfig.from_dict(task["config"]), features_from)
+        train_items = [by_id[i] for i in sorted(task["train_ids"])]
+        val_items = [by_id[i] for i in sorted(features_from["val_ids"])]
+        run_training(task, train_items, val_items)
+        atomic_write_json(out / "done.json", {"finished_at": utc_now()})
+        return task["name"]
+    except BaseException as e:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out / "error.txt", (f"{type(e).__name__}: {e}\n" + traceback.format_exc()).encode())
+        raise RuntimeError(f"{type(e).__name__}: {e}") from None
+
+
+class TrainingPool:
+    """A persistent pool of ``workers`` spawned processes (``threads`` torch threads each; features
+    cached per process), for the independent trainings after the Base."""
+
+    def __init__(self, workers: int, threads: int):
+        self.workers, self.threads = workers, threads
+        self._pool = None
+
+    def run(self, jobs: list[tuple[str, dict]], features_from: dict, cfg: ExperimentConfig, progress: Progress,
+            finished: Callable[[str, dict], None]) -> None:
+        """Train every ``(step, task)`` of ``jobs``; progress is polled from their history files and
+        ``finished(step, task)`` is called as each ends. Cancelled or failed: the others are stopped
+        (their ``last.pt`` lets them resume)."""
+        running = [(self._submit(task, features_from), step, task) for step, task in jobs]
+        seen: dict[str, int] = {}
+        try:
+            while running:
+                time.sleep(0.5)
+                for item in list(running):
+                    res, step, task = item
+                    self._report_epochs(step, task, seen, progress)
+                    if not res.ready():
+                        continue
+                    running.remove(item)
+                    try:
+                        res.get()
+                    except Exception as e:
+                        raise DataError(task["out"], f"training {task['name']} (seed {task['seed']}) failed: {e}") \
+                            from None
+                    progress.advance(max(task_epochs(cfg, task) - seen.get(step, 0), 0),
+                                     f"seed {task['seed']}: {task['name']} done")
+                    finished(step, task)
+                if running:
+                    progress.check_cancel("while training")
+        except BaseException:
+            self.close(terminate=True)
+            raise
+
+    def _submit(self, task: dict, features_from: dict):
+        if self._pool is None:
+            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_worker_init,
+                                                      initargs=(self.threads,))
+        out = Path(task["out"])
+        out.mkdir(parents=True, exist_ok=True)
+        for f in ("done.json", "error.txt"):
+            (out / f).unlink(missing_ok=True)
+        return self._pool.apply_async(_worker_main, (task, features_from))
+
+    @staticmethod
+    def _report_epochs(step: str, task: dict, seen: dict[str, int], progress: Progress) -> None:
+        n = history_len(Path(task["out"]))
+        if n > seen.get(step, 0):
+            progress.advance(n - seen.get(step, 0), f"seed {task['seed']}: {task['name']} epoch {n}")
+            seen[step] = n
+
+    def close(self, terminate: bool = False) -> None:
+        if self._pool is not None:
+            if terminate:
+                self._pool.terminate()
+            else:
+                self._pool.close()
+            self._pool.join()
+            self._pool = None
