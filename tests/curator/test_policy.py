@@ -9,7 +9,7 @@ from datetime import datetime, timedelta
 
 import pytest
 
-from curator.policy import PolicySpec
+from curator.policy import PolicySpec, round_state
 from curator.score import register_model
 from curator.train import TrainConfig, train
 from jobs.queue import JobQueue
@@ -44,6 +44,20 @@ def test_spec_validation_names_the_field():
     with pytest.raises(ValueRangeError, match="retrain.epochs"):
         PolicySpec.parse({"source": "/x", "gate": {"validation": "/v"}, "schedule": {"interval_s": 5},
                           "retrain": {"epochs": 0}})
+
+
+def test_a_flat_round_checkpoint_of_an_older_version_resumes_at_its_step():
+    # before the step log, a round's checkpoint was flat: the results of every finished step and
+    # `step`, the last one finished (the run id was saved before scoring finished)
+    registered = {"shard_ids": [4, 5], "prod_id": 2, "step": "registered", "run_id": 9}
+    assert round_state(registered) == {"steps": {"register": {"shard_ids": [4, 5], "prod_id": 2}},
+                                       "partial": {"score": 9}}
+    trained = {**registered, "step": "trained", "selection_id": 3, "model_id": 6, "train_scenarios": 40}
+    assert round_state(trained) == {"steps": {"register": {"shard_ids": [4, 5], "prod_id": 2},
+                                              "score": {"run_id": 9}, "select": {"selection_id": 3},
+                                              "retrain": {"model_id": 6, "train_scenarios": 40}}}
+    new = round_state(trained)
+    assert round_state(new) == new and round_state(None) == {} and round_state({}) == {}
 
 
 @pytest.mark.slow
