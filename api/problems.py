@@ -1,14 +1,8 @@
 """``application/problem+json`` (RFC 9457) for every error the API returns.
 
 A problem body is ``{"type", "title", "status", "detail", "instance"}`` plus, where known, ``field``
-(the offending input) and ``errors`` (request validation). Domain errors map by class:
-
-===================================  ======
-:class:`storage.errors.NotFoundError`  404
-``ValueRangeError`` / ``SchemaError``  422
-``ConflictError`` / ``StateError``     409
-any other ``DataError``                422
-===================================  ======
+(the offending input) and ``errors`` (request validation). The error tree of :mod:`storage.errors`
+maps by class (the most specific class wins), here and nowhere else: see :data:`HTTP_STATUS`.
 
 Unexpected exceptions become a 500 whose body names only a request id (the traceback goes to the
 server log, never to the client).
@@ -25,8 +19,15 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from storage.catalogue import ConflictError, StateError
-from storage.errors import DataError, NotFoundError, SchemaError, ValueRangeError
+from storage.errors import (
+    Cancelled,
+    ConflictError,
+    CuratorError,
+    InputError,
+    InvalidStateError,
+    LeaseLost,
+    NotFoundError,
+)
 
 log = logging.getLogger("curator.api")
 
@@ -76,17 +77,22 @@ def problem_response(status: int, detail: str | None = None, title: str | None =
                         media_type=PROBLEM_JSON, headers=headers)
 
 
-def status_of(err: DataError) -> int:
-    if isinstance(err, NotFoundError):
-        return 404
-    if isinstance(err, (ConflictError, StateError)):
-        return 409
-    if isinstance(err, (ValueRangeError, SchemaError)):
-        return 422
-    return 422
+HTTP_STATUS: dict[type[CuratorError], int] = {
+    InputError: 422,  # SchemaError, ValueRangeError, CorruptFileError, EmptyInputError, DataError ...
+    NotFoundError: 404,
+    ConflictError: 409,  # IdempotencyConflict too
+    InvalidStateError: 409,
+    LeaseLost: 409,  # another worker holds the job
+    Cancelled: 409,
+}
 
 
-def _slug_of(err: DataError) -> str:
+def status_of(err: CuratorError) -> int:
+    """The HTTP status of ``err``: that of its most specific class in :data:`HTTP_STATUS` (else 500)."""
+    return next((HTTP_STATUS[c] for c in type(err).__mro__ if c in HTTP_STATUS), 500)
+
+
+def _slug_of(err: CuratorError) -> str:
     return {404: "not-found", 409: "conflict"}.get(status_of(err), "invalid-request")
 
 
@@ -123,10 +129,12 @@ def install(app: FastAPI) -> None:
         return problem_response(422, detail, "Request validation failed", "validation-error", request.url.path,
                                 errors=errors)
 
-    @app.exception_handler(DataError)
-    async def _data(request: Request, exc: DataError):
+    async def _curator_error(request: Request, exc: CuratorError):
         return problem_response(status_of(exc), str(exc), slug=_slug_of(exc), instance=request.url.path,
-                                field=exc.field)
+                                field=getattr(exc, "field", None))
+
+    for cls in HTTP_STATUS:
+        app.add_exception_handler(cls, _curator_error)
 
     @app.exception_handler(Exception)
     async def _crash(request: Request, exc: Exception):
