@@ -23,6 +23,8 @@ Life of a job::
   handler's record of finished work (scoring run id, training run dir) — so the next attempt resumes.
 * **Cancel**: a queued job is cancelled at once; a running one gets ``cancel_requested`` and its
   handler stops at the next batch/epoch boundary.
+* **Payloads**: ``submit`` checks each payload against its kind's model (:mod:`jobs.payloads`) and
+  stores the JSON the submitter gave (a bad one: ValueRangeError naming the field).
 * **Idempotency**: ``submit(idempotency_key=...)`` returns the existing job for a repeated key with the
   same payload and raises :class:`IdempotencyConflict` for the same key with a different payload.
 * Every write names the worker that holds the lease; a worker that lost its lease (it was presumed
@@ -33,30 +35,31 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from datetime import datetime, timedelta, timezone
 from typing import Any
 
 import sqlalchemy as sa
+from pydantic import BaseModel
 from sqlalchemy import exc
 
-from storage.catalogue import JOB_STATUSES, Catalogue, ConflictError, JobORM, StateError, _iso
-from storage.errors import NotFoundError, ValueRangeError
+from jobs.payloads import PAYLOADS, payload_json
+from storage.catalogue import JOB_STATUSES, Catalogue, JobORM, _iso
+from storage.errors import ConflictError, InvalidStateError, LeaseLost, NotFoundError, ValueRangeError
 
-JOB_KINDS = ("train", "score", "retrain", "evaluate", "importance-sampling", "curation-round")
+JOB_KINDS = tuple(PAYLOADS)  # train, score, retrain, evaluate, importance-sampling, curation-round
 FINISHED = ("succeeded", "failed", "cancelled")
-DEFAULT_LEASE_S = float(os.environ.get("CURATOR_JOB_LEASE_S", "30"))
+DEFAULT_LEASE_S = 30.0  # the CLI and the API pass Settings.job_lease_s ($CURATOR_JOB_LEASE_S)
 LOG_TAIL_CHARS = 8000  # the log kept in the row: enough for the last ~100 lines
+
+
+__all__ = ["JOB_KINDS", "FINISHED", "DEFAULT_LEASE_S", "IdempotencyConflict", "LeaseLost", "JobRecord", "JobQueue",
+           "payload_hash", "job_payload_jsonable"]
 
 
 class IdempotencyConflict(ConflictError):
     """The idempotency key was used before with a different request."""
-
-
-class LeaseLost(StateError):
-    """This worker no longer holds the job (it was re-queued or finished elsewhere)."""
 
 
 def _now() -> datetime:
@@ -114,13 +117,17 @@ class JobQueue:
         self.lease_s = float(lease_s)
 
     # -- submit / read ---------------------------------------------------------------------------
-    def submit(self, kind: str, payload: dict, idempotency_key: str | None = None,
+    def submit(self, kind: str, payload: dict | BaseModel, idempotency_key: str | None = None,
                max_attempts: int = 3) -> tuple[JobRecord, bool]:
-        """Queue a job; returns (job, created). A repeated idempotency key returns the first job."""
+        """Queue a job; returns (job, created). A repeated idempotency key returns the first job.
+
+        ``payload`` is the kind's payload model or its JSON; a payload that does not fit the model raises
+        ValueRangeError naming the field."""
         if kind not in JOB_KINDS:
-            raise ValueRangeError("kind", f"unknown job kind {kind!r} (one of {', '.join(JOB_KINDS)})", "kind")
+            raise ValueRangeError(None, f"unknown job kind {kind!r} (one of {', '.join(JOB_KINDS)})", "kind")
         if not 1 <= int(max_attempts) <= 100:
-            raise ValueRangeError("max_attempts", "max_attempts must be in 1..100", "max_attempts")
+            raise ValueRangeError(None, "max_attempts must be in 1..100", "max_attempts")
+        payload = job_payload_jsonable(payload_json(kind, payload))
         digest = payload_hash(kind, payload)
 
         def existing(s) -> JobRecord | None:
@@ -171,12 +178,11 @@ class JobQueue:
              before_id: int | None = None) -> list[JobRecord]:
         """Newest first; ``before_id`` is the keyset cursor (the last id of the previous page)."""
         if status is not None and status not in JOB_STATUSES:
-            raise ValueRangeError("status", f"unknown status {status!r} (one of {', '.join(JOB_STATUSES)})",
-                                  "status")
+            raise ValueRangeError(None, f"unknown status {status!r} (one of {', '.join(JOB_STATUSES)})", "status")
         if kind is not None and kind not in JOB_KINDS:
-            raise ValueRangeError("kind", f"unknown job kind {kind!r}", "kind")
+            raise ValueRangeError(None, f"unknown job kind {kind!r}", "kind")
         if not 1 <= int(limit) <= 1000:
-            raise ValueRangeError("limit", "limit must be in 1..1000", "limit")
+            raise ValueRangeError(None, "limit must be in 1..1000", "limit")
 
         def fn(s) -> list[JobRecord]:
             q = sa.select(JobORM).order_by(JobORM.id.desc()).limit(int(limit))
@@ -202,13 +208,13 @@ class JobQueue:
 
     # -- cancel ----------------------------------------------------------------------------------
     def cancel(self, job_id: int) -> JobRecord:
-        """Cancel a queued job now, or ask a running one to stop at its next batch. Finished: StateError."""
+        """Cancel a queued job now, or ask a running one to stop at its next batch. Finished: InvalidStateError."""
         def fn(s) -> JobRecord:
             row = s.get(JobORM, job_id, with_for_update=True)
             if row is None:
                 raise NotFoundError(f"job {job_id}", "no such job", "job_id")
             if row.status in FINISHED:
-                raise StateError(f"job {job_id}", f"job already {row.status}", "status")
+                raise InvalidStateError(f"job {job_id}", f"job already {row.status}", "status")
             row.cancel_requested = True
             if row.status == "queued":
                 row.status, row.finished_at, row.message = "cancelled", _now(), "cancelled before it started"
@@ -240,7 +246,7 @@ class JobQueue:
     def _held(self, s, job_id: int, worker_id: str) -> JobORM:
         row = s.get(JobORM, job_id, with_for_update=True)
         if row is None or row.status != "running" or row.worker_id != worker_id:
-            raise LeaseLost(f"job {job_id}", f"worker {worker_id} no longer holds this job", "worker_id")
+            raise LeaseLost(job_id, worker_id)
         return row
 
     def heartbeat(self, job_id: int, worker_id: str, progress: float | None = None, message: str | None = None,
@@ -264,7 +270,7 @@ class JobQueue:
     def finish(self, job_id: int, worker_id: str, status: str, result: dict | None = None,
                error: str | None = None, message: str | None = None) -> JobRecord:
         if status not in FINISHED:
-            raise ValueRangeError("status", f"a job finishes as one of {FINISHED}, not {status!r}", "status")
+            raise ValueRangeError(None, f"a job finishes as one of {FINISHED}, not {status!r}", "status")
 
         def fn(s) -> JobRecord:
             row = self._held(s, job_id, worker_id)
@@ -320,8 +326,8 @@ class JobQueue:
 def job_payload_jsonable(payload: Any) -> dict:
     """Payloads are stored as JSON: reject what would not round-trip, naming the problem."""
     if not isinstance(payload, dict):
-        raise ValueRangeError("payload", "a job payload is a JSON object", "payload")
+        raise ValueRangeError(None, "a job payload is a JSON object", "payload")
     try:
         return json.loads(json.dumps(payload, allow_nan=False))
     except (TypeError, ValueError) as e:
-        raise ValueRangeError("payload", f"payload is not JSON-serialisable: {e}", "payload") from None
+        raise ValueRangeError(None, f"payload is not JSON-serialisable: {e}", "payload") from None

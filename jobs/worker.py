@@ -7,7 +7,7 @@ heavy lifting is torch / Arrow / DuckDB, which release the GIL, and the default 
 
 Each running job has a heartbeat thread renewing its lease every ``lease_s / 4`` seconds, so a long
 epoch never looks like a dead worker; a handler reports progress and checks for cancellation through
-its :class:`JobContext` at batch/epoch boundaries.
+its :class:`jobs.context.JobContext` at batch/epoch boundaries.
 """
 
 from __future__ import annotations
@@ -18,73 +18,17 @@ import socket
 import threading
 import traceback
 import uuid
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
-from curator.score import Cancelled
-from jobs.queue import DEFAULT_LEASE_S, JobQueue, JobRecord, LeaseLost
+from jobs.context import Handler, JobContext
+from jobs.handlers import HANDLERS
+from jobs.queue import DEFAULT_LEASE_S, JobQueue, JobRecord
 from storage.catalogue import Catalogue
-from storage.errors import DataError
+from storage.errors import Cancelled, CuratorError, LeaseLost
 
 log = logging.getLogger("curator.jobs")
 
-
-@dataclass
-class JobContext:
-    """What a handler sees of the queue: progress, log lines, cancellation, its checkpoint."""
-
-    queue: JobQueue
-    job: JobRecord
-    worker_id: str
-    catalogue: Catalogue
-    scores_root: Path
-    runs_root: Path
-    _cancel: threading.Event = field(default_factory=threading.Event)
-    _lock: threading.Lock = field(default_factory=threading.Lock)
-    _pending_log: list[str] = field(default_factory=list)
-
-    @property
-    def job_id(self) -> int:
-        return self.job.id
-
-    @property
-    def checkpoint(self) -> dict:
-        return dict(self.job.checkpoint or {})
-
-    @property
-    def work_dir(self) -> Path:
-        """This job's own directory (stable across attempts, so a re-queued job resumes there)."""
-        d = self.runs_root / "jobs" / f"job-{self.job.id}"
-        d.mkdir(parents=True, exist_ok=True)
-        return d
-
-    def log(self, line: str) -> None:
-        with self._lock:
-            self._pending_log.append(line.rstrip("\n") + "\n")
-        log.info("job %s: %s", self.job.id, line)
-
-    def _take_log(self) -> str | None:
-        with self._lock:
-            text, self._pending_log = "".join(self._pending_log), []
-        return text or None
-
-    def progress(self, fraction: float | None, message: str | None = None, checkpoint: dict | None = None) -> None:
-        """Record progress (0..1; None keeps it) and, optionally, resume state; notes a requested cancel."""
-        if checkpoint:
-            self.job = JobRecord(**{**self.job.to_dict(), "checkpoint": {**self.checkpoint, **checkpoint}})
-        if self.queue.heartbeat(self.job.id, self.worker_id, fraction, message, self._take_log(), checkpoint):
-            self._cancel.set()
-
-    def should_cancel(self) -> bool:
-        return self._cancel.is_set()
-
-    def check_cancel(self) -> None:
-        if self._cancel.is_set():
-            raise Cancelled(f"job {self.job.id} cancelled")
-
-
-Handler = Callable[[JobContext], dict]
+__all__ = ["Worker", "JobContext", "Handler"]  # JobContext's old home: `from jobs.worker import JobContext`
 
 
 class Worker:
@@ -93,8 +37,6 @@ class Worker:
     def __init__(self, catalogue: Catalogue, scores_root: Path, runs_root: Path, concurrency: int = 1,
                  poll_s: float = 0.5, lease_s: float = DEFAULT_LEASE_S, worker_id: str | None = None,
                  handlers: dict[str, Handler] | None = None):
-        from jobs.handlers import HANDLERS
-
         self.cat = catalogue
         self.queue = JobQueue(catalogue, lease_s)
         self.scores_root, self.runs_root = Path(scores_root), Path(runs_root)
@@ -115,13 +57,17 @@ class Worker:
             self._threads.append(t)
         return self
 
+    def request_stop(self) -> None:
+        """Make :meth:`run_forever` return (and stop the workers); safe to call from a signal handler."""
+        self._stop.set()
+
     def stop(self, timeout: float = 10.0) -> None:
         """Ask running handlers to stop at their next boundary; re-queue what does not finish in time."""
         self._stop.set()
         with self._lock:
             running = list(self._running.values())
         for ctx in running:
-            ctx._cancel.set()
+            ctx.request_cancel()
         for t in self._threads:
             t.join(timeout)
 
@@ -172,7 +118,7 @@ class Worker:
         except LeaseLost:
             log.warning("worker %s lost job %s", self.id, job.id)
             return None
-        except DataError as e:  # bad input: retrying cannot help
+        except CuratorError as e:  # bad input, an unknown id, a bad state: retrying cannot help
             ctx.log(f"error: {e}")
             return self._finish(ctx, "failed", error=str(e), message="failed")
         except Exception as e:  # a bug or an environment failure: record it whole
@@ -192,7 +138,7 @@ class Worker:
 
     def _finish(self, ctx: JobContext, status: str, **kw) -> JobRecord | None:
         try:
-            tail = ctx._take_log()
+            tail = ctx.take_log()
             if tail:
                 self.queue.heartbeat(ctx.job_id, self.id, log=tail)
             return self.queue.finish(ctx.job_id, self.id, status, **kw)
@@ -209,10 +155,10 @@ class Worker:
         every = max(self.lease_s / 4, 0.2)
         while not stop.wait(every):
             try:
-                if self.queue.heartbeat(ctx.job_id, self.id, log=ctx._take_log()):
-                    ctx._cancel.set()
+                if self.queue.heartbeat(ctx.job_id, self.id, log=ctx.take_log()):
+                    ctx.request_cancel()
             except LeaseLost:
-                ctx._cancel.set()
+                ctx.request_cancel()
                 return
             except Exception:  # transient database error: the next beat retries
                 log.exception("heartbeat for job %s failed", ctx.job_id)

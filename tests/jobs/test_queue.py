@@ -118,7 +118,7 @@ def _claimer(url: str, n_jobs: int, out) -> None:
 @pytest.mark.parametrize("procs", [4])
 def test_concurrent_claimers_never_share_a_job(catalogue, procs):
     q = JobQueue(catalogue)
-    ids = [q.submit("score", {"run_id": i})[0].id for i in range(60)]
+    ids = [q.submit("score", {"run_id": i})[0].id for i in range(1, 61)]
     ctx = mp.get_context("spawn")
     out = ctx.Queue()
     ps = [ctx.Process(target=_claimer, args=(catalogue.url, 60, out)) for _ in range(procs)]

@@ -14,6 +14,7 @@ import pytest
 from curator.score import register_model, score
 from curator.train import TrainConfig, train
 from storage.catalogue import Catalogue
+from storage.errors import ValueRangeError
 from storage.shards import write_corpus
 from storage.synthetic import SyntheticConfig, generate_scenarios
 
@@ -28,7 +29,7 @@ def setup(tmp_path_factory):
     write_corpus(d / "corpus", generate_scenarios(48, seed=9, config=CFG), source="synthetic", shard_size=12)
     res = train(d / "corpus", d / "run", head="evidential", progress=False,
                 config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
-    from jobs.ray_engine import RayExecutor
+    from curator.score_ray import RayExecutor
 
     ex = RayExecutor(num_cpus=2)
     yield d, res.model_path, ex
@@ -95,15 +96,16 @@ def test_score_job_with_the_ray_engine(setup, tmp_path):
     model = register_model(cat, model_path)
     q = JobQueue(cat)
     job, _ = q.submit("score", {"model_id": model.id, "engine": "ray", "ray_actors": 2})
-    bad, _ = q.submit("score", {"model_id": model.id, "engine": "spark"})
+    with pytest.raises(ValueRangeError, match="'spark'") as bad:  # the queue checks the payload
+        q.submit("score", {"model_id": model.id, "engine": "spark"})
+    assert bad.value.field == "engine"
     w = Worker(cat, tmp_path / "scores", tmp_path / "runs", poll_s=0.05).start()
     try:
         t0 = time.time()
-        while not (q.get(job.id).finished and q.get(bad.id).finished) and time.time() - t0 < 240:
+        while not q.get(job.id).finished and time.time() - t0 < 240:
             time.sleep(0.2)
     finally:
         w.stop()
     done = q.get(job.id)
     assert done.status == "succeeded", done.error
     assert len(_tables(tmp_path / "scores", done.result["scoring_run_id"])) == 4
-    assert q.get(bad.id).status == "failed" and "unknown engine 'spark'" in q.get(bad.id).error
