@@ -1,12 +1,17 @@
-"""Request and response bodies of the REST API (pydantic 2), with examples for the OpenAPI docs."""
+"""Request and response bodies of the REST API (pydantic 2), with examples for the OpenAPI docs.
+
+The bodies that queue a job derive from that job's payload model (:mod:`jobs.payloads`), so a field
+and its limits are written once.
+"""
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-Id = Annotated[int, Field(ge=1, le=2**63 - 1)]
+from jobs.payloads import BatchSize, Epochs, EvaluatePayload, Id, LearningRate, ScoreRequest, Seed32, TrainOptions
+
 PageToken = Annotated[str | None, Field(description="Opaque cursor: pass the previous page's next_page_token.")]
 
 STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
@@ -154,19 +159,10 @@ class JobAccepted(BaseModel):
 
 
 # -- scoring -----------------------------------------------------------------------------------------
-class ScoringRunCreate(BaseModel):
+class ScoringRunCreate(ScoreRequest):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"model_id": 2}, {"model_id": 2, "shard_ids": [1, 2, 3], "batch_size": 32},
         {"model_id": 2, "engine": "ray", "ray_address": "ray://head:10001"}, {}]})
-    model_id: Id | None = Field(None, description="Default: the production model.")
-    shard_ids: list[Id] | None = Field(None, min_length=1, max_length=100_000,
-                                       description="Default: every registered shard.")
-    batch_size: int = Field(32, ge=1, le=4096)
-    engine: Literal["local", "ray"] = Field("local", description="local: the worker's process; ray: a Ray "
-                                                                 "cluster (actor pool, one shard per task)")
-    ray_address: str | None = Field(None, max_length=500, pattern=r"^(auto|ray://[A-Za-z0-9.\-]+(:\d+)?)$",
-                                    description="Ray cluster to join (default: a local Ray instance)")
-    ray_actors: int | None = Field(None, ge=1, le=10_000, description="actor-pool size (default: one per CPU/GPU)")
 
 
 class RunShard(BaseModel):
@@ -318,36 +314,25 @@ class SelectionIds(BaseModel):
 
 
 # -- training / evaluation / experiments -------------------------------------------------------------
-class TrainingJobCreate(BaseModel):
+class TrainingJobCreate(TrainOptions):
+    """The training knobs of :class:`jobs.payloads.TrainOptions` with the API's defaults, plus where to start."""
+
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [
         {"epochs": 8, "model": {"embed_dim": 64}},
         {"init_model": 2, "selection": 4, "epochs": 4, "lr": 2e-4}]})
-    head: Literal["evidential", "evidential-reg", "laplace"] = "evidential"
-    shard_ids: list[Id] | None = Field(None, min_length=1, max_length=100_000,
-                                       description="Training data (default: every registered shard).")
     init_model: Id | None = Field(None, description="Start from this model's weights.")
     selection: Id | None = Field(None, description="Train only on this selection's scenarios.")
     selections: list[Id] | None = Field(None, min_length=1, max_length=100,
                                         description="Several selections (their union).")
-    epochs: int = Field(8, ge=1, le=10_000)
-    batch_size: int = Field(32, ge=1, le=4096)
-    lr: float = Field(5e-4, gt=0, le=10)
-    weight_decay: float | None = Field(None, ge=0, le=10)
-    patience: int | None = Field(None, ge=1, le=10_000)
-    seed: int = Field(0, ge=0, le=2**32 - 1)
-    val_fraction: float | None = Field(None, gt=0, lt=1)
-    threads: int | None = Field(None, ge=1, le=256, description="torch threads for this job")
-    model: dict[str, Any] = Field(default_factory=dict, description="ModelConfig overrides, e.g. {\"embed_dim\": 32}.")
+    epochs: Epochs = 8
+    batch_size: BatchSize = 32
+    lr: LearningRate = 5e-4
+    seed: Seed32 = 0
 
 
-class EvaluationCreate(BaseModel):
+class EvaluationCreate(EvaluatePayload):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [
         {"data": "/data/test_corpus", "model_ids": [2, 5], "baselines": ["mc-dropout"], "mc_passes": 5}]})
-    data: str = Field(min_length=1, max_length=2000, description="Test corpus under a data root.")
-    model_ids: list[Id] = Field(min_length=1, max_length=100)
-    baselines: list[Literal["mc-dropout", "ensemble", "error-regression"]] = Field(default_factory=list, max_length=3)
-    mc_passes: int = Field(5, ge=1, le=1000)
-    seed: int = Field(0, ge=0, le=2**32 - 1)
 
 
 class ExperimentAccepted(JobAccepted):

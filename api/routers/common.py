@@ -1,13 +1,16 @@
-"""Bits shared by the routers: problem responses for the OpenAPI docs, limits, job responses."""
+"""Bits shared by the routers: problem responses for the OpenAPI docs, limits, data roots, job responses."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
 from fastapi import Path, Query, Response
+from pydantic import BaseModel
 
+from api.problems import Problem as ProblemError
 from api.schemas import Job, Problem
-from jobs.queue import JobRecord
+from jobs.queue import IdempotencyConflict, JobRecord
+from storage.catalogue import resolve_roots
 
 MAX_ID = 2**63 - 1
 PathId = Annotated[int, Path(ge=1, le=MAX_ID)]
@@ -37,15 +40,23 @@ def accepted(response: Response, rec: JobRecord) -> None:
     response.headers["Location"] = f"/v1/jobs/{rec.id}"
 
 
-def submit(st, who, kind: str, payload: dict, idempotency_key: str | None) -> JobRecord:
-    """Queue a job under the caller's namespaced idempotency key (a reused key with another payload: 422)."""
+def data_roots(st, refused: str = "") -> list:
+    """The server's data roots; a server without any refuses every request that names a path (403)."""
+    roots = st.data_roots if st.data_roots is not None else resolve_roots(None)
+    if not roots:
+        raise ProblemError(403, f"this server has no data roots configured (CURATOR_DATA_ROOTS){refused}",
+                           slug="no-data-roots")
+    return list(roots)
+
+
+def submit(st, who, kind: str, payload: BaseModel, idempotency_key: str | None) -> JobRecord:
+    """Queue a ``kind`` job with ``payload`` (its payload model, stored as ``model_dump(mode="json")``)
+    under the caller's namespaced idempotency key (a reused key with another payload: 422)."""
     from api.deps import job_key
-    from api.problems import Problem
-    from jobs.queue import IdempotencyConflict, job_payload_jsonable
 
     try:
-        rec, _ = st.queue.submit(kind, job_payload_jsonable(payload), idempotency_key=job_key(who, idempotency_key))
+        rec, _ = st.queue.submit(kind, payload.model_dump(mode="json"), idempotency_key=job_key(who, idempotency_key))
     except IdempotencyConflict:
-        raise Problem(422, "Idempotency-Key reused with a different request", slug="idempotency-key-reused",
-                      field="Idempotency-Key") from None
+        raise ProblemError(422, "Idempotency-Key reused with a different request", slug="idempotency-key-reused",
+                           field="Idempotency-Key") from None
     return rec

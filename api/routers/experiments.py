@@ -6,9 +6,9 @@ from fastapi import APIRouter, Body, Response
 
 from api.deps import IdempotencyKey, State, Writer
 from api.problems import Problem
-from api.routers.common import WRITE, accepted, job_out, submit
-from api.routers.evaluations import check_data_path
+from api.routers.common import WRITE, accepted, data_roots, job_out, submit
 from api.schemas import ExperimentAccepted
+from jobs.payloads import ImportanceSamplingPayload, check_data_path, parse
 from storage.errors import DataError
 
 router = APIRouter(prefix="/v1/experiments", tags=["experiments"])
@@ -26,20 +26,14 @@ def create_experiment(st: State, who: Writer, response: Response,
     """The body is validated with ``ExperimentConfig.from_dict`` (422 naming the bad field) and queued as
     an ``importance-sampling`` job; its corpus paths must lie under the data roots."""
     try:
-        from curator.experiment import ExperimentConfig
-    except ImportError:
-        ExperimentConfig = None
-    if ExperimentConfig is not None:
-        try:
-            cfg = ExperimentConfig.from_dict(dict(config))
-        except DataError:
-            raise
-        except (TypeError, ValueError, KeyError, AttributeError, RuntimeError, OSError) as e:
-            raise Problem(422, f"not a valid experiment config: {e}", field="config") from None
-        for name in ("data", "val_data", "test_data"):
-            v = getattr(cfg, name, None)
-            for p in ([v] if isinstance(v, str) else list(v or [])):
-                check_data_path(st, str(p), name)
-    rec = submit(st, who, "importance-sampling", dict(config), idempotency_key)
+        payload = parse(ImportanceSamplingPayload, config)
+    except DataError:
+        raise
+    except (TypeError, ValueError, KeyError, AttributeError, RuntimeError, OSError) as e:
+        raise Problem(422, f"not a valid experiment config: {e}", field="config") from None
+    roots = data_roots(st)
+    for field, path in payload.corpus_paths():
+        check_data_path(path, roots, field)
+    rec = submit(st, who, "importance-sampling", payload, idempotency_key)
     accepted(response, rec)
     return ExperimentAccepted(job=job_out(rec))

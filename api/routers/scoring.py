@@ -9,6 +9,7 @@ from api.deps import IdempotencyKey, Reader, State, Writer, job_key
 from api.problems import Problem
 from api.routers.common import READ, WRITE, Limit, PathId, Token, accepted, job_out, problems
 from api.schemas import ScoringRun, ScoringRunAccepted, ScoringRunCreate, ScoringRunPage
+from jobs.payloads import ScorePayload
 
 router = APIRouter(prefix="/v1/scoring-runs", tags=["scoring"])
 
@@ -38,10 +39,9 @@ def create_run(body: ScoringRunCreate, st: State, who: Writer, response: Respons
                           slug="no-production-model", field="model_id")
         model_id = prod[0].id
     run = cat.create_scoring_run(model_id, shard_ids)
-    payload = {"run_id": run.id, "batch_size": body.batch_size}
-    if body.engine != "local":
-        payload |= {"engine": body.engine, "ray_address": body.ray_address, "ray_actors": body.ray_actors}
-    job, _ = st.queue.submit("score", payload, idempotency_key=key)
+    # the run names the model and shards: the payload carries only how to score it
+    payload = ScorePayload(run_id=run.id, **body.model_dump(exclude={"model_id", "shard_ids"}))
+    job, _ = st.queue.submit("score", payload.model_dump(mode="json"), idempotency_key=key)
     accepted(response, job)
     return ScoringRunAccepted(job=job_out(job), scoring_run_id=int(job.payload["run_id"]))
 

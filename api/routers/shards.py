@@ -7,10 +7,10 @@ from fastapi import APIRouter, Response
 from api import pagination
 from api.deps import IdempotencyKey, Reader, State, Writer
 from api.problems import Problem
-from api.routers.common import READ, WRITE, Limit, PathId, Token, problems
+from api.routers.common import READ, WRITE, Limit, PathId, Token, data_roots, problems
 from api.schemas import Shard, ShardPage, ShardRegister, ShardsRegistered
 from storage import uri as _uri
-from storage.catalogue import inside_roots, resolve_roots
+from storage.catalogue import inside_roots
 from storage.shards import TRACKS_SUFFIX
 
 router = APIRouter(prefix="/v1/shards", tags=["shards"])
@@ -23,10 +23,7 @@ def register(body: ShardRegister, st: State, who: Writer, response: Response,
     """Idempotent: a shard already registered (same real path and SHA-256) is returned as is. Only paths
     under the server's data roots (``CURATOR_DATA_ROOTS``) are accepted, after resolving ``..`` and
     symlinks."""
-    roots = st.data_roots if st.data_roots is not None else resolve_roots(None)
-    if not roots:
-        raise Problem(403, "this server has no data roots configured (CURATOR_DATA_ROOTS): shard registration "
-                           "is disabled", slug="no-data-roots")
+    roots = data_roots(st, refused=": shard registration is disabled")
     if "\x00" in body.path:
         raise Problem(422, "path contains a NUL byte", field="path")
     cat = st.catalogue

@@ -8,6 +8,7 @@ from api.deps import IdempotencyKey, State, Writer
 from api.problems import Problem
 from api.routers.common import WRITE, accepted, job_out, submit
 from api.schemas import JobAccepted, TrainingJobCreate
+from jobs.payloads import TrainOptions, TrainPayload
 
 router = APIRouter(prefix="/v1/training-jobs", tags=["training"])
 
@@ -40,10 +41,8 @@ def create_training_job(body: TrainingJobCreate, st: State, who: Writer, respons
     if body.shard_ids is None and not cat.list_shards(limit=1):
         raise Problem(409, "no shards registered: register data first (POST /v1/shards)", field="shard_ids")
     kind = "retrain" if body.init_model is not None and sel_ids else "train"
-    payload = {"head": body.head, "shard_ids": body.shard_ids, "init_model_id": body.init_model,
-               "selection_ids": sel_ids or None, "epochs": body.epochs, "batch_size": body.batch_size, "lr": body.lr,
-               "weight_decay": body.weight_decay, "patience": body.patience, "seed": body.seed,
-               "val_fraction": body.val_fraction, "threads": body.threads, "model": dict(body.model)}
+    payload = TrainPayload(**body.model_dump(include=set(TrainOptions.model_fields)), init_model_id=body.init_model,
+                           selection_ids=sel_ids or None)
     rec = submit(st, who, kind, payload, idempotency_key)
     accepted(response, rec)
     return JobAccepted(job=job_out(rec))
