@@ -86,7 +86,10 @@ def test_config_pickles():
 
     cfg = SyntheticConfig(max_agents=12)
     back = pickle.loads(pickle.dumps(cfg))
-    assert back == cfg and back._p_int.tolist() == cfg._p_int.tolist()
+    assert back == cfg
+    for kind in MAP_KINDS:
+        assert (back.focal_behaviour_probabilities(kind).tolist()
+                == cfg.focal_behaviour_probabilities(kind).tolist())
 
 
 def test_config_roundtrip_and_errors():
