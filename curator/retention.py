@@ -47,12 +47,12 @@ class RetentionSpec:
 
     def validate(self) -> "RetentionSpec":
         if isinstance(self.budget_bytes, bool) or not isinstance(self.budget_bytes, int) or self.budget_bytes < 0:
-            raise ValueRangeError("budget_bytes", "budget_bytes must be a non-negative integer", "budget_bytes")
+            raise ValueRangeError(None, "budget_bytes must be a non-negative integer", "budget_bytes")
         if self.strategy not in STRATEGIES:
-            raise ValueRangeError("strategy", f"unknown strategy {self.strategy!r} (one of {', '.join(STRATEGIES)})",
+            raise ValueRangeError(None, f"unknown strategy {self.strategy!r} (one of {', '.join(STRATEGIES)})",
                                   "strategy")
         if self.strategy == "uncertainty" and self.run_id is None:
-            raise ValueRangeError("run_id", "the uncertainty strategy needs a scoring run (run_id)", "run_id")
+            raise ValueRangeError(None, "the uncertainty strategy needs a scoring run (run_id)", "run_id")
         return self
 
     def to_dict(self) -> dict:
@@ -104,7 +104,7 @@ def plan_retention(cat: Catalogue, scores_root: Path, spec: RetentionSpec, out_d
     order = sorted(items, key=lambda i: (not i.protected, -i.value, i.scenario_id))
     need = sum(i.size for i in order if i.protected)
     if need > spec.budget_bytes:
-        raise ValueRangeError("budget_bytes", f"protected scenarios alone take {need} bytes, over the budget of "
+        raise ValueRangeError(None, f"protected scenarios alone take {need} bytes, over the budget of "
                                               f"{spec.budget_bytes}", "budget_bytes")
     keep, drop, used = [], [], 0
     curve_bytes, curve_value, total_value = [], [], 0.0

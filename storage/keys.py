@@ -59,9 +59,9 @@ def digest(key: str) -> str:
 def create_key(cat: Catalogue, scope: str, name: str = "") -> tuple[ApiKeyRecord, str]:
     """A new key with ``scope``; returns (record, the plaintext key — shown once, never stored)."""
     if scope not in SCOPES:
-        raise ValueRangeError("scope", f"unknown scope {scope!r} (one of {', '.join(SCOPES)})", "scope")
+        raise ValueRangeError(None, f"unknown scope {scope!r} (one of {', '.join(SCOPES)})", "scope")
     if len(name) > 255:
-        raise ValueRangeError("name", "key name longer than 255 characters", "name")
+        raise ValueRangeError(None, "key name longer than 255 characters", "name")
     prefix = secrets.token_urlsafe(6)[:8].replace("_", "x")
     key = f"{KEY_PREFIX}{prefix}_{secrets.token_urlsafe(32)}"
 

@@ -105,6 +105,36 @@ def test_shard_paths_confined_to_data_roots(server, http, corpus, tmp_path):
             assert 400 <= r.status_code < 500 and r.headers["content-type"] == PROBLEM, (ep, p[:30], r.text)
 
 
+def test_error_tree_maps_to_problems(tmp_path):
+    """Each class of storage.errors answers with its status (api.problems.HTTP_STATUS) and names the field."""
+    from fastapi.testclient import TestClient
+
+    from api.app import create_app
+    from jobs.queue import IdempotencyConflict
+    from storage import errors as E
+
+    app = create_app(catalogue_url=f"sqlite:///{tmp_path / 'c.db'}", scores_root=tmp_path / "s",
+                     data_roots=[tmp_path], runs_root=tmp_path / "r", workers=0)
+    cases = {"input": (E.DataError("/d/x.parquet", "bad", "col"), 422),
+             "range": (E.ValueRangeError(None, "x", "f"), 422),
+             "schema": (E.SchemaError("p", "x"), 422),
+             "missing": (E.NotFoundError("job 9", "no such job", "job_id"), 404),
+             "conflict": (E.ConflictError("p", "x"), 409),
+             "key": (IdempotencyConflict("job 1", "x", "k"), 409),
+             "state": (E.InvalidStateError("job 1", "already done", "status"), 409),
+             "lease": (E.LeaseLost(1, "w"), 409),
+             "cancelled": (E.Cancelled("stopped"), 409)}
+
+    @app.get("/raise/{name}")
+    def boom(name: str):
+        raise cases[name][0]
+
+    with TestClient(app, raise_server_exceptions=False) as c:
+        for name, (err, status) in cases.items():
+            body = is_problem(c.get(f"/raise/{name}"), status)
+            assert body["detail"] == str(err) and body.get("field") == getattr(err, "field", None), name
+
+
 def test_500_is_a_problem_without_traceback(tmp_path):
     from fastapi.testclient import TestClient
 
