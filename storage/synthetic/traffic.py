@@ -236,24 +236,25 @@ def _integrate(vehicles: list[Vehicle], pairs: _Pairs, offsets: np.ndarray, glob
     a_pair = max_accel[follower]
     headway_pair = np.array([v.time_headway for v in vehicles])[follower]
     min_gap_pair = np.array([v.min_gap for v in vehicles])[follower]
-    inv2 = 1.0 / (2.0 * np.sqrt(max_accel[follower] * decel[follower]))
+    inv_2_sqrt_ab = 1.0 / (2.0 * np.sqrt(max_accel[follower] * decel[follower]))
     active, refresh, pedestrian_starts = _activity(pairs, num_sim, dt)
     ped_index = np.flatnonzero(pairs.is_pedestrian)
     ped_accel = np.zeros((num_sim, len(ped_index)))
     cap, noise = _accel_overrides(vehicles, num_sim)
+    # erratic drivers (with acceleration noise) may accelerate at up to 4 m/s^2
     accel_clip = np.where(noise.any(0), 4.0, max_accel) if noise is not None else max_accel
-    G = offsets.copy()  # global positions, [n + 1] with the dummy leader at 0
-    G[:n] += [v.s_start for v in vehicles]
-    V = np.zeros(n + 1)
-    V[:n] = [v.speed for v in vehicles]
+    position = offsets.copy()  # global coordinate, [n + 1] with the dummy leader at 0
+    position[:n] += [v.s_start for v in vehicles]
+    speed = np.zeros(n + 1)
+    speed[:n] = [v.speed for v in vehicles]
     s_all, v_all, a_all = np.zeros((num_sim, n)), np.zeros((num_sim, n)), np.zeros((num_sim, n))
-    s_all[0], v_all[0] = G[:n], V[:n]
-    sv, vv = G[:n], V[:n]  # views: stepping them moves G and V
+    s_all[0], v_all[0] = position[:n], speed[:n]
+    own_position, own_speed = position[:n], speed[:n]  # views: stepping them moves position and speed
     inv_desired = 1.0 / desired
     half_dt2, inv_dt = 0.5 * dt * dt, 1.0 / dt
     in_range = None
     for t in range(num_sim - 1):
-        g_follower, g_leader = G[follower], G[leader]
+        g_follower, g_leader = position[follower], position[leader]
         gap = base_gap + l_scale * g_leader - f_scale * g_follower
         if refresh[t]:
             in_range = (active[t] & (g_follower >= pairs.follower_lo) & (g_follower <= pairs.follower_hi)
@@ -261,7 +262,7 @@ def _integrate(vehicles: list[Vehicle], pairs: _Pairs, offsets: np.ndarray, glob
             if t in pedestrian_starts:
                 # a driver who would need more than 5 m/s^2 to stop when the pedestrian steps out goes on
                 ps = pedestrian_starts[t]
-                v_ps = V[follower[ps]]
+                v_ps = speed[follower[ps]]
                 too_late = in_range[ps] & (gap[ps] > 0) & (
                     v_ps * v_ps / (2 * np.maximum(gap[ps] - half_lengths[ps], 0.1)) > 5.0)
                 if too_late.any():
@@ -269,33 +270,35 @@ def _integrate(vehicles: list[Vehicle], pairs: _Pairs, offsets: np.ndarray, glob
                     in_range[ps[too_late]] = False
         binding = in_range & (gap > 0)
         net_gap = np.maximum(gap - half_lengths, 0.2)
-        ve = V[follower]
-        desired_gap = min_gap_pair + np.maximum(ve * (headway_pair + (ve - V[leader]) * inv2), 0.0)
+        v_follower = speed[follower]
+        closing = v_follower * (headway_pair + (v_follower - speed[leader]) * inv_2_sqrt_ab)
+        desired_gap = min_gap_pair + np.maximum(closing, 0.0)  # IDM s*, then (s* / s)^2
         desired_gap /= net_gap
         desired_gap *= desired_gap
         acc_pair = np.where(binding, -a_pair * desired_gap, 0.0)
         acc_interaction = np.minimum.reduceat(acc_pair, blocks)
         if len(ped_index):
             ped_accel[t] = acc_pair[ped_index]
-        r4 = vv * inv_desired
-        r4 *= r4
-        r4 *= r4
-        acc = max_accel - max_accel * r4
+        free_road = own_speed * inv_desired  # IDM free-road term: a (1 - (v / v0)^4)
+        free_road *= free_road
+        free_road *= free_road
+        acc = max_accel - max_accel * free_road
         acc += acc_interaction
-        curve = np.interp(sv + vv * 0.5, global_arc, global_speed)
-        curve -= vv
-        curve *= 2.0
-        np.minimum(acc, curve, out=acc)
+        # reach the curve speed half a second ahead within half a second
+        curve_accel = np.interp(own_position + own_speed * 0.5, global_arc, global_speed)
+        curve_accel -= own_speed
+        curve_accel *= 2.0
+        np.minimum(acc, curve_accel, out=acc)
         if cap is not None:
             np.minimum(acc, cap[t], out=acc)
         if noise is not None:
             acc += noise[t]
         np.minimum(acc, accel_clip, out=acc)
-        np.maximum(acc, np.maximum(vv * -inv_dt, -9.0), out=acc)
-        sv += vv * dt + acc * half_dt2
-        vv += acc * dt
-        s_all[t + 1] = sv
-        v_all[t + 1] = vv
+        np.maximum(acc, np.maximum(own_speed * -inv_dt, -9.0), out=acc)
+        own_position += own_speed * dt + acc * half_dt2
+        own_speed += acc * dt
+        s_all[t + 1] = own_position
+        v_all[t + 1] = own_speed
         a_all[t] = acc
     return s_all, v_all, a_all, ped_accel, ped_index
 
