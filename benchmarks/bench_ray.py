@@ -34,7 +34,7 @@ sys.path.insert(0, str(REPO))
 
 from curator.corpus import generate_corpus  # noqa: E402
 from curator.score import LocalExecutor, score  # noqa: E402
-from jobs.ray_engine import RayExecutor  # noqa: E402
+from curator.score_ray import RayExecutor  # noqa: E402
 from model.checkpoint import save_checkpoint  # noqa: E402
 from model.features import FeatureConfig  # noqa: E402
 from model.hivt import HiVT, ModelConfig  # noqa: E402

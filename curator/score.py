@@ -1,7 +1,7 @@
 """The scoring pipeline: registered shards -> model -> immutable per-shard score files + catalogue.
 
 One shard is one task (:class:`ShardTask`; memory is flat in the number of shards), run by an
-executor — in this process (:class:`LocalExecutor`) or on a Ray cluster (``jobs.ray_engine``):
+executor — in this process (:class:`LocalExecutor`) or on a Ray cluster (``curator.score_ray``):
 scenarios stream out of the shard,
 through the model in batches, into one Parquet score file written atomically; then the catalogue
 marks the shard done. A crash between the two is harmless: on resume a shard whose score file
@@ -180,7 +180,7 @@ def score(
     """Create (or resume, with ``run_id``) a scoring run and score its pending shards.
 
     ``executor`` runs the per-shard tasks: :class:`LocalExecutor` (default) or a distributed one
-    (``jobs.ray_engine.RayExecutor``); either way this process alone writes the catalogue, one shard
+    (``curator.score_ray.RayExecutor``); either way this process alone writes the catalogue, one shard
     at a time as outcomes arrive. Returns the final run record; failed shards are listed in it with
     their error. A cancelled run stays ``running`` (resumable).
     """
