@@ -24,13 +24,9 @@ from curator.predict import predict_tables
 from curator.settings import scores_root as default_scores_root
 from model.checkpoint import LoadedModel, load_model
 from storage.catalogue import Catalogue, ModelRecord, RunRecord, _uri_to_path
-from storage.errors import CorruptFileError, DataError, NotFoundError
+from storage.errors import Cancelled, CorruptFileError, DataError, NotFoundError
 from storage.scores import ScoreStore, score_file_rows, score_path
 from storage.shards import ShardReader, sha256_file
-
-
-class Cancelled(Exception):
-    """Raised between batches when the caller's cancel check says stop."""
 
 
 @dataclass
