@@ -1,6 +1,6 @@
 """The REST API application factory (``curator serve`` runs it under uvicorn).
 
-``create_app(catalogue_url, scores_root, data_roots, runs_root, workers)`` builds the FastAPI app; its
+``create_app(settings, workers=...)`` builds the FastAPI app from a :class:`curator.settings.Settings`; its
 lifespan opens the catalogue (migrating it), the score store and the job queue, re-queues jobs whose
 worker died, and starts the embedded :class:`jobs.worker.Worker` with ``workers`` threads (0: none;
 run ``curator worker`` processes instead). Shutdown stops the worker (running jobs are handed back to
@@ -37,6 +37,11 @@ from api.routers import (
     shards,
     training,
 )
+from curator.settings import Settings
+from jobs.queue import JobQueue
+from jobs.scheduler import PolicyScheduler
+from storage.catalogue import Catalogue, resolve_roots
+from storage.scores import ScoreStore
 
 log = logging.getLogger("curator.api")
 
@@ -54,45 +59,37 @@ rank agents by uncertainty, select scenarios under a budget and retrain on them.
 """
 
 
-def create_app(catalogue_url: str | None = None, scores_root: str | Path | None = None,
-               data_roots: list[str | Path] | None = None, runs_root: str | Path | None = None,
-               workers: int = 1, scheduler: bool = True) -> FastAPI:
-    from curator import settings
-
-    url = settings.catalogue_url(catalogue_url)
-    sroot = Path(settings.scores_root(scores_root))
-    rroot = Path(settings.runs_root(runs_root))
-    from storage.catalogue import resolve_roots
-
-    roots = settings.data_roots([str(r) for r in data_roots] if data_roots else None)
-    roots = resolve_roots(roots) if roots else None  # local roots resolved; s3:// roots kept as URIs
+def create_app(settings: Settings | None = None, *, workers: int = 1, scheduler: bool = True,
+               catalogue_url: str | None = None, scores_root: str | Path | None = None,
+               data_roots: list[str | Path] | None = None, runs_root: str | Path | None = None) -> FastAPI:
+    """The app on ``settings`` (default: :class:`Settings` defaults; ``curator serve`` passes the ones it
+    read from the environment and flags). The keyword stores, when given, override ``settings``."""
+    s = (settings or Settings()).replace(
+        catalogue_url=catalogue_url, scores_root=Path(scores_root) if scores_root is not None else None,
+        data_roots=tuple(str(r) for r in data_roots) if data_roots else None,
+        runs_root=Path(runs_root) if runs_root is not None else None)
+    sroot, rroot = Path(s.scores_root), Path(s.runs_root)
+    roots = resolve_roots(list(s.data_roots)) if s.data_roots else None  # s3:// roots stay URIs
     n_workers = int(workers or 0)
     metrics = Metrics(lambda: getattr(getattr(app.state, "curator", None), "queue", None))
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        from jobs.queue import JobQueue
-        from storage.catalogue import Catalogue
-        from storage.scores import ScoreStore
-
-        cat = Catalogue(url, data_roots=roots)
+        cat = Catalogue(s.catalogue_url, data_roots=roots)
         store = ScoreStore(sroot)
-        queue = JobQueue(cat)
+        queue = JobQueue(cat, s.job_lease_s)
         state = AppState(catalogue=cat, store=store, queue=queue, scores_root=sroot, runs_root=rroot,
-                         data_roots=roots)
+                         data_roots=roots, archive_dir=s.archive_path)
         state.metrics = metrics
         requeued = queue.requeue_expired()
         if requeued:
             log.warning("re-queued %d jobs of dead workers: %s", len(requeued), [j.id for j in requeued])
         if n_workers > 0:
-            from jobs.worker import Worker
+            from jobs.worker import Worker  # here: it loads the pipeline (torch), which openapi() needs not
 
-            state.worker = Worker(cat, sroot, rroot, concurrency=n_workers).start()
-        policy_scheduler = None
-        if scheduler:  # curation policies' rounds (a no-op until a policy exists)
-            from jobs.scheduler import PolicyScheduler
-
-            policy_scheduler = PolicyScheduler(cat, queue).start()
+            state.worker = Worker(cat, sroot, rroot, concurrency=n_workers, lease_s=s.job_lease_s).start()
+        # the curation policies' rounds (a no-op until a policy exists)
+        policy_scheduler = PolicyScheduler(cat, queue).start() if scheduler else None
         app.state.curator = state
         try:
             yield
@@ -112,6 +109,7 @@ def create_app(catalogue_url: str | None = None, scores_root: str | Path | None 
         app.include_router(r.router)
     app.include_router(__import__("api.routers.ui", fromlist=["router"]).router)  # /ui + its /v1 reads
     app.add_middleware(IdempotencyMiddleware)
-    app.add_middleware(BodyLimitMiddleware)  # before the idempotency layer buffers a body
+    # before the idempotency layer buffers a body
+    app.add_middleware(BodyLimitMiddleware, max_bytes=s.max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics)  # outermost: times everything, replays included
     return app

@@ -36,6 +36,7 @@ class AppState:
     scores_root: Path
     runs_root: Path
     data_roots: list[Path] | None
+    archive_dir: Path  # where retention `apply` moves dropped shards (Settings.archive_path)
     worker: Any = None  # jobs.worker.Worker when embedded
     metrics: Any = None  # api.metrics.Metrics
     cache: "LRU" = field(default_factory=lambda: LRU(256))  # score pages, scenarios, snapshots (small)

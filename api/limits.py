@@ -1,20 +1,19 @@
-"""Request size limit: bodies over ``CURATOR_MAX_BODY_BYTES`` (default 1 MiB; every request body of
-this API is a small JSON document) are refused with a 413 problem before any handler buffers them —
-by ``Content-Length`` up front, or while a chunked body streams in."""
+"""Request size limit: bodies over ``max_bytes`` (``Settings.max_body_bytes``, default 1 MiB; every
+request body of this API is a small JSON document) are refused with a 413 problem before any handler
+buffers them — by ``Content-Length`` up front, or while a chunked body streams in."""
 
 from __future__ import annotations
 
-import os
-
 from api.idempotency import _send_problem
+from curator.settings import DEFAULT_MAX_BODY_BYTES
 
-DEFAULT_MAX_BODY = 1 << 20
+DEFAULT_MAX_BODY = DEFAULT_MAX_BODY_BYTES
 
 
 class BodyLimitMiddleware:
     def __init__(self, app, max_bytes: int | None = None):
         self.app = app
-        self.max_bytes = int(max_bytes or os.environ.get("CURATOR_MAX_BODY_BYTES", DEFAULT_MAX_BODY))
+        self.max_bytes = DEFAULT_MAX_BODY if max_bytes is None else int(max_bytes)  # Settings.max_body_bytes
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":

@@ -18,7 +18,6 @@ request whose connection broke without doing the work twice.
 
 from __future__ import annotations
 
-import os
 import time
 import uuid
 from collections.abc import Iterator, Sequence
@@ -26,6 +25,8 @@ from typing import Any, Literal
 from urllib.parse import quote
 
 import httpx
+
+from curator.settings import env_setting
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 JobKind = Literal["train", "score", "retrain", "evaluate", "importance-sampling"]
@@ -52,7 +53,7 @@ class JobFailed(CuratorAPIError):
 class CuratorClient:
     def __init__(self, base_url: str, api_key: str | None = None, timeout: float = 60.0, retries: int = 2,
                  transport: httpx.BaseTransport | None = None):
-        key = api_key if api_key is not None else os.environ.get("CURATOR_API_KEY")
+        key = api_key if api_key is not None else env_setting("api_key")  # $CURATOR_API_KEY
         headers = {"Accept": "application/json", "User-Agent": "curator-client/1"}
         if key:
             headers["Authorization"] = f"Bearer {key}"

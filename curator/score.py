@@ -21,7 +21,7 @@ from pathlib import Path
 import pyarrow as pa
 
 from curator.predict import predict_tables
-from curator.settings import scores_root as default_scores_root
+from curator.settings import Settings
 from model.checkpoint import LoadedModel, load_model
 from storage.catalogue import Catalogue, ModelRecord, RunRecord, _uri_to_path
 from storage.errors import Cancelled, CorruptFileError, DataError, NotFoundError
@@ -180,7 +180,7 @@ def score(
     at a time as outcomes arrive. Returns the final run record; failed shards are listed in it with
     their error. A cancelled run stays ``running`` (resumable).
     """
-    root = default_scores_root(scores_root)
+    root = Path(scores_root) if scores_root else Settings().scores_root  # the CLI and jobs pass theirs
     executor = executor or LocalExecutor()
     if run_id is None:
         if model_path is None:  # the default: the registry's production model

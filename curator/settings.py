@@ -1,38 +1,42 @@
-"""Where curator keeps its state, from the environment (one place, so CLI, jobs and API agree).
+"""curator's settings, as the pipeline and the CLI import them.
 
-- ``CURATOR_CATALOGUE``: SQLAlchemy URL of the catalogue (default ``sqlite:///./curator.db``)
-- ``CURATOR_SCORES``: root directory of the score store (default ``./scores``; may be ``s3://bucket/prefix``)
-- ``CURATOR_DATA_ROOTS``: ``:``-separated directories (or ``s3://`` prefixes) shards may be registered from
-  (default: any)
-- ``CURATOR_RUNS``: root of job working directories (default ``./runs``)
+The object itself is :class:`storage.settings.Settings` — it lives in the bottom layer because
+storage needs it too (see that module) — and it is the only reader of the ``CURATOR_*`` variables.
+The table of every setting in ``docs/configuration.md`` is generated from its fields:
+``python -m curator.settings docs/configuration.md`` rewrites it (a test fails when it is stale).
 """
 
 from __future__ import annotations
 
-import os
+import sys
 from pathlib import Path
 
-DEFAULT_CATALOGUE = "sqlite:///./curator.db"
+from storage.settings import (
+    DEFAULT_CATALOGUE_URL,
+    DEFAULT_LEASE_S,
+    DEFAULT_MAX_BODY_BYTES,
+    Settings,
+    env_setting,
+    markdown_table,
+    setting_fields,
+)
+
+TABLE_START = "<!-- settings table: generated from storage/settings.py by `python -m curator.settings` -->"
+TABLE_END = "<!-- end of the settings table -->"
 
 
-def catalogue_url(url: str | None = None) -> str:
-    return url or os.environ.get("CURATOR_CATALOGUE") or DEFAULT_CATALOGUE
+def with_table(doc: str) -> str:
+    """``doc`` with the text between :data:`TABLE_START` and :data:`TABLE_END` replaced by the table."""
+    head, start, rest = doc.partition(TABLE_START)
+    _, end, tail = rest.partition(TABLE_END)
+    if not start or not end:
+        raise ValueError(f"the document has no {TABLE_START!r} ... {TABLE_END!r} block")
+    return f"{head}{TABLE_START}\n{markdown_table()}{TABLE_END}{tail}"
 
 
-def scores_root(root: str | Path | None = None) -> Path:
-    return Path(root or os.environ.get("CURATOR_SCORES") or "scores")
+__all__ = ["DEFAULT_CATALOGUE_URL", "DEFAULT_LEASE_S", "DEFAULT_MAX_BODY_BYTES", "Settings", "env_setting",
+           "markdown_table", "setting_fields", "with_table"]
 
-
-def data_roots(roots: list[str] | None = None) -> list[Path | str] | None:
-    """Local roots as Paths, ``s3://bucket/prefix`` roots as URI strings (kept whole when splitting the env)."""
-    from storage.uri import normalize, split_roots
-
-    if roots:
-        return [normalize(r) for r in roots]
-    env = os.environ.get("CURATOR_DATA_ROOTS")
-    return [normalize(r) for r in split_roots(env)] if env else None
-
-
-def runs_root(root: str | Path | None = None) -> Path:
-    """Where jobs keep their working directories (training runs, reports): ``$CURATOR_RUNS`` or ./runs."""
-    return Path(root or os.environ.get("CURATOR_RUNS") or "runs")
+if __name__ == "__main__":  # python -m curator.settings docs/configuration.md
+    doc = Path(sys.argv[1])
+    doc.write_text(with_table(doc.read_text()))

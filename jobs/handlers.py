@@ -144,6 +144,7 @@ def importance_sampling_job(ctx: JobContext) -> dict:
         _data_path(ctx, path, field)  # every corpus the experiment reads must be inside the data roots
     out = ctx.work_dir / "experiment"
     results = run_importance_sampling(p.config(), out, catalogue_url=ctx.catalogue.url, scores_root=ctx.scores_root,
+                                      data_roots=ctx.catalogue.data_roots,
                                       on_progress=lambda f, m: ctx.progress(0.99 * f, m),
                                       should_cancel=ctx.should_cancel)
     return {"report_dir": str(out), "summary": results.get("summary", {})}

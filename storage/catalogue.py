@@ -23,7 +23,6 @@ Parquet files (:mod:`storage.scores`); a scoring run only records which file eac
 from __future__ import annotations
 
 import json
-import os
 import threading
 import time
 import zlib
@@ -41,11 +40,10 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sess
 
 from storage import uri as _uri
 from storage.errors import DataError, NotFoundError, SchemaError, ValueRangeError
+from storage.settings import DEFAULT_CATALOGUE_URL, env_setting
 from storage.shards import MAP_SUFFIX, TRACKS_SUFFIX, ShardReader, sha256_file, shard_paths
 
-DEFAULT_URL = "sqlite:///./curator.db"
-ENV_URL = "CURATOR_CATALOGUE"
-ENV_DATA_ROOTS = "CURATOR_DATA_ROOTS"
+DEFAULT_URL = DEFAULT_CATALOGUE_URL
 SHARD_FORMAT = "curator-shard-v1"
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 SQLITE_BUSY_TIMEOUT_MS = 30_000
@@ -449,7 +447,7 @@ def _uri_to_path(uri: str) -> Path | str:
 # engine
 # --------------------------------------------------------------------------------------------
 def resolve_url(url: str | None = None) -> str:
-    return url or os.environ.get(ENV_URL) or DEFAULT_URL
+    return url or env_setting("catalogue_url") or DEFAULT_URL
 
 
 def safe_url(url: str) -> str:
@@ -514,10 +512,9 @@ def _transient(e: BaseException) -> bool:
 def resolve_roots(data_roots: Iterable[str | Path] | None) -> list[Path | str] | None:
     """Data roots, local ones resolved to real Paths, ``s3://`` ones as normalised URI strings."""
     if data_roots is None:
-        env = os.environ.get(ENV_DATA_ROOTS)
-        if not env:
+        data_roots = env_setting("data_roots")  # os.pathsep-separated, s3:// URIs kept whole
+        if not data_roots:
             return None
-        data_roots = _uri.split_roots(env)  # os.pathsep-separated, s3:// URIs kept whole
     roots: list[Path | str] = []
     for r in data_roots:
         n = _uri.normalize(r)

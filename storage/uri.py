@@ -39,9 +39,10 @@ import pyarrow as pa
 import pyarrow.fs as pafs
 
 from storage.errors import DataError, NotFoundError, ValueRangeError
+from storage.settings import env_setting, split_roots  # noqa: F401 (split_roots: re-exported, it lived here)
 
 Location = str | os.PathLike
-ENDPOINT_ENVS = ("CURATOR_S3_ENDPOINT", "AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL")
+AWS_ENDPOINT_ENVS = ("AWS_ENDPOINT_URL_S3", "AWS_ENDPOINT_URL")  # after Settings.s3_endpoint
 DEFAULT_REGION = "us-east-1"
 SINGLE_PUT_BYTES = 5 << 20  # below Arrow's multipart threshold: one PutObject on close
 CHUNK = 1 << 20
@@ -154,7 +155,11 @@ _LOCAL = pafs.LocalFileSystem()
 
 
 def s3_endpoint() -> str | None:
-    for name in ENDPOINT_ENVS:
+    """``CURATOR_S3_ENDPOINT`` (through :mod:`storage.settings`), else the AWS endpoint variables."""
+    endpoint = env_setting("s3_endpoint")
+    if endpoint:
+        return endpoint
+    for name in AWS_ENDPOINT_ENVS:
         v = os.environ.get(name)
         if v:
             return v
@@ -230,25 +235,6 @@ def is_inside(loc: Location, root: Location) -> bool:
     if isinstance(a, Path):
         return a == b or a.is_relative_to(b)
     return a == b or a.startswith(b.rstrip("/") + "/")
-
-
-def split_roots(value: str) -> list[str]:
-    """Split an ``os.pathsep``-separated list of roots, keeping ``s3://`` / ``file://`` URIs whole."""
-    if os.pathsep != ":":
-        return [p for p in value.split(os.pathsep) if p]
-    out: list[str] = []
-    toks = value.split(":")
-    i = 0
-    while i < len(toks):
-        t = toks[i]
-        if t.lower() in ("s3", "file") and i + 1 < len(toks) and toks[i + 1].startswith("/"):
-            out.append(f"{t}:{toks[i + 1]}")
-            i += 2
-            continue
-        if t:
-            out.append(t)
-        i += 1
-    return out
 
 
 # --------------------------------------------------------------------------------------------

@@ -8,7 +8,6 @@ and needs ``admin``. The archive location is the server's (``CURATOR_ARCHIVE``, 
 
 from __future__ import annotations
 
-import os
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -114,7 +113,7 @@ def _plans_dir(st) -> Path:
 
 
 def _archive_dir(st) -> Path:
-    return Path(os.environ.get("CURATOR_ARCHIVE") or Path(st.runs_root) / "archive")
+    return Path(st.archive_dir)  # Settings.archive_path: $CURATOR_ARCHIVE, else <runs>/archive
 
 
 def _plan_out(rec, with_ids: bool = False) -> RetentionPlan:

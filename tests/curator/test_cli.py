@@ -1,6 +1,7 @@
 """The ``curator`` command line, run as a real subprocess."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -104,3 +105,22 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path, eth_ucy_dir, av2_val_dir):
     run("ingest", "--format", "eth-ucy", "--src", eth_ucy_dir / "zara1/test", "--out", tmp_path / "z")
     proc = run("ingest", "--format", "eth-ucy", "--src", eth_ucy_dir / "zara1/test", "--out", tmp_path / "z", check=False)
     _assert_clean_failure(proc, "--force")
+
+
+def test_a_bad_setting_exits_2_naming_its_variable(tmp_path):
+    env = {**os.environ, "CURATOR_CATALOGUE": f"sqlite:///{tmp_path / 'c.db'}", "CURATOR_JOB_LEASE_S": "soon"}
+    proc = subprocess.run([*CLI, "jobs", "list"], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 2
+    _assert_clean_failure(proc, "CURATOR_JOB_LEASE_S")
+
+
+def test_global_options_reach_the_command_without_touching_the_environment(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from curator.cli import app
+
+    monkeypatch.delenv("CURATOR_CATALOGUE", raising=False)
+    res = CliRunner().invoke(app, ["--catalogue", f"sqlite:///{tmp_path / 'flag.db'}", "keys", "list"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout) == [] and (tmp_path / "flag.db").exists()
+    assert "CURATOR_CATALOGUE" not in os.environ

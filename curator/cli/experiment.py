@@ -1,0 +1,83 @@
+"""Experiment commands: ``experiment importance-sampling`` (the paper's Table II) and ``demo``."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from curator.cli.app import app, settings_of
+
+experiment_app = typer.Typer(help="Experiments (the paper's importance-sampling table).", no_args_is_help=True)
+app.add_typer(experiment_app, name="experiment")
+
+
+@experiment_app.command("importance-sampling")
+def experiment_importance_sampling(
+    ctx: typer.Context,
+    data: list[Path] = typer.Option(..., "--data", help="Corpus directory of the training pool (repeatable)."),
+    out: Path = typer.Option(..., "--out", help="Experiment directory (re-running with the same --out resumes)."),
+    val_data: Optional[list[Path]] = typer.Option(None, "--val-data", help="Validation corpus (default: held out of --data)."),
+    test_data: Optional[Path] = typer.Option(None, "--test-data", help="Test corpus (default: held out of --data)."),
+    seeds: int = typer.Option(3, "--seeds", help="Seeds (each: its own seed split, Base, selections, models)."),
+    first_seed: int = typer.Option(0, "--first-seed"),
+    seed_fraction: float = typer.Option(0.5, "--seed-fraction", help="Labelled share of the training pool."),
+    add_fraction: float = typer.Option(0.25, "--add-fraction", help="Share of the pool each strategy adds."),
+    strategies: str = typer.Option("random,error,uncertainty,uncertainty-diverse", "--strategies"),
+    full: str = typer.Option("scratch,base", "--full", help="Full-data rows: from scratch and/or from the Base."),
+    epochs: int = typer.Option(8, "--epochs", help="Epoch budget of every training."),
+    finetune_epochs: Optional[int] = typer.Option(None, "--finetune-epochs", help="Default: --epochs."),
+    patience: int = typer.Option(10, "--patience"),
+    batch_size: int = typer.Option(32, "--batch-size"),
+    lr: float = typer.Option(5e-4, "--lr"),
+    embed_dim: Optional[int] = typer.Option(None, "--embed-dim"),
+    modes: Optional[int] = typer.Option(None, "--modes"),
+    max_pool: Optional[int] = typer.Option(None, "--max-pool", help="Cap the training pool (seeded subsample)."),
+    max_val: Optional[int] = typer.Option(None, "--max-val", help="Cap the validation set (seeded subsample)."),
+    test_fraction: float = typer.Option(0.2, "--test-fraction"),
+    val_fraction: float = typer.Option(0.1, "--val-fraction"),
+    config: Optional[Path] = typer.Option(None, "--config", help="JSON ExperimentConfig; options given here override it."),
+    workers: int = typer.Option(1, "--workers", help="Processes for the trainings after the Base (1 thread each)."),
+) -> None:
+    """Table II: Base / Random / Error / Uncertainty / Uncertainty-diverse / Full, mean +- std and paired CIs."""
+    from curator.experiment import ExperimentConfig, run_importance_sampling, table_markdown
+
+    d = json.loads(config.read_text()) if config else {}
+    model = dict(d.get("model", {}))
+    if embed_dim is not None:
+        model["embed_dim"] = embed_dim
+    if modes is not None:
+        model["num_modes"] = modes
+    d.update(data=[str(p) for p in data], val_data=[str(p) for p in val_data] if val_data else None,
+             test_data=[str(test_data)] if test_data else None, seeds=seeds, first_seed=first_seed,
+             seed_fraction=seed_fraction, add_fraction=add_fraction, strategies=strategies, full=full,
+             epochs=epochs, finetune_epochs=finetune_epochs, patience=patience, batch_size=batch_size, lr=lr,
+             model=model, max_pool=max_pool, max_val=max_val, test_fraction=test_fraction,
+             val_fraction=val_fraction, workers=workers, progress=True)
+    cfg = ExperimentConfig.from_dict(d)
+    s = settings_of(ctx)
+    t0 = time.perf_counter()
+    # a catalogue / score store named by --catalogue / --scores (or their variables) points the
+    # experiment at a service's stores; without one it keeps its own inside --out
+    res = run_importance_sampling(cfg, out, catalogue_url=s.given("catalogue_url"),
+                                  scores_root=s.given("scores_root"), data_roots=list(s.data_roots) if s.data_roots else None)
+    typer.echo(table_markdown(res))
+    typer.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("demo_out"), "--out", help="Where the demo writes its corpus, catalogue and report."),
+    paper_scale: bool = typer.Option(False, "--paper-scale", help="A larger run (HiVT-64, AV2 horizons; hours)."),
+    fresh: bool = typer.Option(False, "--fresh", help="Delete --out first (default: resume a finished/partial run)."),
+    seeds: Optional[int] = typer.Option(None, "--seeds", help="Default: 3 (paper scale: 3)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Training processes (default: 2 when two cores are free, else 1)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the generated corpus."),
+) -> None:
+    """The main job: the importance-sampling experiment on a freshly generated synthetic corpus."""
+    from curator.demo import run_demo
+
+    run_demo(out, paper_scale=paper_scale, fresh=fresh, seeds=seeds, workers=workers, corpus_seed=seed)
