@@ -1,21 +1,40 @@
 """Request and response bodies of the REST API (pydantic 2), with examples for the OpenAPI docs.
 
-The bodies that queue a job derive from that job's payload model (:mod:`jobs.payloads`), so a field
-and its limits are written once.
+The bodies that queue a job derive from that job's payload model (:mod:`jobs.payloads`), and the bodies
+that show a stored record are made from the record's dataclass (:func:`record_schema`), so a field and
+its limits are written once.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import dataclasses
+from collections.abc import Collection
+from typing import Annotated, Any, Literal, get_type_hints
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from jobs.payloads import BatchSize, Epochs, EvaluatePayload, Id, LearningRate, ScoreRequest, Seed32, TrainOptions
+from jobs.queue import JobRecord
+from storage.catalogue import ModelRecord, RunRecord, RunShardRecord, SelectionRecord, ShardRecord
+from storage.keys import ApiKeyRecord
+from storage.registry import ModelEvent as ModelEventRecord
+from storage.registry import PolicyRecord, RoundRecord
 
 PageToken = Annotated[str | None, Field(description="Opaque cursor: pass the previous page's next_page_token.")]
 
 STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
 OPEN = ConfigDict(extra="allow")
+
+
+def record_schema(name: str, record: type, *, exclude: Collection[str] = (), examples: list[dict] | None = None,
+                  **fields: Any) -> type[BaseModel]:
+    """The response body of a storage record: the fields of the dataclass ``record`` (names, types and
+    order; every one required) less ``exclude``; ``fields`` (``name=(type, default)``) replace or add."""
+    hints = get_type_hints(record)
+    spec: dict[str, Any] = {f.name: (hints[f.name], ...) for f in dataclasses.fields(record) if f.name not in exclude}
+    spec.update(fields)
+    config = ConfigDict(json_schema_extra={"examples": examples}) if examples else None
+    return create_model(name, __config__=config, __module__=__name__, **spec)
 
 
 class Problem(BaseModel):
@@ -51,26 +70,11 @@ class ShardRegister(BaseModel):
                       description="A shard (*.tracks.parquet) or a corpus directory, under a configured data root.")
 
 
-class Shard(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{
+Shard = record_schema("Shard", ShardRecord, exclude={"state"}, examples=[{
         "id": 1, "uri": "file:///data/corpus/shard-00000.tracks.parquet", "name": "shard-00000", "format":
         "curator-shard-v1", "source": "synthetic", "scenario_count": 1000, "agent_count": 23817,
         "scored_agent_count": 4120, "bytes": 5012345, "checksum": "9b0c...", "num_observed": 50, "num_future": 60,
-        "sample_rate_hz": 10.0, "registered_at": "2025-01-01T12:00:00+00:00"}]})
-    id: int
-    uri: str
-    name: str
-    format: str
-    source: str
-    scenario_count: int
-    agent_count: int
-    scored_agent_count: int
-    bytes: int
-    checksum: str
-    num_observed: int | None
-    num_future: int | None
-    sample_rate_hz: float | None
-    registered_at: str
+        "sample_rate_hz": 10.0, "registered_at": "2025-01-01T12:00:00+00:00"}])
 
 
 class ShardsRegistered(BaseModel):
@@ -85,30 +89,14 @@ class ShardPage(BaseModel):
 
 
 # -- models ------------------------------------------------------------------------------------------
-class Model(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{
+Model = record_schema("Model", ModelRecord, examples=[{
         "id": 2, "uri": "/srv/runs/jobs/job-4/run/model.pt", "head": "evidential",
         "config": {"model": {"embed_dim": 64, "num_modes": 6}, "train": {"epochs": 8}}, "metrics": {"best": {
             "minFDE": 1.8}}, "parent_id": 1, "training_selection_id": 3, "stage": "candidate",
-        "created_at": "2025-01-01T12:00:00+00:00"}]})
-    id: int
-    uri: str
-    head: str
-    config: dict
-    metrics: dict
-    parent_id: int | None
-    training_selection_id: int | None
-    stage: str
-    created_at: str
+        "created_at": "2025-01-01T12:00:00+00:00"}])
 
 
-class LineageStep(BaseModel):
-    id: int
-    parent_id: int | None
-    training_selection_id: int | None
-    head: str
-    stage: str
-    created_at: str
+LineageStep = record_schema("LineageStep", ModelRecord, exclude={"uri", "config", "metrics"})
 
 
 class ModelDetail(Model):
@@ -122,29 +110,14 @@ class ModelPage(BaseModel):
 
 
 # -- jobs --------------------------------------------------------------------------------------------
-class Job(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{
+Job = record_schema("Job", JobRecord, exclude={"worker_id", "checkpoint", "idempotency_key"},
+                    status=(Literal["queued", "running", "succeeded", "failed", "cancelled"], ...),
+                    examples=[{
         "id": 7, "kind": "score", "status": "running", "progress": 0.42, "message": "run 3: 2/5 shards",
         "payload": {"run_id": 3}, "result": None, "error": None, "log_tail": "attempt 1/3 on host:123\n",
         "attempts": 1, "max_attempts": 3, "cancel_requested": False, "created_at": "2025-01-01T12:00:00+00:00",
         "started_at": "2025-01-01T12:00:01+00:00", "finished_at": None,
-        "heartbeat_at": "2025-01-01T12:00:09+00:00"}]})
-    id: int
-    kind: str
-    status: Literal["queued", "running", "succeeded", "failed", "cancelled"]
-    progress: float
-    message: str | None
-    payload: dict
-    result: dict | None
-    error: str | None
-    log_tail: str | None
-    attempts: int
-    max_attempts: int
-    cancel_requested: bool
-    created_at: str
-    started_at: str | None
-    finished_at: str | None
-    heartbeat_at: str | None
+        "heartbeat_at": "2025-01-01T12:00:09+00:00"}])
 
 
 class JobPage(BaseModel):
@@ -165,32 +138,13 @@ class ScoringRunCreate(ScoreRequest):
         {"model_id": 2, "engine": "ray", "ray_address": "ray://head:10001"}, {}]})
 
 
-class RunShard(BaseModel):
-    shard_id: int
-    status: str
-    rows: int | None
-    error: str | None
-    score_uri: str | None
-    updated_at: str
+RunShard = record_schema("RunShard", RunShardRecord)
 
 
-class ScoringRun(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{
+ScoringRun = record_schema("ScoringRun", RunRecord, shards=(list[RunShard], []), examples=[{
         "id": 3, "model_id": 2, "status": "succeeded", "shard_count": 2, "shards_done": 2, "shards_failed": 0,
         "rows": 912, "error": None, "created_at": "2025-01-01T12:00:00+00:00",
-        "started_at": "2025-01-01T12:00:01+00:00", "finished_at": "2025-01-01T12:00:09+00:00", "shards": []}]})
-    id: int
-    model_id: int
-    status: str
-    shard_count: int
-    shards_done: int
-    shards_failed: int
-    rows: int
-    error: str | None
-    created_at: str
-    started_at: str | None
-    finished_at: str | None
-    shards: list[RunShard] = []
+        "started_at": "2025-01-01T12:00:01+00:00", "finished_at": "2025-01-01T12:00:09+00:00", "shards": []}])
 
 
 class ScoringRunAccepted(JobAccepted):
@@ -270,25 +224,12 @@ class SelectionCreate(BaseModel):
     include_ids: bool = Field(False, description="Return the id list inline (else: GET .../ids).")
 
 
-class Selection(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{
+Selection = record_schema("Selection", SelectionRecord, exclude={"scenario_ids", "created"},
+                          ids_url=(str, ...), examples=[{
         "id": 4, "strategy": "uncertainty", "budget": {"kind": "fraction", "value": "0.25"}, "seed": 0,
         "inputs": {"scoring_run": 3, "strategy": "uncertainty"}, "scoring_run_id": 3, "model_id": 2, "count": 250,
         "bytes": 123456, "content_sha256": "5d41402abc4b2a76b9719d911017c592" * 2, "manifest_uri": None,
-        "created_at": "2025-01-01T12:00:00+00:00", "ids_url": "/v1/selections/4/ids"}]})
-    id: int
-    strategy: str
-    budget: dict
-    seed: int | None
-    inputs: dict
-    scoring_run_id: int | None
-    model_id: int | None
-    count: int
-    bytes: int | None
-    content_sha256: str
-    manifest_uri: str | None
-    created_at: str
-    ids_url: str
+        "created_at": "2025-01-01T12:00:00+00:00", "ids_url": "/v1/selections/4/ids"}])
 
 
 class SelectionManifest(Selection):
@@ -346,14 +287,7 @@ class KeyCreate(BaseModel):
     name: str = Field("", max_length=255)
 
 
-class ApiKey(BaseModel):
-    id: int
-    name: str
-    scope: str
-    prefix: str
-    created_at: str
-    revoked_at: str | None
-    last_used_at: str | None
+ApiKey = record_schema("ApiKey", ApiKeyRecord)
 
 
 class ApiKeyCreated(ApiKey):
@@ -375,29 +309,16 @@ class PolicyCreate(BaseModel):
     enabled: bool = True
 
 
-class Policy(BaseModel):
-    id: int
-    name: str
-    spec: dict
-    enabled: bool
-    created_at: str
-    updated_at: str
+Policy = record_schema("Policy", PolicyRecord)
 
 
 class PolicyList(BaseModel):
     items: list[Policy]
 
 
-class Round(BaseModel):
-    id: int
-    policy_id: int
-    scheduled_for: str
-    status: Literal["queued", "running", "succeeded", "failed"]
-    job_id: int | None
-    report: dict | None = Field(None, description="arrived, selection (behaviour mix), metrics, decision")
-    error: str | None
-    created_at: str
-    finished_at: str | None
+Round = record_schema("Round", RoundRecord, status=(Literal["queued", "running", "succeeded", "failed"], ...),
+                      report=(dict | None, Field(None, description="arrived, selection (behaviour mix), "
+                                                               "metrics, decision")))
 
 
 class RoundList(BaseModel):
@@ -414,14 +335,7 @@ class StageChange(BaseModel):
     reason: str = Field(min_length=1, max_length=4000, examples=["minADE 0.81 vs 0.86 on the fixed val set"])
 
 
-class ModelEvent(BaseModel):
-    id: int
-    model_id: int
-    from_stage: str | None
-    to_stage: str
-    reason: str
-    actor: str
-    created_at: str
+ModelEvent = record_schema("ModelEvent", ModelEventRecord)
 
 
 class ModelEventList(BaseModel):

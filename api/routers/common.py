@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Annotated
 
 from fastapi import Path, Query, Response
 from pydantic import BaseModel
 
+from api import pagination
 from api.problems import Problem as ProblemError
 from api.schemas import Job, Problem
 from jobs.queue import IdempotencyConflict, JobRecord
@@ -28,6 +30,14 @@ def problems(*codes: int) -> dict:
 
 READ = problems(401, 403, 422)
 WRITE = problems(401, 403, 404, 409, 422)
+
+
+def keyset_page(resource: str, page_token: str | None, limit: int,
+                fetch: Callable[..., list]) -> tuple[list, str | None]:
+    """The page of ``fetch(limit=, after_id=)`` (a catalogue listing by id) after ``page_token``, and the
+    next page's token (None at the end)."""
+    rows = fetch(limit=limit + 1, after_id=pagination.decode(resource, page_token))
+    return pagination.page(resource, rows, limit)
 
 
 def job_out(rec: JobRecord) -> Job:

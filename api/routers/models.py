@@ -1,12 +1,12 @@
 from __future__ import annotations
 
+from functools import partial
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
 
-from api import pagination
 from api.deps import Reader, State
-from api.routers.common import READ, Limit, PathId, Token, problems
+from api.routers.common import READ, Limit, PathId, Token, keyset_page, problems
 from api.schemas import LineageStep, Model, ModelDetail, ModelPage
 from storage.errors import NotFoundError
 
@@ -16,9 +16,7 @@ router = APIRouter(prefix="/v1/models", tags=["models"])
 @router.get("", response_model=ModelPage, responses=READ, summary="List models (by id, cursor-paginated)")
 def list_models(st: State, who: Reader, limit: Limit = 100, page_token: Token = None,
                 stage: Annotated[Literal["candidate", "production", "archived"] | None, Query()] = None) -> ModelPage:
-    after = pagination.decode("models", page_token)
-    rows = st.catalogue.list_models(stage=stage, limit=limit + 1, after_id=after)
-    rows, nxt = pagination.page("models", rows, limit)
+    rows, nxt = keyset_page("models", page_token, limit, partial(st.catalogue.list_models, stage=stage))
     return ModelPage(items=[Model(**r.to_dict()) for r in rows], next_page_token=nxt)
 
 

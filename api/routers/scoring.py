@@ -1,13 +1,13 @@
 from __future__ import annotations
 
+from functools import partial
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
 
-from api import pagination
 from api.deps import IdempotencyKey, Reader, State, Writer, job_key
 from api.problems import Problem
-from api.routers.common import READ, WRITE, Limit, PathId, Token, accepted, job_out, problems
+from api.routers.common import READ, WRITE, Limit, PathId, Token, accepted, job_out, keyset_page, problems
 from api.schemas import ScoringRun, ScoringRunAccepted, ScoringRunCreate, ScoringRunPage
 from jobs.payloads import ScorePayload
 
@@ -49,9 +49,7 @@ def create_run(body: ScoringRunCreate, st: State, who: Writer, response: Respons
 @router.get("", response_model=ScoringRunPage, responses=READ, summary="List scoring runs (by id)")
 def list_runs(st: State, who: Reader, limit: Limit = 100, page_token: Token = None,
               model_id: Annotated[int | None, Query(ge=1, le=2**63 - 1)] = None) -> ScoringRunPage:
-    after = pagination.decode("scoring-runs", page_token)
-    rows = st.catalogue.list_runs(model_id=model_id, limit=limit + 1, after_id=after)
-    rows, nxt = pagination.page("scoring-runs", rows, limit)
+    rows, nxt = keyset_page("scoring-runs", page_token, limit, partial(st.catalogue.list_runs, model_id=model_id))
     return ScoringRunPage(items=[ScoringRun(**r.to_dict()) for r in rows], next_page_token=nxt)
 
 

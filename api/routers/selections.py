@@ -1,13 +1,14 @@
 from __future__ import annotations
 
 import io
+from functools import partial
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Request, Response
 
 from api import pagination
 from api.deps import IdempotencyKey, Reader, State, Writer
-from api.routers.common import READ, WRITE, Limit, PathId, Token, problems
+from api.routers.common import READ, WRITE, Limit, PathId, Token, keyset_page, problems
 from api.schemas import Selection, SelectionCreate, SelectionIds, SelectionManifest, SelectionPage
 from curator.select import MANIFEST_VERSION, select
 
@@ -47,9 +48,8 @@ def create_selection(body: SelectionCreate, st: State, who: Writer, response: Re
 @router.get("", response_model=SelectionPage, responses=READ, summary="List selections (by id)")
 def list_selections(st: State, who: Reader, limit: Limit = 100, page_token: Token = None,
                     run_id: Annotated[int | None, Query(ge=1, le=2**63 - 1)] = None) -> SelectionPage:
-    after = pagination.decode("selections", page_token)
-    rows = st.catalogue.list_selections(scoring_run_id=run_id, limit=limit + 1, after_id=after)
-    rows, nxt = pagination.page("selections", rows, limit)
+    rows, nxt = keyset_page("selections", page_token, limit,
+                            partial(st.catalogue.list_selections, scoring_run_id=run_id))
     return SelectionPage(items=[Selection(**_out(r.to_dict())) for r in rows], next_page_token=nxt)
 
 

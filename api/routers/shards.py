@@ -4,10 +4,9 @@ from pathlib import Path
 
 from fastapi import APIRouter, Response
 
-from api import pagination
 from api.deps import IdempotencyKey, Reader, State, Writer
 from api.problems import Problem
-from api.routers.common import READ, WRITE, Limit, PathId, Token, data_roots, problems
+from api.routers.common import READ, WRITE, Limit, PathId, Token, data_roots, keyset_page, problems
 from api.schemas import Shard, ShardPage, ShardRegister, ShardsRegistered
 from storage import uri as _uri
 from storage.catalogue import inside_roots
@@ -48,9 +47,7 @@ def register(body: ShardRegister, st: State, who: Writer, response: Response,
 
 @router.get("", response_model=ShardPage, responses=READ, summary="List shards (by id, cursor-paginated)")
 def list_shards(st: State, who: Reader, limit: Limit = 100, page_token: Token = None) -> ShardPage:
-    after = pagination.decode("shards", page_token)
-    rows = st.catalogue.list_shards(limit=limit + 1, after_id=after)
-    rows, nxt = pagination.page("shards", rows, limit)
+    rows, nxt = keyset_page("shards", page_token, limit, st.catalogue.list_shards)
     return ShardPage(items=[Shard(**r.to_dict()) for r in rows], next_page_token=nxt)
 
 
