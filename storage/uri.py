@@ -25,6 +25,7 @@ the storage layer reads and writes object storage and local disks the same way.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import posixpath
 import re
@@ -142,8 +143,13 @@ def to_uri(loc: Location) -> str:
     return str(n) if isinstance(n, str) else Path(os.path.abspath(n)).as_uri()
 
 
-def _bucket_key(loc: Location) -> tuple[str, str]:
-    return _split_s3(_text(normalize(loc)))
+def from_uri(uri: str) -> Path | RemotePath:
+    """The location a catalogue URI names (the inverse of :func:`to_uri`): ``file://`` -> local Path,
+    ``s3://`` -> the normalised URI; anything else (legacy rows holding plain paths) -> Path."""
+    if is_remote(uri):
+        return normalize(uri)
+    p = urlparse(uri)
+    return Path(unquote(p.path)) if p.scheme == "file" else Path(uri)
 
 
 # --------------------------------------------------------------------------------------------
@@ -344,6 +350,11 @@ def atomic_write_bytes(path: Location, data: bytes) -> None:
         raise
 
 
+def atomic_write_json(path: Location, obj: object) -> None:
+    """``obj`` as indented, key-sorted JSON (one trailing newline), written with :func:`atomic_write_bytes`."""
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
 def put_file(local: str | Path, dest: Location) -> None:
     """Upload (or, for a local ``dest``, atomically copy) the local file ``local`` to ``dest``."""
     n = os.path.getsize(local)
@@ -384,12 +395,3 @@ def _put(dest: Location, chunks: Iterable[bytes], nbytes: int) -> None:
             fs.delete_file(tmp)
         except OSError:
             pass
-
-
-def delete(loc: Location) -> None:
-    """Remove a file / object if it exists (tests, cleanup)."""
-    fs, p = filesystem(loc)
-    try:
-        fs.delete_file(p)
-    except FileNotFoundError:
-        pass
