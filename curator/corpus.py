@@ -116,7 +116,9 @@ def generate_corpus(out: Path, scenarios: int, shards: int, seed: int, config=No
 # ---------------------------------------------------------------------------------------------
 # ingest
 # ---------------------------------------------------------------------------------------------
-def iter_source(fmt: str, src: Path, workers: int = 2, min_agents: int = 1) -> Iterator[Scenario]:
+def iter_source(fmt: str, src: Path, workers: int = 2, min_agents: int = 1, stride: int = 1) -> Iterator[Scenario]:
+    """Scenarios of a real source; ``stride`` (ETH/UCY) is the step between window starts: 1 is
+    Social-GAN's protocol, 20 gives windows that share no frame (a pool without near-duplicates)."""
     if fmt == "av2":
         from storage.av2 import iter_av2_scenarios
 
@@ -124,23 +126,26 @@ def iter_source(fmt: str, src: Path, workers: int = 2, min_agents: int = 1) -> I
     if fmt == "eth-ucy":
         from storage.eth_ucy import iter_eth_ucy_scenarios
 
-        return iter_eth_ucy_scenarios(Path(src), min_agents=min_agents)
+        return iter_eth_ucy_scenarios(Path(src), min_agents=min_agents, skip=stride)
     raise DataError(None, f"unknown format {fmt!r}; choose one of {', '.join(INGEST_FORMATS)}", "format")
 
 
 def ingest_corpus(fmt: str, src: Path, out: Path, shard_size: int = 1000, workers: int = 2, min_agents: int = 1,
-                  force: bool = False, progress: Callable[[int], None] | None = None) -> CorpusManifest:
+                  force: bool = False, progress: Callable[[int], None] | None = None,
+                  stride: int = 1) -> CorpusManifest:
     """Convert a real dataset to shards. Streams; on any error nothing appears under ``out``."""
     if shard_size <= 0:
         raise DataError(None, f"--shard-size must be > 0, got {shard_size}", "shard_size")
     if not Path(src).exists():
         raise DataError(src, "source path does not exist")
-    it = iter_source(fmt, src, workers=workers, min_agents=min_agents)
+    if stride < 1:
+        raise DataError(None, f"--stride must be >= 1, got {stride}", "stride")
+    it = iter_source(fmt, src, workers=workers, min_agents=min_agents, stride=stride)
     staging = _staging_dir(out, force)
     try:
         manifest = write_corpus(staging, it, source=fmt, shard_size=shard_size,
                                 extra={"ingest": {"format": fmt, "src": str(Path(src).resolve()),
-                                                  "min_agents": min_agents}},
+                                                  "min_agents": min_agents, "stride": stride}},
                                 progress=progress)
         _publish(staging, out)
     except BaseException:

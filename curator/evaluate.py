@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from curator.signal_report import new_source_detection, quality_markdown, quality_warning, row_quality
 from model.checkpoint import LoadedModel, load_model
 from model.error_regression import TARGETS, ErrorRegressor, ErrorRegressorConfig, pool_latent
 from model.features import Batch, FeatureConfig, build_features, collate
@@ -332,6 +333,7 @@ def _run_single(lm: LoadedModel, fs: _FeatureSet) -> dict:
     model.eval()
     compute_uncertainty(model(fs.batches[0]))  # warm-up, untimed
     loc, pi, u, up, lat, lat_all = [], [], [], [], [], []
+    parts: dict[str, list[np.ndarray]] = {"aleatoric": [], "epistemic": [], "u_cls": []}
     sec, sec_latent = 0.0, 0.0
     for b, m in zip(fs.batches, fs.masks):
         t0 = time.perf_counter()
@@ -347,6 +349,9 @@ def _run_single(lm: LoadedModel, fs: _FeatureSet) -> dict:
         pi.append(out.pi[m].numpy())
         u.append(unc.u_agent[m].numpy())
         up.append(unc.u_agent_prob[m].numpy())
+        parts["aleatoric"].append(unc.aleatoric_mean[m].numpy())
+        parts["epistemic"].append(unc.epistemic_mean[m].numpy())
+        parts["u_cls"].append(unc.u_cls[m].numpy())
         lat.append(z[m].numpy())
         lat_all.append(z)
     return {
@@ -356,9 +361,18 @@ def _run_single(lm: LoadedModel, fs: _FeatureSet) -> dict:
         "u_prob": np.concatenate(up).astype(np.float64),
         "latent": np.concatenate(lat),
         "latent_all": lat_all,
+        "parts": {k: np.concatenate(v).astype(np.float64) for k, v in parts.items()},
         "seconds": sec,
         "seconds_latent": sec_latent,
     }
+
+
+def _alt_signals(lm: LoadedModel, base: dict) -> dict[str, np.ndarray]:
+    """The single model's other per-agent signals: U's parts, and novelty when the model has a density."""
+    alt = {"u_agent_prob": base["u_prob"], **base["parts"]}
+    if lm.novelty is not None:
+        alt["novelty"] = lm.novelty.novelty(base["latent"])
+    return alt
 
 
 def _sampled_outputs(b: Batch, i: int, mc_model, passes: int, seed: int, members) -> list:
@@ -509,6 +523,7 @@ def _markdown(report: dict) -> str:
             f"{r['minADE_RAUC_oracle']:.3f}) | {r['wADE_RAUC']:.3f} ({r['wADE_RAUC_random']:.3f} / "
             f"{r['wADE_RAUC_oracle']:.3f}) |"
         )
+    lines += quality_markdown(rows)
     if report.get("plots"):
         lines += ["", "Figures: " + ", ".join(f"[{p}]({p})" for p in report["plots"])]
     return "\n".join(lines) + "\n"
@@ -659,6 +674,7 @@ def evaluate(
     threads: int | None = None,
     plots: bool = True,
     progress: bool = False,
+    ood_data: Path | None = None,
 ) -> dict:
     """Evaluate ``models`` (+ ``baselines``) on corpus ``data``; write the report into ``out``.
 
@@ -675,6 +691,8 @@ def evaluate(
         threads: torch intra-op threads during the run (None: keep the current setting); recorded.
         plots: write the figures.
         progress: print one line per row to stderr.
+        ood_data: a corpus from another source: every single model's signals (U and its parts,
+            novelty) get the AUROC for telling its agents from the evaluation set's.
     Returns:
         the metrics.json content (plus ``"out"``).
     """
@@ -699,6 +717,8 @@ def evaluate(
         raise NotFoundError(data, "evaluation corpus does not exist")
     if train_data is not None and not Path(train_data).exists():
         raise NotFoundError(train_data, "training corpus for error-regression does not exist")
+    if ood_data is not None and not Path(ood_data).exists():
+        raise NotFoundError(ood_data, "new-source corpus (--ood-data) does not exist")
     specs = [_load_spec(p) for p in models]
     singles = [s for s in specs if s.kind == "single"]
     ensembles = [s for s in specs if s.kind == "ensemble"]
@@ -738,6 +758,10 @@ def evaluate(
                 "error-regression without --train-data cross-fits over the scenarios and "
                 "needs at least 2 scenarios with evaluated agents",
             )
+    ood_scenarios = None
+    if ood_data is not None:
+        ood_scenarios = _read_corpus(Path(ood_data), "new-source")
+        _check_corpus(Path(ood_data), ood_scenarios, singles, "new-source")
     out = Path(out)
 
     # -- 2. heavy work
@@ -789,7 +813,7 @@ def evaluate(
                         seconds=base["seconds"],
                         parameters=spec.parameters,
                         uncertainty="u_agent",
-                        alt_u={"u_agent_prob": base["u_prob"]},
+                        alt_u=_alt_signals(lm, base),
                         latent=base["latent"],
                     ),
                     fs,
@@ -846,6 +870,13 @@ def evaluate(
             alt = {}
             for k, v in r.alt_u.items():
                 alt[k] = {"minADE_RAUC": r_auc(per["minADE"], v), "wADE_RAUC": r_auc(per["wADE"], v)}
+            quality = row_quality({r.uncertainty: r.u, **r.alt_u}, per["minADE"], per["minFDE"], fs.scene)
+            signal_extra = {"u_quality": quality, "u_warning": quality_warning(quality, r.uncertainty),
+                            "spearman_minADE": quality[r.uncertainty]["spearman_minADE"],
+                            "gap_closure_minADE": quality[r.uncertainty]["gap_closure_minADE"]}
+            if ood_scenarios is not None and r.method == "model":
+                log(f"{r.name}: new-source detection on {ood_data}")
+                signal_extra["new_source"] = new_source_detection(r.spec.first, scenarios, ood_scenarios, batch_size)
             report_rows.append(
                 {
                     "name": r.name,
@@ -859,6 +890,7 @@ def evaluate(
                     "parameters": int(r.parameters),
                     "uncertainty": r.uncertainty,
                     "alt_uncertainty": alt,
+                    **signal_extra,
                     **r.extra,
                 }
             )
@@ -875,6 +907,7 @@ def evaluate(
             "error_target": error_target,
             "baselines": names,
             "train_data": str(train_data) if train_data else None,
+            "ood_data": str(ood_data) if ood_data else None,
             "ece_bins": 15,
             "rows": report_rows,
         }

@@ -17,6 +17,7 @@ import pyarrow.parquet as pq
 import torch
 
 from model.checkpoint import LoadedModel, load_model
+from model.error_regression import pool_latent
 from model.features import build_features, collate, to_world
 from model.metrics import agent_metrics
 from model.uncertainty import compute_uncertainty
@@ -90,7 +91,8 @@ def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: i
     """One Arrow table per batch of scenes: one row per agent present at the last observed step.
 
     ``include_latent`` adds the agent's local embedding (``latent``, fixed-size list of D floats),
-    used by diversity-aware selection, error regression and t-SNE plots.
+    used by diversity-aware selection, error regression and t-SNE plots. A model with a fitted
+    latent density (``lm.novelty``) adds ``novelty`` (-log density; high = unlike the training set).
     """
     model = lm.model
     k = lm.model_config.num_modes
@@ -140,6 +142,9 @@ def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: i
         for name in ("minADE", "minFDE", "wADE", "wFDE"):
             vals = np.where(has_gt.numpy(), m[name], np.nan)
             cols[name] = pa.array(vals, mask=~has_gt.numpy())
+        if lm.novelty is not None:
+            pooled = pool_latent(local_embed, global_embed, out.pi)[idx].numpy()
+            cols["novelty"] = pa.array(lm.novelty.novelty(pooled).astype(np.float64))
         if include_latent:
             lat = local_embed[idx].numpy().astype(np.float32)
             cols["latent"] = pa.FixedSizeListArray.from_arrays(pa.array(lat.ravel()), lat.shape[1])

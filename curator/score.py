@@ -23,10 +23,11 @@ import pyarrow as pa
 from curator.predict import predict_tables
 from curator.settings import Settings
 from model.checkpoint import LoadedModel, load_model
-from storage.catalogue import Catalogue, ModelRecord, RunRecord, _uri_to_path
+from storage.catalogue import Catalogue, ModelRecord, RunRecord
 from storage.errors import Cancelled, CorruptFileError, DataError, NotFoundError
 from storage.scores import ScoreStore, score_file_rows, score_path
 from storage.shards import ShardReader, sha256_file
+from storage.uri import from_uri
 
 
 @dataclass
@@ -62,7 +63,7 @@ def register_model(cat: Catalogue, model_path: Path, parent_id: int | None = Non
 def _score_table(table: pa.Table, shard_id: int) -> pa.Table:
     """predict_tables output -> the score-store schema (drop modes, add shard_id)."""
     keep = ["scenario_id", "track_id", "agent_index", "scored", "focal", "behaviour", "u_agent", "u_agent_prob",
-            "aleatoric", "epistemic", "u_cls", "mode_probs", "minADE", "minFDE", "wADE", "wFDE", "latent",
+            "aleatoric", "epistemic", "u_cls", "novelty", "mode_probs", "minADE", "minFDE", "wADE", "wFDE", "latent",
             "size_bytes", "source", "agent_type", "rarity"]
     cols = {c: table.column(c) for c in keep if c in table.column_names}
     cols["shard_id"] = pa.array([shard_id] * table.num_rows, pa.int64())
@@ -128,7 +129,7 @@ def run_shard_task(task: ShardTask, lm: LoadedModel | None = None, should_cancel
     path = score_path(Path(task.scores_root), task.run_id, task.shard_id)
     if (adopted_rows := score_file_rows(path)) is not None:  # local or s3:// score root
         return ShardOutcome(task.shard_id, adopted_rows, str(path), adopted=True)
-    shard_path = _uri_to_path(task.shard_uri)
+    shard_path = from_uri(task.shard_uri)
     t0 = time.perf_counter()
     try:
         if sha256_file(shard_path) != task.checksum:

@@ -21,12 +21,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from model.checkpoint import load_model, read_checkpoint, save_checkpoint
+from model.checkpoint import attach_novelty, load_model, read_checkpoint, save_checkpoint
 from model.decoder import HEADS
 from model.features import Batch, FeatureConfig, SceneFeatures, build_features, collate
 from model.hivt import HiVT, ModelConfig
 from model.losses import LossConfig, TrajectoryLoss
 from model.metrics import agent_metrics
+from model.novelty import fit_model_novelty
 from storage.errors import DataError, EmptyInputError
 from storage.shards import atomic_write_json, iter_corpus
 
@@ -41,11 +42,16 @@ class TrainConfig:
     min_delta: float = 1e-3  # ... of at least this much in the monitored metric
     monitor: str = "minFDE"  # validation metric (lower is better)
     grad_clip: float = 10.0  # safety net for the evidential losses; HiVT itself does not clip (0 = off)
-    schedule: str = "cosine"  # "cosine" (HiVT) or "constant"
+    # "cosine" (HiVT: over `epochs`), "constant", or "plateau": halve the rate after
+    # `plateau_patience` epochs without improvement, so that early stopping (not the epoch cap)
+    # ends a long training once the rate has decayed and validation stops improving.
+    schedule: str = "cosine"
+    plateau_patience: int = 3
     seed: int = 0
     val_fraction: float = 0.1
     threads: int | None = None  # torch intra-op threads; None leaves torch's setting
     eval_batch_size: int = 64
+    novelty: bool = True  # fit the latent density (model.novelty) on the training set into model.pt
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -289,8 +295,12 @@ def train(
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1), eta_min=0.0)
     elif cfg.schedule == "constant":
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    elif cfg.schedule == "plateau":
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5,
+                                                           patience=cfg.plateau_patience, threshold=cfg.min_delta,
+                                                           threshold_mode="abs")
     else:
-        raise DataError(None, f"unknown schedule {cfg.schedule!r} (cosine or constant)", "schedule")
+        raise DataError(None, f"unknown schedule {cfg.schedule!r} (cosine, constant or plateau)", "schedule")
     history: list[dict] = []
     best = {"epoch": -1, cfg.monitor: math.inf}
     bad_epochs = 0
@@ -358,8 +368,7 @@ def train(
             n_batches += 1
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(epoch=epoch, loss=f"{float(loss):.3f}")
-        sched.step()
+                bar.set_postfix(epoch=epoch, loss=f"{float(loss.detach()):.3f}")
         if world > 1:  # log the mean over ranks, as one process would see it
             sums = _all_reduce_mean(sums)
         train_time = time.perf_counter() - t0
@@ -369,6 +378,10 @@ def train(
         val_metrics = evaluate_features(model, val_items, cfg.eval_batch_size) if val_items else {}
         row.update({f"val_{k}": v for k, v in val_metrics.items()})
         score = val_metrics.get(cfg.monitor, row["train_loss"])
+        if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
+            sched.step(score)
+        else:
+            sched.step()
         improved = score < best[cfg.monitor] - cfg.min_delta
         if improved:
             best = {"epoch": epoch, cfg.monitor: score, **{f"val_{k}": v for k, v in val_metrics.items()}}
@@ -392,8 +405,16 @@ def train(
         bar.close()
     if writer and not model_path.exists():  # no epoch ran (e.g. epochs=0): keep the initial weights
         save_checkpoint(model_path, model, mcfg, fcfg, {**meta_base, "history": history, "best": best})
+    if writer and cfg.novelty:
+        fit_novelty_into(model_path, train_items, cfg.seed)
     return TrainResult(run_dir=out, model_path=model_path, history=history, best=best, num_train=len(train_items),
                        num_val=len(val_items), parameters=n_params)
+
+
+def fit_novelty_into(model_path: Path, items: list[SceneFeatures], seed: int = 0) -> None:
+    """Fit the best checkpoint's training-set latent density and store it in that checkpoint."""
+    lm = load_model(model_path)
+    attach_novelty(model_path, fit_model_novelty(lm.model, items, seed=seed))
 
 
 def _dist_rank_world() -> tuple[int, int]:

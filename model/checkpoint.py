@@ -15,6 +15,7 @@ import torch
 
 from model.features import FeatureConfig
 from model.hivt import HiVT, ModelConfig
+from model.novelty import NoveltyDensity
 from storage.errors import CorruptFileError, NotFoundError
 
 FORMAT = "curator-checkpoint-v1"
@@ -27,6 +28,7 @@ class LoadedModel:
     feature_config: FeatureConfig
     meta: dict = field(default_factory=dict)  # history, train config, data hash, parent, ...
     path: str = ""
+    novelty: NoveltyDensity | None = None  # the training set's latent density (None: not fitted)
 
     @property
     def head(self) -> str:
@@ -34,7 +36,8 @@ class LoadedModel:
 
 
 def save_checkpoint(path: Path, model: HiVT, model_config: ModelConfig, feature_config: FeatureConfig,
-                    meta: dict | None = None, training_state: dict | None = None) -> Path:
+                    meta: dict | None = None, training_state: dict | None = None,
+                    novelty: NoveltyDensity | None = None) -> Path:
     """Atomically write a checkpoint (temp file + rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -47,6 +50,12 @@ def save_checkpoint(path: Path, model: HiVT, model_config: ModelConfig, feature_
     }
     if training_state is not None:
         payload["training_state"] = training_state
+    if novelty is not None:
+        payload["novelty"] = novelty.to_dict()
+    return _atomic_save(payload, path)
+
+
+def _atomic_save(payload: dict, path: Path) -> Path:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
@@ -89,5 +98,14 @@ def load_model(path: Path, dropout_at_inference: bool = False) -> LoadedModel:
         for m in model.modules():
             if isinstance(m, torch.nn.Dropout):
                 m.train()
+    novelty = NoveltyDensity.from_dict(payload["novelty"]) if payload.get("novelty") else None
     return LoadedModel(model=model, model_config=mcfg, feature_config=fcfg, meta=payload.get("meta", {}),
-                       path=payload["_path"])
+                       path=payload["_path"], novelty=novelty)
+
+
+def attach_novelty(path: Path, novelty: NoveltyDensity) -> Path:
+    """Rewrite a checkpoint file with ``novelty`` stored in it (weights and metadata unchanged)."""
+    payload = read_checkpoint(path)
+    target = Path(payload.pop("_path"))
+    payload["novelty"] = novelty.to_dict()
+    return _atomic_save(payload, target)

@@ -59,6 +59,10 @@ class ModelConfig:
     # an untrained model starts at constant velocity and learning only has to add the corrections,
     # which matters on a CPU budget of a few thousand steps. Rotation/translation invariant.
     cv_prior: bool = True
+    # Read the decoder's per-step outputs as displacements and sum them over time (as QCNet does):
+    # a mode is then a path of small steps rather than T independent points, so under-trained
+    # modes are smooth instead of jagged. False (absolute points) is what checkpoints before it had.
+    cumulative: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -67,7 +71,8 @@ class ModelConfig:
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
         """Build from a dict; unknown keys are rejected so that typos surface."""
         names = {f.name for f in fields(cls)}
-        d = {"cv_prior": False, **d}  # checkpoints written before the prior existed had none
+        # checkpoints written before these options existed had neither
+        d = {"cv_prior": False, "cumulative": False, **d}
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"unknown ModelConfig keys: {sorted(unknown)}")
@@ -126,6 +131,8 @@ class HiVT(nn.Module):
     def decode(self, batch: Batch, local_embed: Tensor, global_embed: Tensor) -> DecoderOutput:
         """Decoder output for given latents (+ the constant-velocity prior when configured)."""
         out = self.decoder(local_embed, global_embed)
+        if self.cfg.cumulative:
+            out.loc = out.loc.cumsum(dim=-2)
         if self.cfg.cv_prior:
             out.loc = out.loc + constant_velocity_prior(batch, self.cfg.num_future).unsqueeze(1)
         return out

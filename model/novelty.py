@@ -1,0 +1,138 @@
+"""Novelty beside U: how far an agent's latent features lie from the training set's (DDU style,
+Mukhoti et al.; REFERENCE section 6).
+
+After training, the pooled latent features of the training agents (``pool_latent``: local embedding,
+mean and probability-weighted global embeddings) are standardised, projected to a few principal
+directions and a class-free Gaussian mixture is fitted (scikit-learn). ``novelty = -log p(z)`` of an
+agent's projected features: high for agents unlike anything trained on. It is a property of the
+data as the model sees it, not of the model's prediction, which is why it flags new sources that
+the NIG uncertainty (largely aleatoric, Meinert et al. 2023) misses.
+
+The density is stored inside the checkpoint as plain arrays (``payload["novelty"]``) and scored in
+numpy, so loading a checkpoint needs no scikit-learn pickle.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.special import logsumexp
+
+from model.error_regression import pool_latent
+from model.features import SceneFeatures, collate
+
+NOVELTY_FORMAT = "curator-novelty-gmm-v1"
+
+
+@dataclass
+class NoveltyDensity:
+    """Standardise -> project -> Gaussian mixture (full covariances, via precision Cholesky factors)."""
+
+    center: np.ndarray  # [F]
+    scale: np.ndarray  # [F]
+    projection: np.ndarray  # [F, P]
+    weights: np.ndarray  # [C]
+    means: np.ndarray  # [C, P]
+    precisions_cholesky: np.ndarray  # [C, P, P]
+    fitted_on: int = 0  # agents
+
+    def project(self, features: np.ndarray) -> np.ndarray:
+        z = (np.asarray(features, np.float64) - self.center) / self.scale
+        return z @ self.projection
+
+    def log_density(self, features: np.ndarray) -> np.ndarray:
+        """log p(z) per row, ``[N]``."""
+        z = self.project(features)
+        p = z.shape[1]
+        per_comp = []
+        for w, mu, chol in zip(self.weights, self.means, self.precisions_cholesky):
+            y = (z - mu) @ chol
+            log_det = np.log(np.diag(chol)).sum()
+            per_comp.append(math.log(w) + log_det - 0.5 * (p * math.log(2 * math.pi) + (y * y).sum(1)))
+        return logsumexp(np.stack(per_comp, 1), axis=1)
+
+    def novelty(self, features: np.ndarray) -> np.ndarray:
+        return -self.log_density(features)
+
+    def to_dict(self) -> dict:
+        return {"format": NOVELTY_FORMAT, "fitted_on": self.fitted_on,
+                **{k: torch.from_numpy(np.ascontiguousarray(getattr(self, k))) for k in
+                   ("center", "scale", "projection", "weights", "means", "precisions_cholesky")}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> NoveltyDensity:
+        if d.get("format") != NOVELTY_FORMAT:
+            raise ValueError(f"not a {NOVELTY_FORMAT} density")
+        arrays = {k: np.asarray(d[k], np.float64) for k in
+                  ("center", "scale", "projection", "weights", "means", "precisions_cholesky")}
+        return cls(**arrays, fitted_on=int(d.get("fitted_on", 0)))
+
+
+def fit_density(features: np.ndarray, components: int = 8, dims: int = 32, seed: int = 0) -> NoveltyDensity:
+    """Fit the density on ``[N, F]`` training features."""
+    from sklearn.decomposition import PCA
+    from sklearn.mixture import GaussianMixture
+
+    x = np.asarray(features, np.float64)
+    if x.ndim != 2 or x.shape[0] < 2:
+        raise ValueError(f"need [N >= 2, F] features to fit a density, got {x.shape}")
+    center = x.mean(0)
+    scale = x.std(0)
+    scale = np.where(scale > 1e-8, scale, 1.0)
+    z = (x - center) / scale
+    dims = max(1, min(dims, z.shape[1], z.shape[0] - 1))
+    pca = PCA(n_components=dims, random_state=seed).fit(z)
+    zp = z @ pca.components_.T  # centred already: PCA's own mean is ~0 on standardised data
+    components = max(1, min(components, zp.shape[0] // (4 * dims) or 1))
+    gmm = GaussianMixture(n_components=components, covariance_type="full", reg_covar=1e-4,
+                          random_state=seed, max_iter=200).fit(zp)
+    return NoveltyDensity(center=center, scale=scale, projection=pca.components_.T.copy(),
+                          weights=gmm.weights_.copy(), means=gmm.means_.copy(),
+                          precisions_cholesky=gmm.precisions_cholesky_.copy(), fitted_on=int(x.shape[0]))
+
+
+@torch.no_grad()
+def latent_of_scenes(model: torch.nn.Module, items: Iterable[SceneFeatures], batch_size: int = 64) -> np.ndarray:
+    """Pooled latent features ``[N, 3D]`` of the agents present at the last observed step."""
+    was = model.training
+    model.eval()
+    out: list[np.ndarray] = []
+    chunk: list[SceneFeatures] = []
+    try:
+        for it in list(items) + [None]:
+            if it is not None:
+                chunk.append(it)
+                if len(chunk) < batch_size:
+                    continue
+            if not chunk:
+                break
+            b = collate(chunk)
+            local, glob = model.encode(b)
+            pi = model.decode(b, local, glob).pi
+            present = b.obs_valid[:, -1]
+            out.append(pool_latent(local, glob, pi)[present].numpy())
+            chunk = []
+    finally:
+        model.train(was)
+    return np.concatenate(out) if out else np.zeros((0, 0))
+
+
+def fit_model_novelty(model: torch.nn.Module, items: list[SceneFeatures], max_agents: int = 20000,
+                      seed: int = 0, batch_size: int = 64) -> NoveltyDensity:
+    """The density of a trained model's training agents: scenes in a seeded order until about
+    ``max_agents`` agents are collected (the fit costs a fraction of one epoch)."""
+    order = np.random.default_rng(seed).permutation(len(items))
+    picked, agents = [], 0
+    for i in order:
+        picked.append(items[i])
+        agents += items[i].num_agents
+        if agents >= max_agents:
+            break
+    return fit_density(latent_of_scenes(model, picked, batch_size), seed=seed)
+
+
+__all__ = ["NOVELTY_FORMAT", "NoveltyDensity", "fit_density", "fit_model_novelty", "latent_of_scenes"]
