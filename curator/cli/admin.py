@@ -11,14 +11,13 @@ from typing import Optional
 import typer
 
 from curator.cli import wiring
-from curator.cli.app import app, settings_of
+from curator.cli.app import command_group, settings_of
 from curator.cli.output import print_json
 from storage.errors import DataError
 
 # -- curation policies -------------------------------------------------------------------------------
-policy_app = typer.Typer(help="Curation policies: scheduled score -> select -> retrain -> promote rounds.",
-                         no_args_is_help=True)
-app.add_typer(policy_app, name="policy")
+policy_app = command_group("policy",
+                           "Curation policies: scheduled score -> select -> retrain -> promote rounds.")
 
 
 @policy_app.command("create")
@@ -76,8 +75,7 @@ def policy_run(ctx: typer.Context, policy_id: int = typer.Argument(...)) -> None
 
 
 # -- the model registry ------------------------------------------------------------------------------
-models_app = typer.Typer(help="The model registry: stages, promotion, rollback.", no_args_is_help=True)
-app.add_typer(models_app, name="models")
+models_app = command_group("models", "The model registry: stages, promotion, rollback.")
 
 
 @models_app.command("list")
@@ -108,8 +106,7 @@ def models_rollback(ctx: typer.Context, reason: str = typer.Option(..., "--reaso
 
 
 # -- retention plans ---------------------------------------------------------------------------------
-retention_app = typer.Typer(help="Storage-budget retention plans (plan, apply, revert).", no_args_is_help=True)
-app.add_typer(retention_app, name="retention")
+retention_app = command_group("retention", "Storage-budget retention plans (plan, apply, revert).")
 
 
 @retention_app.command("plan")
@@ -161,8 +158,7 @@ def retention_revert(ctx: typer.Context, plan_id: int = typer.Argument(...)) -> 
 
 
 # -- API keys ----------------------------------------------------------------------------------------
-keys_app = typer.Typer(help="Manage API keys (stored hashed; the secret is printed once).", no_args_is_help=True)
-app.add_typer(keys_app, name="keys")
+keys_app = command_group("keys", "Manage API keys (stored hashed; the secret is printed once).")
 
 
 @keys_app.command("create")

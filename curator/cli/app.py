@@ -49,6 +49,13 @@ def _global(
                                           server_url=server or None, api_key=api_key or None)
 
 
+def command_group(name: str, help: str) -> typer.Typer:
+    """A group of sub-commands of the root app: ``curator <name> ...``."""
+    group = typer.Typer(help=help, no_args_is_help=True)
+    app.add_typer(group, name=name)
+    return group
+
+
 def settings_of(ctx: typer.Context) -> Settings:
     """The settings the global options made (see the module docstring)."""
     return ctx.find_root().obj

@@ -10,12 +10,11 @@ from typing import Optional
 import typer
 
 from curator.cli import wiring
-from curator.cli.app import app, settings_of
+from curator.cli.app import app, command_group, settings_of
 from curator.cli.output import print_json
 from curator.cli.remote import api_call, remote
 
-shards_app = typer.Typer(help="Register and list shards in the catalogue.", no_args_is_help=True)
-app.add_typer(shards_app, name="shards")
+shards_app = command_group("shards", "Register and list shards in the catalogue.")
 
 RUN_KEYS = ("id", "model_id", "status", "shard_count", "shards_done", "shards_failed", "rows", "error")
 

@@ -9,10 +9,9 @@ from typing import Optional
 
 import typer
 
-from curator.cli.app import app, settings_of
+from curator.cli.app import app, command_group, settings_of
 
-experiment_app = typer.Typer(help="Experiments (the paper's importance-sampling table).", no_args_is_help=True)
-app.add_typer(experiment_app, name="experiment")
+experiment_app = command_group("experiment", "Experiments (the paper's importance-sampling table).")
 
 
 @experiment_app.command("importance-sampling")

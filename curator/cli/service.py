@@ -11,7 +11,7 @@ from typing import Optional
 import typer
 
 from curator.cli import wiring
-from curator.cli.app import app, settings_of
+from curator.cli.app import app, command_group, settings_of
 from curator.cli.output import print_json
 from curator.cli.remote import api_call, remote
 
@@ -78,9 +78,8 @@ def scheduler(
         cat.close()
 
 
-jobs_app = typer.Typer(help="Background jobs: list, show, cancel (over --server, or the local catalogue).",
-                       no_args_is_help=True)
-app.add_typer(jobs_app, name="jobs")
+jobs_app = command_group("jobs",
+                         "Background jobs: list, show, cancel (over --server, or the local catalogue).")
 
 JOB_LIST_KEYS = ("id", "kind", "status", "progress", "message", "created_at", "finished_at")
 
