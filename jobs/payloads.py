@@ -160,8 +160,9 @@ def parse(model: type[P], payload: Any) -> P:
         first = e.errors()[0]
         field = ".".join(str(x) for x in first.get("loc", ())) or "payload"
         msg = str(first.get("msg", "invalid")).removeprefix("Value error, ")
-        got = f" (got {first['input']!r})" if first.get("loc") and "input" in first else ""
-        raise ValueRangeError(None, f"{msg}{got}"[:500], field) from None
+        shown = first.get("loc") and first.get("type") != "missing"  # a missing field's input is the whole payload
+        got = f" (got {repr(first.get('input'))[:80]})" if shown else ""
+        raise ValueRangeError(None, f"{msg}{got}", field) from None
 
 
 def payload_json(kind: str, payload: dict | BaseModel) -> dict:

@@ -31,6 +31,7 @@ from api.schemas import (
     RoundStarted,
     StageChange,
 )
+from jobs.payloads import CurationRoundPayload
 from storage import registry
 
 router = APIRouter(tags=["curation"])
@@ -75,7 +76,7 @@ def run_round_now(policy_id: PathId, st: State, who: Writer, response: Response,
     rnd = registry.claim_round(st.catalogue, pol.id, datetime.now(timezone.utc))
     if rnd is None:
         raise Problem(409, "a round of this policy was started this second; retry", slug="round-exists")
-    job = submit(st, who, "curation-round", {"round_id": rnd.id}, idempotency_key)
+    job = submit(st, who, "curation-round", CurationRoundPayload(round_id=rnd.id), idempotency_key)
     rnd = registry.update_round(st.catalogue, rnd.id, job_id=job.id)
     accepted(response, job)
     return RoundStarted(round=Round(**rnd.to_dict()), job=job_out(job))
