@@ -124,3 +124,22 @@ def test_global_options_reach_the_command_without_touching_the_environment(tmp_p
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout) == [] and (tmp_path / "flag.db").exists()
     assert "CURATOR_CATALOGUE" not in os.environ
+
+
+def test_wiring_hands_each_setting_to_its_layer(tmp_path):
+    from curator.cli import wiring
+    from curator.settings import Settings
+    from storage.errors import InputError
+
+    s = Settings.from_env({"CURATOR_CATALOGUE": f"sqlite:///{tmp_path / 'w.db'}", "CURATOR_JOB_LEASE_S": "7",
+                           "CURATOR_RUNS": str(tmp_path / "runs"), "CURATOR_SCORES": str(tmp_path / "s"),
+                           "CURATOR_DATA_ROOTS": str(tmp_path)})
+    with wiring.catalogue(s) as cat:
+        assert cat.data_roots == [tmp_path]
+        assert wiring.job_queue(s, cat).lease_s == 7
+        w = wiring.worker(s, cat)
+        assert (w.lease_s, w.runs_root, w.scores_root) == (7, tmp_path / "runs", tmp_path / "s")
+    assert wiring.scoring_executor("local") is None
+    with pytest.raises(InputError, match="unknown engine"):
+        wiring.scoring_executor("spark")
+    assert wiring.api_client(s) is None
