@@ -25,11 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from storage.catalogue import Catalogue, ShardORM, StateError, _uri_to_path
+from storage.catalogue import Catalogue, ShardORM, StateError
 from storage.errors import DataError, ValueRangeError
 from storage.registry import PlanRecord, create_plan, get_plan, set_plan_state
 from storage.scores import ScoreStore
 from storage.shards import MAP_SUFFIX, TRACKS_SUFFIX, ShardReader, atomic_write_json, sha256_file, write_shard
+from storage.uri import from_uri
 
 STRATEGIES = ("uncertainty", "random")
 
@@ -190,7 +191,7 @@ def apply_plan(cat: Catalogue, plan_id: int, archive_dir: Path) -> PlanRecord:
 
 
 def _archive_shard(cat: Catalogue, sh, reader: ShardReader, drop: set[str], dest: Path) -> dict:
-    tracks = Path(_uri_to_path(sh.uri))
+    tracks = Path(from_uri(sh.uri))
     dest.mkdir(parents=True, exist_ok=True)
 
     def read_row(s):

@@ -45,7 +45,7 @@ from pydantic import BaseModel
 from sqlalchemy import exc
 
 from jobs.payloads import PAYLOADS, payload_json
-from storage.catalogue import JOB_STATUSES, Catalogue, JobORM, _iso
+from storage.catalogue import JOB_STATUSES, Catalogue, JobORM, iso_utc
 from storage.errors import ConflictError, InvalidStateError, LeaseLost, NotFoundError, ValueRangeError
 
 JOB_KINDS = tuple(PAYLOADS)  # train, score, retrain, evaluate, importance-sampling, curation-round
@@ -106,7 +106,8 @@ class JobRecord:
                          None if r.result is None else dict(r.result), r.error, r.log_tail, r.attempts,
                          r.max_attempts, bool(r.cancel_requested), r.worker_id,
                          None if r.checkpoint is None else dict(r.checkpoint), r.idempotency_key,
-                         _iso(r.created_at), _iso(r.started_at), _iso(r.finished_at), _iso(r.heartbeat_at))
+                         iso_utc(r.created_at), iso_utc(r.started_at), iso_utc(r.finished_at),
+                         iso_utc(r.heartbeat_at))
 
 
 class JobQueue:

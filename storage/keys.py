@@ -18,7 +18,7 @@ from datetime import datetime, timedelta, timezone
 
 import sqlalchemy as sa
 
-from storage.catalogue import ApiKeyORM, Catalogue, _iso
+from storage.catalogue import ApiKeyORM, Catalogue, iso_utc
 from storage.errors import NotFoundError, ValueRangeError
 
 SCOPES = ("read", "write", "admin")
@@ -44,8 +44,8 @@ class ApiKeyRecord:
 
     @staticmethod
     def of(r: ApiKeyORM) -> "ApiKeyRecord":
-        return ApiKeyRecord(r.id, r.name, r.scope, r.prefix, _iso(r.created_at), _iso(r.revoked_at),
-                            _iso(r.last_used_at))
+        return ApiKeyRecord(r.id, r.name, r.scope, r.prefix, iso_utc(r.created_at), iso_utc(r.revoked_at),
+                            iso_utc(r.last_used_at))
 
 
 def scope_allows(have: str, needed: str) -> bool:

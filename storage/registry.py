@@ -11,38 +11,45 @@
 
 from __future__ import annotations
 
-import json
-import zlib
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from datetime import datetime, timezone
+from typing import Any
 
 import sqlalchemy as sa
 from sqlalchemy import exc
+from sqlalchemy.orm import Session
 
 from storage.catalogue import (
     MODEL_STAGES,
     Catalogue,
-    ConflictError,
     ModelEventORM,
     ModelORM,
     ModelRecord,
     PolicyORM,
     PolicyRoundORM,
+    Record,
     RetentionPlanORM,
-    StateError,
-    _demote_production,
-    _iso,
+    demote_production,
+    iso_utc,
+    pack_json,
+    unpack_json,
+    utc_now,
 )
-from storage.errors import NotFoundError, ValueRangeError
+from storage.errors import ConflictError, NotFoundError, StateError, ValueRangeError
 
 
-def _now() -> datetime:
-    return datetime.now(timezone.utc)
+def _row(s: Session, table: type, key: int, what: str, field: str, lock: bool = False) -> Any:
+    """The row of ``table`` with primary key ``key`` (``lock``: SELECT ... FOR UPDATE), or
+    NotFoundError("<what> <key>: no such <what>")."""
+    row = s.get(table, key, with_for_update=lock)
+    if row is None:
+        raise NotFoundError(f"{what} {key}", f"no such {what}", field)
+    return row
 
 
 # -- model stages --------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class ModelEvent:
+class ModelEvent(Record):
     id: int
     model_id: int
     from_stage: str | None
@@ -51,31 +58,26 @@ class ModelEvent:
     actor: str
     created_at: str
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
 
 def _event(r: ModelEventORM) -> ModelEvent:
-    return ModelEvent(r.id, r.model_id, r.from_stage, r.to_stage, r.reason, r.actor, _iso(r.created_at))
+    return ModelEvent(r.id, r.model_id, r.from_stage, r.to_stage, r.reason, r.actor, iso_utc(r.created_at))
 
 
 def set_stage(cat: Catalogue, model_id: int, stage: str, reason: str, actor: str = "") -> ModelRecord:
     """Move a model to ``stage`` recording why; promoting archives the current production model."""
     if stage not in MODEL_STAGES:
-        raise ValueRangeError("stage", f"unknown stage {stage!r} (one of {', '.join(MODEL_STAGES)})", "stage")
+        raise ValueRangeError(None, f"unknown stage {stage!r} (one of {', '.join(MODEL_STAGES)})", "stage")
     if not reason or len(reason) > 4000:
-        raise ValueRangeError("reason", "a stage change needs a reason (1..4000 characters)", "reason")
+        raise ValueRangeError(None, "a stage change needs a reason (1..4000 characters)", "reason")
 
     def fn(s) -> ModelRecord:
-        row = s.get(ModelORM, model_id)
-        if row is None:
-            raise NotFoundError(f"model {model_id}", "no such model", "model_id")
-        now = _now()
+        row = _row(s, ModelORM, model_id, "model", "model_id")
+        now = utc_now()
         if stage == "production" and row.stage != "production":
             for old in s.scalars(sa.select(ModelORM).where(ModelORM.stage == "production")):
                 s.add(ModelEventORM(model_id=old.id, from_stage="production", to_stage="archived",
                                     reason=f"superseded by model {model_id}: {reason}", actor=actor, created_at=now))
-            _demote_production(s)
+            demote_production(s)
         if row.stage != stage:
             s.add(ModelEventORM(model_id=row.id, from_stage=row.stage, to_stage=stage, reason=reason, actor=actor,
                                 created_at=now))
@@ -89,9 +91,7 @@ def set_stage(cat: Catalogue, model_id: int, stage: str, reason: str, actor: str
 def record_metrics(cat: Catalogue, model_id: int, name: str, metrics: dict) -> ModelRecord:
     """Merge ``{name: metrics}`` into a model's metrics (e.g. its scores on a policy's validation set)."""
     def fn(s) -> ModelRecord:
-        row = s.get(ModelORM, model_id)
-        if row is None:
-            raise NotFoundError(f"model {model_id}", "no such model", "model_id")
+        row = _row(s, ModelORM, model_id, "model", "model_id")
         row.metrics = {**(row.metrics or {}), name: metrics}
         s.flush()
         return ModelRecord.of(row)
@@ -135,7 +135,7 @@ def rollback(cat: Catalogue, reason: str, actor: str = "") -> ModelRecord:
 
 # -- policies and rounds -------------------------------------------------------------------------
 @dataclass(frozen=True)
-class PolicyRecord:
+class PolicyRecord(Record):
     id: int
     name: str
     spec: dict
@@ -143,12 +143,9 @@ class PolicyRecord:
     created_at: str
     updated_at: str
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
 
 @dataclass(frozen=True)
-class RoundRecord:
+class RoundRecord(Record):
     id: int
     policy_id: int
     scheduled_for: str
@@ -159,27 +156,25 @@ class RoundRecord:
     created_at: str
     finished_at: str | None
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
 
 def _policy(r: PolicyORM) -> PolicyRecord:
-    return PolicyRecord(r.id, r.name, dict(r.spec), bool(r.enabled), _iso(r.created_at), _iso(r.updated_at))
+    return PolicyRecord(r.id, r.name, dict(r.spec), bool(r.enabled), iso_utc(r.created_at), iso_utc(r.updated_at))
 
 
 def _round(r: PolicyRoundORM) -> RoundRecord:
-    return RoundRecord(r.id, r.policy_id, _iso(r.scheduled_for), r.status, r.job_id,
-                       None if r.report is None else dict(r.report), r.error, _iso(r.created_at), _iso(r.finished_at))
+    return RoundRecord(r.id, r.policy_id, iso_utc(r.scheduled_for), r.status, r.job_id,
+                       None if r.report is None else dict(r.report), r.error, iso_utc(r.created_at),
+                       iso_utc(r.finished_at))
 
 
 def create_policy(cat: Catalogue, name: str, spec: dict, enabled: bool = True) -> PolicyRecord:
     if not name or len(name) > 255:
-        raise ValueRangeError("name", "a policy name has 1..255 characters", "name")
+        raise ValueRangeError(None, "a policy name has 1..255 characters", "name")
 
     def fn(s) -> PolicyRecord:
         if s.scalar(sa.select(PolicyORM).where(PolicyORM.name == name)) is not None:
             raise ConflictError(f"policy {name!r}", "a policy with this name exists", "name")
-        now = _now()
+        now = utc_now()
         row = PolicyORM(name=name, spec=spec, enabled=enabled, created_at=now, updated_at=now)
         s.add(row)
         s.flush()
@@ -190,9 +185,7 @@ def create_policy(cat: Catalogue, name: str, spec: dict, enabled: bool = True) -
 
 def get_policy(cat: Catalogue, policy_id: int) -> PolicyRecord:
     def fn(s) -> PolicyRecord:
-        row = s.get(PolicyORM, policy_id)
-        if row is None:
-            raise NotFoundError(f"policy {policy_id}", "no such policy", "policy_id")
+        row = _row(s, PolicyORM, policy_id, "policy", "policy_id")
         return _policy(row)
 
     return cat.transaction(fn, readonly=True)
@@ -211,21 +204,8 @@ def list_policies(cat: Catalogue, enabled_only: bool = False) -> list[PolicyReco
 def update_policy(cat: Catalogue, policy_id: int, spec: dict) -> PolicyRecord:
     """Replace a policy's spec (the next round uses it; finished rounds keep their reports)."""
     def fn(s) -> PolicyRecord:
-        row = s.get(PolicyORM, policy_id)
-        if row is None:
-            raise NotFoundError(f"policy {policy_id}", "no such policy", "policy_id")
-        row.spec, row.updated_at = spec, _now()
-        return _policy(row)
-
-    return cat.transaction(fn)
-
-
-def set_policy_enabled(cat: Catalogue, policy_id: int, enabled: bool) -> PolicyRecord:
-    def fn(s) -> PolicyRecord:
-        row = s.get(PolicyORM, policy_id)
-        if row is None:
-            raise NotFoundError(f"policy {policy_id}", "no such policy", "policy_id")
-        row.enabled, row.updated_at = bool(enabled), _now()
+        row = _row(s, PolicyORM, policy_id, "policy", "policy_id")
+        row.spec, row.updated_at = spec, utc_now()
         return _policy(row)
 
     return cat.transaction(fn)
@@ -237,7 +217,7 @@ def claim_round(cat: Catalogue, policy_id: int, scheduled_for: datetime) -> Roun
     when = scheduled_for.astimezone(timezone.utc).replace(microsecond=0)
 
     def fn(s) -> RoundRecord:
-        row = PolicyRoundORM(policy_id=policy_id, scheduled_for=when, status="queued", created_at=_now())
+        row = PolicyRoundORM(policy_id=policy_id, scheduled_for=when, status="queued", created_at=utc_now())
         s.add(row)
         s.flush()
         return _round(row)
@@ -252,16 +232,14 @@ def update_round(cat: Catalogue, round_id: int, **fields) -> RoundRecord:
     allowed = {"status", "job_id", "report", "error"}
     bad = set(fields) - allowed
     if bad:
-        raise ValueRangeError("fields", f"cannot set {sorted(bad)} on a round", "fields")
+        raise ValueRangeError(None, f"cannot set {sorted(bad)} on a round", "fields")
 
     def fn(s) -> RoundRecord:
-        row = s.get(PolicyRoundORM, round_id)
-        if row is None:
-            raise NotFoundError(f"round {round_id}", "no such round", "round_id")
+        row = _row(s, PolicyRoundORM, round_id, "round", "round_id")
         for k, v in fields.items():
             setattr(row, k, v)
         if fields.get("status") in ("succeeded", "failed"):
-            row.finished_at = _now()
+            row.finished_at = utc_now()
         return _round(row)
 
     return cat.transaction(fn)
@@ -269,9 +247,7 @@ def update_round(cat: Catalogue, round_id: int, **fields) -> RoundRecord:
 
 def get_round(cat: Catalogue, round_id: int) -> RoundRecord:
     def fn(s) -> RoundRecord:
-        row = s.get(PolicyRoundORM, round_id)
-        if row is None:
-            raise NotFoundError(f"round {round_id}", "no such round", "round_id")
+        row = _row(s, PolicyRoundORM, round_id, "round", "round_id")
         return _round(row)
 
     return cat.transaction(fn, readonly=True)
@@ -300,7 +276,7 @@ def last_round_time(cat: Catalogue, policy_id: int) -> datetime | None:
 
 # -- retention plans -----------------------------------------------------------------------------
 @dataclass(frozen=True)
-class PlanRecord:
+class PlanRecord(Record):
     id: int
     spec: dict
     status: str
@@ -317,25 +293,22 @@ class PlanRecord:
     keep: list[str] | None = None
     drop: list[str] | None = None
 
-    def to_dict(self) -> dict:
-        return asdict(self)
-
 
 def _plan(r: RetentionPlanORM, with_ids: bool) -> PlanRecord:
-    ids = json.loads(zlib.decompress(r.ids_blob)) if with_ids else {}
+    ids = unpack_json(r.ids_blob) if with_ids else {}
     return PlanRecord(r.id, dict(r.spec), r.status, r.budget_bytes, r.kept_bytes, r.dropped_bytes, r.keep_count,
-                      r.drop_count, None if r.moves is None else list(r.moves), r.archive_dir, _iso(r.created_at),
-                      _iso(r.applied_at), _iso(r.reverted_at), ids.get("keep"), ids.get("drop"))
+                      r.drop_count, None if r.moves is None else list(r.moves), r.archive_dir, iso_utc(r.created_at),
+                      iso_utc(r.applied_at), iso_utc(r.reverted_at), ids.get("keep"), ids.get("drop"))
 
 
 def create_plan(cat: Catalogue, spec: dict, budget_bytes: int, keep: list[str], drop: list[str], kept_bytes: int,
                 dropped_bytes: int) -> PlanRecord:
-    blob = zlib.compress(json.dumps({"keep": keep, "drop": drop}, separators=(",", ":")).encode(), 6)
+    blob = pack_json({"keep": keep, "drop": drop})
 
     def fn(s) -> PlanRecord:
         row = RetentionPlanORM(spec=spec, status="planned", budget_bytes=int(budget_bytes), kept_bytes=int(kept_bytes),
                                dropped_bytes=int(dropped_bytes), keep_count=len(keep), drop_count=len(drop),
-                               ids_blob=blob, created_at=_now())
+                               ids_blob=blob, created_at=utc_now())
         s.add(row)
         s.flush()
         return _plan(row, True)
@@ -345,9 +318,7 @@ def create_plan(cat: Catalogue, spec: dict, budget_bytes: int, keep: list[str], 
 
 def get_plan(cat: Catalogue, plan_id: int, with_ids: bool = True) -> PlanRecord:
     def fn(s) -> PlanRecord:
-        row = s.get(RetentionPlanORM, plan_id)
-        if row is None:
-            raise NotFoundError(f"retention plan {plan_id}", "no such retention plan", "plan_id")
+        row = _row(s, RetentionPlanORM, plan_id, "retention plan", "plan_id")
         return _plan(row, with_ids)
 
     return cat.transaction(fn, readonly=True)
@@ -356,9 +327,7 @@ def get_plan(cat: Catalogue, plan_id: int, with_ids: bool = True) -> PlanRecord:
 def set_plan_state(cat: Catalogue, plan_id: int, status: str, moves: list | None = None,
                    archive_dir: str | None = None, expect: str | None = None) -> PlanRecord:
     def fn(s) -> PlanRecord:
-        row = s.get(RetentionPlanORM, plan_id, with_for_update=True)
-        if row is None:
-            raise NotFoundError(f"retention plan {plan_id}", "no such retention plan", "plan_id")
+        row = _row(s, RetentionPlanORM, plan_id, "retention plan", "plan_id", lock=True)
         if expect is not None and row.status != expect:
             raise StateError(f"retention plan {plan_id}", f"plan is {row.status}, expected {expect}", "status")
         row.status = status
@@ -367,9 +336,9 @@ def set_plan_state(cat: Catalogue, plan_id: int, status: str, moves: list | None
         if archive_dir is not None:
             row.archive_dir = archive_dir
         if status == "applied":
-            row.applied_at = _now()
+            row.applied_at = utc_now()
         elif status == "reverted":
-            row.reverted_at = _now()
+            row.reverted_at = utc_now()
         return _plan(row, False)
 
     return cat.transaction(fn)
