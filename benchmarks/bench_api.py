@@ -35,7 +35,8 @@ import httpx  # noqa: E402
 
 from storage.catalogue import Catalogue, ShardORM  # noqa: E402
 from storage.keys import create_key  # noqa: E402
-from storage.scores import ScoreStore, synthetic_score_table  # noqa: E402
+from storage.scores import ScoreStore  # noqa: E402
+from tests.helpers import synthetic_score_table  # noqa: E402
 
 
 def pct(xs: list[float], q: float) -> float:

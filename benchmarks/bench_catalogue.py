@@ -7,7 +7,7 @@
   uncertainty, random and uncertainty-diverse strategies, and storing it in a SQLite catalogue;
 * peak RSS of each, measured in a fresh process per measurement (so data generation does not count).
 
-Score rows are synthetic (:func:`storage.scores.synthetic_score_table`), one file per shard.
+Score rows are synthetic (:func:`tests.helpers.synthetic_score_table`), one file per shard.
 ``--quick`` runs 2e5 rows.
 """
 
@@ -43,7 +43,8 @@ def _rss_mib() -> float:
 
 
 def generate(root: Path, rows: int, agents: int, latent_dim: int, files: int) -> dict:
-    from storage.scores import ScoreStore, synthetic_score_table
+    from storage.scores import ScoreStore
+    from tests.helpers import synthetic_score_table
 
     scenarios = rows // agents
     per = -(-scenarios // files)

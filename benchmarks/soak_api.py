@@ -33,7 +33,8 @@ sys.path.insert(0, str(REPO))
 from benchmarks.bench_api import ms, pct, start_server  # noqa: E402
 from storage.catalogue import Catalogue, ShardORM  # noqa: E402
 from storage.keys import create_key  # noqa: E402
-from storage.scores import ScoreStore, synthetic_score_table  # noqa: E402
+from storage.scores import ScoreStore  # noqa: E402
+from tests.helpers import synthetic_score_table  # noqa: E402
 
 
 def build(root: Path, url: str, scenarios: int, shards: int = 8) -> dict:

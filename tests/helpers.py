@@ -1,8 +1,12 @@
-"""Small hand-built scenarios for storage tests (no generator involved)."""
+"""Small hand-built scenarios and synthetic score tables for tests (no generator, no model involved)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import numpy as np
+import pyarrow as pa
 
 from storage.scenario import AGENT_TYPE_CODE, Scenario, TrackCategory, VectorMap
 
@@ -58,3 +62,50 @@ def assert_same_scenario(a: Scenario, b: Scenario) -> None:
         for f in ("lane_ids", "lane_points", "lane_offsets", "is_intersection", "lane_type", "crossing_ids",
                   "crossing_points", "crossing_offsets"):
             np.testing.assert_array_equal(getattr(a.map, f), getattr(b.map, f), err_msg=f)
+
+
+# synthetic score tables (score-store tests and benchmarks without a model)
+def synthetic_score_table(shard_id: int, scenarios: int, agents_per_scenario: int = 4, seed: int = 0,
+                          latent_dim: int = 0, ground_truth: bool = True, id_prefix: str | None = None,
+                          num_modes: int = 6, behaviours: Sequence[str] = ("lane_keeping", "turn", "u_turn"),
+                          source: str | None = "synthetic", size_bytes: bool = True) -> pa.Table:
+    """A valid score table for one shard: ``scenarios`` x ``agents_per_scenario`` rows, the first agent
+    of each scenario focal, every other agent scored with probability 0.7. Vectorised (1e7 rows in
+    seconds). Scenario ids are ``<prefix><shard>-<i>`` unless ``id_prefix`` is given."""
+    rng = np.random.default_rng([seed, shard_id])
+    n = scenarios * agents_per_scenario
+    scn = np.repeat(np.arange(scenarios), agents_per_scenario)
+    agent = np.tile(np.arange(agents_per_scenario, dtype=np.int32), scenarios)
+    prefix = f"s{shard_id:05d}-" if id_prefix is None else id_prefix
+    sids = pa.array(np.char.add(prefix, np.char.zfill(scn.astype(str), 7)).astype(object), pa.string())
+    tids = pa.array(np.char.add("t", agent.astype(str)).astype(object), pa.string())
+    focal = agent == 0
+    scored = focal | (rng.random(n) < 0.7)
+    ale = rng.gamma(2.0, 0.5, n)
+    epi = rng.gamma(1.5, 0.3, n)
+    u_cls = rng.uniform(0.05, 1.0, n)
+    u = u_cls * (ale + epi)
+    probs = rng.dirichlet(np.ones(num_modes), n).astype(np.float32)
+    beh = np.asarray(list(behaviours), dtype=object)[rng.integers(0, len(behaviours), n)]
+    cols: dict[str, Any] = {
+        "scenario_id": sids, "track_id": tids, "agent_index": pa.array(agent),
+        "shard_id": pa.array(np.full(n, shard_id, np.int64)), "scored": pa.array(scored), "focal": pa.array(focal),
+        "behaviour": pa.array(beh, pa.string()), "u_agent": pa.array(u), "u_agent_prob": pa.array(u * 0.9),
+        "aleatoric": pa.array(ale), "epistemic": pa.array(epi), "u_cls": pa.array(u_cls),
+        "mode_probs": pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32) * num_modes),
+                                               pa.array(probs.ravel())),
+    }
+    for name, scale in (("minADE", 1.0), ("minFDE", 2.2), ("wADE", 1.4), ("wFDE", 3.0)):
+        if ground_truth:
+            err = scale * (0.5 * np.sqrt(u) + rng.gamma(2.0, 0.4, n))
+            cols[name] = pa.array(err, mask=~scored)
+        else:
+            cols[name] = pa.nulls(n, pa.float64())
+    if latent_dim:
+        lat = rng.normal(size=(n, latent_dim)).astype(np.float32)
+        cols["latent"] = pa.FixedSizeListArray.from_arrays(pa.array(lat.ravel()), latent_dim)
+    if size_bytes:
+        cols["size_bytes"] = pa.array(np.repeat(rng.integers(20_000, 200_000, scenarios), agents_per_scenario))
+    if source is not None:
+        cols["source"] = pa.array(np.full(n, source, dtype=object), pa.string())
+    return pa.table(cols)

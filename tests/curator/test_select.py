@@ -22,9 +22,9 @@ from curator.select import (
 )
 from storage.catalogue import Catalogue
 from storage.errors import CorruptFileError, EmptyInputError, NotFoundError, SchemaError, ValueRangeError
-from storage.scores import ScoreStore, synthetic_score_table
+from storage.scores import ScoreStore
 from storage.shards import write_shard
-from tests.helpers import make_scenario
+from tests.helpers import make_scenario, synthetic_score_table
 
 RUN = 3
 

@@ -8,7 +8,8 @@ import pyarrow as pa
 import pytest
 
 from storage.errors import DataError
-from storage.scores import ScoreStore, synthetic_score_table
+from storage.scores import ScoreStore
+from tests.helpers import synthetic_score_table
 
 RUN = 3
 HOSTILE = ["' OR '1'='1", "x'; DROP TABLE shards; --", "\" OR 1=1 --", "1); SELECT * FROM pg_catalog.pg_user; --",

@@ -16,11 +16,11 @@ import pytest
 from storage import uri
 from storage.catalogue import Catalogue, catalogue_register
 from storage.errors import DataError, NotFoundError, ValueRangeError
-from storage.scores import ScoreStore, score_file_rows, synthetic_score_table, write_score_file
+from storage.scores import ScoreStore, score_file_rows, write_score_file
 from storage.shards import (CorpusManifest, ShardReader, iter_corpus, read_scenario, shard_paths, write_corpus,
                             write_shard)
 from storage.synthetic import SyntheticConfig, generate_scenarios
-from tests.helpers import assert_same_scenario
+from tests.helpers import assert_same_scenario, synthetic_score_table
 
 moto_server = pytest.importorskip("moto.server", reason="moto[server] is in the [test] extra")
 

@@ -17,10 +17,10 @@ from storage.scores import (
     ScoreFilters,
     ScoreStore,
     score_path,
-    synthetic_score_table,
     validate_score_table,
     write_score_file,
 )
+from tests.helpers import synthetic_score_table
 
 RUN = 7
 
