@@ -50,7 +50,7 @@ import numpy as np
 import torch
 
 from curator.signal_report import new_source_detection, quality_markdown, quality_warning, row_quality
-from model.checkpoint import LoadedModel, load_model
+from model.checkpoint import REFERENCE_PREFIX, LoadedModel, load_model, resolve_checkpoint
 from model.error_regression import TARGETS, ErrorRegressor, ErrorRegressorConfig, pool_latent
 from model.features import Batch, FeatureConfig, build_features, collate
 from model.hivt import count_parameters
@@ -149,7 +149,8 @@ def parse_baselines(baselines: Sequence[str] | str | None) -> list[str]:
 
 
 def _load_spec(path: Path) -> _Spec:
-    path = Path(path)
+    label = _label(path) if not str(path).startswith(REFERENCE_PREFIX) else str(path)
+    path = resolve_checkpoint(path)
     if not path.exists():
         raise NotFoundError(path, "model checkpoint or run directory does not exist")
     ens_file = path / "ensemble.json" if path.is_dir() else None
@@ -179,8 +180,8 @@ def _load_spec(path: Path) -> _Spec:
                 raise EvaluationInputError(
                     m, "ensemble members differ in feature configuration (agent frames would not agree)"
                 )
-        return _Spec(path=path, label=_label(path), kind="ensemble", members=lms)
-    return _Spec(path=path, label=_label(path), kind="single", members=[load_model(path)])
+        return _Spec(path=path, label=label, kind="ensemble", members=lms)
+    return _Spec(path=path, label=label, kind="single", members=[load_model(path)])
 
 
 def _read_corpus(path: Path, what: str) -> list[Scenario]:

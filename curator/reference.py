@@ -1,6 +1,6 @@
 """Reference models: fixed, written-down recipes trained until early stopping ends them, shipped
-in the package (``curator/reference_models/<name>/model.pt`` + ``card.md``) and addressable as
-``reference:<name>`` wherever a checkpoint path is accepted.
+in the package (``model/reference_models/<name>/model.pt`` + ``card.md``) and addressable as
+``reference:<name>`` wherever a checkpoint path is accepted (``model.checkpoint.resolve_checkpoint``).
 
 - ``pedestrian``: ETH/UCY zara1 leave-one-out training split + TrajNet's Stanford Drone scenes,
   early-stopped on ``zara1/val``; never trained on ``zara1/test``. 8 + 12 steps at 2.5 Hz, K = 20.
@@ -13,15 +13,15 @@ process and running the same command again continues from ``last.pt``.
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from model.checkpoint import REFERENCE_DIR
 from storage.errors import DataError, NotFoundError
 from storage.shards import MANIFEST_NAME
 
-REFERENCE_PREFIX = "reference:"
-REFERENCE_DIR = Path(__file__).resolve().parent / "reference_models"
 
 
 @dataclass(frozen=True)
@@ -37,10 +37,10 @@ class Recipe:
     description: str = ""
 
 
-# Early stopping ends these runs: the rate halves after 3 epochs without a 1 mm gain in validation
-# minFDE and training stops after 10; the epoch cap is a safety net only.
-_TRAIN = {"epochs": 300, "batch_size": 32, "lr": 1e-3, "schedule": "plateau", "plateau_patience": 3,
-          "patience": 10, "min_delta": 1e-3, "monitor": "minFDE", "seed": 0, "threads": 1}
+# Early stopping ends these runs: the rate halves after 2 epochs without a 5 mm gain in validation
+# minFDE and training stops after 6 such epochs; the epoch cap is a safety net only.
+_TRAIN = {"epochs": 300, "batch_size": 32, "lr": 1e-3, "schedule": "plateau", "plateau_patience": 2,
+          "patience": 6, "min_delta": 5e-3, "monitor": "minFDE", "seed": 0, "threads": 1}
 
 RECIPES: dict[str, Recipe] = {
     "pedestrian": Recipe(
@@ -70,23 +70,6 @@ DRIVING_CORPUS = {"train": {"scenarios": 1500, "seed": 11}, "val": {"scenarios":
 TRAIN_STRIDE = 4
 
 
-def is_reference(name: str | Path) -> bool:
-    return str(name).startswith(REFERENCE_PREFIX)
-
-
-def resolve_model(name: str | Path) -> Path:
-    """A checkpoint path for ``reference:<name>`` (the shipped model), else ``name`` itself."""
-    if not is_reference(name):
-        return Path(name)
-    key = str(name)[len(REFERENCE_PREFIX):]
-    if key not in RECIPES:
-        raise DataError(None, f"unknown reference model {key!r}; choose one of {', '.join(RECIPES)}", "model")
-    path = REFERENCE_DIR / key / "model.pt"
-    if not path.exists():
-        raise NotFoundError(path, f"reference model {key!r} is not shipped in this checkout")
-    return path
-
-
 def _corpus_ready(path: Path) -> bool:
     return (path / MANIFEST_NAME).exists()
 
@@ -108,9 +91,10 @@ def prepare_pedestrian_data(shared: Path, work: Path) -> dict[str, list[Path]]:
             "test": [work / "zara1-test"], "ood": [work / "pets"]}
 
 
-def prepare_driving_data(work: Path) -> dict[str, list[Path]]:
-    """Generate the driving recipe's train / val / test corpora (seeded, byte-reproducible)."""
-    from curator.corpus import generate_corpus
+def prepare_driving_data(work: Path, shared: Path | None = None) -> dict[str, list[Path]]:
+    """Generate the driving recipe's train / val / test corpora (seeded, byte-reproducible); with
+    ``shared``, the real Argoverse 2 scenario becomes the new-source set."""
+    from curator.corpus import generate_corpus, ingest_corpus
     from storage.synthetic import SyntheticConfig
 
     cfg = SyntheticConfig(**DRIVING_CORPUS["synthetic"])
@@ -122,7 +106,21 @@ def prepare_driving_data(work: Path) -> dict[str, list[Path]]:
             generate_corpus(path, scenarios=spec["scenarios"], shards=max(1, spec["scenarios"] // 1000),
                             seed=spec["seed"], config=cfg, force=True)
         out[split] = [path]
+    av2 = shared / "argoverse2/motion_forecasting/val" if shared is not None else None
+    if av2 is not None and av2.exists():
+        if not _corpus_ready(work / "av2"):
+            ingest_corpus("av2", av2, work / "av2", force=True)
+        out["ood"] = [work / "av2"]
     return out
+
+
+def prepare_data(name: str, out: Path, shared: Path | None) -> dict[str, list[Path]]:
+    """The recipe's corpora under ``out/data`` (made once; later calls only find them)."""
+    if name == "pedestrian":
+        if shared is None or not Path(shared).exists():
+            raise NotFoundError(shared, "the pedestrian recipe needs ../shared/data (ETH/UCY, TrajNet)")
+        return prepare_pedestrian_data(Path(shared), Path(out) / "data")
+    return prepare_driving_data(Path(out) / "data", Path(shared) if shared else None)
 
 
 def train_reference(name: str, out: Path, shared: Path | None = None,
@@ -136,15 +134,108 @@ def train_reference(name: str, out: Path, shared: Path | None = None,
         raise DataError(None, f"unknown reference model {name!r}; choose one of {', '.join(RECIPES)}", "name")
     recipe = RECIPES[name]
     out = Path(out)
-    if name == "pedestrian":
-        if shared is None or not shared.exists():
-            raise NotFoundError(shared, "the pedestrian recipe needs ../shared/data (ETH/UCY, TrajNet)")
-        data = prepare_pedestrian_data(shared, out / "data")
-    else:
-        data = prepare_driving_data(out / "data")
+    data = prepare_data(name, out, shared)
     train_cfg = TrainConfig(**{**recipe.train, **({"epochs": epochs} if epochs else {})})
     (out / "recipe.json").write_text(json.dumps({"recipe": recipe.__dict__, "data": {
         k: [str(p) for p in v] for k, v in data.items()}}, indent=2, default=str))
     return train(data["train"], out / "run", head=recipe.head, config=train_cfg, model_overrides=recipe.model,
                  loss_config=LossConfig(**recipe.loss), feature_config=FeatureConfig(**recipe.features),
                  val=data["val"], resume=True, progress=True, on_epoch=on_epoch)
+
+
+def _stopped_by(history: list[dict], train_cfg: dict) -> str:
+    if not history:
+        return "no epoch ran"
+    last, best = history[-1]["epoch"], history[-1]["best_epoch"]
+    if last + 1 >= train_cfg["epochs"]:
+        return f"the epoch cap ({train_cfg['epochs']})"
+    return f"early stopping ({last - best} epochs without a {train_cfg['min_delta']} gain after epoch {best})"
+
+
+def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str = "") -> Path:
+    """Evaluate a finished recipe run on its test (and new-source) data and ship it: the checkpoint
+    into ``model/reference_models/<name>/`` with ``card.md``, ``metrics.json`` and the curve PNG."""
+    from curator.evaluate import evaluate
+    from curator.train import fit_novelty_into, load_scene_features
+    from model.checkpoint import load_model
+
+    recipe_info = json.loads((Path(out) / "recipe.json").read_text())
+    if shared is not None:  # the new-source sets may postdate the training run
+        recipe_info["data"] = {k: [str(p) for p in v] for k, v in prepare_data(name, out, shared).items()}
+    data = {k: [Path(p) for p in v] for k, v in recipe_info["data"].items()}
+    run = Path(out) / "run"
+    lm = load_model(run / "model.pt")
+    if lm.novelty is None:  # a run trained before novelty existed: fit it now on the same data
+        fit_novelty_into(run / "model.pt", load_scene_features(data["train"], lm.feature_config), seed=0)
+    report = evaluate(data["test"][0], [run / "model.pt"], None, None, Path(out) / "eval", batch_size=32,
+                      ood_data=data["ood"][0] if data.get("ood") else None, plots=False, progress=True)
+    target = REFERENCE_DIR / name
+    target.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(run / "model.pt", target / "model.pt")
+    history = json.loads((run / "history.json").read_text())
+    _plot_curve(history["history"], target / "curve.png", name)
+    card = model_card(name, recipe_info, history, report, commit, lm.meta.get("train_config") or RECIPES[name].train)
+    (target / "card.md").write_text(card)
+    (target / "metrics.json").write_text(json.dumps(_card_metrics(history, report), indent=2, default=float))
+    return target
+
+
+def _card_metrics(history: dict, report: dict) -> dict:
+    row = report["rows"][0]
+    keep = ("minADE", "minFDE", "wADE", "wFDE", "MR", "ECE", "minADE_RAUC", "minADE_RAUC_random",
+            "minADE_RAUC_oracle", "spearman_minADE", "gap_closure_minADE", "agents")
+    return {"best": history["best"], "epochs_run": len(history["history"]),
+            "test": {k: row.get(k) for k in keep}, "u_quality": row.get("u_quality"),
+            "new_source": row.get("new_source"), "test_data": report["data"], "ood_data": report.get("ood_data")}
+
+
+def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit: str, train_cfg: dict) -> str:
+    from curator.signal_report import quality_markdown
+
+    recipe = RECIPES[name]
+    hist, best = history["history"], history["best"]
+    row = report["rows"][0]
+    test = " / ".join(f"{k} {row[k]:.3f}" for k in ("minADE", "minFDE", "MR", "ECE"))
+    val = " / ".join(f"{k} {best.get('val_' + k, float('nan')):.3f}" for k in ("minADE", "minFDE", "MR"))
+    lines = [f"# Reference model `{name}` (`reference:{name}`)", "", recipe.description, "",
+             f"- head: {recipe.head}; model: `{json.dumps(recipe.model)}`; features: `{json.dumps(recipe.features)}`",
+             f"- training: `{json.dumps(recipe.train)}`",
+             f"- data: " + "; ".join(f"{k}: {', '.join(Path(p).name for p in v)}"
+                                     for k, v in recipe_info["data"].items()),
+             f"- command: `curator reference train {name} --out runs/reference-{name}` then "
+             f"`curator reference ship {name} --out runs/reference-{name}`",
+             f"- commit: {commit or 'n/a'}",
+             f"- stopped by: {_stopped_by(hist, train_cfg)}; {len(hist)} epochs, best epoch {best['epoch']}",
+             f"- validation (best epoch): {val}",
+             f"- test ({report['data']}, {row['agents']} agents): {test}",
+             f"- R-AUC minADE {row['minADE_RAUC']:.3f} (random {row['minADE_RAUC_random']:.3f}, "
+             f"oracle {row['minADE_RAUC_oracle']:.3f})",
+             "", "![validation curve](curve.png)"]
+    lines += quality_markdown([row])
+    return "\n".join(lines) + "\n"
+
+
+def _plot_curve(history: list[dict], path: Path, name: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
+    ax[0].plot(ep, [h.get("val_minFDE") for h in history], label="val minFDE")
+    ax[0].plot(ep, [h.get("val_minADE") for h in history], label="val minADE")
+    ax[0].set_xlabel("epoch")
+    ax[0].set_ylabel("m")
+    ax[0].legend()
+    ax[1].semilogy(ep, [h["lr"] for h in history])
+    ax[1].set_xlabel("epoch")
+    ax[1].set_ylabel("learning rate")
+    fig.suptitle(f"reference:{name}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def shipped() -> list[str]:
+    return sorted(p.name for p in REFERENCE_DIR.iterdir() if (p / "model.pt").exists()) if REFERENCE_DIR.exists() else []

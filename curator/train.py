@@ -326,6 +326,8 @@ def train(
         model.load_state_dict(st["state_dict"])
         opt.load_state_dict(ts["optimizer"])
         sched.load_state_dict(ts["scheduler"])
+        if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):  # the config in force wins
+            sched.patience, sched.threshold = cfg.plateau_patience, cfg.min_delta
         gen.set_state(ts["generator"])
         _set_rng_state(ts["rng"])
         history, best, bad_epochs, start_epoch = ts["history"], ts["best"], ts["bad_epochs"], ts["epoch"] + 1

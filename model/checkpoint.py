@@ -19,6 +19,22 @@ from model.novelty import NoveltyDensity
 from storage.errors import CorruptFileError, NotFoundError
 
 FORMAT = "curator-checkpoint-v1"
+# shipped reference models (curator.reference trains them): ``reference:<name>`` anywhere a checkpoint
+# path is accepted (CLI, API, jobs) means ``reference_models/<name>/model.pt`` of this package
+REFERENCE_PREFIX = "reference:"
+REFERENCE_DIR = Path(__file__).resolve().parent / "reference_models"
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """``reference:<name>`` -> the shipped checkpoint; any other path unchanged."""
+    text = str(path)
+    if not text.startswith(REFERENCE_PREFIX):
+        return Path(path)
+    name = text[len(REFERENCE_PREFIX):]
+    shipped = sorted(p.name for p in REFERENCE_DIR.iterdir() if (p / "model.pt").exists()) if REFERENCE_DIR.exists() else []
+    if name not in shipped:
+        raise NotFoundError(None, f"unknown reference model {name!r}; shipped: {', '.join(shipped) or 'none'}")
+    return REFERENCE_DIR / name / "model.pt"
 
 
 @dataclass
@@ -68,7 +84,7 @@ def _atomic_save(payload: dict, path: Path) -> Path:
 
 
 def read_checkpoint(path: Path) -> dict:
-    path = Path(path)
+    path = resolve_checkpoint(path)
     if path.is_dir():
         path = path / "model.pt"
     if not path.exists():

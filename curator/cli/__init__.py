@@ -7,6 +7,7 @@ call the pipeline, print. One module per command group:
 :mod:`~curator.cli.app`        the root Typer app; the global options become one ``Settings``
 :mod:`~curator.cli.data`       ``generate``, ``ingest``, ``inspect``
 :mod:`~curator.cli.modelling`  ``train``, ``predict``, ``evaluate``
+:mod:`~curator.cli.reference`  ``reference list|train|ship``: the shipped reference models
 :mod:`~curator.cli.catalogue`  ``shards add|list``, ``score``, ``select``, ``report``
 :mod:`~curator.cli.experiment` ``experiment importance-sampling``, ``demo``
 :mod:`~curator.cli.service`    ``serve``, ``worker``, ``scheduler``, ``jobs list|show|cancel``
@@ -25,7 +26,7 @@ from curator.cli.app import app
 
 # the command modules register their commands on `app` when imported: this order is the --help order
 # isort: off
-from curator.cli import data, modelling, catalogue, experiment, service, admin  # noqa: F401,E402
+from curator.cli import data, modelling, reference, catalogue, experiment, service, admin  # noqa: F401,E402
 # isort: on
 from curator.cli.errors import run_app  # noqa: E402
 

@@ -48,6 +48,8 @@ def ingest(
     min_agents: int = typer.Option(1, "--min-agents",
                                    help="ETH/UCY: drop windows with fewer fully present agents (2 = Social-GAN)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output directory."),
+    stride: int = typer.Option(1, "--stride", help="ETH/UCY: steps between window starts (1 = Social-GAN; "
+                                                   "20 = windows that share no frame)."),
 ) -> None:
     """Convert real data (Argoverse 2 or ETH/UCY) to curator shards."""
     from curator.corpus import ingest_corpus
@@ -56,7 +58,7 @@ def ingest(
     bar, update = progress_bar(0, f"ingest {fmt}")
     with bar:
         man = ingest_corpus(fmt, src, out, shard_size=shard_size, workers=workers, min_agents=min_agents,
-                            force=force, progress=update)
+                            force=force, progress=update, stride=stride)
     _print_summary(man, out, t0)
 
 

@@ -104,12 +104,17 @@ def evaluate(
     error_target: str = typer.Option("minADE", "--error-target", help="Error Regression target: minADE or wADE."),
     seed: int = typer.Option(0, "--seed"),
     batch_size: int = typer.Option(32, "--batch-size"),
+    ood_data: Optional[Path] = typer.Option(None, "--ood-data", help="A corpus from another source: AUROC of "
+                                            "U, its parts and novelty for telling its agents from --data's."),
 ) -> None:
-    """The paper's table: every model (and baseline) is a row; writes the report folder."""
+    """The paper's table plus U quality: every model (and baseline) is a row; writes the report folder.
+
+    --model takes a checkpoint, a run directory or a shipped reference model (reference:pedestrian,
+    reference:driving)."""
     from curator.evaluate import evaluate as run_evaluate
 
     res = run_evaluate(data, list(model), baselines, train_data, out, mc_passes=mc_passes, error_target=error_target,
-                       seed=seed, batch_size=batch_size, progress=True)
+                       seed=seed, batch_size=batch_size, progress=True, ood_data=ood_data)
     table = Path(out) / "table.md"
     if table.exists():
         typer.echo(table.read_text())

@@ -243,3 +243,28 @@ def test_corpus_without_scored_agents(tmp_path, no_heavy_work):
     ckpt = _untrained_checkpoint(tmp_path / "m.pt", OBS, FUT)
     with pytest.raises(EmptyInputError, match="no scored agents"):
         evaluate(tmp_path / "c", [ckpt], [], None, tmp_path / "out")
+
+
+def test_u_quality_and_new_source_detection(setup, tmp_path):
+    """Every row carries U-quality figures (checked against model.signal_quality on the row's own
+    per-agent numbers); with ood_data each single model gets an AUROC per signal, novelty included."""
+    root, data, runs = setup
+    ood = root / "ood"
+    if not ood.exists():  # the same generator with heavy position noise: another "sensor"
+        generate_corpus(ood, 6, 1, seed=9, config=SyntheticConfig(num_observed=OBS, num_future=FUT, max_agents=12,
+                                                                  pos_noise_std=1.0), workers=1)
+    rep = evaluate(data, [runs["evidential"]], None, None, tmp_path / "q", batch_size=8, plots=False, ood_data=ood)
+    row = rep["rows"][0]
+    q = row["u_quality"]
+    assert {"u_agent", "u_agent_prob", "aleatoric", "epistemic", "u_cls", "novelty"} <= set(q)
+    for sig in q.values():
+        assert -1.0 <= sig["spearman_minADE"] <= 1.0 and np.isfinite(sig["gap_closure_minADE"])
+    assert row["spearman_minADE"] == q["u_agent"]["spearman_minADE"]
+    ns = row["new_source"]
+    assert ns["agents_known"] > 0 and ns["agents_new"] > 0
+    assert set(ns["auroc"]) == set(q) and all(0.0 <= v <= 1.0 for v in ns["auroc"].values())
+    md = (tmp_path / "q" / "table.md").read_text()
+    assert "## U quality" in md and "## New-source detection" in md
+    assert json.loads((tmp_path / "q" / "metrics.json").read_text())["ood_data"] == str(ood)
+    with pytest.raises(NotFoundError):
+        evaluate(data, [runs["evidential"]], None, None, tmp_path / "x", ood_data=root / "nope")

@@ -1,0 +1,55 @@
+"""``curator reference list|train|ship``: the shipped reference models (:mod:`curator.reference`)."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import typer
+
+from curator.cli.app import command_group
+from curator.cli.output import print_json
+
+reference_app = command_group("reference", "Reference models: recipes trained to early stopping, shipped as "
+                                           "reference:<name>.")
+
+
+@reference_app.command("list")
+def reference_list() -> None:
+    """The recipes and which of them are shipped in this checkout."""
+    from curator.reference import RECIPES, shipped
+
+    have = set(shipped())
+    print_json([{"name": n, "model": f"reference:{n}", "shipped": n in have, "head": r.head,
+                 "description": r.description} for n, r in RECIPES.items()])
+
+
+@reference_app.command("train")
+def reference_train(
+    name: str = typer.Argument(..., help="pedestrian or driving."),
+    out: Path = typer.Option(..., "--out", help="Work directory (data/, run/); running again resumes."),
+    shared: Path = typer.Option(Path("../shared/data"), "--shared", help="The real data (pedestrian recipe)."),
+    epochs: int = typer.Option(0, "--epochs", help="Override the epoch cap (0: the recipe's; for smoke runs)."),
+) -> None:
+    """Prepare the recipe's data and train it until early stopping ends it (resumable: hours on a CPU)."""
+    from curator.reference import train_reference
+
+    res = train_reference(name, out, shared=shared, epochs=epochs or None)
+    print_json({"model": str(res.model_path), "best": res.best, "epochs": len(res.history)})
+
+
+@reference_app.command("ship")
+def reference_ship(
+    name: str = typer.Argument(..., help="pedestrian or driving."),
+    out: Path = typer.Option(..., "--out", help="The work directory `reference train` used."),
+    shared: Path = typer.Option(Path("../shared/data"), "--shared", help="The real data (new-source sets)."),
+) -> None:
+    """Evaluate the finished run (test + new-source data) and copy it with its card into the package."""
+    from curator.reference import ship_reference
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                check=False).stdout.strip()
+    except OSError:
+        commit = ""
+    print_json({"shipped": str(ship_reference(name, out, shared=shared if shared.exists() else None, commit=commit))})

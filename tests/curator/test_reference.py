@@ -1,0 +1,63 @@
+"""Reference models: name resolution, shipping a finished run with its card, and (with the shared
+data) the shipped pedestrian model reproducing its card on zara1/test."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+import curator.reference as ref
+import model.checkpoint as ckpt
+from curator.corpus import generate_corpus, ingest_corpus
+from curator.evaluate import evaluate
+from curator.train import TrainConfig, train
+from model.checkpoint import load_model, resolve_checkpoint
+from storage.errors import NotFoundError
+from storage.synthetic import SyntheticConfig
+
+TINY = {"embed_dim": 16, "num_modes": 3, "num_heads": 2, "num_temporal_layers": 1, "num_global_layers": 1}
+
+
+def test_unknown_reference_name_is_a_clear_error():
+    with pytest.raises(NotFoundError, match="unknown reference model 'nope'"):
+        resolve_checkpoint("reference:nope")
+    assert resolve_checkpoint("runs/x/model.pt") == Path("runs/x/model.pt")
+
+
+def test_ship_a_finished_run_with_card(tmp_path, monkeypatch):
+    torch.set_num_threads(1)
+    cfg = SyntheticConfig(num_observed=20, num_future=30, max_agents=10)
+    generate_corpus(tmp_path / "data", 10, 1, seed=3, config=cfg, workers=1)
+    work = tmp_path / "work"
+    train(tmp_path / "data", work / "run", head="evidential", model_overrides=TINY, progress=False,
+          config=TrainConfig(epochs=2, batch_size=8, threads=1, novelty=False))
+    (work / "recipe.json").write_text(json.dumps({"recipe": {}, "data": {
+        "train": [str(tmp_path / "data")], "test": [str(tmp_path / "data")]}}))
+    monkeypatch.setattr(ref, "REFERENCE_DIR", tmp_path / "shipped")
+    monkeypatch.setattr(ckpt, "REFERENCE_DIR", tmp_path / "shipped")
+    target = ref.ship_reference("driving", work, commit="abc1234")
+    assert sorted(p.name for p in target.iterdir()) == ["card.md", "curve.png", "metrics.json", "model.pt"]
+    card = (target / "card.md").read_text()
+    assert "commit: abc1234" in card and "the epoch cap (2)" in card and "## U quality" in card
+    lm = load_model("reference:driving")  # resolved through the (patched) shipped folder
+    assert lm.novelty is not None  # fitted at ship time: the run was trained without it
+    metrics = json.loads((target / "metrics.json").read_text())
+    assert metrics["epochs_run"] == 2 and metrics["test"]["agents"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["pedestrian"])
+def test_shipped_reference_reproduces_its_card(name, eth_ucy_dir, tmp_path):
+    """`curator evaluate --model reference:pedestrian` on zara1/test gives the card's figures."""
+    if name not in ref.shipped():
+        pytest.fail(f"reference model {name} is not shipped")
+    card = json.loads((ckpt.REFERENCE_DIR / name / "metrics.json").read_text())
+    test = tmp_path / "zara1-test"
+    ingest_corpus("eth-ucy", eth_ucy_dir / "zara1" / "test", test, shard_size=2000)
+    rep = evaluate(test, [Path(f"reference:{name}")], None, None, tmp_path / "eval", plots=False)
+    row = rep["rows"][0]
+    for k in ("minADE", "minFDE", "ECE", "spearman_minADE", "gap_closure_minADE"):
+        assert row[k] == pytest.approx(card["test"][k], abs=1e-4), k
+    assert row["agents"] == card["test"]["agents"] == 2356
