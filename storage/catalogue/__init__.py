@@ -65,8 +65,3 @@ __all__ = [
     "pack_json", "resolve_corpus_path", "resolve_roots", "resolve_shard_path", "resolve_url", "safe_url",
     "unpack_json", "utc_now",
 ]
-
-# Transitional aliases while callers move to the public names above (removed once none is left).
-_iso = iso_utc
-_demote_production = demote_production
-from storage.uri import from_uri as _uri_to_path  # noqa: E402
