@@ -25,7 +25,8 @@ U_CMAP = "viridis"
 ERR_CMAP = "magma_r"
 
 
-def _plt():
+def pyplot():
+    """``matplotlib.pyplot`` on the file-only Agg backend (imported on first use: it is slow to import)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -257,7 +258,7 @@ def plot_scene(
     ``probs [n, K]``, optional ``uncertainty [n]``, ``error [n]``. ``focus``: scenario row of an
     agent to highlight and zoom on.
     """
-    plt = _plt()
+    plt = pyplot()
     pred = _prediction_arrays(prediction)
     fig, axes = plt.subplots(1, 2, figsize=(11, 5.2))
     err = pred["error"][np.isfinite(pred["error"])]
@@ -282,7 +283,7 @@ def plot_agent_gallery(
 ) -> Path:
     """Rows of (scenario, prediction arrays of that scene, focus agent row, caption); each row has
     the uncertainty panel (left) and the error panel (right), zoomed on the focus agent."""
-    plt = _plt()
+    plt = pyplot()
     n = max(1, len(entries))
     fig, axes = plt.subplots(n, 2, figsize=(10, 4.6 * n), squeeze=False)
     for row, (scn, pred, focus, caption) in zip(axes, entries):
@@ -332,7 +333,7 @@ def plot_tsne(
     from matplotlib.colors import Normalize
     from sklearn.manifold import TSNE
 
-    plt = _plt()
+    plt = pyplot()
     latent = np.asarray(latent, np.float64)
     u = np.asarray(uncertainty, np.float64)
     n = latent.shape[0]
@@ -397,7 +398,7 @@ def plot_rejection_curves(methods: Mapping[str, Mapping[str, np.ndarray]], path:
     share references. Legends sit below the panels, one entry a line."""
     from model.metrics import r_auc, rejection_curve
 
-    plt = _plt()
+    plt = pyplot()
     n = len(methods)
     colours = _colours(n)
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.2 + 0.2 * (n + 2)))
@@ -440,7 +441,7 @@ def plot_reliability(
     bin's share of agents); bottom: the fraction of agents per bin."""
     from model.metrics import expected_calibration_error, reliability_bins
 
-    plt = _plt()
+    plt = pyplot()
     fig, (ax, axh) = plt.subplots(
         2, 1, figsize=(6.5, 7.5), gridspec_kw={"height_ratios": [3, 1.2]}, sharex=True
     )

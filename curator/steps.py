@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from storage.errors import DataError
-from storage.shards import atomic_write_json
+from storage.uri import atomic_write_json
 
 Result = dict[str, Any]
 

@@ -11,7 +11,8 @@ import numpy as np
 
 from curator.experiment.config import METRIC_LABELS, STRATEGY_NAMES, TABLE_METRICS
 from curator.experiment.statistics import paired_ci
-from storage.shards import atomic_write_bytes, atomic_write_json
+from curator.plots import pyplot
+from storage.uri import atomic_write_bytes, atomic_write_json
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,9 +152,7 @@ def findings(results: dict) -> list[str]:
 # plots
 # ---------------------------------------------------------------------------------------------
 def _plot_learning_curves(results: dict, path: Path) -> Path:
-    from curator.plots import _plt  # matplotlib is slow to import and only the report needs it
-
-    plt = _plt()
+    plt = pyplot()
     hist = results["_histories"]
     order = [(results["rows"][lb]["model"], lb) for lb in results["row_order"]]
     colours = plt.get_cmap("tab10")
@@ -196,9 +195,7 @@ def _plot_behaviour_mix(results: dict, path: Path) -> Path | None:
     bm = results.get("behaviour_mix")
     if not bm:
         return None
-    from curator.plots import _plt  # matplotlib is slow to import and only the report needs it
-
-    plt = _plt()
+    plt = pyplot()
     names = sorted(bm["pool"], key=lambda b: -bm["pool"][b])
     strats = list(bm["selections"])
     fig, ax = plt.subplots(figsize=(12, 4.6))

@@ -32,7 +32,7 @@ from curator.train import load_scene_features
 from storage.catalogue import Catalogue
 from storage.errors import DataError, EmptyInputError
 from storage.scores import ScoreStore
-from storage.shards import atomic_write_json
+from storage.uri import atomic_write_json
 
 STATE_NAME = "state.json"
 STATE_VERSION = 1

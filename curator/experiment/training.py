@@ -24,7 +24,7 @@ from curator.experiment.progress import Progress
 from curator.steps import utc_now
 from curator.train import TrainConfig, load_scene_features, train
 from storage.errors import DataError
-from storage.shards import atomic_write_bytes, atomic_write_json
+from storage.uri import atomic_write_bytes, atomic_write_json
 
 
 def training_task(cfg: ExperimentConfig, out: Path, seed: int, name: str, train_ids: list[str],
