@@ -9,16 +9,16 @@ from datetime import datetime, timedelta
 
 import pytest
 
-from curator.policy import PolicySpec, round_state
-from curator.score import register_model
+from curator.policy import ROUND_STEPS, PolicySpec, round_state, run_round
+from curator.score import Cancelled, register_model
 from curator.train import TrainConfig, train
 from jobs.queue import JobQueue
 from jobs.scheduler import PolicyScheduler, due_time
 from jobs.worker import Worker
 from storage.catalogue import Catalogue
 from storage.errors import ValueRangeError
-from storage.registry import (create_policy, get_policy, list_rounds, model_events, production_model, rollback,
-                              set_stage, update_policy)
+from storage.registry import (claim_round, create_policy, get_policy, list_rounds, model_events, production_model,
+                              rollback, set_stage, update_policy)
 from storage.shards import write_corpus, write_shard
 from storage.synthetic import SyntheticConfig, generate_scenarios
 
@@ -130,6 +130,40 @@ def test_two_rounds_promote_then_reject_and_restart_neither_skips_nor_repeats(tm
     back = rollback(cat, "test rollback", actor="test")
     assert back.id == m0.id and production_model(cat).id == m0.id
     assert model_events(cat, m0.id)[0].reason == "rollback: test rollback"
+
+
+@pytest.mark.slow
+def test_a_round_cancelled_after_selecting_resumes_from_its_checkpoint(tmp_path):
+    scen = list(generate_scenarios(60, seed=5, config=CFG))
+    write_corpus(tmp_path / "val", scen[:20], source="synthetic", shard_size=20)
+    (tmp_path / "incoming").mkdir()
+    write_shard(tmp_path / "incoming" / "day1", scen[20:60])
+    cat = Catalogue(f"sqlite:///{tmp_path / 'cat.db'}")
+    base = train(tmp_path / "val", tmp_path / "m0", head="evidential", progress=False,
+                 config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
+    set_stage(cat, register_model(cat, base.model_path).id, "production", "bootstrap", actor="test")
+    spec = {"source": str(tmp_path / "incoming"), "budget": "10", "retrain": {"epochs": 1, "batch_size": 8},
+            "gate": {"validation": str(tmp_path / "val")}, "schedule": {"interval_s": 3600}}
+    pol = create_policy(cat, "resumable", PolicySpec.parse(spec).model_dump())
+    rnd = claim_round(cat, pol.id, datetime.fromisoformat(pol.created_at))
+    saved, messages = [], []
+
+    def run(should_cancel=None):
+        return run_round(cat, pol, rnd.id, tmp_path / "scores", tmp_path / "work", saved[-1] if saved else None,
+                         saved.append, lambda f, m: messages.append(m), should_cancel)
+
+    with pytest.raises(Cancelled, match="cancelled after selected"):
+        run(should_cancel=lambda: bool(messages) and messages[-1].endswith("selected"))
+    assert list(saved[-1]["steps"]) == ["register", "score", "select"]
+    runs, selections = len(cat.list_runs()), len(cat.list_selections())
+    messages.clear()
+    report = run()
+    assert [m.split(": ")[1] for m in messages if "epoch" not in m] == ["trained", "evaluated", "decided"]
+    assert (len(cat.list_runs()), len(cat.list_selections())) == (runs, selections)  # nothing scored or picked twice
+    assert report["arrived"]["scenarios"] == 40 and report["selection"]["count"] == 10
+    assert report["selection"]["id"] == saved[-1]["steps"]["select"]["selection_id"]
+    assert report["decision"]["reason"].startswith(("promoted", "rejected"))
+    assert list(saved[-1]["steps"]) == list(ROUND_STEPS)
 
 
 def test_real_scheduler_fires_on_its_interval_without_duplicates(tmp_path):
