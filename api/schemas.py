@@ -215,7 +215,7 @@ class SelectionCreate(BaseModel):
         {"run_id": 3, "strategy": "uncertainty-diverse", "budget": 500, "filters": {"behaviour": ["u_turn"]}},
         {"run_id": 3, "strategy": "random", "budget": "200MB", "seed": 7}]})
     run_id: Id = Field(description="Scoring run to select from.")
-    strategy: Literal["uncertainty", "random", "error", "uncertainty-diverse"]
+    strategy: Literal["uncertainty", "random", "error", "uncertainty-diverse", "novelty", "uncertainty-novelty"]
     budget: Annotated[str, Field(min_length=1, max_length=64)] | Annotated[int, Field(ge=1, le=2**63 - 1)] = Field(
         description="A count (500), a fraction of the pool (\"0.25\" or \"25%\") or bytes (\"200MB\").")
     seed: int = Field(0, ge=0, le=2**63 - 1)

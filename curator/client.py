@@ -30,7 +30,7 @@ from curator.settings import env_setting
 
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 JobKind = Literal["train", "score", "retrain", "evaluate", "importance-sampling"]
-Strategy = Literal["uncertainty", "random", "error", "uncertainty-diverse"]
+Strategy = Literal["uncertainty", "random", "error", "uncertainty-diverse", "novelty", "uncertainty-novelty"]
 FINISHED = ("succeeded", "failed", "cancelled")
 
 

@@ -16,6 +16,11 @@ Strategies
                      of score files and rows is irrelevant; the seed alone decides.
     ``error``        the top scenarios by ``minADE`` (needs ground truth; scenarios without it are not
                      in the pool; a run with none is refused).
+    ``novelty``      the top scenarios by ``novelty`` (-log density of the agent's latent features under
+                     the scoring model's training set, ``model.novelty``): data unlike what the model saw.
+                     Needs a run scored by a model with a density.
+    ``uncertainty-novelty``  U and novelty combined: each scenario's mean of its two percentile ranks
+                     (average ranks for ties, in (0, 1]) in the pool; highest first, ties by id.
     ``uncertainty-diverse``  top-U with a diversity constraint, so near-duplicates are not all picked:
         1. candidates: the 3 x budget most uncertain scenarios (for a byte budget: the top-U prefix
            holding 3 x the bytes), each represented by the ``latent`` vector of its highest-U agent
@@ -60,7 +65,9 @@ if TYPE_CHECKING:  # pragma: no cover
     from storage.catalogue import Catalogue
 
 MANIFEST_VERSION = 1
-STRATEGIES = ("uncertainty", "random", "error", "uncertainty-diverse")
+STRATEGIES = ("uncertainty", "random", "error", "uncertainty-diverse", "novelty", "uncertainty-novelty")
+# the per-agent score field each ranked strategy orders by ("uncertainty-novelty" ranks by both)
+STRATEGY_FIELD = {"error": "minADE", "novelty": "novelty"}
 CANDIDATE_FACTOR = 3
 MAX_CENTERS = 64
 CENTER_SUBSAMPLE = 20_000
@@ -325,6 +332,28 @@ def _prefix_by_bytes(sizes: np.ndarray, budget: int) -> int:
     return int(np.searchsorted(cum, budget, side="right"))
 
 
+def _combined_pick(store: ScoreStore, snap, agg: str, filters, meta, n: int | None, budget: Budget,
+                   has_bytes: bool) -> tuple[list[str], np.ndarray | None]:
+    """``uncertainty-novelty``: order the pool by the mean percentile rank of U and novelty."""
+    from scipy.stats import rankdata
+
+    tables = [store.scenario_scores(snap, agg=agg, filters=filters, meta=meta, field=fld)
+              for fld in ("u_agent", "novelty")]
+    by_id = [dict(zip(t.column("scenario_id").to_pylist(), t.column("score").to_numpy(zero_copy_only=False)))
+             for t in tables]
+    ids = sorted(set(by_id[0]) & set(by_id[1]))
+    ranks = [rankdata([d[i] for i in ids]) / max(len(ids), 1) for d in by_id]
+    combined = (ranks[0] + ranks[1]) / 2.0
+    order = sorted(range(len(ids)), key=lambda i: (-combined[i], ids[i]))
+    sizes_of = dict(zip(tables[0].column("scenario_id").to_pylist(),
+                        tables[0].column("size_bytes").to_numpy(zero_copy_only=False))) if has_bytes else None
+    ordered = [ids[i] for i in order]
+    sizes_all = np.array([sizes_of[i] for i in ordered], np.int64) if sizes_of is not None else None
+    if n is None:
+        n = _prefix_by_bytes(sizes_all, int(budget.value))
+    return ordered[:n], (sizes_all[:n] if sizes_all is not None else None)
+
+
 def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strategy: str,
            budget: str | int | float | Budget, seed: int = 0, filters: ScoreFilters | Mapping | None = None,
            agg: str = "max", meta: Any = None, model_id: int | None = None, record: bool = True,
@@ -355,7 +384,7 @@ def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strate
             model_id = run.model_id
         if meta is None:
             meta = catalogue.shard_meta(snap.shard_ids)
-    field_ = "minADE" if strategy == "error" else "u_agent"
+    field_ = STRATEGY_FIELD.get(strategy, "u_agent")
     inputs: dict[str, Any] = {
         "scoring_run": int(run_id), "model_id": model_id, "strategy": strategy, "budget": b.canonical(),
         "seed": seed, "filters": f.canonical(), "agg": agg, "score_field": field_,
@@ -386,10 +415,14 @@ def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strate
             if n <= 0:
                 raise _budget_error(b.text, f"selects no scenario out of {pool_desc}")
 
-        if strategy in ("uncertainty", "error"):
+        if strategy in ("uncertainty", "error", "novelty"):
             t = pool.top(n) if n is not None else pool.top_bytes(int(b.value))
             ids = t.column("scenario_id").to_pylist()
             sizes = t.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
+        elif strategy == "uncertainty-novelty":
+            ids, sizes = _combined_pick(store, snap, agg, f, meta, n, b, pool.has_bytes)
+            inputs["method"] = {"combined": "mean of percentile ranks of u_agent and novelty per scenario",
+                                "order": "descending, ties by scenario id"}
         elif strategy == "random":
             t = pool.sorted_ids()
             perm = np.random.default_rng(seed).permutation(t.num_rows)

@@ -392,6 +392,8 @@ def train(
             bad_epochs += 1
         row["best_epoch"] = best["epoch"]
         history.append(row)
+        if bar is not None:  # one line per epoch above the bar: what a person watching wants to see
+            bar.write(_epoch_line(row, cfg.monitor, improved), file=sys.stderr)
         meta = {**meta_base, "history": history, "best": best}
         if writer:
             if improved:
@@ -411,6 +413,13 @@ def train(
         fit_novelty_into(model_path, train_items, cfg.seed)
     return TrainResult(run_dir=out, model_path=model_path, history=history, best=best, num_train=len(train_items),
                        num_val=len(val_items), parameters=n_params)
+
+
+def _epoch_line(row: dict, monitor: str, improved: bool) -> str:
+    val = " ".join(f"{k[4:]} {row[k]:.3f}" for k in ("val_minADE", "val_minFDE", "val_MR") if k in row)
+    mark = "*" if improved else " "
+    return (f"epoch {row['epoch']:3d}{mark} loss {row['train_loss']:.3f}  val {val or '-'}  lr {row['lr']:.2e}  "
+            f"{row['seconds']:.0f}s (best {monitor} at epoch {row['best_epoch']})")
 
 
 def fit_novelty_into(model_path: Path, items: list[SceneFeatures], seed: int = 0) -> None:

@@ -27,7 +27,8 @@ def _out(rec: dict) -> dict:
              summary="Select scenarios from a scoring run under a budget")
 def create_selection(body: SelectionCreate, st: State, who: Writer, response: Response,
                      idempotency_key: IdempotencyKey = None) -> SelectionManifest:
-    """Runs the strategy (``uncertainty``, ``random``, ``error``, ``uncertainty-diverse``) over the run's
+    """Runs the strategy (``uncertainty``, ``random``, ``error``, ``uncertainty-diverse``, ``novelty``,
+    ``uncertainty-novelty``) over the run's
     per-scenario scores and stores the manifest in the catalogue. The same request over the same score
     files gives the same manifest (same ``content_sha256``): 200 with ``created: false``; else 201."""
     filters = body.filters.model_dump(exclude_none=True) if body.filters else None

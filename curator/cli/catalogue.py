@@ -92,7 +92,8 @@ def score(
 def select(
     ctx: typer.Context,
     run: int = typer.Option(..., "--run", help="Scoring run id."),
-    strategy: str = typer.Option(..., "--strategy", help="uncertainty, random, error or uncertainty-diverse."),
+    strategy: str = typer.Option(..., "--strategy", help="uncertainty, random, error, uncertainty-diverse, "
+                                                         "novelty or uncertainty-novelty."),
     budget: str = typer.Option(..., "--budget", help="Count (500), fraction of the pool (0.25) or bytes (200MB)."),
     seed: int = typer.Option(0, "--seed"),
     agg: str = typer.Option("max", "--agg", help="Per-scenario aggregation: max, mean or focal."),

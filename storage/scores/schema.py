@@ -50,6 +50,8 @@ OPTIONAL_COLUMNS: dict[str, pa.DataType | None] = {
 UNCERTAINTY_FIELDS = ("u_agent", "u_agent_prob", "aleatoric", "epistemic", "u_cls")
 ERROR_FIELDS = ("minADE", "minFDE", "wADE", "wFDE")
 SCORE_FIELDS = UNCERTAINTY_FIELDS + ERROR_FIELDS
+# score fields only some runs have (the scoring model decides): ranked by, but not in every file
+OPTIONAL_SCORE_FIELDS = ("novelty",)
 AGGREGATIONS = ("max", "mean", "focal")
 AGENT_COLUMNS = ("scenario_id", "track_id", "agent_index", "shard_id", "scored", "focal", "behaviour") + SCORE_FIELDS
 

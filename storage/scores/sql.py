@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from storage.errors import ValueRangeError
-from storage.scores.schema import AGENT_COLUMNS, AGGREGATIONS, SCORE_FIELDS
+from storage.errors import SchemaError, ValueRangeError
+from storage.scores.schema import AGENT_COLUMNS, AGGREGATIONS, OPTIONAL_SCORE_FIELDS, SCORE_FIELDS
 
 IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,62}$")
 
@@ -82,9 +82,17 @@ def agent_select(q: ScanQuery) -> str:
 
 
 def check_field(name: str) -> str:
-    if name not in SCORE_FIELDS:
-        raise ValueRangeError("order", f"unknown score field {name!r} (one of {', '.join(SCORE_FIELDS)})", "order")
+    known = SCORE_FIELDS + OPTIONAL_SCORE_FIELDS
+    if name not in known:
+        raise ValueRangeError("order", f"unknown score field {name!r} (one of {', '.join(known)})", "order")
     return name
+
+
+def require_field(q: "ScanQuery", name: str, root) -> None:
+    """An optional score field (novelty) must be in the run's files to rank by it."""
+    if name in OPTIONAL_SCORE_FIELDS and name not in q.columns:
+        raise SchemaError(root, f"the score files of this run have no {name} column: score with a model that has "
+                                f"a latent density (models trained by this version, or reference:<name>)", name)
 
 
 def check_agg(agg: str) -> str:

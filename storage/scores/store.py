@@ -36,6 +36,7 @@ from storage.scores.sql import (
     check_agg,
     check_field,
     check_limit,
+    require_field,
     decode_page_token,
     encode_page_token,
     used_params,
@@ -267,6 +268,7 @@ class ScoreStore(ScoreScanner):
         (descending unless ``ascending``), then scenario_id."""
         agg, field = check_agg(agg), check_field(field)
         q = self._query(run, filters, meta)
+        require_field(q, field, self.root)
         lim = f" LIMIT {check_limit(limit, 'limit', 10**9)}" if limit is not None else ""
         d = "ASC" if ascending else "DESC"
         sql = (f"SELECT * FROM ({self._scenario_sql(q, agg, field, 'size_bytes' in q.columns)}) "
@@ -281,6 +283,7 @@ class ScoreStore(ScoreScanner):
         agg, field = check_agg(agg), check_field(field)
         snap = run if isinstance(run, Snapshot) else self.snapshot(run)
         q = self._query(snap, filters, meta)
+        require_field(q, field, self.root)
         has_bytes = "size_bytes" in q.columns
         if latent and "latent" not in q.columns:
             raise SchemaError(self.root, "score files have no latent column (needed by the diversity strategy)",

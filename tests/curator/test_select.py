@@ -355,3 +355,45 @@ def test_budget_dataclass_is_hashable_and_printable():
     b = parse_budget("25%")
     assert isinstance(b, Budget) and str(b) == "25%" and b.canonical() == {"kind": "fraction", "value": "0.25"}
     assert parse_budget(b) is b
+
+
+# --------------------------------------------------------------------------------------------
+# novelty strategies
+# --------------------------------------------------------------------------------------------
+@pytest.fixture
+def novelty_store(tmp_path):
+    st = ScoreStore(tmp_path / "scores-novelty")
+    for sh in range(2):
+        t = synthetic_score_table(sh, 40, agents_per_scenario=3, seed=5)
+        nov = np.random.default_rng([9, sh]).normal(size=t.num_rows)
+        st.write(RUN, sh, t.append_column("novelty", pa.array(nov)))
+    yield st
+    st.close()
+
+
+def test_novelty_picks_the_top_scenarios_by_novelty(novelty_store):
+    sc = scenario_table(novelty_store, field="novelty")
+    want = sorted(sc, key=lambda s: (-sc[s]["score"], s))
+    m = select(novelty_store, None, RUN, "novelty", "15")
+    assert m.scenario_ids == want[:15] and m.inputs["score_field"] == "novelty"
+
+
+def test_uncertainty_novelty_ranks_by_mean_percentile_rank(novelty_store):
+    u, nov = scenario_table(novelty_store), scenario_table(novelty_store, field="novelty")
+    ids = sorted(u)
+
+    def pct(d):  # hand ranks: 1 + number smaller + half the ties (no ties in these draws)
+        vals = [d[i]["score"] for i in ids]
+        return {i: (1 + sum(v < d[i]["score"] for v in vals)) / len(ids) for i in ids}
+
+    pu, pn = pct(u), pct(nov)
+    want = sorted(ids, key=lambda i: (-(pu[i] + pn[i]) / 2, i))
+    m = select(novelty_store, None, RUN, "uncertainty-novelty", "0.25")
+    assert m.scenario_ids == want[:20]
+    by_bytes = select(novelty_store, None, RUN, "uncertainty-novelty", f"{sum(u[i]['size'] for i in want[:7])}B")
+    assert by_bytes.scenario_ids == want[:7]
+
+
+def test_novelty_needs_a_run_scored_with_a_density(store):
+    with pytest.raises(SchemaError, match="no novelty column"):
+        select(store, None, RUN, "novelty", "10")
