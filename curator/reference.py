@@ -49,6 +49,14 @@ RECIPES: dict[str, Recipe] = {
         train=dict(_TRAIN),
         description="ETH/UCY zara1 leave-one-out train + TrajNet Stanford Drone (8 scenes), val = zara1/val",
     ),
+    # the same recipe with HiVT's Laplace head: the baseline the evidential calibration (ECE) and
+    # U quality are compared with on the same data
+    "pedestrian-laplace": Recipe(
+        name="pedestrian-laplace", head="laplace",
+        model={"embed_dim": 64, "num_modes": 20, "cv_prior": True, "cumulative": True},
+        train=dict(_TRAIN),
+        description="the pedestrian recipe with the Laplace head (calibration and U-quality baseline)",
+    ),
     "driving": Recipe(
         name="driving", head="evidential",
         # HiVT-32 with 2 temporal / 1 global layers (124K parameters): 2.4x the training
@@ -116,7 +124,7 @@ def prepare_driving_data(work: Path, shared: Path | None = None) -> dict[str, li
 
 def prepare_data(name: str, out: Path, shared: Path | None) -> dict[str, list[Path]]:
     """The recipe's corpora under ``out/data`` (made once; later calls only find them)."""
-    if name == "pedestrian":
+    if name.startswith("pedestrian"):
         if shared is None or not Path(shared).exists():
             raise NotFoundError(shared, "the pedestrian recipe needs ../shared/data (ETH/UCY, TrajNet)")
         return prepare_pedestrian_data(Path(shared), Path(out) / "data")
