@@ -37,7 +37,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import math
 import os
 import shutil
 import sys
@@ -60,6 +59,7 @@ from model.uncertainty import compute_uncertainty
 from storage.errors import DataError, EmptyInputError, NotFoundError, ValueRangeError
 from storage.scenario import Scenario
 from storage.shards import atomic_write_bytes, atomic_write_json, iter_corpus
+from storage.uri import json_safe
 
 BASELINES = ("mc-dropout", "ensemble", "error-regression")
 TABLE_COLUMNS = (
@@ -923,7 +923,7 @@ def evaluate(
         try:
             report["plots"] = _make_plots(rows, fs_by_row, scenarios, staging, seed) if plots else []
             report["seconds"] = round(time.perf_counter() - t_start, 2)
-            atomic_write_json(staging / "metrics.json", _json_safe(report))
+            atomic_write_json(staging / "metrics.json", json_safe(report))
             atomic_write_bytes(staging / "table.md", _markdown(report).encode())
             atomic_write_bytes(staging / "table.csv", _csv(report_rows).encode())
             for f in sorted(staging.iterdir()):
@@ -935,19 +935,6 @@ def evaluate(
         torch.set_num_threads(prev_threads)
     report["out"] = str(out)
     return report
-
-
-def _json_safe(obj):
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    return obj
 
 
 __all__ = [

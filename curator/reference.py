@@ -182,10 +182,33 @@ def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str
     shutil.copyfile(run / "model.pt", target / "model.pt")
     history = json.loads((run / "history.json").read_text())
     _plot_curve(history["history"], target / "curve.png", name)
+    report["constant_velocity"] = constant_velocity_metrics(data["test"][0])
     card = model_card(name, recipe_info, history, report, commit, lm.meta.get("train_config") or RECIPES[name].train)
     (target / "card.md").write_text(card)
     (target / "metrics.json").write_text(json.dumps(_card_metrics(history, report), indent=2, default=float))
     return target
+
+
+def constant_velocity_metrics(corpus: Path) -> dict[str, float]:
+    """Deterministic constant velocity on the evaluation agents of ``corpus`` (the floor to beat)."""
+    import numpy as np
+
+    from curator.evaluate import evaluable_mask
+    from model.baselines import constant_velocity
+    from model.metrics import agent_metrics
+    from storage.shards import iter_corpus
+
+    ade, fde = [], []
+    for scn in iter_corpus(Path(corpus)):
+        m = evaluable_mask(scn)
+        if not m.any():
+            continue
+        obs = scn.num_observed
+        pred = constant_velocity(scn)[m]
+        am = agent_metrics(pred, scn.positions[m, obs:], scn.valid[m, obs:], np.ones((int(m.sum()), 1)))
+        ade.append(am["minADE"])
+        fde.append(am["minFDE"])
+    return {"minADE": float(np.concatenate(ade).mean()), "minFDE": float(np.concatenate(fde).mean())}
 
 
 def _card_metrics(history: dict, report: dict) -> dict:
@@ -194,7 +217,8 @@ def _card_metrics(history: dict, report: dict) -> dict:
             "minADE_RAUC_oracle", "spearman_minADE", "gap_closure_minADE", "agents")
     return {"best": history["best"], "epochs_run": len(history["history"]),
             "test": {k: row.get(k) for k in keep}, "u_quality": row.get("u_quality"),
-            "new_source": row.get("new_source"), "test_data": report["data"], "ood_data": report.get("ood_data")}
+            "new_source": row.get("new_source"), "test_data": report["data"], "ood_data": report.get("ood_data"),
+            "constant_velocity_test": report.get("constant_velocity")}
 
 
 def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit: str, train_cfg: dict) -> str:
@@ -216,6 +240,8 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
              f"- stopped by: {_stopped_by(hist, train_cfg)}; {len(hist)} epochs, best epoch {best['epoch']}",
              f"- validation (best epoch): {val}",
              f"- test ({report['data']}, {row['agents']} agents): {test}",
+             "- constant velocity on the same test agents: "
+             + " / ".join(f"{k} {v:.3f}" for k, v in (report.get("constant_velocity") or {}).items()),
              f"- R-AUC minADE {row['minADE_RAUC']:.3f} (random {row['minADE_RAUC_random']:.3f}, "
              f"oracle {row['minADE_RAUC_oracle']:.3f})",
              "", "![validation curve](curve.png)"]

@@ -350,6 +350,29 @@ def atomic_write_bytes(path: Location, data: bytes) -> None:
         raise
 
 
+def json_safe(obj):
+    """``obj`` with numpy scalars as Python numbers, non-finite floats as None, keys and paths as str
+    (what ``json.dumps`` needs from reports full of numpy values and NaN)."""
+    import math
+
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
 def atomic_write_json(path: Location, obj: object) -> None:
     """``obj`` as indented, key-sorted JSON (one trailing newline), written with :func:`atomic_write_bytes`."""
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())

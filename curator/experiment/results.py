@@ -4,38 +4,18 @@ the per-seed numbers."""
 
 from __future__ import annotations
 
-import math
 import subprocess
 from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from curator.experiment.config import METRICS, STRATEGY_NAMES, ExperimentConfig
 from curator.experiment.statistics import mean_std, paired_ci
+from storage.uri import json_safe
 
 _PICK_KEYS = ("pool_minADE_ratio", "overlap_with_error_picks", "latent_nn_dist_vs_random", "near_duplicate_share")
 _REPO = Path(__file__).resolve().parents[2]
-
-
-def json_safe(obj):
-    """``obj`` with numpy scalars as Python numbers, non-finite floats as None, keys and paths as str."""
-    if isinstance(obj, dict):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def _git_commit() -> str | None:

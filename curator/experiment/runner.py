@@ -21,7 +21,8 @@ from curator.experiment.config import METRICS, ExperimentConfig
 from curator.experiment.investigation import investigate
 from curator.experiment.progress import Progress
 from curator.experiment.report import write_report
-from curator.experiment.results import build_results, json_safe
+from curator.experiment.results import build_results
+from storage.uri import json_safe
 from curator.experiment.splits import plan_splits, seed_split, write_subset_corpus
 from curator.experiment.training import (TrainingPool, history_len, run_training, task_epochs, training_result,
                                          training_task)
