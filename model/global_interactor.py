@@ -8,7 +8,7 @@ mode embeddings: ``[K, A, D]``.
 
 Scenes are processed densely (padded to the largest scene of a group of scenes); the edge terms use
 the same factorisation as the local encoder (no per-edge ``D x D`` projection; see
-``local_encoder``), the node terms are ordinary batched attention matmuls.
+``model.attention``), the node terms are ordinary batched attention matmuls.
 """
 
 from __future__ import annotations
@@ -18,40 +18,17 @@ import math
 import torch
 from torch import Tensor, nn
 
-from model.embedding import Dropout, MultipleInputEmbedding, init_weights
+from model.attention import GatedAttention, factorised_queries, factorised_values, scene_groups
+from model.embedding import MultipleInputEmbedding, init_weights
 from model.features import Batch
-from model.local_encoder import factorised_queries, factorised_values, gated_update, scene_groups
 
 DEFAULT_PAIR_BUDGET = 1 << 17  # (receiver, sender) pairs per scene group (edge tensor ~32 MiB at D=64)
 
 
-class GlobalInteractorLayer(nn.Module):
+class GlobalInteractorLayer(GatedAttention):
     """One pre-LayerNorm attention layer with node+edge keys/values and HiVT's gated update."""
 
-    def __init__(self, embed_dim: int, num_heads: int = 8, dropout: float = 0.1) -> None:
-        super().__init__()
-        self.embed_dim = embed_dim
-        self.num_heads = num_heads
-        self.lin_q_node = nn.Linear(embed_dim, embed_dim)
-        self.lin_k_node = nn.Linear(embed_dim, embed_dim)
-        self.lin_k_edge = nn.Linear(embed_dim, embed_dim)
-        self.lin_v_node = nn.Linear(embed_dim, embed_dim)
-        self.lin_v_edge = nn.Linear(embed_dim, embed_dim)
-        self.lin_self = nn.Linear(embed_dim, embed_dim)
-        self.attn_drop = Dropout(dropout)
-        self.lin_ih = nn.Linear(embed_dim, embed_dim)
-        self.lin_hh = nn.Linear(embed_dim, embed_dim)
-        self.out_proj = nn.Linear(embed_dim, embed_dim)
-        self.proj_drop = Dropout(dropout)
-        self.norm1 = nn.LayerNorm(embed_dim)
-        self.norm2 = nn.LayerNorm(embed_dim)
-        self.mlp = nn.Sequential(
-            nn.Linear(embed_dim, embed_dim * 4),
-            nn.ReLU(inplace=True),
-            Dropout(dropout),
-            nn.Linear(embed_dim * 4, embed_dim),
-            Dropout(dropout),
-        )
+    projections = ("lin_q_node", "lin_k_node", "lin_k_edge", "lin_v_node", "lin_v_edge")
 
     def forward(self, x: Tensor, e: Tensor, mask: Tensor, edge_norm: nn.LayerNorm) -> Tensor:
         """
@@ -81,7 +58,7 @@ class GlobalInteractorLayer(nn.Module):
         at = alpha.transpose(1, 2).reshape(b * n, H, n)
         m_edge = factorised_values(torch.bmm(at, ev), at.sum(-1), self.lin_v_edge, edge_norm)
         m = m_node + m_edge
-        return gated_update(self, x.reshape(b * n, D), xn.reshape(b * n, D), m).view(b, n, D)
+        return self.gated_update(x.reshape(b * n, D), xn.reshape(b * n, D), m).view(b, n, D)
 
 
 class GlobalInteractor(nn.Module):

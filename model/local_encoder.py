@@ -6,16 +6,12 @@ passing per step. Here all steps of all scenes of a batch go through the same fe
 
 * Neighbour lists come from dense, per-scene padded masks (``[scenes, T, N, N]`` for agent-agent,
   ``[agents, lanes]`` for agent-lane; a batch is split into scene groups to bound their size) and
-  are stored as "ELL" rows sorted by decreasing degree: receiver r (an agent at one step) has
-  ``deg[r]`` neighbours in ``nbr[r, :deg[r]]``. Rows are processed in chunks of about
-  ``chunk_edges`` neighbour slots, so that the per-edge tensors stay in cache and padding is
-  negligible. (Index-based scatter-softmax over an edge list was the alternative; its gathers of
-  64-wide rows and scatter-adds cost more than the padded dense softmax over sorted rows.)
-* Attention is *factorised*, so no per-edge key or value projection is computed:
-  ``q_h . (W_k e + b_k) = (W_k,h^T q_h) . e + const`` (the constant cancels in the softmax) and
-  ``sum_j a_j (W_v e_j + b_v) = W_v (sum_j a_j e_j) + b_v sum_j a_j``. Per edge this leaves a
-  ``[H] x [D]`` score product and a weighted sum instead of two ``D x D`` projections (-40% FLOPs);
-  the edge embedding's final LayerNorm folds into the same formulas (``fused(output="centred")``).
+  are stored as "ELL" rows sorted by decreasing degree, processed in chunks of about
+  ``chunk_edges`` neighbour slots (``model.attention``: ``ell_from_mask``, ``row_chunks``).
+  (Index-based scatter-softmax over an edge list was the alternative; its gathers of 64-wide rows
+  and scatter-adds cost more than the padded dense softmax over sorted rows.)
+* Attention is *factorised* (``model.attention.GatedEdgeAttention``): no per-edge key or value
+  projection is computed, and the edge embedding's final LayerNorm folds into the same formulas.
 * The edge embedding runs on the fused path of ``MultipleInputEmbedding`` (closed-form LayerNorm of
   the 2-d branches, one GEMM for both branches' second Linears, oneDNN GEMMs with fused bias/ReLU).
 * The temporal transformer's last layer only evaluates the CLS query (with the causal mask nothing
@@ -27,75 +23,21 @@ tests/model/test_backbone.py.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable, Iterator
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from model.attention import DEFAULT_CHUNK_EDGES, GatedEdgeAttention, ell_from_mask, scene_groups
 from model.embedding import Dropout, MultipleInputEmbedding, SingleInputEmbedding, init_weights, linear
 from model.features import NUM_TURN_DIRECTIONS, Batch
 from storage.scenario import LaneType
 
-DEFAULT_CHUNK_EDGES = 8192  # edge slots per chunk of the edge pipeline (2 MiB per [E, 64] tensor)
 DEFAULT_MASK_BUDGET = 1 << 22  # dense (receiver, candidate) pairs per scene group for masks
 
 
 # ------------------------------------------------------------------------------------------------
-# neighbour lists
+# edge geometry
 # ------------------------------------------------------------------------------------------------
-def ell_from_mask(mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Left-packed neighbour lists from a dense receiver x candidate mask, rows sorted by
-    decreasing degree.
-
-    Args:
-        mask: bool ``[R, C]``, True where candidate c is a neighbour of receiver r.
-    Returns:
-        order ``[R]`` (row r of the outputs is row ``order[r]`` of ``mask``), slots int64
-        ``[R, Dmax]`` (candidate indices, ascending; unused slots hold 0, a valid candidate),
-        deg int64 ``[R]`` (non-increasing).
-    """
-    R, C = mask.shape
-    deg = mask.sum(dim=1)
-    deg, order = torch.sort(deg, descending=True, stable=True)
-    dmax = int(deg[0]) if R else 0
-    if dmax == 0:
-        return order, torch.zeros(R, 0, dtype=torch.long, device=mask.device), deg
-    m = mask.index_select(0, order)
-    pos = torch.cumsum(m, dim=1, dtype=torch.int32).sub_(1)
-    pos = torch.where(m, pos, C).long()  # column C collects the non-neighbours
-    slots = torch.zeros(R, C + 1, dtype=torch.long, device=mask.device)
-    slots.scatter_(1, pos, torch.arange(C, device=mask.device).expand(R, C))
-    return order, slots[:, :dmax], deg
-
-
-def scene_groups(cost: list[int], budget: int) -> list[tuple[int, int]]:
-    """Split scenes 0..B-1 into consecutive groups whose summed ``cost`` stays within ``budget``
-    (a scene larger than the budget gets its own group)."""
-    groups, b0, acc = [], 0, 0
-    for b, c in enumerate(cost):
-        if b > b0 and acc + c > budget:
-            groups.append((b0, b))
-            b0, acc = b, 0
-        acc += c
-    if cost:
-        groups.append((b0, len(cost)))
-    return groups
-
-
-def row_chunks(deg_sorted: list[int], chunk_edges: int) -> Iterator[tuple[int, int, int, int]]:
-    """Chunks of rows sorted by decreasing degree: (start, end, max degree, min degree), each
-    holding about ``chunk_edges`` neighbour slots (at least one row)."""
-    R = len(deg_sorted)
-    s = 0
-    while s < R:
-        dm = deg_sorted[s]
-        e = min(R, s + max(1, chunk_edges // max(dm, 1)))
-        yield s, e, dm, deg_sorted[e - 1]
-        s = e
-
-
 def _rot_mats(theta: Tensor) -> tuple[Tensor, Tensor]:
     return torch.cos(theta), torch.sin(theta)
 
@@ -120,157 +62,12 @@ def edge_input_maps(cos: Tensor, sin: Tensor, centre: Tensor) -> tuple[Tensor, T
     return M, off
 
 
-def factorised_queries(q: Tensor, lin_k: nn.Linear, edge_norm: nn.LayerNorm) -> Tensor:
-    """Per-head keys folded into the queries: ``q [R, H, d]`` -> ``[R, H, D]`` with
-    ``qk[r, h] = edge_norm.weight * (W_k,h^T q[r, h]) / sqrt(d)``, so that the score against an edge
-    embedding ``e = g * n + beta`` is ``qk . n`` up to a per-(r, h) constant (which, like the key
-    bias, cancels in the softmax)."""
-    _, H, d = q.shape
-    D = lin_k.weight.shape[1]
-    qk = torch.bmm(q.transpose(0, 1), lin_k.weight.view(H, d, D))  # [H, R, D]
-    return (qk * (edge_norm.weight / math.sqrt(d))).transpose(0, 1).contiguous()
-
-
-def factorised_values(ae: Tensor, asum: Tensor, lin_v: nn.Linear, edge_norm: nn.LayerNorm) -> Tensor:
-    """``sum_j alpha_j (W_v e_j + b_v)`` per head from ``ae [R, H, D] = sum_j alpha_j n_j`` and
-    ``asum [R, H] = sum_j alpha_j`` (``e = g * n + beta``). Returns ``[R, H * d]``."""
-    R, H, D = ae.shape
-    d = lin_v.weight.shape[0] // H
-    ae = torch.addcmul(ae * edge_norm.weight, asum[..., None], edge_norm.bias)  # [R, H, D]
-    wv = lin_v.weight.view(H, d, D).transpose(1, 2)  # [H, D, d]
-    out = torch.bmm(ae.transpose(0, 1), wv).transpose(0, 1)  # [R, H, d]
-    out = torch.addcmul(out, asum[..., None], lin_v.bias.view(H, d))
-    return out.reshape(R, H * d)
-
-
-def gated_update(blk: nn.Module, x: Tensor, zn: Tensor, m: Tensor) -> Tensor:
-    """HiVT's update with the layers of ``blk`` (lin_ih, lin_hh, lin_self, out_proj, proj_drop,
-    norm2, mlp): ``z = m + sigmoid(W_ih m + W_hh zn) * (W_self zn - m)``,
-    ``x + drop(W_out z)``, then ``+ MLP(norm2(.))``. ``x, zn, m: [R, D]``."""
-    lin_ih, lin_hh, lin_self, out_proj = blk.lin_ih, blk.lin_hh, blk.lin_self, blk.out_proj
-    gate = torch.sigmoid(linear(m, lin_ih.weight, lin_ih.bias) + linear(zn, lin_hh.weight, lin_hh.bias))
-    z = m + gate * (linear(zn, lin_self.weight, lin_self.bias) - m)
-    x = x + blk.proj_drop(linear(z, out_proj.weight, out_proj.bias))
-    fc1, drop1, fc2, drop2 = blk.mlp[0], blk.mlp[2], blk.mlp[3], blk.mlp[4]
-    h = drop1(linear(blk.norm2(x), fc1.weight, fc1.bias, relu=True))
-    return x + drop2(linear(h, fc2.weight, fc2.bias))
-
-
-# ------------------------------------------------------------------------------------------------
-# the shared attention block
-# ------------------------------------------------------------------------------------------------
-class GatedEdgeAttention(nn.Module):
-    """HiVT's attention block with edge-conditioned keys/values and a gated update:
-
-        m  = sum_j softmax_j(q_i . k_ij) v_ij                      (k, v from the edge embedding)
-        z' = m + sigmoid(W_ih m + W_hh z) * (W_self z - m)         (z = LayerNorm'd receiver)
-        x  = x + Dropout(W_out z');  x = x + MLP(LayerNorm(x))     (4x MLP)
-
-    evaluated in the factorised form described in the module docstring.
-    """
-
-    def __init__(self, embed_dim: int, num_heads: int = 8, dropout: float = 0.1) -> None:
-        super().__init__()
-        if embed_dim % num_heads:
-            raise ValueError(f"embed_dim {embed_dim} not divisible by num_heads {num_heads}")
-        self.embed_dim = embed_dim
-        self.num_heads = num_heads
-        self.lin_q = nn.Linear(embed_dim, embed_dim)
-        self.lin_k = nn.Linear(embed_dim, embed_dim)
-        self.lin_v = nn.Linear(embed_dim, embed_dim)
-        self.lin_self = nn.Linear(embed_dim, embed_dim)
-        self.attn_drop = Dropout(dropout)
-        self.lin_ih = nn.Linear(embed_dim, embed_dim)
-        self.lin_hh = nn.Linear(embed_dim, embed_dim)
-        self.out_proj = nn.Linear(embed_dim, embed_dim)
-        self.proj_drop = Dropout(dropout)
-        self.norm1 = nn.LayerNorm(embed_dim)
-        self.norm2 = nn.LayerNorm(embed_dim)
-        self.mlp = nn.Sequential(
-            nn.Linear(embed_dim, embed_dim * 4),
-            nn.ReLU(inplace=True),
-            Dropout(dropout),
-            nn.Linear(embed_dim * 4, embed_dim),
-            Dropout(dropout),
-        )
-
-    # -- factorised attention ------------------------------------------------------------------
-    def attention_weights(self, edge_norm: nn.LayerNorm) -> tuple[Tensor, Tensor, Tensor]:
-        """Derived weights of :meth:`aggregate`, computed once per forward.
-
-        ``wk [H, d, D]``: per head ``qk_h = q_h @ wk[h] = g * (W_k,h^T q_h) / sqrt(d)`` with
-        ``q = lin_q(zn)`` and ``g`` the edge LayerNorm gain; the score against the normalised edge
-        ``n`` is ``qk_h . n`` up to a per-(receiver, head) constant ``q_h . (W_k,h beta + b_k,h)``,
-        which cancels in the softmax.
-        ``wv [H, D, d]``, ``bv [H, H * d]``: ``msg_h = ae_h @ wv[h] + asum_h * bv[h]`` with
-        ``ae_h = sum_j alpha_hj n_j`` and ``asum_h = sum_j alpha_hj`` equals
-        ``sum_j alpha_hj (W_v,h e_j + b_v,h)`` for ``e = g n + beta``.
-        """
-        H, D = self.num_heads, self.embed_dim
-        d = D // H
-        g, beta = edge_norm.weight, edge_norm.bias
-        wk = (self.lin_k.weight * (g / math.sqrt(d))).view(H, d, D)
-        wv3 = self.lin_v.weight.view(H, d, D)
-        wv = (wv3 * g).transpose(1, 2)  # [H, D, d]
-        bv = torch.block_diag(*((wv3 @ beta) + self.lin_v.bias.view(H, d)).unbind(0))  # [H, H*d]
-        return wk, wv, bv
-
-    def aggregate(
-        self,
-        zn: Tensor,
-        nbr: Tensor,
-        deg: Tensor,
-        edge_fn: Callable[[int, int, Tensor], tuple[Tensor, Tensor]],
-        weights: tuple[Tensor, Tensor, Tensor],
-        chunk_edges: int,
-    ) -> Tensor:
-        """Attention messages of receivers over their neighbour lists.
-
-        Args:
-            zn: ``[R, D]`` normalised receivers, sorted by decreasing degree.
-            nbr: ``[R, Dmax]`` neighbour lists (left-packed), ``deg [R]`` their lengths
-                (non-increasing).
-            edge_fn: ``(r0, r1, nbr[r0:r1, :dm]) -> (y [r1 - r0, dm, D], rstd [r1 - r0, dm])``,
-                the edge embeddings of receivers r0..r1-1 and their first ``dm`` neighbour slots
-                as centred vectors and inverse norms (normalised, un-scaled ``n = y * rstd``; see
-                ``MultipleInputEmbedding.fused(output="centred")``).
-            weights: :meth:`attention_weights`.
-        Returns:
-            ``[R, D]`` aggregated messages (0 for receivers without neighbours).
-        """
-        R, D = zn.shape
-        H = self.num_heads
-        d = D // H
-        wk, wv, bv = weights
-        if R == 0 or nbr.shape[1] == 0:
-            return zn.new_zeros(R, D)
-        deg_list = deg.tolist()
-        msgs = []
-        for s0, s1, dm, dmin in row_chunks(deg_list, chunk_edges):
-            rc = s1 - s0
-            if dm == 0:
-                msgs.append(zn.new_zeros(rc, D))
-                continue
-            y, rstd = edge_fn(s0, s1, nbr[s0:s1, :dm])  # [rc, dm, D], [rc, dm]: n = y * rstd
-            r = rstd[:, None, :]
-            q = linear(zn[s0:s1], self.lin_q.weight, self.lin_q.bias).view(rc, H, d)
-            qk = torch.bmm(q.transpose(0, 1), wk).transpose(0, 1)  # [rc, H, D]
-            sc = torch.bmm(qk, y.transpose(1, 2)) * r  # [rc, H, dm]
-            if dmin < dm:
-                pad = torch.arange(dm, device=zn.device)[None, :] >= deg[s0:s1, None]
-                sc = sc.masked_fill(pad[:, None, :], torch.finfo(sc.dtype).min)
-            alpha = torch.softmax(sc, dim=-1)
-            if dmin == 0:
-                alpha = alpha * (deg[s0:s1] > 0).to(alpha.dtype)[:, None, None]
-            alpha = self.attn_drop(alpha)
-            ae = torch.bmm(alpha * r, y)  # [rc, H, D]
-            m = torch.bmm(ae.transpose(0, 1), wv).transpose(0, 1).reshape(rc, D)  # [rc, H*d]
-            msgs.append(torch.addmm(m, alpha.sum(dim=-1), bv))
-        return torch.cat(msgs) if len(msgs) > 1 else msgs[0]
-
-    def gated_update(self, x: Tensor, zn: Tensor, m: Tensor) -> Tensor:
-        """Residual gated update of ``x`` (``zn = norm1(x)``, ``m`` aggregated messages) + MLP."""
-        return gated_update(self, x, zn, m)
+def edge_inputs(table: Tensor, idx: Tensor, M: Tensor, off: Tensor, r0: int, r1: int) -> Tensor:
+    """Fused embedding inputs ``[(r1 - r0) * dm, 6]`` of receivers r0..r1-1 and their neighbour
+    slots ``idx [r1 - r0, dm]`` (rows ``[v, p]`` of ``table``), through the maps of
+    :func:`edge_input_maps`."""
+    nb = table.index_select(0, idx.reshape(-1)).view(r1 - r0, idx.shape[1], 4)
+    return torch.baddbmm(off[r0:r1], nb, M[r0:r1]).view(-1, 6)  # [rc, dm, 6] -> [rc * dm, 6]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -294,10 +91,9 @@ class AAEncoder(GatedEdgeAttention):
         chunk_edges: int = DEFAULT_CHUNK_EDGES,
         mask_budget: int = DEFAULT_MASK_BUDGET,
     ) -> None:
-        super().__init__(embed_dim, num_heads, dropout)
+        super().__init__(embed_dim, num_heads, dropout, chunk_edges)
         self.historical_steps = historical_steps
         self.local_radius = local_radius
-        self.chunk_edges = chunk_edges
         self.mask_budget = mask_budget
         self.center_embed = SingleInputEmbedding(2, embed_dim)
         self.nbr_embed = MultipleInputEmbedding([2, 2], embed_dim)
@@ -374,12 +170,11 @@ class AAEncoder(GatedEdgeAttention):
             def edge_fn(
                 r0: int, r1: int, idx: Tensor, off: Tensor = off, M: Tensor = M
             ) -> tuple[Tensor, Tensor]:
-                nb = table.index_select(0, idx.reshape(-1)).view(r1 - r0, idx.shape[1], 4)
-                u = torch.baddbmm(off[r0:r1], nb, M[r0:r1])  # [rc, dm, 6]
-                y, rstd = self.nbr_embed.fused(u.view(-1, 6), output="centred", weights=ws, augmented=True)
+                u = edge_inputs(table, idx, M, off, r0, r1)
+                y, rstd = self.nbr_embed.fused(u, output="centred", weights=ws, augmented=True)
                 return y.view(r1 - r0, idx.shape[1], D), rstd.view(r1 - r0, idx.shape[1])
 
-            msg = self.aggregate(zn, nbr, deg, edge_fn, aw, self.chunk_edges)
+            msg = self.aggregate(zn, nbr, deg, edge_fn, aw)
             outs.append(self.gated_update(z, zn, msg))
             all_rows.append(rows)
         if not outs:
@@ -511,9 +306,8 @@ class ALEncoder(GatedEdgeAttention):
         chunk_edges: int = DEFAULT_CHUNK_EDGES,
         mask_budget: int = DEFAULT_MASK_BUDGET,
     ) -> None:
-        super().__init__(embed_dim, num_heads, dropout)
+        super().__init__(embed_dim, num_heads, dropout, chunk_edges)
         self.local_radius = local_radius
-        self.chunk_edges = chunk_edges
         self.mask_budget = mask_budget
         self.lane_embed = MultipleInputEmbedding([2, 2], embed_dim)
         self.is_intersection_embed = nn.Parameter(torch.empty(2, embed_dim))
@@ -581,19 +375,16 @@ class ALEncoder(GatedEdgeAttention):
             def edge_fn(
                 r0: int, r1: int, idx: Tensor, off: Tensor = off, M: Tensor = M
             ) -> tuple[Tensor, Tensor]:
-                flat = idx.reshape(-1)
-                nb = table.index_select(0, flat).view(r1 - r0, idx.shape[1], 4)
-                u = torch.baddbmm(off[r0:r1], nb, M[r0:r1])  # [rc, dm, 6]
                 e = self.lane_embed.fused(
-                    u.view(-1, 6),
-                    categorical=cat_table.index_select(0, flat),
+                    edge_inputs(table, idx, M, off, r0, r1),
+                    categorical=cat_table.index_select(0, idx.reshape(-1)),
                     output="centred",
                     weights=ws,
                     augmented=True,
                 )
                 return e[0].view(r1 - r0, idx.shape[1], D), e[1].view(r1 - r0, idx.shape[1])
 
-            msgs.append(self.aggregate(xn.index_select(0, rows), nbr, deg, edge_fn, aw, self.chunk_edges))
+            msgs.append(self.aggregate(xn.index_select(0, rows), nbr, deg, edge_fn, aw))
             all_rows.append(rows)
         msg = torch.cat(msgs) if len(msgs) > 1 else msgs[0]
         rows = torch.cat(all_rows) if len(all_rows) > 1 else all_rows[0]
