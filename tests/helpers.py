@@ -1,14 +1,22 @@
-"""Small hand-built scenarios and synthetic score tables for tests (no generator, no model involved)."""
+"""Test builders: small hand-built scenarios, synthetic score tables (neither involves a generator or a
+model), and the tiny synthetic corpus + 1-epoch model that the pipeline, job and retention tests run on."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
+from curator.train import TrainConfig, train
 from storage.scenario import AGENT_TYPE_CODE, Scenario, TrackCategory, VectorMap
+from storage.shards import write_corpus
+from storage.synthetic import SyntheticConfig, generate_scenarios
+
+# short horizons and few agents: a corpus of a few dozen scenarios trains one epoch in seconds
+TINY_CORPUS_CONFIG = SyntheticConfig(num_observed=20, num_future=30, min_agents=6, max_agents=10)
 
 
 def make_scenario(i: int, n_agents: int = 6, steps: int = 110, observed: int = 50, with_map: bool = True,
@@ -109,3 +117,17 @@ def synthetic_score_table(shard_id: int, scenarios: int, agents_per_scenario: in
     if source is not None:
         cols["source"] = pa.array(np.full(n, source, dtype=object), pa.string())
     return pa.table(cols)
+
+
+# the tiny corpus + model (scoring, selection, retention, jobs, crash recovery)
+def tiny_corpus_and_model(root: Path, scenarios: int, seed: int, shard_size: int = 12) -> tuple[Path, Path]:
+    """Write ``scenarios`` synthetic scenarios (``TINY_CORPUS_CONFIG``, ``seed``) to ``root/corpus`` in
+    shards of ``shard_size`` and train a 1-epoch evidential model (embed_dim 16, batch 8, one thread) on
+    them into ``root/run``. Returns (corpus directory, model checkpoint path). Nothing is registered:
+    tests register the corpus in catalogues of their own."""
+    corpus = root / "corpus"
+    write_corpus(corpus, generate_scenarios(scenarios, seed=seed, config=TINY_CORPUS_CONFIG), source="synthetic",
+                 shard_size=shard_size)
+    res = train(corpus, root / "run", head="evidential", progress=False,
+                config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
+    return corpus, res.model_path

@@ -10,23 +10,18 @@ import pytest
 
 from curator.retention import RetentionSpec, apply_plan, plan_retention, revert_plan
 from curator.score import score
-from curator.train import TrainConfig, train
 from storage.catalogue import Catalogue, StateError
 from storage.errors import ValueRangeError
 from storage.registry import get_plan
-from storage.shards import ShardReader, iter_corpus, write_corpus
-from storage.synthetic import SyntheticConfig, generate_scenarios
-
-CFG = SyntheticConfig(num_observed=20, num_future=30, min_agents=6, max_agents=10)
+from storage.shards import ShardReader, iter_corpus
+from tests.helpers import tiny_corpus_and_model
 
 
 @pytest.fixture(scope="module")
 def scored(tmp_path_factory):
     d = tmp_path_factory.mktemp("retention")
-    write_corpus(d / "corpus", generate_scenarios(36, seed=11, config=CFG), source="synthetic", shard_size=12)
-    res = train(d / "corpus", d / "run", head="evidential", progress=False,
-                config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
-    return d, res.model_path
+    _, model = tiny_corpus_and_model(d, scenarios=36, seed=11)
+    return d, model
 
 
 def _digests(corpus: Path) -> dict[str, str]:

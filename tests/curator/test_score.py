@@ -10,21 +10,17 @@ import pyarrow.parquet as pq
 import pytest
 
 from curator.score import score
-from curator.train import TrainConfig, train
 from storage.catalogue import Catalogue
 from storage.shards import write_corpus
 from storage.synthetic import SyntheticConfig, generate_scenarios
-
-CFG = SyntheticConfig(num_observed=20, num_future=30, min_agents=6, max_agents=10)
+from tests.helpers import tiny_corpus_and_model
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     d = tmp_path_factory.mktemp("score")
-    write_corpus(d / "corpus", generate_scenarios(36, seed=3, config=CFG), source="synthetic", shard_size=12)
-    res = train(d / "corpus", d / "run", head="evidential", progress=False,
-                config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
-    return d, res.model_path
+    _, model = tiny_corpus_and_model(d, scenarios=36, seed=3)
+    return d, model
 
 
 def test_score_resume_and_corrupt_shard(setup, tmp_path):

@@ -18,25 +18,18 @@ import pytest
 import torch
 
 from curator.score import register_model, score
-from curator.train import TrainConfig, train
 from jobs.queue import JobQueue
 from storage.catalogue import Catalogue
-from storage.shards import write_corpus
-from storage.synthetic import SyntheticConfig, generate_scenarios
+from tests.helpers import tiny_corpus_and_model
 
 REPO = Path(__file__).resolve().parents[2]
-CFG = SyntheticConfig(num_observed=20, num_future=30, min_agents=6, max_agents=10)
 TRAIN = {"head": "evidential", "epochs": 5, "batch_size": 8, "threads": 1, "patience": 50, "seed": 3,
          "model": {"embed_dim": 16}}
 
 
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory):
-    d = tmp_path_factory.mktemp("crash")
-    write_corpus(d / "corpus", generate_scenarios(60, seed=13, config=CFG), source="synthetic", shard_size=6)
-    res = train(d / "corpus", d / "model", head="evidential", progress=False,
-                config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
-    return d / "corpus", res.model_path
+    return tiny_corpus_and_model(tmp_path_factory.mktemp("crash"), scenarios=60, seed=13, shard_size=6)
 
 
 def _env(tmp: Path, url: str) -> dict:

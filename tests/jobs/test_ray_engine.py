@@ -12,27 +12,22 @@ import pyarrow.parquet as pq
 import pytest
 
 from curator.score import register_model, score
-from curator.train import TrainConfig, train
 from storage.catalogue import Catalogue
 from storage.errors import ValueRangeError
-from storage.shards import write_corpus
-from storage.synthetic import SyntheticConfig, generate_scenarios
+from tests.helpers import tiny_corpus_and_model
 
 ray = pytest.importorskip("ray")  # the [ray] extra; `make test` installs it
 REPO = Path(__file__).resolve().parents[2]
-CFG = SyntheticConfig(num_observed=20, num_future=30, min_agents=6, max_agents=10)
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     d = tmp_path_factory.mktemp("ray")
-    write_corpus(d / "corpus", generate_scenarios(48, seed=9, config=CFG), source="synthetic", shard_size=12)
-    res = train(d / "corpus", d / "run", head="evidential", progress=False,
-                config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
+    _, model = tiny_corpus_and_model(d, scenarios=48, seed=9)
     from curator.score_ray import RayExecutor
 
     ex = RayExecutor(num_cpus=2)
-    yield d, res.model_path, ex
+    yield d, model, ex
     RayExecutor.shutdown()
 
 

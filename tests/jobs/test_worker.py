@@ -15,25 +15,18 @@ import pyarrow.parquet as pq
 import pytest
 
 from curator.score import register_model
-from curator.train import TrainConfig, train
 from jobs.queue import JobQueue
 from jobs.worker import Worker
 from storage.catalogue import Catalogue
 from storage.errors import DataError
-from storage.shards import write_corpus
-from storage.synthetic import SyntheticConfig, generate_scenarios
+from tests.helpers import tiny_corpus_and_model
 
 REPO = Path(__file__).resolve().parents[2]
-CFG = SyntheticConfig(num_observed=20, num_future=30, min_agents=6, max_agents=10)
 
 
 @pytest.fixture(scope="module")
 def corpus_and_model(tmp_path_factory):
-    d = tmp_path_factory.mktemp("jobs")
-    write_corpus(d / "corpus", generate_scenarios(48, seed=5, config=CFG), source="synthetic", shard_size=12)
-    res = train(d / "corpus", d / "run", head="evidential", progress=False,
-                config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
-    return d / "corpus", res.model_path
+    return tiny_corpus_and_model(tmp_path_factory.mktemp("jobs"), scenarios=48, seed=5)
 
 
 def _wait(q: JobQueue, job_id: int, until=lambda j: j.finished, timeout: float = 120.0):
