@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-import curator.evaluate as ev
+import curator.evaluation.features as ev_features
 from curator.corpus import generate_corpus
 from curator.evaluate import EvaluationInputError, HorizonMismatchError, evaluate
 from curator.train import TrainConfig, train, train_ensemble
@@ -182,7 +182,7 @@ def no_heavy_work(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("heavy work started before the input was validated")
 
-    monkeypatch.setattr(ev, "_feature_set", boom)
+    monkeypatch.setattr(ev_features, "feature_set", boom)
 
 
 def _untrained_checkpoint(path: Path, obs: int, fut: int, dropout: float = 0.1) -> Path:
