@@ -131,6 +131,7 @@ def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: i
             "behaviour": pa.array(behaviour),
             "u_agent": pa.array(unc.u_agent[idx].numpy().astype(np.float64)),
             "u_agent_prob": pa.array(unc.u_agent_prob[idx].numpy().astype(np.float64)),
+            "u_top": pa.array(unc.u_top[idx].numpy().astype(np.float64)),
             "aleatoric": pa.array(unc.aleatoric_mean[idx].numpy().astype(np.float64)),
             "epistemic": pa.array(unc.epistemic_mean[idx].numpy().astype(np.float64)),
             "u_cls": pa.array(unc.u_cls[idx].numpy().astype(np.float64)),

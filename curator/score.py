@@ -63,7 +63,8 @@ def register_model(cat: Catalogue, model_path: Path, parent_id: int | None = Non
 def _score_table(table: pa.Table, shard_id: int) -> pa.Table:
     """predict_tables output -> the score-store schema (drop modes, add shard_id)."""
     keep = ["scenario_id", "track_id", "agent_index", "scored", "focal", "behaviour", "u_agent", "u_agent_prob",
-            "aleatoric", "epistemic", "u_cls", "novelty", "mode_probs", "minADE", "minFDE", "wADE", "wFDE", "latent",
+            "aleatoric", "epistemic", "u_cls", "u_top", "novelty",
+            "mode_probs", "minADE", "minFDE", "wADE", "wFDE", "latent",
             "size_bytes", "source", "agent_type", "rarity"]
     cols = {c: table.column(c) for c in keep if c in table.column_names}
     cols["shard_id"] = pa.array([shard_id] * table.num_rows, pa.int64())

@@ -11,7 +11,8 @@ Scenario score: the per-scenario aggregate of its scored agents' ``u_agent`` (``
 broken by scenario id everywhere.
 
 Strategies
-    ``uncertainty``  the top scenarios by score.
+    ``uncertainty``  the top scenarios by score: ``u_top`` (U of the model's top-probability mode) when the
+                     run has it, else ``u_agent`` (the manifest's ``score_field`` says which).
     ``random``       a seeded permutation (numpy PCG64) of the pool sorted by scenario id, so the order
                      of score files and rows is irrelevant; the seed alone decides.
     ``error``        the top scenarios by ``minADE`` (needs ground truth; scenarios without it are not
@@ -332,13 +333,19 @@ def _prefix_by_bytes(sizes: np.ndarray, budget: int) -> int:
     return int(np.searchsorted(cum, budget, side="right"))
 
 
+def uncertainty_field(store: ScoreStore, snap) -> str:
+    """What the U strategies rank by: ``u_top`` (U of the model's top mode, model.uncertainty) when the
+    run's files have it, else the paper's ``u_agent`` (runs scored before u_top existed)."""
+    return "u_top" if "u_top" in store.columns(snap) else "u_agent"
+
+
 def _combined_pick(store: ScoreStore, snap, agg: str, filters, meta, n: int | None, budget: Budget,
                    has_bytes: bool) -> tuple[list[str], np.ndarray | None]:
     """``uncertainty-novelty``: order the pool by the mean percentile rank of U and novelty."""
     from scipy.stats import rankdata
 
     tables = [store.scenario_scores(snap, agg=agg, filters=filters, meta=meta, field=fld)
-              for fld in ("u_agent", "novelty")]
+              for fld in (uncertainty_field(store, snap), "novelty")]
     by_id = [dict(zip(t.column("scenario_id").to_pylist(), t.column("score").to_numpy(zero_copy_only=False)))
              for t in tables]
     ids = sorted(set(by_id[0]) & set(by_id[1]))
@@ -384,7 +391,7 @@ def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strate
             model_id = run.model_id
         if meta is None:
             meta = catalogue.shard_meta(snap.shard_ids)
-    field_ = STRATEGY_FIELD.get(strategy, "u_agent")
+    field_ = STRATEGY_FIELD.get(strategy) or uncertainty_field(store, snap)
     inputs: dict[str, Any] = {
         "scoring_run": int(run_id), "model_id": model_id, "strategy": strategy, "budget": b.canonical(),
         "seed": seed, "filters": f.canonical(), "agg": agg, "score_field": field_,
@@ -421,7 +428,8 @@ def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strate
             sizes = t.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
         elif strategy == "uncertainty-novelty":
             ids, sizes = _combined_pick(store, snap, agg, f, meta, n, b, pool.has_bytes)
-            inputs["method"] = {"combined": "mean of percentile ranks of u_agent and novelty per scenario",
+            inputs["method"] = {"combined": f"mean of percentile ranks of {uncertainty_field(store, snap)} and "
+                                            "novelty per scenario",
                                 "order": "descending, ties by scenario id"}
         elif strategy == "random":
             t = pool.sorted_ids()

@@ -18,7 +18,7 @@ from model.signal_quality import auroc, ranking_quality, ranking_warning
 from storage.scenario import Scenario
 
 # signals that every single model produces per agent (predict_tables columns); novelty when fitted
-SIGNALS = ("u_agent", "u_agent_prob", "aleatoric", "epistemic", "u_cls", "novelty")
+SIGNALS = ("u_agent", "u_top", "u_agent_prob", "aleatoric", "epistemic", "u_cls", "novelty")
 
 
 def row_quality(signals: dict[str, np.ndarray], min_ade: np.ndarray, min_fde: np.ndarray,

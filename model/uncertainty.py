@@ -14,6 +14,13 @@ Aggregation:
     U_traj,k     = mean_t U_point                                                 [A, K]
     u_agent_prob = sum_k p_k U_traj,k                                             [A]
     u_agent      = (1 / K) sum_k U_cls U_traj,k  = U_cls * mean_k U_traj,k         [A]
+    u_top        = U_cls * U_traj,k*,  k* = argmax_k p_k                           [A]
+
+u_top is the uncertainty of the model's own top prediction. It is what curator ranks by (see
+``curator.select``): on validation data (benchmarks/u_ablation.py, docs/results/u-quality.md) the
+paper's u_agent ranked errors worse than chance for a converged model (Spearman -0.30 on zara1/val),
+because it averages the NIG variances of all K modes, most of which the winner-takes-all loss never
+supervises, while u_top ranked them at +0.52. u_agent stays as the paper defines it.
 
 U_cls:
     evidential head: K / S (Dirichlet vacuity, REFERENCE 1.2), in (0, 1].
@@ -43,7 +50,7 @@ class AgentUncertainty:
     """All uncertainty views of one batch.
 
     aleatoric, epistemic: ``[A, K, T, 2]``; u_point: ``[A, K, T]``; u_traj: ``[A, K]``;
-    u_cls, u_agent_prob, u_agent, aleatoric_mean, epistemic_mean: ``[A]``.
+    u_cls, u_agent_prob, u_agent, u_top, aleatoric_mean, epistemic_mean: ``[A]``.
     """
 
     aleatoric: Tensor
@@ -53,6 +60,7 @@ class AgentUncertainty:
     u_cls: Tensor
     u_agent_prob: Tensor
     u_agent: Tensor
+    u_top: Tensor
     aleatoric_mean: Tensor
     epistemic_mean: Tensor
 
@@ -95,6 +103,8 @@ def compute_uncertainty(out: DecoderOutput) -> AgentUncertainty:
     u_traj = u_point.mean(dim=-1)  # [A, K]
     u_agent_prob = (out.pi * u_traj).sum(dim=-1)
     u_agent = (u_cls.unsqueeze(-1) * u_traj).sum(dim=-1) / K
+    top = out.pi.argmax(dim=-1, keepdim=True)  # [A, 1]
+    u_top = u_cls * u_traj.gather(-1, top).squeeze(-1)
     return AgentUncertainty(
         aleatoric=aleatoric,
         epistemic=epistemic,
@@ -103,6 +113,7 @@ def compute_uncertainty(out: DecoderOutput) -> AgentUncertainty:
         u_cls=u_cls,
         u_agent_prob=u_agent_prob,
         u_agent=u_agent,
+        u_top=u_top,
         aleatoric_mean=aleatoric.sum(dim=-1).mean(dim=(-2, -1)),
         epistemic_mean=epistemic.sum(dim=-1).mean(dim=(-2, -1)),
     )

@@ -29,7 +29,7 @@ def run_single(lm: LoadedModel, fs: FeatureSet) -> dict:
     model.eval()
     compute_uncertainty(model(fs.batches[0]))  # warm-up, untimed
     loc, pi, u, up, lat, lat_all = [], [], [], [], [], []
-    parts: dict[str, list[np.ndarray]] = {"aleatoric": [], "epistemic": [], "u_cls": []}
+    parts: dict[str, list[np.ndarray]] = {"u_top": [], "aleatoric": [], "epistemic": [], "u_cls": []}
     sec, sec_latent = 0.0, 0.0
     for b, m in zip(fs.batches, fs.masks):
         t0 = time.perf_counter()
@@ -45,6 +45,7 @@ def run_single(lm: LoadedModel, fs: FeatureSet) -> dict:
         pi.append(out.pi[m].numpy())
         u.append(unc.u_agent[m].numpy())
         up.append(unc.u_agent_prob[m].numpy())
+        parts["u_top"].append(unc.u_top[m].numpy())
         parts["aleatoric"].append(unc.aleatoric_mean[m].numpy())
         parts["epistemic"].append(unc.epistemic_mean[m].numpy())
         parts["u_cls"].append(unc.u_cls[m].numpy())
@@ -65,7 +66,8 @@ def run_single(lm: LoadedModel, fs: FeatureSet) -> dict:
 
 def alt_signals(lm: LoadedModel, base: dict) -> dict[str, np.ndarray]:
     """The single model's other per-agent signals: U's parts, and novelty when the model has a density."""
-    alt = {"u_agent_prob": base["u_prob"], **base["parts"]}
+    alt = {"u_top": base["parts"]["u_top"], "u_agent_prob": base["u_prob"],
+           **{k: v for k, v in base["parts"].items() if k != "u_top"}}
     if lm.novelty is not None:
         alt["novelty"] = lm.novelty.novelty(base["latent"])
     return alt

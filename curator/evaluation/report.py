@@ -63,9 +63,10 @@ def row_metrics(r: RowData, fs: FeatureSet, plan: EvaluationPlan, log: Callable[
     for k, v in r.alt_u.items():
         alt[k] = {"minADE_RAUC": r_auc(per["minADE"], v), "wADE_RAUC": r_auc(per["wADE"], v)}
     quality = row_quality({r.uncertainty: r.u, **r.alt_u}, per["minADE"], per["minFDE"], fs.scene)
-    signal_extra = {"u_quality": quality, "u_warning": quality_warning(quality, r.uncertainty),
-                    "spearman_minADE": quality[r.uncertainty]["spearman_minADE"],
-                    "gap_closure_minADE": quality[r.uncertainty]["gap_closure_minADE"]}
+    ranking = "u_top" if "u_top" in quality else r.uncertainty  # what curator's selection ranks by
+    signal_extra = {"u_quality": quality, "ranking_signal": ranking, "u_warning": quality_warning(quality, ranking),
+                    "spearman_minADE": quality[ranking]["spearman_minADE"],
+                    "gap_closure_minADE": quality[ranking]["gap_closure_minADE"]}
     if plan.ood_scenarios is not None and r.method == "model":
         log(f"{r.name}: new-source detection on {plan.request.ood_data}")
         signal_extra["new_source"] = new_source_detection(

@@ -66,6 +66,10 @@ class ScoreScanner:
     def snapshot(self, run_id: int) -> Snapshot:
         return take_snapshot(self.root, run_id)
 
+    def columns(self, snap: Snapshot) -> frozenset[str]:
+        """The columns present in any score file of the snapshot."""
+        return self._columns(snap.files)
+
     # -- files -----------------------------------------------------------------------------------
     def _columns(self, files: Iterable[str]) -> frozenset[str]:
         cols: set[str] = set()

@@ -46,12 +46,13 @@ OPTIONAL_COLUMNS: dict[str, pa.DataType | None] = {
     "city": pa.string(),
     "rarity": pa.string(),
     "novelty": pa.float64(),  # -log latent density; present when the scoring model has one
+    "u_top": pa.float64(),  # U of the top-probability mode (model.uncertainty); runs scored since it exists
 }
 UNCERTAINTY_FIELDS = ("u_agent", "u_agent_prob", "aleatoric", "epistemic", "u_cls")
 ERROR_FIELDS = ("minADE", "minFDE", "wADE", "wFDE")
 SCORE_FIELDS = UNCERTAINTY_FIELDS + ERROR_FIELDS
 # score fields only some runs have (the scoring model decides): ranked by, but not in every file
-OPTIONAL_SCORE_FIELDS = ("novelty",)
+OPTIONAL_SCORE_FIELDS = ("novelty", "u_top")
 AGGREGATIONS = ("max", "mean", "focal")
 AGENT_COLUMNS = ("scenario_id", "track_id", "agent_index", "shard_id", "scored", "focal", "behaviour") + SCORE_FIELDS
 

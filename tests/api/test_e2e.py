@@ -83,7 +83,7 @@ def selections(http, scored):
     return out
 
 
-def test_select_each_strategy(http, scored, selections):
+def test_select_each_strategy(http, scored, selections, server):
     for strategy, man in selections.items():
         assert man["strategy"] == strategy and man["count"] == 10 and man["counts"]["selected"] == 10
         assert man["created"] is True and len(man["content_sha256"]) == 64
@@ -102,9 +102,18 @@ def test_select_each_strategy(http, scored, selections):
         assert pq.read_table(io.BytesIO(pq_resp.content)).column("scenario_id").to_pylist() == ids
         acc = http.get(man["ids_url"], headers={"Accept": "application/vnd.apache.parquet"})
         assert acc.content == pq_resp.content
-    top = http.get("/v1/scores", params={"run": scored["run_id"], "limit": 1}).json()["items"][0]
+    # most uncertain scenario first, by the field the manifest says (u_top for runs scored by this version),
+    # computed here from the run's score files
+    field = selections["uncertainty"]["inputs"]["score_field"]
+    assert field == "u_top"
+    run_dir = server.root / "scores" / f"run={scored['run_id']}"
+    rows = pq.ParquetDataset(sorted(str(f) for f in run_dir.glob("*.parquet"))).read().to_pylist()
+    best: dict[str, float] = {}
+    for row in rows:
+        if row["scored"]:
+            best[row["scenario_id"]] = max(best.get(row["scenario_id"], float("-inf")), row[field])
     unc_ids = http.get(selections["uncertainty"]["ids_url"]).json()["items"]
-    assert unc_ids[0] == top["scenario_id"]  # most uncertain scenario first
+    assert unc_ids[0] == min(best, key=lambda sid: (-best[sid], sid))
     # the same request again: the same manifest, not a new row
     r = http.post("/v1/selections", json={"run_id": scored["run_id"], "strategy": "random", "budget": 10, "seed": 1})
     assert r.status_code == 200 and r.json()["id"] == selections["random"]["id"] and r.json()["created"] is False

@@ -256,10 +256,10 @@ def test_u_quality_and_new_source_detection(setup, tmp_path):
     rep = evaluate(data, [runs["evidential"]], None, None, tmp_path / "q", batch_size=8, plots=False, ood_data=ood)
     row = rep["rows"][0]
     q = row["u_quality"]
-    assert {"u_agent", "u_agent_prob", "aleatoric", "epistemic", "u_cls", "novelty"} <= set(q)
+    assert {"u_agent", "u_top", "u_agent_prob", "aleatoric", "epistemic", "u_cls", "novelty"} <= set(q)
     for sig in q.values():
         assert -1.0 <= sig["spearman_minADE"] <= 1.0 and np.isfinite(sig["gap_closure_minADE"])
-    assert row["spearman_minADE"] == q["u_agent"]["spearman_minADE"]
+    assert row["ranking_signal"] == "u_top" and row["spearman_minADE"] == q["u_top"]["spearman_minADE"]
     ns = row["new_source"]
     assert ns["agents_known"] > 0 and ns["agents_new"] > 0
     assert set(ns["auroc"]) == set(q) and all(0.0 <= v <= 1.0 for v in ns["auroc"].values())

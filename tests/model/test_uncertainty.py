@@ -31,6 +31,7 @@ def _hand_evidential() -> DecoderOutput:
     Dirichlet: evidence = [3, 1] -> alpha = [4, 2], S = 6, p = [2/3, 1/3], U_cls = K/S = 2/6 = 1/3
     u_agent_prob = 2/3*4 + 1/3*4.5 = 8/3 + 1.5 = 4.1666...
     u_agent      = (1/2) * (1/3*4 + 1/3*4.5) = 8.5/6 = 1.41666...
+    u_top        = U_cls * U_traj of the top mode (p_0 = 2/3) = 1/3 * 4 = 1.3333...
     aleatoric_mean = mean(2, 2, 4, 2) = 2.5; epistemic_mean = mean(2, 2, 2, 1) = 1.75
     """
     nu = d([[[[1, 1], [1, 1]], [[2, 2], [2, 2]]]])
@@ -51,6 +52,7 @@ def test_hand_worked_evidential_aggregation():
     assert float(u.u_cls[0]) == pytest.approx(1 / 3)
     assert float(u.u_agent_prob[0]) == pytest.approx(8 / 3 + 1.5)
     assert float(u.u_agent[0]) == pytest.approx(8.5 / 6)
+    assert float(u.u_top[0]) == pytest.approx(4 / 3)
     assert float(u.aleatoric_mean[0]) == pytest.approx(2.5)
     assert float(u.epistemic_mean[0]) == pytest.approx(1.75)
     # identity documented in model/uncertainty.py
@@ -103,7 +105,8 @@ def test_decoder_output_aggregates_finite(head):
     for s in (1e-3, 1.0, 1e3):
         out = dec(torch.randn(4, 16) * s, torch.randn(3, 4, 16) * s)
         u = compute_uncertainty(out)
-        for name in ("u_point", "u_traj", "u_cls", "u_agent_prob", "u_agent", "aleatoric_mean", "epistemic_mean"):
+        for name in ("u_point", "u_traj", "u_cls", "u_agent_prob", "u_agent", "u_top", "aleatoric_mean",
+                     "epistemic_mean"):
             v = getattr(u, name)
             assert torch.isfinite(v).all() and (v >= 0).all(), (head, s, name)
         assert u.u_agent.shape == (4,) and u.u_traj.shape == (4, 3) and u.u_point.shape == (4, 3, 5)
