@@ -75,7 +75,10 @@ def run(model_path: Path, data: Path, batch_size: int = 64) -> dict:
         m = b.scored & b.y_valid.all(-1) & b.obs_valid[:, -1]
         if not m.any():
             continue
-        for k, val in variants(out, unc).items():
+        signals = variants(out, unc)
+        # not a U: a trivial reference a signal should beat (displacement over the last observed step)
+        signals["reference: speed at the last observed step"] = b.x[:, -1].norm(dim=-1)
+        for k, val in signals.items():
             sig.setdefault(k, []).append(val[m].numpy().astype(np.float64))
         err.append(agent_metrics(out.loc[m], b.y[m], b.y_valid[m], out.pi[m])["minADE"])
         sid.append(np.asarray(b.scenario_ids, dtype=object)[b.batch[m].numpy()])
