@@ -47,17 +47,29 @@ def test_ship_a_finished_run_with_card(tmp_path, monkeypatch):
     assert metrics["epochs_run"] == 2 and metrics["test"]["agents"] > 0
 
 
+def _test_corpus(name: str, tmp_path: Path, shared: Path) -> Path:
+    """The recipe's test set, made again from its source (ingest, or the seeded generator)."""
+    test = tmp_path / f"{name}-test"
+    if name == "pedestrian":
+        ingest_corpus("eth-ucy", shared / "eth_ucy" / "zara1" / "test", test, shard_size=2000)
+    else:
+        spec = ref.DRIVING_CORPUS["test"]
+        generate_corpus(test, spec["scenarios"], max(1, spec["scenarios"] // 1000), seed=spec["seed"],
+                        config=SyntheticConfig(**ref.DRIVING_CORPUS["synthetic"]))
+    return test
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["pedestrian"])
-def test_shipped_reference_reproduces_its_card(name, eth_ucy_dir, tmp_path):
-    """`curator evaluate --model reference:pedestrian` on zara1/test gives the card's figures."""
+@pytest.mark.parametrize("name", ["pedestrian", "driving"])
+def test_shipped_reference_reproduces_its_card(name, shared_data, tmp_path):
+    """`curator evaluate --model reference:<name>` on the recipe's test set gives the card's figures."""
     if name not in ref.shipped():
         pytest.fail(f"reference model {name} is not shipped")
     card = json.loads((ckpt.REFERENCE_DIR / name / "metrics.json").read_text())
-    test = tmp_path / "zara1-test"
-    ingest_corpus("eth-ucy", eth_ucy_dir / "zara1" / "test", test, shard_size=2000)
+    test = _test_corpus(name, tmp_path, shared_data)
     rep = evaluate(test, [Path(f"reference:{name}")], None, None, tmp_path / "eval", plots=False)
     row = rep["rows"][0]
     for k in ("minADE", "minFDE", "ECE", "spearman_minADE", "gap_closure_minADE"):
         assert row[k] == pytest.approx(card["test"][k], abs=1e-4), k
-    assert row["agents"] == card["test"]["agents"] == 2356
+    assert row["agents"] == card["test"]["agents"]
+    assert card["best"]["epoch"] < card["epochs_run"] - 1  # early stopping ended it, not the last epoch
