@@ -43,231 +43,36 @@ their ``size_bytes`` add up to at most the budget; the prefix stops at the first
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
-import os
-import re
-import tempfile
-from dataclasses import dataclass, field
-from decimal import ROUND_HALF_UP, Decimal, InvalidOperation
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
-from storage.errors import CorruptFileError, DataError, EmptyInputError, NotFoundError, SchemaError, ValueRangeError
+from curator.selection_manifest import (  # noqa: F401  (re-exported: curator.select is the public home)
+    MANIFEST_VERSION,
+    Budget,
+    Manifest,
+    _budget_error,
+    canonical_json,
+    content_hash,
+    parse_budget,
+    read_subset_ids,
+)
+from storage.errors import EmptyInputError, SchemaError, ValueRangeError
 from storage.scores import ScoreFilters, ScoreStore
-from storage.shards import atomic_write_bytes
 
 if TYPE_CHECKING:  # pragma: no cover
     from storage.catalogue import Catalogue
 
-MANIFEST_VERSION = 1
 STRATEGIES = ("uncertainty", "random", "error", "uncertainty-diverse", "novelty", "uncertainty-novelty")
 # the per-agent score field each ranked strategy orders by ("uncertainty-novelty" ranks by both)
 STRATEGY_FIELD = {"error": "minADE", "novelty": "novelty"}
 CANDIDATE_FACTOR = 3
 MAX_CENTERS = 64
 CENTER_SUBSAMPLE = 20_000
-
-_UNITS = {"b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12, "pb": 10**15,
-          "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40, "pib": 2**50}
-_BYTES_RE = re.compile(r"^([0-9]+(?:\.[0-9]+)?|\.[0-9]+)\s*([kmgtp]?i?b)$", re.IGNORECASE)
-_PCT_RE = re.compile(r"^([0-9]+(?:\.[0-9]+)?)\s*%$")
-_FRACTION_RE = re.compile(r"^(?:[0-9]+\.[0-9]*|\.[0-9]+)$")
-_COUNT_RE = re.compile(r"^[0-9]+$")
-
-
-# --------------------------------------------------------------------------------------------
-# budgets
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Budget:
-    kind: str  # "count" | "fraction" | "bytes"
-    value: int | Decimal  # scenarios, fraction in (0, 1], or bytes
-    text: str
-
-    def canonical(self) -> dict:
-        v = self.value if self.kind != "fraction" else format(self.value.normalize(), "f")
-        return {"kind": self.kind, "value": v}
-
-    def count_for(self, pool: int) -> int:
-        """Scenarios this budget asks for out of ``pool`` (count and fraction budgets)."""
-        if self.kind == "count":
-            return int(self.value)
-        if self.kind == "fraction":
-            return int((Decimal(pool) * self.value).to_integral_value(ROUND_HALF_UP))
-        raise ValueError("a byte budget has no scenario count")
-
-    def __str__(self) -> str:
-        return self.text
-
-
-def _budget_error(text: str, problem: str) -> ValueRangeError:
-    return ValueRangeError("budget", f"{text!r}: {problem}", "budget")
-
-
-def parse_budget(text: str | int | float | Budget) -> Budget:
-    """``"500"`` -> 500 scenarios; ``"0.25"`` / ``"25%"`` -> a quarter of the pool; ``"200MB"``,
-    ``"1.5GiB"`` -> bytes (KB/MB/GB/TB are powers of 1000, KiB/MiB/GiB/TiB powers of 1024)."""
-    if isinstance(text, Budget):
-        return text
-    if isinstance(text, bool):
-        raise _budget_error(str(text), "not a budget")
-    if isinstance(text, int):
-        text = str(text)
-    elif isinstance(text, float):
-        if not math.isfinite(text):
-            raise _budget_error(str(text), "must be finite")
-        text = repr(text)
-    if not isinstance(text, str):
-        raise _budget_error(repr(text), "not a budget")
-    s = text.strip()
-    if s.startswith("-"):
-        raise _budget_error(text, "budget must be > 0")
-    if _COUNT_RE.match(s):
-        n = int(s)
-        if n <= 0:
-            raise _budget_error(text, "budget must be > 0")
-        return Budget("count", n, s)
-    m = _PCT_RE.match(s)
-    if m or _FRACTION_RE.match(s):
-        try:
-            f = Decimal(m.group(1)) / 100 if m else Decimal(s)
-        except InvalidOperation:
-            raise _budget_error(text, "not a number") from None
-        if f <= 0:
-            raise _budget_error(text, "budget must be > 0")
-        if f > 1:
-            raise _budget_error(text, "a fraction budget must be at most 1 (the whole pool)")
-        return Budget("fraction", f, s)
-    m = _BYTES_RE.match(s)
-    if m:
-        unit = m.group(2).lower()
-        if unit not in _UNITS:
-            raise _budget_error(text, f"unknown size unit {m.group(2)!r}")
-        b = int(Decimal(m.group(1)) * _UNITS[unit])
-        if b <= 0:
-            raise _budget_error(text, "budget must be > 0")
-        return Budget("bytes", b, s)
-    raise _budget_error(text, "not a budget: expected a count (500), a fraction (0.25 or 25%) or a size "
-                              "(200MB, 1.5GiB)")
-
-
-# --------------------------------------------------------------------------------------------
-# the manifest
-# --------------------------------------------------------------------------------------------
-def canonical_json(obj: Any) -> bytes:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False).encode()
-
-
-def content_hash(inputs: dict, scenario_ids: Sequence[str]) -> str:
-    return hashlib.sha256(canonical_json({"inputs": inputs, "scenario_ids": list(scenario_ids)})).hexdigest()
-
-
-@dataclass
-class Manifest:
-    """A selection: what was asked, what was picked (in order), and a hash over both."""
-
-    inputs: dict
-    scenario_ids: list[str]
-    counts: dict
-    bytes: dict
-    content_sha256: str
-    selection_id: int | None = field(default=None, compare=False)  # catalogue row id (not serialised)
-
-    def to_dict(self) -> dict:
-        return {"version": MANIFEST_VERSION, "inputs": self.inputs, "counts": self.counts, "bytes": self.bytes,
-                "content_sha256": self.content_sha256, "scenario_ids": self.scenario_ids}
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True, ensure_ascii=True, allow_nan=False) + "\n"
-
-    def summary(self) -> dict:
-        """The manifest without its id list (for printing)."""
-        d = self.to_dict()
-        d.pop("scenario_ids")
-        d["selection_id"] = self.selection_id
-        return d
-
-    def write_json(self, path: str | Path) -> Path:
-        path = Path(path)
-        atomic_write_bytes(path, self.to_json().encode())
-        return path
-
-    def write_parquet_ids(self, path: str | Path) -> Path:
-        """The ordered ids as a one-column Parquet file (``scenario_id``), what ``train --subset`` reads."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        table = pa.table({"scenario_id": pa.array(self.scenario_ids, pa.string())}).replace_schema_metadata(
-            {b"curator.selection": canonical_json({"content_sha256": self.content_sha256,
-                                                   "strategy": self.inputs.get("strategy")})})
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            pq.write_table(table, tmp, compression="zstd")
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
-
-    @staticmethod
-    def from_dict(d: Mapping[str, Any], where: str | Path | None = None) -> "Manifest":
-        try:
-            if d.get("version") != MANIFEST_VERSION:
-                raise SchemaError(where, f"manifest version {d.get('version')} != {MANIFEST_VERSION}", "version")
-            m = Manifest(dict(d["inputs"]), list(d["scenario_ids"]), dict(d["counts"]), dict(d["bytes"]),
-                         str(d["content_sha256"]))
-        except (KeyError, TypeError) as e:
-            raise SchemaError(where, f"not a selection manifest ({e})") from None
-        if content_hash(m.inputs, m.scenario_ids) != m.content_sha256:
-            raise CorruptFileError(where, "content_sha256 does not match the manifest's inputs and ids",
-                                   "content_sha256")
-        return m
-
-    @staticmethod
-    def read_json(path: str | Path) -> "Manifest":
-        path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise NotFoundError(path, "no such manifest") from None
-        except ValueError as e:
-            raise CorruptFileError(path, f"manifest does not parse ({e})") from None
-        return Manifest.from_dict(d, path)
-
-
-def read_subset_ids(path: str | Path) -> list[str]:
-    """Scenario ids for ``train --subset``: a ``write_parquet_ids`` file, a manifest JSON (hash
-    checked), a JSON list (or an object with ``selected_ids`` / ``ids`` / ``scenario_ids``), or text
-    with one id per line."""
-    path = Path(path)
-    if not path.exists():
-        raise DataError(path, "subset file does not exist")
-    if path.suffix == ".parquet":
-        try:
-            t = pq.read_table(path, columns=["scenario_id"])
-        except (pa.ArrowException, OSError) as e:
-            raise CorruptFileError(path, f"not a subset file with a scenario_id column ({e})") from None
-        return [str(x) for x in t.column("scenario_id").to_pylist()]
-    text = path.read_text()
-    if path.suffix == ".json":
-        try:
-            obj = json.loads(text)
-        except ValueError as exc:
-            raise DataError(path, f"subset JSON does not parse ({exc})") from None
-        if isinstance(obj, dict) and "content_sha256" in obj:
-            return Manifest.read_json(path).scenario_ids
-        if isinstance(obj, dict):
-            obj = obj.get("selected_ids", obj.get("ids", obj.get("scenario_ids")))
-        if not isinstance(obj, list):
-            raise SchemaError(path, "expected a list of scenario ids (or an object with selected_ids)")
-        return [str(x) for x in obj]
-    return [line.strip() for line in text.splitlines() if line.strip()]
 
 
 # --------------------------------------------------------------------------------------------
@@ -361,6 +166,107 @@ def _combined_pick(store: ScoreStore, snap, agg: str, filters, meta, n: int | No
     return ordered[:n], (sizes_all[:n] if sizes_all is not None else None)
 
 
+def _check_request(strategy: str, budget, seed, filters, diversity_centers) -> tuple[Budget, int, ScoreFilters]:
+    """Validate the request's arguments (in this order): strategy, budget, seed, filters, centres."""
+    if strategy not in STRATEGIES:
+        raise ValueRangeError("strategy", f"unknown strategy {strategy!r} (one of {', '.join(STRATEGIES)})",
+                              "strategy")
+    b = parse_budget(budget)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= int(seed) < 2**63:
+        raise ValueRangeError("seed", f"seed={seed!r} must be an integer in 0..2^63-1", "seed")
+    seed = int(seed)
+    f = ScoreFilters.of(filters)
+    if isinstance(diversity_centers, bool) or not isinstance(diversity_centers, int) or diversity_centers < 1:
+        raise ValueRangeError("diversity_centers", f"{diversity_centers!r} must be a positive integer",
+                              "diversity_centers")
+    return b, seed, f
+
+
+def _budget_count(store: ScoreStore, snap, pool, run_id: int, strategy: str, b: Budget, f: ScoreFilters,
+                  meta) -> int | None:
+    """Check the pool is non-empty and the budget fits it; the scenario count (None for a byte budget)."""
+    if pool.size == 0:
+        if strategy == "error" and store.count(snap, f, meta) > 0:
+            raise SchemaError(store.root / f"run={run_id}", f"scoring run {run_id} has no ground truth "
+                              f"(minADE is null for every selected agent): the error strategy needs "
+                              f"labelled scenarios", "minADE")
+        raise EmptyInputError(store.root / f"run={run_id}", f"filters {json.dumps(f.canonical(), sort_keys=True)} "
+                              f"match no scored agent in scoring run {run_id}")
+    pool_desc = f"the pool ({pool.size} scenarios" + (
+        f", {pool.total_bytes} bytes)" if pool.total_bytes is not None else ")")
+    n: int | None = None
+    if b.kind == "bytes":
+        if not pool.has_bytes or pool.missing_bytes:
+            raise SchemaError(store.root / f"run={run_id}", "a byte budget needs size_bytes for every "
+                                                             "scenario in the score files", "size_bytes")
+        if b.value > pool.total_bytes:
+            raise _budget_error(b.text, f"{b.value} bytes is larger than {pool_desc}")
+    else:
+        n = b.count_for(pool.size)
+        if n > pool.size:
+            raise _budget_error(b.text, f"{n} scenarios is larger than {pool_desc}")
+        if n <= 0:
+            raise _budget_error(b.text, f"selects no scenario out of {pool_desc}")
+    return n
+
+
+def _pick_random(pool, seed: int, n: int | None, b: Budget, inputs: dict) -> tuple[list[str], np.ndarray | None]:
+    """``random``: a seeded permutation of the pool sorted by scenario id."""
+    t = pool.sorted_ids()
+    perm = np.random.default_rng(seed).permutation(t.num_rows)
+    inputs["method"] = {"rng": "numpy.PCG64", "order": "permutation of scenario ids sorted ascending"}
+    sizes_all = t.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
+    if n is None:
+        n = _prefix_by_bytes(sizes_all[perm], int(b.value))
+    take = perm[:n]
+    ids = t.column("scenario_id").take(pa.array(take)).to_pylist()
+    sizes = sizes_all[take] if sizes_all is not None else None
+    return ids, sizes
+
+
+def _pick_diverse(pool, seed: int, n: int | None, b: Budget, diversity_centers: int,
+                  inputs: dict) -> tuple[list[str], np.ndarray | None]:
+    """``uncertainty-diverse``: top-U candidates ordered by k-center cells round-robin."""
+    if n is not None:
+        cand, lat = pool.candidates(n=min(pool.size, CANDIDATE_FACTOR * n))
+    else:
+        cand, lat = pool.candidates(max_bytes=min(CANDIDATE_FACTOR * int(b.value), pool.total_bytes))
+    cids = cand.column("scenario_id")
+    expected = n if n is not None else math.ceil(len(cand) / CANDIDATE_FACTOR)
+    centers = max(1, min(diversity_centers, expected))
+    perm, info = diverse_order(lat, centers, seed)
+    inputs["method"] = {"candidates": f"top {CANDIDATE_FACTOR}x budget by score",
+                        "candidate_count": len(cand), "centers": centers, "latent_dim": int(lat.shape[1]),
+                        "cells": "k-center greedy (farthest-first, euclidean) + round-robin by U",
+                        "center_subsample": CENTER_SUBSAMPLE}
+    csizes = cand.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
+    if n is None:
+        n = _prefix_by_bytes(csizes[perm], int(b.value))
+    take = perm[:n]
+    ids = cids.take(pa.array(take)).to_pylist()
+    sizes = csizes[take] if csizes is not None else None
+    return ids, sizes
+
+
+def _pick(store: ScoreStore, snap, pool, strategy: str, agg: str, f: ScoreFilters, meta, n: int | None,
+          b: Budget, seed: int, diversity_centers: int, inputs: dict) -> tuple[list[str], np.ndarray | None]:
+    """The selected ids (in order) and their sizes (None without size_bytes), by ``strategy``."""
+    if strategy in ("uncertainty", "error", "novelty"):
+        t = pool.top(n) if n is not None else pool.top_bytes(int(b.value))
+        ids = t.column("scenario_id").to_pylist()
+        sizes = t.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
+        return ids, sizes
+    if strategy == "uncertainty-novelty":
+        ids, sizes = _combined_pick(store, snap, agg, f, meta, n, b, pool.has_bytes)
+        inputs["method"] = {"combined": f"mean of percentile ranks of {uncertainty_field(store, snap)} and "
+                                        "novelty per scenario",
+                            "order": "descending, ties by scenario id"}
+        return ids, sizes
+    if strategy == "random":
+        return _pick_random(pool, seed, n, b, inputs)
+    return _pick_diverse(pool, seed, n, b, diversity_centers, inputs)
+
+
 def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strategy: str,
            budget: str | int | float | Budget, seed: int = 0, filters: ScoreFilters | Mapping | None = None,
            agg: str = "max", meta: Any = None, model_id: int | None = None, record: bool = True,
@@ -373,17 +279,7 @@ def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strate
     budget or filter, EmptyInputError when the filters match nothing, SchemaError when the strategy
     needs a column the score files lack (latent, size_bytes) or the error strategy has no ground truth.
     """
-    if strategy not in STRATEGIES:
-        raise ValueRangeError("strategy", f"unknown strategy {strategy!r} (one of {', '.join(STRATEGIES)})",
-                              "strategy")
-    b = parse_budget(budget)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= int(seed) < 2**63:
-        raise ValueRangeError("seed", f"seed={seed!r} must be an integer in 0..2^63-1", "seed")
-    seed = int(seed)
-    f = ScoreFilters.of(filters)
-    if isinstance(diversity_centers, bool) or not isinstance(diversity_centers, int) or diversity_centers < 1:
-        raise ValueRangeError("diversity_centers", f"{diversity_centers!r} must be a positive integer",
-                              "diversity_centers")
+    b, seed, f = _check_request(strategy, budget, seed, filters, diversity_centers)
     snap = store.snapshot(run_id)
     if catalogue is not None:
         run = catalogue.get_run(run_id)
@@ -399,67 +295,8 @@ def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strate
     }
     with store.scenario_pool(snap, agg=agg, field=field_, filters=f, meta=meta,
                              latent=strategy == "uncertainty-diverse") as pool:
-        if pool.size == 0:
-            if strategy == "error" and store.count(snap, f, meta) > 0:
-                raise SchemaError(store.root / f"run={run_id}", f"scoring run {run_id} has no ground truth "
-                                  f"(minADE is null for every selected agent): the error strategy needs "
-                                  f"labelled scenarios", "minADE")
-            raise EmptyInputError(store.root / f"run={run_id}", f"filters {json.dumps(f.canonical(), sort_keys=True)} "
-                                  f"match no scored agent in scoring run {run_id}")
-        pool_desc = f"the pool ({pool.size} scenarios" + (
-            f", {pool.total_bytes} bytes)" if pool.total_bytes is not None else ")")
-        n: int | None = None
-        if b.kind == "bytes":
-            if not pool.has_bytes or pool.missing_bytes:
-                raise SchemaError(store.root / f"run={run_id}", "a byte budget needs size_bytes for every "
-                                                                 "scenario in the score files", "size_bytes")
-            if b.value > pool.total_bytes:
-                raise _budget_error(b.text, f"{b.value} bytes is larger than {pool_desc}")
-        else:
-            n = b.count_for(pool.size)
-            if n > pool.size:
-                raise _budget_error(b.text, f"{n} scenarios is larger than {pool_desc}")
-            if n <= 0:
-                raise _budget_error(b.text, f"selects no scenario out of {pool_desc}")
-
-        if strategy in ("uncertainty", "error", "novelty"):
-            t = pool.top(n) if n is not None else pool.top_bytes(int(b.value))
-            ids = t.column("scenario_id").to_pylist()
-            sizes = t.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
-        elif strategy == "uncertainty-novelty":
-            ids, sizes = _combined_pick(store, snap, agg, f, meta, n, b, pool.has_bytes)
-            inputs["method"] = {"combined": f"mean of percentile ranks of {uncertainty_field(store, snap)} and "
-                                            "novelty per scenario",
-                                "order": "descending, ties by scenario id"}
-        elif strategy == "random":
-            t = pool.sorted_ids()
-            perm = np.random.default_rng(seed).permutation(t.num_rows)
-            inputs["method"] = {"rng": "numpy.PCG64", "order": "permutation of scenario ids sorted ascending"}
-            sizes_all = t.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
-            if n is None:
-                n = _prefix_by_bytes(sizes_all[perm], int(b.value))
-            take = perm[:n]
-            ids = t.column("scenario_id").take(pa.array(take)).to_pylist()
-            sizes = sizes_all[take] if sizes_all is not None else None
-        else:  # uncertainty-diverse
-            if n is not None:
-                cand, lat = pool.candidates(n=min(pool.size, CANDIDATE_FACTOR * n))
-            else:
-                cand, lat = pool.candidates(max_bytes=min(CANDIDATE_FACTOR * int(b.value), pool.total_bytes))
-            cids = cand.column("scenario_id")
-            expected = n if n is not None else math.ceil(len(cand) / CANDIDATE_FACTOR)
-            centers = max(1, min(diversity_centers, expected))
-            perm, info = diverse_order(lat, centers, seed)
-            inputs["method"] = {"candidates": f"top {CANDIDATE_FACTOR}x budget by score",
-                                "candidate_count": len(cand), "centers": centers, "latent_dim": int(lat.shape[1]),
-                                "cells": "k-center greedy (farthest-first, euclidean) + round-robin by U",
-                                "center_subsample": CENTER_SUBSAMPLE}
-            csizes = cand.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
-            if n is None:
-                n = _prefix_by_bytes(csizes[perm], int(b.value))
-            take = perm[:n]
-            ids = cids.take(pa.array(take)).to_pylist()
-            sizes = csizes[take] if csizes is not None else None
+        n = _budget_count(store, snap, pool, run_id, strategy, b, f, meta)
+        ids, sizes = _pick(store, snap, pool, strategy, agg, f, meta, n, b, seed, diversity_centers, inputs)
         if not ids:
             raise _budget_error(b.text, "is smaller than the first scenario it would select")
         counts = {"selected": len(ids), "pool": pool.size}
