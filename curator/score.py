@@ -184,6 +184,34 @@ def score(
     """
     root = Path(scores_root) if scores_root else Settings().scores_root  # the CLI and jobs pass theirs
     executor = executor or LocalExecutor()
+    run, model = _open_run(catalogue, model_path, shard_ids, run_id)
+    load_model(Path(model.uri))  # fail fast (bad checkpoint) before any shard is touched
+    run = catalogue.start_run(run.id)
+    tasks = _pending_tasks(catalogue, run, model, root, batch_size, with_latent)
+    tracker = _RunProgress(run.id, run.shard_count, run.shards_done, on_progress)
+    if progress:
+        tracker.open_bar(sum(t.scenario_count for t in tasks), f"score run {run.id} ({executor.name})")
+    by_id = {t.shard_id: t for t in tasks}
+    try:
+        for outcome in executor.run(tasks, should_cancel, tracker.on_batch):
+            if outcome.error is not None:
+                catalogue.mark_shard_failed(run.id, outcome.shard_id, outcome.error)
+            else:
+                catalogue.mark_shard_done(run.id, outcome.shard_id, outcome.rows, outcome.path)
+            tracker.on_outcome(outcome, by_id[outcome.shard_id].scenario_count)
+            if should_cancel is not None and should_cancel():
+                raise Cancelled(f"cancelled after shard {outcome.shard_id}")
+    except Cancelled:
+        tracker.close()
+        return catalogue.get_run(run.id)  # stays "running": resumable
+    tracker.close()
+    return catalogue.finish_run(run.id)
+
+
+def _open_run(catalogue: Catalogue, model_path: Path | None, shard_ids: Sequence[int] | None,
+              run_id: int | None) -> tuple[RunRecord, ModelRecord]:
+    """A new scoring run (of ``model_path``, or the production model, over ``shard_ids`` or every
+    shard), or the reopened run ``run_id``; with its model record."""
     if run_id is None:
         if model_path is None:  # the default: the registry's production model
             prod = catalogue.list_models(stage="production", limit=1)
@@ -202,8 +230,12 @@ def score(
     else:
         run = catalogue.reopen_run(run_id)
         model = catalogue.get_model(run.model_id)
-    load_model(Path(model.uri))  # fail fast (bad checkpoint) before any shard is touched
-    run = catalogue.start_run(run.id)
+    return run, model
+
+
+def _pending_tasks(catalogue: Catalogue, run: RunRecord, model: ModelRecord, root: Path, batch_size: int,
+                   with_latent: bool) -> list[ShardTask]:
+    """One task per shard of ``run`` still pending, in the run's shard order."""
     tasks = []
     for rs in run.shards:
         if rs.status != "pending":
@@ -211,45 +243,44 @@ def score(
         shard = catalogue.get_shard(rs.shard_id)
         tasks.append(ShardTask(run.id, model.id, model.uri, shard.id, shard.uri, shard.checksum, shard.scenario_count,
                                str(root), batch_size, with_latent))
-    total, done = run.shard_count, run.shards_done
-    bar = None
-    if progress:
+    return tasks
+
+
+class _RunProgress:
+    """A scoring run's progress: shards done, scenarios finished, the tqdm bar and ``on_progress``."""
+
+    def __init__(self, run_id: int, total: int, done: int,
+                 on_progress: Callable[[ScoreProgress], None] | None) -> None:
+        self.run_id, self.total, self.done, self.on_progress = run_id, total, done, on_progress
+        self.finished_scenarios = 0
+        self.bar = None
+
+    def open_bar(self, scenarios: int, desc: str) -> None:
         from tqdm import tqdm
 
-        bar = tqdm(total=sum(t.scenario_count for t in tasks), desc=f"score run {run.id} ({executor.name})",
-                   unit="scn", file=sys.stderr, dynamic_ncols=True)
-    finished_scenarios = 0
+        self.bar = tqdm(total=scenarios, desc=desc, unit="scn", file=sys.stderr, dynamic_ncols=True)
 
-    def on_batch(task: ShardTask, n: int) -> None:
-        if bar is not None:
-            bar.update(finished_scenarios + n - bar.n)
-        if on_progress is not None:
-            on_progress(ScoreProgress(run.id, done, total, finished_scenarios + n, task.shard_id,
-                                      f"shard {task.shard_id}"))
+    def on_batch(self, task: ShardTask, n: int) -> None:
+        if self.bar is not None:
+            self.bar.update(self.finished_scenarios + n - self.bar.n)
+        if self.on_progress is not None:
+            self.on_progress(ScoreProgress(self.run_id, self.done, self.total, self.finished_scenarios + n,
+                                           task.shard_id, f"shard {task.shard_id}"))
 
-    by_id = {t.shard_id: t for t in tasks}
-    try:
-        for outcome in executor.run(tasks, should_cancel, on_batch):
-            if outcome.error is not None:
-                catalogue.mark_shard_failed(run.id, outcome.shard_id, outcome.error)
-            else:
-                catalogue.mark_shard_done(run.id, outcome.shard_id, outcome.rows, outcome.path)
-                done += 1
-            finished_scenarios += by_id[outcome.shard_id].scenario_count
-            if bar is not None:
-                bar.update(finished_scenarios - bar.n)
-            if on_progress is not None:
-                on_progress(ScoreProgress(run.id, done, total, finished_scenarios, outcome.shard_id,
-                                          f"shard {outcome.shard_id} {'failed' if outcome.error else 'done'}"))
-            if should_cancel is not None and should_cancel():
-                raise Cancelled(f"cancelled after shard {outcome.shard_id}")
-    except Cancelled:
-        if bar is not None:
-            bar.close()
-        return catalogue.get_run(run.id)  # stays "running": resumable
-    if bar is not None:
-        bar.close()
-    return catalogue.finish_run(run.id)
+    def on_outcome(self, outcome: ShardOutcome, scenarios: int) -> None:
+        if outcome.error is None:
+            self.done += 1
+        self.finished_scenarios += scenarios
+        if self.bar is not None:
+            self.bar.update(self.finished_scenarios - self.bar.n)
+        if self.on_progress is not None:
+            self.on_progress(ScoreProgress(self.run_id, self.done, self.total, self.finished_scenarios,
+                                           outcome.shard_id,
+                                           f"shard {outcome.shard_id} {'failed' if outcome.error else 'done'}"))
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _all_shards(cat: Catalogue) -> list:
