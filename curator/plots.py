@@ -125,59 +125,62 @@ def _draw_scene(
     With a ``focus`` agent the view is zoomed on it: a square around its history, ground truth and
     modes (plus a margin), at least ``window`` metres wide; ``window=None`` takes 15 % of the
     scene's extent (one number for metres-scale pedestrians and 100-metre road scenes alike)."""
-    obs = scn.num_observed
     _draw_lanes(ax, scn)
     predicted = set(pred["agent_index"].tolist())
     if context:  # the other agents' history, faint
-        for i in range(scn.num_agents):
-            if i in predicted:
-                continue
-            v = scn.valid[i, :obs]
-            if v.sum() > 1:
-                ax.plot(
-                    scn.positions[i, :obs][v, 0],
-                    scn.positions[i, :obs][v, 1],
-                    color=CONTEXT_COLOUR,
-                    lw=0.6,
-                    alpha=0.6,
-                    zorder=1,
-                )
-    pts = []
-    for j, a in enumerate(pred["agent_index"]):
-        v_obs = scn.valid[a, :obs]
-        hist = scn.positions[a, :obs][v_obs]
-        lw = 1.8 if a == focus else 1.0
-        if len(hist):
-            ax.plot(hist[:, 0], hist[:, 1], color=HIST_COLOUR, lw=lw, zorder=3)
-        v_fut = scn.valid[a, obs:]
-        gt = scn.positions[a, obs:][v_fut]
-        if len(gt):
-            ax.plot(
-                np.r_[hist[-1:, 0], gt[:, 0]] if len(hist) else gt[:, 0],
-                np.r_[hist[-1:, 1], gt[:, 1]] if len(hist) else gt[:, 1],
-                color=GT_COLOUR,
-                lw=lw,
-                zorder=4,
-            )
-        pmax = max(float(pred["probs"][j].max()), 1e-9)
-        for k in range(pred["modes"].shape[1]):
-            p = float(pred["probs"][j, k])
-            alpha = (
-                float(np.clip(p / pmax, 0.08, 1.0))
-                if a != focus
-                else float(np.clip(0.15 + 0.85 * p / pmax, 0, 1))
-            )
-            m = pred["modes"][j, k]
-            start = hist[-1:] if len(hist) else m[:1]
-            ax.plot(
-                np.r_[start[:, 0], m[:, 0]],
-                np.r_[start[:, 1], m[:, 1]],
-                color=PRED_COLOUR,
-                lw=lw * 0.9,
-                alpha=alpha,
-                zorder=5,
-            )
-        pts.append(hist[-1] if len(hist) else pred["modes"][j, 0, 0])
+        _draw_context(ax, scn, predicted)
+    pts = [_draw_agent(ax, scn, pred, j, a, focus) for j, a in enumerate(pred["agent_index"])]
+    sc = _draw_markers(ax, pred, pts, values, norm, cmap, focus)
+    if focus is not None and focus in predicted:
+        _zoom_on_focus(ax, scn, pred, focus, window)
+    else:
+        _fit_view(ax, scn, pred)
+    ax.set_aspect("equal", adjustable="box")
+    ax.tick_params(labelsize=7)
+    return sc
+
+
+def _draw_context(ax, scn: Scenario, predicted: set) -> None:
+    """The history of every agent that is not predicted, faint."""
+    obs = scn.num_observed
+    for i in range(scn.num_agents):
+        if i in predicted:
+            continue
+        v = scn.valid[i, :obs]
+        if v.sum() > 1:
+            ax.plot(scn.positions[i, :obs][v, 0], scn.positions[i, :obs][v, 1], color=CONTEXT_COLOUR, lw=0.6,
+                    alpha=0.6, zorder=1)
+
+
+def _draw_agent(ax, scn: Scenario, pred: dict[str, np.ndarray], j: int, a, focus: int | None) -> np.ndarray:
+    """Predicted agent ``a`` (row ``j`` of ``pred``): its history, ground truth and modes (alpha by
+    probability); returns where its marker goes (the last observed position, else the first mode's start)."""
+    obs = scn.num_observed
+    v_obs = scn.valid[a, :obs]
+    hist = scn.positions[a, :obs][v_obs]
+    lw = 1.8 if a == focus else 1.0
+    if len(hist):
+        ax.plot(hist[:, 0], hist[:, 1], color=HIST_COLOUR, lw=lw, zorder=3)
+    v_fut = scn.valid[a, obs:]
+    gt = scn.positions[a, obs:][v_fut]
+    if len(gt):
+        ax.plot(np.r_[hist[-1:, 0], gt[:, 0]] if len(hist) else gt[:, 0],
+                np.r_[hist[-1:, 1], gt[:, 1]] if len(hist) else gt[:, 1], color=GT_COLOUR, lw=lw, zorder=4)
+    pmax = max(float(pred["probs"][j].max()), 1e-9)
+    for k in range(pred["modes"].shape[1]):
+        p = float(pred["probs"][j, k])
+        alpha = (float(np.clip(p / pmax, 0.08, 1.0)) if a != focus
+                 else float(np.clip(0.15 + 0.85 * p / pmax, 0, 1)))
+        m = pred["modes"][j, k]
+        start = hist[-1:] if len(hist) else m[:1]
+        ax.plot(np.r_[start[:, 0], m[:, 0]], np.r_[start[:, 1], m[:, 1]], color=PRED_COLOUR, lw=lw * 0.9,
+                alpha=alpha, zorder=5)
+    return hist[-1] if len(hist) else pred["modes"][j, 0, 0]
+
+
+def _draw_markers(ax, pred: dict[str, np.ndarray], pts: list, values: np.ndarray, norm, cmap: str,
+                  focus: int | None):
+    """One marker per predicted agent, coloured by ``values``; returns the scatter."""
     pts = np.asarray(pts).reshape(-1, 2)
     sizes = np.where(pred["agent_index"] == focus, 130, 60) if focus is not None else np.full(len(pts), 60)
     # markers under the predicted modes (so that short modes of slow agents stay visible), large
@@ -185,43 +188,36 @@ def _draw_scene(
     import matplotlib
 
     cm = matplotlib.colormaps[cmap].with_extremes(bad="#bbbbbb")
-    sc = ax.scatter(
-        pts[:, 0],
-        pts[:, 1],
-        c=np.asarray(values, np.float64),
-        cmap=cm,
-        norm=norm,
-        s=sizes,
-        edgecolors="k",
-        linewidths=0.6,
-        zorder=4.5,
-        plotnonfinite=True,
-    )
-    if focus is not None and focus in predicted:
-        j = int(np.flatnonzero(pred["agent_index"] == focus)[0])
-        v = scn.valid[focus]
-        traj = np.concatenate([scn.positions[focus][v], pred["modes"][j].reshape(-1, 2)])
-        lo, hi = traj.min(0), traj.max(0)
-        c = (lo + hi) / 2
-        if window is None:
-            everything = scn.positions[scn.valid]
-            scene_extent = float((everything.max(0) - everything.min(0)).max()) if len(everything) else 0.0
-            window = max(0.15 * scene_extent, 4.0)
-        extent = float((hi - lo).max())
-        half = max(window / 2, 0.6 * extent + 0.5)
+    return ax.scatter(pts[:, 0], pts[:, 1], c=np.asarray(values, np.float64), cmap=cm, norm=norm, s=sizes,
+                      edgecolors="k", linewidths=0.6, zorder=4.5, plotnonfinite=True)
+
+
+def _zoom_on_focus(ax, scn: Scenario, pred: dict[str, np.ndarray], focus: int, window: float | None) -> None:
+    """A square around the focus agent's track and modes, at least ``window`` metres wide."""
+    j = int(np.flatnonzero(pred["agent_index"] == focus)[0])
+    v = scn.valid[focus]
+    traj = np.concatenate([scn.positions[focus][v], pred["modes"][j].reshape(-1, 2)])
+    lo, hi = traj.min(0), traj.max(0)
+    c = (lo + hi) / 2
+    if window is None:
+        everything = scn.positions[scn.valid]
+        scene_extent = float((everything.max(0) - everything.min(0)).max()) if len(everything) else 0.0
+        window = max(0.15 * scene_extent, 4.0)
+    extent = float((hi - lo).max())
+    half = max(window / 2, 0.6 * extent + 0.5)
+    ax.set_xlim(c[0] - half, c[0] + half)
+    ax.set_ylim(c[1] - half, c[1] + half)
+
+
+def _fit_view(ax, scn: Scenario, pred: dict[str, np.ndarray]) -> None:
+    """A square holding every predicted agent's track and modes, plus 5 m."""
+    allp = [scn.positions[a][scn.valid[a]] for a in pred["agent_index"]]
+    allp = np.concatenate(allp + [pred["modes"].reshape(-1, 2)]) if allp else pred["modes"].reshape(-1, 2)
+    if len(allp):
+        lo, hi = allp.min(0), allp.max(0)
+        c, half = (lo + hi) / 2, float((hi - lo).max()) / 2 + 5.0
         ax.set_xlim(c[0] - half, c[0] + half)
         ax.set_ylim(c[1] - half, c[1] + half)
-    else:
-        allp = [scn.positions[a][scn.valid[a]] for a in pred["agent_index"]]
-        allp = np.concatenate(allp + [pred["modes"].reshape(-1, 2)]) if allp else pred["modes"].reshape(-1, 2)
-        if len(allp):
-            lo, hi = allp.min(0), allp.max(0)
-            c, half = (lo + hi) / 2, float((hi - lo).max()) / 2 + 5.0
-            ax.set_xlim(c[0] - half, c[0] + half)
-            ax.set_ylim(c[1] - half, c[1] + half)
-    ax.set_aspect("equal", adjustable="box")
-    ax.tick_params(labelsize=7)
-    return sc
 
 
 def _legend_handles():
