@@ -31,10 +31,19 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from storage.scenario import Scenario, TrackCategory, VectorMap
-
-TURN_NONE, TURN_LEFT, TURN_RIGHT = 0, 1, 2
-NUM_TURN_DIRECTIONS = 3
+from model.feature_geometry import (  # noqa: F401  (re-exported: model.features is the public home)
+    NUM_TURN_DIRECTIONS,
+    TURN_LEFT,
+    TURN_NONE,
+    TURN_RIGHT,
+    _headings,
+    _last_valid_index,
+    _lane_vectors,
+    _rotate,
+    _select_lanes,
+    _wrap,
+)
+from storage.scenario import Scenario, TrackCategory
 
 
 @dataclass
@@ -132,115 +141,7 @@ class SceneFeatures:
 
 
 # ------------------------------------------------------------------------------------------------
-# geometry helpers
-# ------------------------------------------------------------------------------------------------
-def _rotate(v: np.ndarray, angle: np.ndarray | float) -> np.ndarray:
-    """Rotate 2-D vectors ``v [..., 2]`` by ``angle`` (broadcast over leading dims) counter-clockwise."""
-    c, s = np.cos(angle), np.sin(angle)
-    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
-
-
-def _last_valid_index(valid: np.ndarray) -> np.ndarray:
-    """int [N]: index of the last True along axis 1 (-1 when none)."""
-    t = valid.shape[1]
-    rev = valid[:, ::-1]
-    has = rev.any(axis=1)
-    return np.where(has, t - 1 - rev.argmax(axis=1), -1)
-
-
-def _headings(
-    pos: np.ndarray,
-    valid: np.ndarray,
-    headings: np.ndarray | None,
-    velocities: np.ndarray | None,
-    min_disp: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Heading of every agent at its last valid observed step, in the frame ``pos`` is given in.
-
-    Order of preference: recorded heading; direction from the most recent earlier valid position at
-    least ``min_disp`` away; recorded velocity (if faster than ``min_disp`` per second); else 0.
-
-    Returns:
-        theta float64 [N], heading_valid bool [N], last int [N] (last valid observed index, -1 if none).
-    """
-    n = pos.shape[0]
-    last = _last_valid_index(valid)
-    rows = np.arange(n)
-    lc = np.maximum(last, 0)
-    theta = np.zeros(n)
-    ok = np.zeros(n, bool)
-    has_last = last >= 0
-
-    if headings is not None:
-        h = headings[rows, lc]
-        good = has_last & np.isfinite(h)
-        theta = np.where(good, h, theta)
-        ok |= good
-
-    # displacement from the most recent earlier valid position at least min_disp away
-    p_last = pos[rows, lc]  # [N, 2]
-    d = pos - p_last[:, None, :]
-    far = valid & ((d * d).sum(-1) >= min_disp * min_disp)
-    far &= np.arange(pos.shape[1])[None, :] < lc[:, None]
-    k = _last_valid_index(far)
-    good = ~ok & has_last & (k >= 0)
-    vec = p_last - pos[rows, np.maximum(k, 0)]
-    theta = np.where(good, np.arctan2(vec[:, 1], vec[:, 0]), theta)
-    ok |= good
-
-    if velocities is not None:
-        v = velocities[rows, lc]
-        good = ~ok & has_last & np.isfinite(v).all(-1) & ((v * v).sum(-1) >= min_disp * min_disp)
-        theta = np.where(good, np.arctan2(v[:, 1], v[:, 0]), theta)
-        ok |= good
-    return theta, ok, last
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def _lane_vectors(
-    vmap: VectorMap, turn_threshold: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Centerline segments of all lanes (world frame).
-
-    Returns start [S, 2], vector [S, 2], is_intersection [S], lane_type [S], turn [S].
-    """
-    offsets = vmap.lane_offsets.astype(np.int64)
-    pts = vmap.lane_points
-    lens = np.diff(offsets)
-    seg_counts = np.maximum(lens - 1, 0)
-    lane_of_seg = np.repeat(np.arange(vmap.num_lanes), seg_counts)
-    # start index of each segment: offsets[lane] + j for j < len-1
-    first = np.repeat(offsets[:-1], seg_counts)
-    local = np.arange(seg_counts.sum()) - np.repeat(np.cumsum(seg_counts) - seg_counts, seg_counts)
-    start_idx = first + local
-    start = pts[start_idx]
-    vec = pts[start_idx + 1] - start
-
-    # turn direction per lane: angle between first and last segment
-    turn_lane = np.zeros(vmap.num_lanes, np.int64)
-    has = seg_counts >= 2
-    if has.any():
-        o = offsets[:-1][has]
-        e = offsets[1:][has]
-        v0 = pts[o + 1] - pts[o]
-        v1 = pts[e - 1] - pts[e - 2]
-        ang = _wrap(np.arctan2(v1[:, 1], v1[:, 0]) - np.arctan2(v0[:, 1], v0[:, 0]))
-        t = np.where(ang > turn_threshold, TURN_LEFT, np.where(ang < -turn_threshold, TURN_RIGHT, TURN_NONE))
-        turn_lane[has] = t
-    return (
-        start,
-        vec,
-        vmap.is_intersection[lane_of_seg].astype(np.int64),
-        vmap.lane_type[lane_of_seg].astype(np.int64),
-        turn_lane[lane_of_seg],
-    )
-
-
-# ------------------------------------------------------------------------------------------------
-# build
+# build (geometry helpers: model.feature_geometry)
 # ------------------------------------------------------------------------------------------------
 def build_features(scn: Scenario, cfg: FeatureConfig | None = None) -> SceneFeatures:
     """Turn a Scenario into invariant model inputs (see the module docstring).
@@ -277,23 +178,7 @@ def build_features(scn: Scenario, cfg: FeatureConfig | None = None) -> SceneFeat
     rows = np.arange(n)
     p_last_w = pos_w[rows, np.maximum(last, 0)]  # [N, 2]
     at_last = obs_valid[:, -1]
-
-    # scene frame: origin and rotation
-    fi = np.flatnonzero(focal)
-    if fi.size:
-        origin = p_last_w[fi[0]]
-        rotation = float(theta_w[fi[0]]) if hvalid[fi[0]] else 0.0
-    else:
-        sel = scored & at_last
-        if not sel.any():
-            sel = at_last if at_last.any() else np.ones(n, bool)
-        origin = p_last_w[sel].mean(axis=0)
-        hs = sel & hvalid
-        if not hs.any():
-            hs = hvalid
-        rotation = (
-            float(np.arctan2(np.sin(theta_w[hs]).sum(), np.cos(theta_w[hs]).sum())) if hs.any() else 0.0
-        )
+    origin, rotation = _scene_frame(p_last_w, theta_w, hvalid, focal, scored, at_last)
 
     # everything into the scene frame
     pos = _rotate(pos_w - origin, -rotation)  # [N, T, 2] float64
@@ -302,38 +187,13 @@ def build_features(scn: Scenario, cfg: FeatureConfig | None = None) -> SceneFeat
     anchor = pos[rows, np.maximum(last, 0)]
 
     obs = pos[:, :t_obs]
-    x = np.zeros_like(obs)
-    if t_obs > 1:
-        both = obs_valid[:, 1:] & obs_valid[:, :-1]
-        x[:, 1:] = np.where(both[..., None], obs[:, 1:] - obs[:, :-1], 0.0)
-    bos = np.zeros_like(obs_valid)
-    bos[:, 0] = obs_valid[:, 0]
-    bos[:, 1:] = obs_valid[:, 1:] & ~obs_valid[:, :-1]
+    x, bos = _history_inputs(obs, obs_valid, t_obs)
 
     y_valid = fut_valid & at_last[:, None]
     y = _rotate(pos[:, t_obs:] - anchor[:, None, :], -theta[:, None])
     y = np.where(y_valid[..., None], y, 0.0)
 
-    # lanes
-    lane_pos = np.zeros((0, 2))
-    lane_vec = np.zeros((0, 2))
-    lane_isect = np.zeros(0, np.int64)
-    lane_type = np.zeros(0, np.int64)
-    lane_turn = np.zeros(0, np.int64)
-    if cfg.use_map and scn.map is not None and scn.map.num_lanes > 0:
-        start_w, vec_w, isect, ltype, turn = _lane_vectors(scn.map, cfg.turn_angle_threshold)
-        if start_w.shape[0]:
-            start = _rotate(start_w - origin, -rotation)
-            centres = anchor[at_last] if at_last.any() else anchor
-            d2 = ((start[:, None, :] - centres[None, :, :]) ** 2).sum(-1).min(axis=1)  # [S]
-            sel = np.flatnonzero(d2 < cfg.lane_radius**2)
-            if cfg.max_lane_vectors is not None and sel.size > cfg.max_lane_vectors:
-                part = np.argpartition(d2[sel], cfg.max_lane_vectors - 1)[: cfg.max_lane_vectors]
-                sel = np.sort(sel[part])
-            lane_pos = start[sel]
-            lane_vec = _rotate(vec_w[sel], -rotation)
-            lane_isect, lane_type, lane_turn = isect[sel], ltype[sel], turn[sel]
-
+    lanes = _lane_features(scn, cfg, origin, rotation, anchor, at_last)
     f32 = np.float32
     return SceneFeatures(
         scenario_id=str(scn.scenario_id),
@@ -357,12 +217,58 @@ def build_features(scn: Scenario, cfg: FeatureConfig | None = None) -> SceneFeat
         anchor=anchor.astype(f32),
         y=y.astype(f32),
         y_valid=y_valid,
-        lane_positions=lane_pos.astype(f32),
-        lane_vectors=lane_vec.astype(f32),
-        lane_is_intersection=lane_isect.astype(np.int64),
-        lane_type=lane_type.astype(np.int64),
-        lane_turn=lane_turn.astype(np.int64),
+        lane_positions=lanes[0].astype(f32),
+        lane_vectors=lanes[1].astype(f32),
+        lane_is_intersection=lanes[2].astype(np.int64),
+        lane_type=lanes[3].astype(np.int64),
+        lane_turn=lanes[4].astype(np.int64),
     )
+
+
+def _scene_frame(p_last_w: np.ndarray, theta_w: np.ndarray, hvalid: np.ndarray, focal: np.ndarray,
+                 scored: np.ndarray, at_last: np.ndarray) -> tuple[np.ndarray, float]:
+    """The scene frame's origin and rotation (world frame): the focal agent's last position and
+    heading; without one, the mean position of the scored agents seen at the last observed step
+    (else of every agent seen then, else of all) and their circular-mean heading."""
+    fi = np.flatnonzero(focal)
+    if fi.size:
+        origin = p_last_w[fi[0]]
+        rotation = float(theta_w[fi[0]]) if hvalid[fi[0]] else 0.0
+        return origin, rotation
+    sel = scored & at_last
+    if not sel.any():
+        sel = at_last if at_last.any() else np.ones(focal.shape[0], bool)
+    origin = p_last_w[sel].mean(axis=0)
+    hs = sel & hvalid
+    if not hs.any():
+        hs = hvalid
+    rotation = (
+        float(np.arctan2(np.sin(theta_w[hs]).sum(), np.cos(theta_w[hs]).sum())) if hs.any() else 0.0
+    )
+    return origin, rotation
+
+
+def _history_inputs(obs: np.ndarray, obs_valid: np.ndarray, t_obs: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step displacements (0 where either step is missing) and the begin-of-sequence mask."""
+    x = np.zeros_like(obs)
+    if t_obs > 1:
+        both = obs_valid[:, 1:] & obs_valid[:, :-1]
+        x[:, 1:] = np.where(both[..., None], obs[:, 1:] - obs[:, :-1], 0.0)
+    bos = np.zeros_like(obs_valid)
+    bos[:, 0] = obs_valid[:, 0]
+    bos[:, 1:] = obs_valid[:, 1:] & ~obs_valid[:, :-1]
+    return x, bos
+
+
+def _lane_features(scn: Scenario, cfg: FeatureConfig, origin: np.ndarray, rotation: float, anchor: np.ndarray,
+                   at_last: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Lane positions, vectors, is_intersection, type and turn near the agents (empty without a map)."""
+    if cfg.use_map and scn.map is not None and scn.map.num_lanes > 0:
+        lanes = _select_lanes(scn.map, cfg.turn_angle_threshold, origin, rotation, anchor, at_last,
+                              cfg.lane_radius, cfg.max_lane_vectors)
+        if lanes is not None:
+            return lanes
+    return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
 
 
 # ------------------------------------------------------------------------------------------------
