@@ -24,7 +24,6 @@ starts with the offending file's path.
 
 from __future__ import annotations
 
-import json
 import math
 import multiprocessing
 import os
@@ -39,9 +38,10 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from storage import errors as _errors
+from storage.av2_map import parse_av2_map
 from storage.errors import CorruptFileError, DataError, EmptyInputError, NotFoundError, SchemaError
 from storage.errors import ValueRangeError
-from storage.scenario import AGENT_TYPE_CODE, LANE_TYPE_BY_NAME, AgentType, LaneType, Scenario, VectorMap
+from storage.scenario import AGENT_TYPE_CODE, AgentType, Scenario
 
 __all__ = [
     "AV2_NUM_OBSERVED",
@@ -187,98 +187,12 @@ def read_av2_scenario(scenario_dir: Path, *, with_map: bool = True) -> Scenario:
     n_rows = table.num_rows
     if n_rows == 0:
         raise EmptyInputError(path, "Parquet file has no rows")
-
-    # -- tracks: dictionary-encode in first-appearance order (C++, no Python loop) -------------
-    tid_col = table.column("track_id")
-    if tid_col.null_count:
-        raise ValueRangeError(path, f"{tid_col.null_count} null value(s) in column 'track_id'", "track_id")
-    tid_arr = tid_col.combine_chunks()
-    if pa.types.is_dictionary(tid_arr.type):
-        tid_arr = tid_arr.cast(tid_arr.type.value_type)
-    if pa.types.is_integer(tid_arr.type):
-        tid_arr = tid_arr.cast(pa.string())
-    enc = pc.dictionary_encode(tid_arr)
-    track_code = enc.indices.to_numpy().astype(np.int64)
-    track_ids = np.array(enc.dictionary.to_pylist(), dtype=object)
+    track_code, track_ids = _encode_tracks(table, path)
     n = len(track_ids)
-
-    # -- time ---------------------------------------------------------------------------------
-    ts = _np(table.column("timestep"), path, "timestep", np.int64)
-    ts_max, ts_min = int(ts.max()), int(ts.min())
-    if ts_min < 0:
-        raise ValueRangeError(path, f"negative timestep {ts_min}", "timestep")
-    t = ts_max + 1
-    if "num_timestamps" in table.column_names:
-        nt = _np(table.column("num_timestamps"), path, "num_timestamps", np.int64)
-        nt_max = int(nt.max())
-        if int(nt.min()) != nt_max:
-            raise ValueRangeError(path, "num_timestamps is not constant", "num_timestamps")
-        if nt_max < t:
-            raise ValueRangeError(path, f"timestep {ts_max} >= num_timestamps {nt_max}", "timestep")
-        t = nt_max
-    if t > 100_000 or n * t > 50_000_000:
-        raise ValueRangeError(path, f"implausible size: {n} tracks x {t} time steps", "timestep")
-
-    # -- scatter rows into [N, T] --------------------------------------------------------------
-    flat = track_code * t + ts
-    counts = np.bincount(flat, minlength=n * t)
-    if counts.max() > 1:
-        bad = int(np.flatnonzero(counts > 1)[0])
-        raise ValueRangeError(
-            path,
-            f"{int((counts > 1).sum())} duplicated (track_id, timestep) pair(s), first: "
-            f"track {track_ids[bad // t]!r} timestep {bad % t}",
-            "track_id,timestep",
-        )
-    valid = (counts == 1).reshape(n, t)
-
-    vals = {}
-    for name in _FLOAT_COLS:
-        v = _np(table.column(name), path, name, np.float64)
-        finite = np.isfinite(v)
-        if not finite.all():
-            i = int(np.flatnonzero(~finite)[0])
-            raise ValueRangeError(
-                path,
-                f"{int((~finite).sum())} NaN/inf value(s) in {name!r}, first: track "
-                f"{track_ids[track_code[i]]!r} timestep {int(ts[i])}",
-                name,
-            )
-        vals[name] = v
-
-    positions = np.zeros((n * t, 2), np.float64)
-    positions[flat, 0] = vals["position_x"]
-    positions[flat, 1] = vals["position_y"]
-    velocities = np.zeros((n * t, 2), np.float64)
-    velocities[flat, 0] = vals["velocity_x"]
-    velocities[flat, 1] = vals["velocity_y"]
-    headings = np.zeros(n * t, np.float64)
-    headings[flat] = vals["heading"]
-
-    # -- per-track attributes (first row of each track; must be constant per track) -----------
-    first_row = np.full(n, n_rows, np.int64)
-    np.minimum.at(first_row, track_code, np.arange(n_rows, dtype=np.int64))
-
-    cat_rows = _np(table.column("object_category"), path, "object_category", np.int64)
-    if cat_rows.min() < 0 or cat_rows.max() > 3:
-        raise ValueRangeError(path, f"object_category outside 0..3 (min {cat_rows.min()}, max "
-                                    f"{cat_rows.max()})", "object_category")
-    category = cat_rows[first_row]
-    if not np.array_equal(category[track_code], cat_rows):
-        raise ValueRangeError(path, "object_category changes within a track", "object_category")
-
-    ot_col = table.column("object_type")
-    if ot_col.null_count:
-        raise ValueRangeError(path, f"{ot_col.null_count} null value(s) in column 'object_type'",
-                              "object_type")
-    ot_arr = ot_col.combine_chunks()
-    ot_enc = ot_arr if pa.types.is_dictionary(ot_arr.type) else pc.dictionary_encode(ot_arr)
-    lut = np.array([AGENT_TYPE_CODE.get(str(s).lower(), _UNKNOWN_CODE)
-                    for s in ot_enc.dictionary.to_pylist()] or [_UNKNOWN_CODE], np.int64)
-    type_rows = lut[ot_enc.indices.to_numpy().astype(np.int64)]
-    agent_type = type_rows[first_row]
-    if not np.array_equal(agent_type[track_code], type_rows):
-        raise ValueRangeError(path, "object_type changes within a track", "object_type")
+    ts, t = _time_steps(table, path, n)
+    flat, valid = _scatter_index(track_code, ts, n, t, track_ids, path)
+    positions, velocities, headings = _motion(table, path, flat, n * t, track_ids, track_code, ts)
+    category, agent_type = _track_attributes(table, path, track_code, n, n_rows)
 
     folder_id = scenario_dir.name
     scenario_id = _single_str(table, "scenario_id", path, folder_id)
@@ -313,145 +227,115 @@ def read_av2_scenario(scenario_dir: Path, *, with_map: bool = True) -> Scenario:
         raise ValueRangeError(path, f"invalid scenario ({type(e).__name__}: {e})") from None
 
 
-# ------------------------------------------------------------------------------------------------
-# Map JSON
-# ------------------------------------------------------------------------------------------------
-def _points(path: Path, pts, what: str) -> np.ndarray:
-    if not isinstance(pts, list) or not pts:
-        raise SchemaError(path, f"{what} must be a non-empty list of {{x, y, z}} points", what)
-    try:
-        arr = np.array([(p["x"], p["y"]) for p in pts], dtype=np.float64)
-    except (KeyError, TypeError, ValueError) as e:
-        raise SchemaError(path, f"{what}: points need numeric 'x' and 'y' ({type(e).__name__}: {e})",
-                          what) from None
-    if not np.isfinite(arr).all():
-        raise ValueRangeError(path, f"{what}: NaN/inf coordinates", what)
-    return arr
+def _encode_tracks(table: pa.Table, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, the index of its track; and the track ids, in first-appearance order
+    (dictionary-encoded in C++, no Python loop)."""
+    tid_col = table.column("track_id")
+    if tid_col.null_count:
+        raise ValueRangeError(path, f"{tid_col.null_count} null value(s) in column 'track_id'", "track_id")
+    tid_arr = tid_col.combine_chunks()
+    if pa.types.is_dictionary(tid_arr.type):
+        tid_arr = tid_arr.cast(tid_arr.type.value_type)
+    if pa.types.is_integer(tid_arr.type):
+        tid_arr = tid_arr.cast(pa.string())
+    enc = pc.dictionary_encode(tid_arr)
+    track_code = enc.indices.to_numpy().astype(np.int64)
+    track_ids = np.array(enc.dictionary.to_pylist(), dtype=object)
+    return track_code, track_ids
 
 
-_CENTERLINE_PTS = 10  # av2.geometry.interpolate.NUM_CENTERLINE_INTERP_PTS
+def _time_steps(table: pa.Table, path: Path, n: int) -> tuple[np.ndarray, int]:
+    """Per-row timesteps and the number of time steps T (``num_timestamps`` when given)."""
+    ts = _np(table.column("timestep"), path, "timestep", np.int64)
+    ts_max, ts_min = int(ts.max()), int(ts.min())
+    if ts_min < 0:
+        raise ValueRangeError(path, f"negative timestep {ts_min}", "timestep")
+    t = ts_max + 1
+    if "num_timestamps" in table.column_names:
+        nt = _np(table.column("num_timestamps"), path, "num_timestamps", np.int64)
+        nt_max = int(nt.max())
+        if int(nt.min()) != nt_max:
+            raise ValueRangeError(path, "num_timestamps is not constant", "num_timestamps")
+        if nt_max < t:
+            raise ValueRangeError(path, f"timestep {ts_max} >= num_timestamps {nt_max}", "timestep")
+        t = nt_max
+    if t > 100_000 or n * t > 50_000_000:
+        raise ValueRangeError(path, f"implausible size: {n} tracks x {t} time steps", "timestep")
+    return ts, t
 
 
-def _resample(line: np.ndarray, k: int) -> np.ndarray:
-    """Resample a polyline to k points equally spaced in arc length."""
-    if len(line) == 1:
-        return np.repeat(line, k, axis=0)
-    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= 0:
-        return np.repeat(line[:1], k, axis=0)
-    q = np.linspace(0.0, s[-1], k)
-    return np.stack([np.interp(q, s, line[:, 0]), np.interp(q, s, line[:, 1])], axis=1)
+def _scatter_index(track_code: np.ndarray, ts: np.ndarray, n: int, t: int, track_ids: np.ndarray,
+                   path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's flat index into [N, T] and the validity mask (a duplicated pair is an error)."""
+    flat = track_code * t + ts
+    counts = np.bincount(flat, minlength=n * t)
+    if counts.max() > 1:
+        bad = int(np.flatnonzero(counts > 1)[0])
+        raise ValueRangeError(
+            path,
+            f"{int((counts > 1).sum())} duplicated (track_id, timestep) pair(s), first: "
+            f"track {track_ids[bad // t]!r} timestep {bad % t}",
+            "track_id,timestep",
+        )
+    return flat, (counts == 1).reshape(n, t)
 
 
-def _records(path: Path, obj, key: str) -> list[tuple[int, dict]]:
-    if isinstance(obj, dict):
-        items = list(obj.items())
-    elif isinstance(obj, list):
-        items = [(None, v) for v in obj]
-    else:
-        raise SchemaError(path, f"{key!r} must be an object keyed by id (or a list)", key)
-    out = []
-    for k, rec in items:
-        if not isinstance(rec, dict):
-            raise SchemaError(path, f"{key}[{k}] is not an object", key)
-        rid = rec.get("id", k)
-        try:
-            rid = int(rid)
-        except (TypeError, ValueError):
-            raise SchemaError(path, f"{key}[{k}] has no integer 'id'", f"{key}.id") from None
-        out.append((rid, rec))
-    out.sort(key=lambda kv: kv[0])
-    return out
+def _motion(table: pa.Table, path: Path, flat: np.ndarray, size: int, track_ids: np.ndarray,
+            track_code: np.ndarray, ts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Positions [N*T, 2], velocities [N*T, 2] and headings [N*T] (0 where no row; NaN/inf refused)."""
+    vals = {}
+    for name in _FLOAT_COLS:
+        v = _np(table.column(name), path, name, np.float64)
+        finite = np.isfinite(v)
+        if not finite.all():
+            i = int(np.flatnonzero(~finite)[0])
+            raise ValueRangeError(
+                path,
+                f"{int((~finite).sum())} NaN/inf value(s) in {name!r}, first: track "
+                f"{track_ids[track_code[i]]!r} timestep {int(ts[i])}",
+                name,
+            )
+        vals[name] = v
+
+    positions = np.zeros((size, 2), np.float64)
+    positions[flat, 0] = vals["position_x"]
+    positions[flat, 1] = vals["position_y"]
+    velocities = np.zeros((size, 2), np.float64)
+    velocities[flat, 0] = vals["velocity_x"]
+    velocities[flat, 1] = vals["velocity_y"]
+    headings = np.zeros(size, np.float64)
+    headings[flat] = vals["heading"]
+    return positions, velocities, headings
 
 
-def parse_av2_map(json_path: Path) -> VectorMap:
-    """Parse an Argoverse 2 ``log_map_archive_*.json`` into a :class:`VectorMap`.
+def _track_attributes(table: pa.Table, path: Path, track_code: np.ndarray, n: int,
+                      n_rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-track object category and agent type code (from each track's first row; both must be
+    constant within a track)."""
+    first_row = np.full(n, n_rows, np.int64)
+    np.minimum.at(first_row, track_code, np.arange(n_rows, dtype=np.int64))
 
-    Lanes: ``lane_segments[*].centerline`` (x, y; z dropped), sorted by lane id, with
-    ``is_intersection`` and ``lane_type`` (VEHICLE / BIKE / BUS; anything else -> UNKNOWN).
-    Pedestrian crossings: the polygon ``edge1 + reversed(edge2)``, sorted by id.
-    """
-    json_path = Path(json_path)
-    try:
-        with open(json_path, "rb") as f:
-            raw = f.read()
-    except FileNotFoundError:
-        raise NotFoundError(json_path, "map file does not exist") from None
-    except OSError as e:
-        raise CorruptFileError(json_path, f"cannot read map file: {e.strerror or e}") from None
-    if not raw.strip():
-        raise EmptyInputError(json_path, "map file is empty")
-    try:
-        doc = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CorruptFileError(json_path, f"map is not valid JSON ({e})") from None
-    if not isinstance(doc, dict):
-        raise SchemaError(json_path, "map JSON must be an object with 'lane_segments'", "lane_segments")
-    if "lane_segments" not in doc:
-        raise SchemaError(json_path, "map JSON has no 'lane_segments'", "lane_segments")
+    cat_rows = _np(table.column("object_category"), path, "object_category", np.int64)
+    if cat_rows.min() < 0 or cat_rows.max() > 3:
+        raise ValueRangeError(path, f"object_category outside 0..3 (min {cat_rows.min()}, max "
+                                    f"{cat_rows.max()})", "object_category")
+    category = cat_rows[first_row]
+    if not np.array_equal(category[track_code], cat_rows):
+        raise ValueRangeError(path, "object_category changes within a track", "object_category")
 
-    lanes: list = []  # per lane: list of (x, y) tuples (fast path) or an ndarray
-    lane_ids, inter, ltype = [], [], []
-    for lid, rec in _records(json_path, doc["lane_segments"], "lane_segments"):
-        if "centerline" in rec:
-            cl = rec["centerline"]
-            try:  # fast path: plain tuples, one numpy conversion for the whole map below
-                pts = [(p["x"], p["y"]) for p in cl] if isinstance(cl, list) and cl else None
-            except (KeyError, TypeError):
-                pts = None
-            lanes.append(pts if pts is not None else
-                         _points(json_path, cl, f"lane_segments[{lid}].centerline"))
-        elif "left_lane_boundary" in rec and "right_lane_boundary" in rec:
-            # Older static-map archives store only the boundaries; the av2 map API then derives the
-            # centerline as the midpoint of both boundaries resampled to 10 points. Do the same.
-            left = _points(json_path, rec["left_lane_boundary"], f"lane_segments[{lid}].left_lane_boundary")
-            right = _points(json_path, rec["right_lane_boundary"],
-                            f"lane_segments[{lid}].right_lane_boundary")
-            lanes.append(0.5 * (_resample(left, _CENTERLINE_PTS) + _resample(right, _CENTERLINE_PTS)))
-        else:
-            raise SchemaError(json_path, f"lane segment {lid} has no 'centerline' (nor lane boundaries)",
-                              "centerline")
-        lane_ids.append(lid)
-        inter.append(bool(rec.get("is_intersection", False)))
-        lt = LANE_TYPE_BY_NAME.get(str(rec.get("lane_type", "")).upper(), LaneType.UNKNOWN)
-        if lt not in (LaneType.VEHICLE, LaneType.BIKE, LaneType.BUS):
-            lt = LaneType.UNKNOWN
-        ltype.append(int(lt))
-    lane_lens = np.array([len(p) for p in lanes], np.int64)
-    flat = [xy for pts in lanes for xy in (pts.tolist() if isinstance(pts, np.ndarray) else pts)]
-    try:
-        lane_points = np.array(flat, np.float64).reshape(-1, 2)
-        ok = bool(np.isfinite(lane_points).all())
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:  # slow path only to name the offending lane
-        for lid, pts in zip(lane_ids, lanes):
-            _points(json_path, [{"x": x, "y": y} for x, y in pts], f"lane_segments[{lid}].centerline")
-        raise CorruptFileError(json_path, "unreadable lane centerlines")  # pragma: no cover
-
-    crossings, crossing_ids = [], []
-    pcs = doc.get("pedestrian_crossings") or {}
-    for cid, rec in _records(json_path, pcs, "pedestrian_crossings"):
-        if "edge1" not in rec or "edge2" not in rec:
-            raise SchemaError(json_path, f"pedestrian crossing {cid} needs 'edge1' and 'edge2'",
-                              "pedestrian_crossings")
-        e1 = _points(json_path, rec["edge1"], f"pedestrian_crossings[{cid}].edge1")
-        e2 = _points(json_path, rec["edge2"], f"pedestrian_crossings[{cid}].edge2")
-        crossings.append(np.concatenate([e1, e2[::-1]], axis=0))
-        crossing_ids.append(cid)
-
-    cmap = VectorMap.from_polylines([], crossings=crossings, crossing_ids=np.array(crossing_ids, np.int64))
-    return VectorMap(
-        lane_ids=np.array(lane_ids, np.int64),
-        lane_points=lane_points,
-        lane_offsets=np.concatenate([[0], np.cumsum(lane_lens)]).astype(np.int64),
-        is_intersection=np.array(inter, bool),
-        lane_type=np.array(ltype, np.int8),
-        crossing_ids=cmap.crossing_ids,
-        crossing_points=cmap.crossing_points,
-        crossing_offsets=cmap.crossing_offsets,
-    )
+    ot_col = table.column("object_type")
+    if ot_col.null_count:
+        raise ValueRangeError(path, f"{ot_col.null_count} null value(s) in column 'object_type'",
+                              "object_type")
+    ot_arr = ot_col.combine_chunks()
+    ot_enc = ot_arr if pa.types.is_dictionary(ot_arr.type) else pc.dictionary_encode(ot_arr)
+    lut = np.array([AGENT_TYPE_CODE.get(str(s).lower(), _UNKNOWN_CODE)
+                    for s in ot_enc.dictionary.to_pylist()] or [_UNKNOWN_CODE], np.int64)
+    type_rows = lut[ot_enc.indices.to_numpy().astype(np.int64)]
+    agent_type = type_rows[first_row]
+    if not np.array_equal(agent_type[track_code], type_rows):
+        raise ValueRangeError(path, "object_type changes within a track", "object_type")
+    return category, agent_type
 
 
 # ------------------------------------------------------------------------------------------------
