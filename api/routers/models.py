@@ -3,10 +3,13 @@ from __future__ import annotations
 from functools import partial
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
+from pydantic import BaseModel, Field
 
-from api.deps import Reader, State
+from api.deps import Reader, State, Writer
 from api.routers.common import READ, Limit, PathId, Token, keyset_page, problems
+from curator.score import register_model
+from model.checkpoint import resolve_checkpoint
 from api.schemas import LineageStep, Model, ModelDetail, ModelPage
 from storage.errors import NotFoundError
 
@@ -18,6 +21,24 @@ def list_models(st: State, who: Reader, limit: Limit = 100, page_token: Token = 
                 stage: Annotated[Literal["candidate", "production", "archived"] | None, Query()] = None) -> ModelPage:
     rows, nxt = keyset_page("models", page_token, limit, partial(st.catalogue.list_models, stage=stage))
     return ModelPage(items=[Model(**r.to_dict()) for r in rows], next_page_token=nxt)
+
+
+class ReferenceModelCreate(BaseModel):
+    name: str = Field(..., pattern=r"^[a-z][a-z0-9-]{0,62}$", examples=["pedestrian"],
+                      description="A shipped reference model (`curator reference list`); never a path.")
+
+
+@router.post("/reference", response_model=Model, status_code=201, responses=problems(401, 403, 404, 422),
+             summary="Register a shipped reference model (reference:<name>) in the catalogue")
+def register_reference(body: ReferenceModelCreate, st: State, who: Writer, response: Response) -> Model:
+    """Idempotent: the same name gives the same model row (200 when it existed, 201 when created).
+    Only the package's own checkpoints can be named, so no client path is ever loaded."""
+    path = resolve_checkpoint(f"reference:{body.name}")
+    existed = st.catalogue.find_model(str(path.resolve())) is not None
+    rec = register_model(st.catalogue, path)
+    if existed:
+        response.status_code = 200
+    return Model(**rec.to_dict())
 
 
 @router.get("/{model_id}", response_model=ModelDetail, responses=problems(401, 403, 404, 422),

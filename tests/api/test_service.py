@@ -306,3 +306,16 @@ def test_healthz_and_metrics(server, http, reader):
         in text
     assert 'curator_jobs{status="succeeded"}' in text and 'curator_jobs{status="queued"}' in text
     assert "/v1/shards/987654" not in text  # route templates, not raw paths
+
+
+def test_register_a_shipped_reference_model_by_name(http, reader):
+    """POST /v1/models/reference registers reference:<name> once (201, then 200 with the same row); a name
+    that is not shipped is a 404; a path is refused by the name pattern (422); read keys cannot write."""
+    r = http.post("/v1/models/reference", json={"name": "driving"})
+    assert r.status_code == 201, r.text
+    again = http.post("/v1/models/reference", json={"name": "driving"})
+    assert again.status_code == 200 and again.json()["id"] == r.json()["id"]
+    assert r.json()["head"] == "evidential" and r.json()["uri"].endswith("reference_models/driving/model.pt")
+    assert is_problem(http.post("/v1/models/reference", json={"name": "nope"}), 404)
+    assert is_problem(http.post("/v1/models/reference", json={"name": "../../etc/passwd"}), 422)
+    assert is_problem(reader.post("/v1/models/reference", json={"name": "driving"}), 403)
