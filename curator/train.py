@@ -1,5 +1,6 @@
 """Training: AdamW with HiVT's weight-decay groups, cosine schedule, early stopping, checkpoints,
-resume, warm start from another checkpoint, subsets by scenario id, ensembles.
+resume, warm start from another checkpoint, subsets by scenario id. Ensembles and several processes:
+:mod:`curator.train_distributed` (its entry points are re-exported here).
 
 A run directory holds ``model.pt`` (best weights + full config + history; what everything else
 loads), ``last.pt`` (weights + optimizer/scheduler/RNG state, for ``--resume``), ``config.json``
@@ -30,6 +31,11 @@ from model.metrics import agent_metrics
 from model.novelty import fit_model_novelty
 from storage.errors import DataError, EmptyInputError
 from storage.shards import atomic_write_json, iter_corpus
+
+# re-exported: callers import these from here
+from curator.train_distributed import (_all_reduce_mean, _dist_rank_world, _free_port,  # noqa: F401
+                                        _result_from_run_dir, init_from_launcher_env, train_distributed,
+                                        train_ensemble)
 
 
 @dataclass
@@ -212,23 +218,235 @@ def _set_rng_state(s: dict) -> None:
     random.setstate(s["python"])
 
 
+def _source(data) -> Path | None:
+    """The path an error about ``data`` names (one corpus), else None."""
+    return data if isinstance(data, Path) else None
+
+
+def _split_items(data, fcfg: FeatureConfig, cfg: TrainConfig, subset: list[str] | None, val,
+                 train_items: list[SceneFeatures] | None, val_items: list[SceneFeatures] | None,
+                 progress: bool) -> tuple[list[SceneFeatures], list[SceneFeatures]]:
+    """The training and validation scenes: given, read from ``data`` (and ``val``), or held out."""
+    ids = set(subset) if subset is not None else None
+    if train_items is None:
+        items = load_scene_features(data, fcfg, ids, progress=progress)
+        if ids is not None:
+            missing = ids - {it.scenario_id for it in items}
+            if missing:
+                raise DataError(_source(data),
+                                f"{len(missing)} subset ids not found in the data, e.g. {sorted(missing)[:3]}")
+        if val is not None:
+            train_items, val_items = items, load_scene_features(val, fcfg)
+        else:
+            train_items, val_items = split_train_val(items, cfg.val_fraction, cfg.seed)
+    elif val_items is None:
+        train_items, val_items = split_train_val(train_items, cfg.val_fraction, cfg.seed)
+    train_items = [it for it in train_items if it.y_valid.any()]
+    if not train_items:
+        raise EmptyInputError(_source(data), "no scenario with a supervised agent to train on")
+    return train_items, val_items
+
+
+def _build_model(head: str, horizon: tuple[int, int], init: Path | None, init_payload: dict | None,
+                 model_overrides: dict | None) -> tuple[ModelConfig, HiVT]:
+    """A fresh model for ``horizon`` (observed, future steps), or the warm start ``init``'s weights."""
+    if init_payload:
+        mcfg = ModelConfig.from_dict(init_payload["model_config"])
+        if (mcfg.num_observed, mcfg.num_future) != horizon:
+            raise DataError(init, f"checkpoint horizon {mcfg.num_observed}+{mcfg.num_future} does not match the data "
+                                  f"({horizon[0]}+{horizon[1]})")
+        if mcfg.head != head:
+            raise DataError(init, f"checkpoint head {mcfg.head!r} differs from --head {head!r}")
+    else:
+        mcfg = ModelConfig(head=head, num_observed=horizon[0], num_future=horizon[1], **(model_overrides or {}))
+    model = HiVT(mcfg)
+    if init_payload:
+        model.load_state_dict(init_payload["state_dict"])
+    return mcfg, model
+
+
+def _make_optimizer(model: nn.Module, cfg: TrainConfig):
+    """AdamW over HiVT's weight-decay groups and the schedule ``cfg.schedule`` names."""
+    opt = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr)
+    if cfg.schedule == "cosine":
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1), eta_min=0.0)
+    elif cfg.schedule == "constant":
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
+    elif cfg.schedule == "plateau":
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5,
+                                                           patience=cfg.plateau_patience, threshold=cfg.min_delta,
+                                                           threshold_mode="abs")
+    else:
+        raise DataError(None, f"unknown schedule {cfg.schedule!r} (cosine, constant or plateau)", "schedule")
+    return opt, sched
+
+
+class _TrainingRun:
+    """The state of one training: model, optimiser, schedule, batch generator, history, early stopping."""
+
+    def __init__(self, cfg: TrainConfig, head: str, out: Path, model: HiVT, mcfg: ModelConfig,
+                 fcfg: FeatureConfig, loss_config: LossConfig | None, train_items: list[SceneFeatures],
+                 val_items: list[SceneFeatures], sources: list[str], lineage: dict):
+        self.cfg, self.head, self.out = cfg, head, out
+        self.model, self.mcfg, self.fcfg = model, mcfg, fcfg
+        self.train_items, self.val_items = train_items, val_items
+        # Distributed data parallel when this process is one rank of a process group (train_distributed):
+        # every rank draws the same batches (same generator seed) and trains on its slice of each; DDP
+        # averages the gradients, so all ranks hold the same weights and rank 0 alone writes files.
+        self.rank, self.world = _dist_rank_world()
+        # find_unused_parameters: some embeddings (e.g. agent types absent from a batch) get no gradient
+        self.forward = (nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+                        if self.world > 1 else model)
+        self.writer = self.rank == 0
+        self.loss_fn = TrajectoryLoss(head, loss_config or LossConfig())
+        self.opt, self.sched = _make_optimizer(model, cfg)
+        self.history: list[dict] = []
+        self.best = {"epoch": -1, cfg.monitor: math.inf}
+        self.bad_epochs = 0
+        self.start_epoch = 0
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.last_path, self.model_path = out / "last.pt", out / "model.pt"
+        self.meta_base = {"train_config": cfg.to_dict(), "loss_config": asdict(self.loss_fn.config),
+                          "data": sources, "data_hash": data_hash(train_items), "num_train": len(train_items),
+                          "num_val": len(val_items), **lineage}
+
+    @property
+    def plateau(self) -> bool:
+        return isinstance(self.sched, torch.optim.lr_scheduler.ReduceLROnPlateau)
+
+    def resume(self) -> None:
+        """Continue the interrupted run in ``last.pt`` (when there is one) where it stopped."""
+        if not self.last_path.exists():
+            return
+        st = read_checkpoint(self.last_path)
+        ts = st["training_state"]
+        if ts.get("data_hash") != self.meta_base["data_hash"]:
+            raise DataError(self.last_path,
+                            "cannot resume: the training data differ from the interrupted run")
+        self.model.load_state_dict(st["state_dict"])
+        self.opt.load_state_dict(ts["optimizer"])
+        self.sched.load_state_dict(ts["scheduler"])
+        if self.plateau:  # the config in force wins
+            self.sched.patience, self.sched.threshold = self.cfg.plateau_patience, self.cfg.min_delta
+        self.gen.set_state(ts["generator"])
+        _set_rng_state(ts["rng"])
+        self.history, self.best, self.bad_epochs = ts["history"], ts["best"], ts["bad_epochs"]
+        self.start_epoch = ts["epoch"] + 1
+
+    def write_config(self) -> None:
+        if self.writer:
+            atomic_write_json(self.out / "config.json", {"model": self.mcfg.to_dict(),
+                                                         "features": asdict(self.fcfg), **self.meta_base,
+                                                         "world_size": self.world})
+
+    def train_epoch(self, epoch: int, bar) -> dict:
+        """One pass over the training scenes; the epoch's history row (losses, rate, timing)."""
+        cfg, rank, world = self.cfg, self.rank, self.world
+        self.model.train()
+        t0 = time.perf_counter()
+        sums: dict[str, float] = {}
+        n_batches = 0
+        for chunk in batches(self.train_items, cfg.batch_size, self.gen):
+            if world > 1:
+                if len(chunk) < world:  # every rank sees the same chunk, so all skip it together
+                    continue
+                chunk = chunk[rank::world]
+            b: Batch = collate(chunk)
+            losses = self.loss_fn(self.forward(b), b.y, b.y_valid, epoch=epoch)
+            loss = losses["loss"]
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"non-finite loss at epoch {epoch}: {({k: float(v) for k, v in losses.items()})}")
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip:
+                nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+            self.opt.step()
+            for k in ("loss", "reg", "cls"):
+                sums[k] = sums.get(k, 0.0) + float(losses[k].detach())
+            n_batches += 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(epoch=epoch, loss=f"{float(loss.detach()):.3f}")
+        if world > 1:  # log the mean over ranks, as one process would see it
+            sums = _all_reduce_mean(sums)
+        train_time = time.perf_counter() - t0
+        return {"epoch": epoch, **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()},
+                "lr": self.opt.param_groups[0]["lr"], "seconds": round(train_time, 3),
+                "train_scenes_per_s": round(len(self.train_items) / max(train_time, 1e-9), 2)}
+
+    def validate(self, row: dict) -> bool:
+        """Validation metrics into ``row``, the schedule's step, early-stopping bookkeeping; improved?"""
+        cfg = self.cfg
+        val_metrics = (evaluate_features(self.model, self.val_items, cfg.eval_batch_size)
+                       if self.val_items else {})
+        row.update({f"val_{k}": v for k, v in val_metrics.items()})
+        score = val_metrics.get(cfg.monitor, row["train_loss"])
+        if self.plateau:
+            self.sched.step(score)
+        else:
+            self.sched.step()
+        improved = score < self.best[cfg.monitor] - cfg.min_delta
+        if improved:
+            self.best = {"epoch": row["epoch"], cfg.monitor: score,
+                         **{f"val_{k}": v for k, v in val_metrics.items()}}
+            self.bad_epochs = 0
+        else:
+            self.bad_epochs += 1
+        row["best_epoch"] = self.best["epoch"]
+        self.history.append(row)
+        return improved
+
+    def write_checkpoints(self, epoch: int, improved: bool) -> None:
+        """model.pt (when improved), last.pt (with the state to resume from) and history.json."""
+        if not self.writer:
+            return
+        meta = {**self.meta_base, "history": self.history, "best": self.best}
+        if improved:
+            save_checkpoint(self.model_path, self.model, self.mcfg, self.fcfg, meta)
+        save_checkpoint(self.last_path, self.model, self.mcfg, self.fcfg, meta, training_state={
+            "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
+            "generator": self.gen.get_state(), "rng": _rng_state(), "history": self.history,
+            "best": self.best, "bad_epochs": self.bad_epochs, "epoch": epoch, "data_hash": self.meta_base["data_hash"]})
+        atomic_write_json(self.out / "history.json", {"history": self.history, "best": self.best})
+
+    def run(self, progress: bool, on_epoch: Callable[[dict], None] | None) -> None:
+        """The epochs from ``start_epoch`` until the epoch cap or early stopping."""
+        bar = None
+        if progress and self.writer:
+            from tqdm import tqdm
+
+            steps_per_epoch = math.ceil(len(self.train_items) / self.cfg.batch_size)
+            bar = tqdm(total=(self.cfg.epochs - self.start_epoch) * steps_per_epoch, desc=f"train {self.head}",
+                       unit="batch", file=sys.stderr, dynamic_ncols=True)
+        for epoch in range(self.start_epoch, self.cfg.epochs):
+            if self.bad_epochs >= self.cfg.patience:
+                break
+            row = self.train_epoch(epoch, bar)
+            improved = self.validate(row)
+            if bar is not None:  # one line per epoch above the bar: what a person watching wants to see
+                bar.write(_epoch_line(row, self.cfg.monitor, improved), file=sys.stderr)
+            self.write_checkpoints(epoch, improved)
+            if on_epoch is not None and self.writer:
+                on_epoch(row)
+        if bar is not None:
+            bar.close()
+
+    def finish(self) -> None:
+        """model.pt when no epoch wrote one, then its training-set novelty density."""
+        if self.writer and not self.model_path.exists():  # no epoch ran (e.g. epochs=0): the initial weights
+            save_checkpoint(self.model_path, self.model, self.mcfg, self.fcfg,
+                            {**self.meta_base, "history": self.history, "best": self.best})
+        if self.writer and self.cfg.novelty:
+            fit_novelty_into(self.model_path, self.train_items, self.cfg.seed)
+
+
 def train(
-    data: Path | list[Path],
-    out: Path,
-    head: str = "evidential",
-    config: TrainConfig | None = None,
-    model_overrides: dict | None = None,
-    loss_config: LossConfig | None = None,
-    feature_config: FeatureConfig | None = None,
-    init: Path | None = None,
-    subset: list[str] | None = None,
-    val: Path | list[Path] | None = None,
-    resume: bool = False,
-    progress: bool = True,
-    on_epoch: Callable[[dict], None] | None = None,
-    train_items: list[SceneFeatures] | None = None,
-    val_items: list[SceneFeatures] | None = None,
-    parent: str | None = None,
+    data: Path | list[Path], out: Path, head: str = "evidential", config: TrainConfig | None = None,
+    model_overrides: dict | None = None, loss_config: LossConfig | None = None,
+    feature_config: FeatureConfig | None = None, init: Path | None = None, subset: list[str] | None = None,
+    val: Path | list[Path] | None = None, resume: bool = False, progress: bool = True,
+    on_epoch: Callable[[dict], None] | None = None, train_items: list[SceneFeatures] | None = None,
+    val_items: list[SceneFeatures] | None = None, parent: str | None = None,
 ) -> TrainResult:
     """Train one model into run directory ``out``; see the module docstring for what it writes.
 
@@ -244,175 +462,23 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     init_payload = read_checkpoint(init) if init else None
     fcfg = feature_config or (FeatureConfig(**init_payload["feature_config"]) if init_payload else FeatureConfig())
-
-    # -- data
-    ids = set(subset) if subset is not None else None
-    if train_items is None:
-        items = load_scene_features(data, fcfg, ids, progress=progress)
-        if ids is not None:
-            found = {it.scenario_id for it in items}
-            missing = ids - found
-            if missing:
-                raise DataError(data if isinstance(data, Path) else None,
-                                f"{len(missing)} subset ids not found in the data, e.g. {sorted(missing)[:3]}")
-        if val is not None:
-            train_items, val_items = items, load_scene_features(val, fcfg)
-        else:
-            train_items, val_items = split_train_val(items, cfg.val_fraction, cfg.seed)
-    elif val_items is None:
-        train_items, val_items = split_train_val(train_items, cfg.val_fraction, cfg.seed)
-    train_items = [it for it in train_items if it.y_valid.any()]
-    if not train_items:
-        raise EmptyInputError(data if isinstance(data, Path) else None, "no scenario with a supervised agent to train on")
-    t_obs, t_fut = train_items[0].num_observed, train_items[0].num_future
-
-    # -- model
+    train_items, val_items = _split_items(data, fcfg, cfg, subset, val, train_items, val_items, progress)
     seed_everything(cfg.seed)
-    if init_payload:
-        mcfg = ModelConfig.from_dict(init_payload["model_config"])
-        if (mcfg.num_observed, mcfg.num_future) != (t_obs, t_fut):
-            raise DataError(init, f"checkpoint horizon {mcfg.num_observed}+{mcfg.num_future} does not match the data "
-                                  f"({t_obs}+{t_fut})")
-        if mcfg.head != head:
-            raise DataError(init, f"checkpoint head {mcfg.head!r} differs from --head {head!r}")
-    else:
-        mcfg = ModelConfig(head=head, num_observed=t_obs, num_future=t_fut, **(model_overrides or {}))
-    model = HiVT(mcfg)
-    if init_payload:
-        model.load_state_dict(init_payload["state_dict"])
+    horizon = (train_items[0].num_observed, train_items[0].num_future)
+    mcfg, model = _build_model(head, horizon, init, init_payload, model_overrides)
     n_params = sum(p.numel() for p in model.parameters())
-    # Distributed data parallel when this process is one rank of a process group (train_distributed):
-    # every rank draws the same batches (same generator seed) and trains on its slice of each; DDP
-    # averages the gradients, so all ranks hold the same weights and rank 0 alone writes files.
-    rank, world = _dist_rank_world()
-    # find_unused_parameters: some embeddings (e.g. agent types absent from a batch) get no gradient
-    forward = nn.parallel.DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model
-    writer = rank == 0
-    progress = progress and writer
-    loss_fn = TrajectoryLoss(head, loss_config or LossConfig())
-    opt = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr)
-    if cfg.schedule == "cosine":
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1), eta_min=0.0)
-    elif cfg.schedule == "constant":
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda _: 1.0)
-    elif cfg.schedule == "plateau":
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=0.5,
-                                                           patience=cfg.plateau_patience, threshold=cfg.min_delta,
-                                                           threshold_mode="abs")
-    else:
-        raise DataError(None, f"unknown schedule {cfg.schedule!r} (cosine, constant or plateau)", "schedule")
-    history: list[dict] = []
-    best = {"epoch": -1, cfg.monitor: math.inf}
-    bad_epochs = 0
-    start_epoch = 0
-    gen = torch.Generator().manual_seed(cfg.seed)
-    last_path, model_path = out / "last.pt", out / "model.pt"
-    meta_base = {
-        "train_config": cfg.to_dict(),
-        "loss_config": asdict(loss_fn.config),
-        "data": [str(p) for p in ([data] if isinstance(data, (str, Path)) else (data or []))],
-        "data_hash": data_hash(train_items),
-        "num_train": len(train_items),
-        "num_val": len(val_items),
-        "parent": parent or (str(init) if init else None),
-        "subset_size": len(subset) if subset is not None else None,
-        "parameters": n_params,
-    }
-    if resume and last_path.exists():
-        st = read_checkpoint(last_path)
-        ts = st["training_state"]
-        if ts.get("data_hash") != meta_base["data_hash"]:
-            raise DataError(last_path, "cannot resume: the training data differ from the interrupted run")
-        model.load_state_dict(st["state_dict"])
-        opt.load_state_dict(ts["optimizer"])
-        sched.load_state_dict(ts["scheduler"])
-        if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):  # the config in force wins
-            sched.patience, sched.threshold = cfg.plateau_patience, cfg.min_delta
-        gen.set_state(ts["generator"])
-        _set_rng_state(ts["rng"])
-        history, best, bad_epochs, start_epoch = ts["history"], ts["best"], ts["bad_epochs"], ts["epoch"] + 1
-    if writer:
-        atomic_write_json(out / "config.json", {"model": mcfg.to_dict(), "features": asdict(fcfg), **meta_base,
-                                                "world_size": world})
-
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        steps_per_epoch = math.ceil(len(train_items) / cfg.batch_size)
-        bar = tqdm(total=(cfg.epochs - start_epoch) * steps_per_epoch, desc=f"train {head}", unit="batch",
-                   file=sys.stderr, dynamic_ncols=True)
-    for epoch in range(start_epoch, cfg.epochs):
-        if bad_epochs >= cfg.patience:
-            break
-        model.train()
-        t0 = time.perf_counter()
-        sums: dict[str, float] = {}
-        n_batches = 0
-        for chunk in batches(train_items, cfg.batch_size, gen):
-            if world > 1:
-                if len(chunk) < world:  # every rank sees the same chunk, so all skip it together
-                    continue
-                chunk = chunk[rank::world]
-            b: Batch = collate(chunk)
-            outp = forward(b)
-            losses = loss_fn(outp, b.y, b.y_valid, epoch=epoch)
-            loss = losses["loss"]
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"non-finite loss at epoch {epoch}: {({k: float(v) for k, v in losses.items()})}")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip:
-                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            for k in ("loss", "reg", "cls"):
-                sums[k] = sums.get(k, 0.0) + float(losses[k].detach())
-            n_batches += 1
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(epoch=epoch, loss=f"{float(loss.detach()):.3f}")
-        if world > 1:  # log the mean over ranks, as one process would see it
-            sums = _all_reduce_mean(sums)
-        train_time = time.perf_counter() - t0
-        row = {"epoch": epoch, **{f"train_{k}": v / max(n_batches, 1) for k, v in sums.items()},
-               "lr": opt.param_groups[0]["lr"], "seconds": round(train_time, 3),
-               "train_scenes_per_s": round(len(train_items) / max(train_time, 1e-9), 2)}
-        val_metrics = evaluate_features(model, val_items, cfg.eval_batch_size) if val_items else {}
-        row.update({f"val_{k}": v for k, v in val_metrics.items()})
-        score = val_metrics.get(cfg.monitor, row["train_loss"])
-        if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
-            sched.step(score)
-        else:
-            sched.step()
-        improved = score < best[cfg.monitor] - cfg.min_delta
-        if improved:
-            best = {"epoch": epoch, cfg.monitor: score, **{f"val_{k}": v for k, v in val_metrics.items()}}
-            bad_epochs = 0
-        else:
-            bad_epochs += 1
-        row["best_epoch"] = best["epoch"]
-        history.append(row)
-        if bar is not None:  # one line per epoch above the bar: what a person watching wants to see
-            bar.write(_epoch_line(row, cfg.monitor, improved), file=sys.stderr)
-        meta = {**meta_base, "history": history, "best": best}
-        if writer:
-            if improved:
-                save_checkpoint(model_path, model, mcfg, fcfg, meta)
-            save_checkpoint(last_path, model, mcfg, fcfg, meta, training_state={
-                "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "generator": gen.get_state(),
-                "rng": _rng_state(), "history": history, "best": best, "bad_epochs": bad_epochs, "epoch": epoch,
-                "data_hash": meta_base["data_hash"]})
-            atomic_write_json(out / "history.json", {"history": history, "best": best})
-        if on_epoch is not None and writer:
-            on_epoch(row)
-    if bar is not None:
-        bar.close()
-    if writer and not model_path.exists():  # no epoch ran (e.g. epochs=0): keep the initial weights
-        save_checkpoint(model_path, model, mcfg, fcfg, {**meta_base, "history": history, "best": best})
-    if writer and cfg.novelty:
-        fit_novelty_into(model_path, train_items, cfg.seed)
-    return TrainResult(run_dir=out, model_path=model_path, history=history, best=best, num_train=len(train_items),
-                       num_val=len(val_items), parameters=n_params)
+    sources = [str(p) for p in ([data] if isinstance(data, (str, Path)) else (data or []))]
+    lineage = {"parent": parent or (str(init) if init else None),
+               "subset_size": len(subset) if subset is not None else None, "parameters": n_params}
+    run = _TrainingRun(cfg, head, out, model, mcfg, fcfg, loss_config, train_items, val_items, sources,
+                       lineage)
+    if resume:
+        run.resume()
+    run.write_config()
+    run.run(progress, on_epoch)
+    run.finish()
+    return TrainResult(run_dir=out, model_path=run.model_path, history=run.history, best=run.best,
+                       num_train=len(train_items), num_val=len(val_items), parameters=n_params)
 
 
 def _epoch_line(row: dict, monitor: str, improved: bool) -> str:
@@ -426,110 +492,6 @@ def fit_novelty_into(model_path: Path, items: list[SceneFeatures], seed: int = 0
     """Fit the best checkpoint's training-set latent density and store it in that checkpoint."""
     lm = load_model(model_path)
     attach_novelty(model_path, fit_model_novelty(lm.model, items, seed=seed))
-
-
-def _dist_rank_world() -> tuple[int, int]:
-    import torch.distributed as dist
-
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
-def _all_reduce_mean(sums: dict[str, float]) -> dict[str, float]:
-    import torch.distributed as dist
-
-    keys = sorted(sums)
-    t = torch.tensor([sums[k] for k in keys], dtype=torch.float64)
-    dist.all_reduce(t)
-    t /= dist.get_world_size()
-    return dict(zip(keys, t.tolist()))
-
-
-def init_from_launcher_env() -> bool:
-    """Join the process group a launcher described in the environment (``torchrun`` sets RANK,
-    WORLD_SIZE, MASTER_ADDR, MASTER_PORT); True when this process is one rank of several."""
-    import os
-
-    import torch.distributed as dist
-
-    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or dist.is_initialized():
-        return dist.is_initialized()
-    dist.init_process_group("gloo")
-    return True
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _ddp_rank(rank: int, world: int, port: int, threads: int, args: tuple, kwargs: dict) -> None:
-    import torch.distributed as dist
-
-    torch.set_num_threads(threads)
-    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
-    try:
-        train(*args, **kwargs)
-    finally:
-        dist.destroy_process_group()
-
-
-def train_distributed(world_size: int, data: Path | list[Path], out: Path, threads_per_rank: int = 1,
-                      **kwargs) -> TrainResult:
-    """:func:`train` on ``world_size`` processes of this machine (PyTorch DDP over gloo, loopback).
-
-    The checkpoints are the ones a single-process run writes (rank 0 writes them). For several
-    machines, run the same ``train`` under ``torchrun`` (it sets up the process group) or Ray Train's
-    TorchTrainer; nothing here is specific to one host but the loopback rendezvous. ``on_epoch`` and
-    in-memory ``train_items`` are not available across processes: pass corpus paths.
-    """
-    import torch.multiprocessing as tmp
-
-    if world_size < 1:
-        raise DataError(None, "world_size must be >= 1", "world_size")
-    if kwargs.get("on_epoch") or kwargs.get("train_items") is not None:
-        raise DataError(None, "distributed training takes corpus paths, not in-memory items or callbacks")
-    if world_size == 1:
-        return train(data, out, **kwargs)
-    kwargs = {**kwargs, "progress": kwargs.get("progress", False)}
-    cfg = kwargs.get("config") or TrainConfig()
-    kwargs["config"] = TrainConfig(**{**cfg.to_dict(), "threads": threads_per_rank})
-    tmp.start_processes(_ddp_rank, args=(world_size, _free_port(), threads_per_rank, (data, out), kwargs),
-                        nprocs=world_size, join=True, start_method="spawn")
-    return _result_from_run_dir(Path(out))
-
-
-def _result_from_run_dir(out: Path) -> TrainResult:
-    import json
-
-    hist = json.loads((out / "history.json").read_text()) if (out / "history.json").exists() else {}
-    conf = json.loads((out / "config.json").read_text())
-    return TrainResult(run_dir=out, model_path=out / "model.pt", history=hist.get("history", []),
-                       best=hist.get("best", {}), num_train=conf["num_train"], num_val=conf["num_val"],
-                       parameters=conf["parameters"])
-
-
-def train_ensemble(n: int, data, out: Path, head: str = "evidential", config: TrainConfig | None = None,
-                   **kw) -> TrainResult:
-    """N independently seeded members in ``out/member-<i>/``, plus ``out/ensemble.json``."""
-    cfg = config or TrainConfig()
-    members, results = [], []
-    for i in range(n):
-        mcfg = TrainConfig(**{**cfg.to_dict(), "seed": cfg.seed + 1000 * i})
-        r = train(data, Path(out) / f"member-{i}", head=head, config=mcfg, **kw)
-        members.append(r.model_path)
-        results.append(r)
-    atomic_write_json(Path(out) / "ensemble.json", {
-        "kind": "deep-ensemble", "head": head, "members": [str(p.relative_to(out)) for p in members],
-        "seeds": [cfg.seed + 1000 * i for i in range(n)]})
-    first = results[0]
-    return TrainResult(run_dir=Path(out), model_path=Path(out) / "ensemble.json", history=first.history,
-                       best=first.best, num_train=first.num_train, num_val=first.num_val,
-                       parameters=sum(r.parameters for r in results), members=members)
 
 
 __all__ = ["TrainConfig", "TrainResult", "train", "train_distributed", "train_ensemble", "load_model",
