@@ -41,7 +41,8 @@ def task_epochs(cfg: ExperimentConfig, task: dict) -> int:
 def _train_config(cfg: ExperimentConfig, seed: int, finetune: bool) -> TrainConfig:
     return TrainConfig(epochs=cfg.ft_epochs if finetune else cfg.epochs, batch_size=cfg.batch_size,
                        lr=(cfg.finetune_lr or cfg.lr) if finetune else cfg.lr, patience=cfg.patience, seed=seed,
-                       threads=cfg.threads, eval_batch_size=cfg.eval_batch_size)
+                       threads=cfg.threads, eval_batch_size=cfg.eval_batch_size,
+                       novelty=False)  # no v1 row ranks by novelty: the density fit would only cost time
 
 
 def run_training(task: dict, train_items, val_items, on_epoch: Callable[[dict], None] | None = None):
