@@ -18,9 +18,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from model.checkpoint import REFERENCE_DIR
+from model.checkpoint import REFERENCE_DIR, shipped_references
 from storage.errors import DataError, NotFoundError
 from storage.shards import MANIFEST_NAME
+from storage.uri import atomic_write_bytes, atomic_write_json, json_safe
 
 
 
@@ -144,8 +145,7 @@ def train_reference(name: str, out: Path, shared: Path | None = None,
     out = Path(out)
     data = prepare_data(name, out, shared)
     train_cfg = TrainConfig(**{**recipe.train, **({"epochs": epochs} if epochs else {})})
-    (out / "recipe.json").write_text(json.dumps({"recipe": recipe.__dict__, "data": {
-        k: [str(p) for p in v] for k, v in data.items()}}, indent=2, default=str))
+    atomic_write_json(out / "recipe.json", json_safe({"recipe": recipe.__dict__, "data": data}))
     return train(data["train"], out / "run", head=recipe.head, config=train_cfg, model_overrides=recipe.model,
                  loss_config=LossConfig(**recipe.loss), feature_config=FeatureConfig(**recipe.features),
                  val=data["val"], resume=True, progress=True, on_epoch=on_epoch)
@@ -184,8 +184,8 @@ def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str
     _plot_curve(history["history"], target / "curve.png", name)
     report["constant_velocity"] = constant_velocity_metrics(data["test"][0])
     card = model_card(name, recipe_info, history, report, commit, lm.meta.get("train_config") or RECIPES[name].train)
-    (target / "card.md").write_text(card)
-    (target / "metrics.json").write_text(json.dumps(_card_metrics(history, report), indent=2, default=float))
+    atomic_write_bytes(target / "card.md", card.encode())
+    atomic_write_json(target / "metrics.json", json_safe(_card_metrics(history, report)))
     return target
 
 
@@ -272,4 +272,4 @@ def _plot_curve(history: list[dict], path: Path, name: str) -> None:
 
 
 def shipped() -> list[str]:
-    return sorted(p.name for p in REFERENCE_DIR.iterdir() if (p / "model.pt").exists()) if REFERENCE_DIR.exists() else []
+    return shipped_references()

@@ -145,12 +145,12 @@ def uncertainty_field(store: ScoreStore, snap) -> str:
 
 
 def _combined_pick(store: ScoreStore, snap, agg: str, filters, meta, n: int | None, budget: Budget,
-                   has_bytes: bool) -> tuple[list[str], np.ndarray | None]:
-    """``uncertainty-novelty``: order the pool by the mean percentile rank of U and novelty."""
+                   has_bytes: bool, u_field: str) -> tuple[list[str], np.ndarray | None]:
+    """``uncertainty-novelty``: order the pool by the mean percentile rank of U (``u_field``) and novelty."""
     from scipy.stats import rankdata
 
     tables = [store.scenario_scores(snap, agg=agg, filters=filters, meta=meta, field=fld)
-              for fld in (uncertainty_field(store, snap), "novelty")]
+              for fld in (u_field, "novelty")]
     by_id = [dict(zip(t.column("scenario_id").to_pylist(), t.column("score").to_numpy(zero_copy_only=False)))
              for t in tables]
     ids = sorted(set(by_id[0]) & set(by_id[1]))
@@ -257,9 +257,8 @@ def _pick(store: ScoreStore, snap, pool, strategy: str, agg: str, f: ScoreFilter
         sizes = t.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
         return ids, sizes
     if strategy == "uncertainty-novelty":
-        ids, sizes = _combined_pick(store, snap, agg, f, meta, n, b, pool.has_bytes)
-        inputs["method"] = {"combined": f"mean of percentile ranks of {uncertainty_field(store, snap)} and "
-                                        "novelty per scenario",
+        ids, sizes = _combined_pick(store, snap, agg, f, meta, n, b, pool.has_bytes, pool.field)
+        inputs["method"] = {"combined": f"mean of percentile ranks of {pool.field} and novelty per scenario",
                             "order": "descending, ties by scenario id"}
         return ids, sizes
     if strategy == "random":

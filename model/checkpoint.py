@@ -25,13 +25,20 @@ REFERENCE_PREFIX = "reference:"
 REFERENCE_DIR = Path(__file__).resolve().parent / "reference_models"
 
 
+def shipped_references() -> list[str]:
+    """Names of the reference models shipped in this package (those with a model.pt)."""
+    if not REFERENCE_DIR.exists():
+        return []
+    return sorted(p.name for p in REFERENCE_DIR.iterdir() if (p / "model.pt").exists())
+
+
 def resolve_checkpoint(path: str | Path) -> Path:
     """``reference:<name>`` -> the shipped checkpoint; any other path unchanged."""
     text = str(path)
     if not text.startswith(REFERENCE_PREFIX):
         return Path(path)
     name = text[len(REFERENCE_PREFIX):]
-    shipped = sorted(p.name for p in REFERENCE_DIR.iterdir() if (p / "model.pt").exists()) if REFERENCE_DIR.exists() else []
+    shipped = shipped_references()
     if name not in shipped:
         raise NotFoundError(None, f"unknown reference model {name!r}; shipped: {', '.join(shipped) or 'none'}")
     return REFERENCE_DIR / name / "model.pt"

@@ -15,7 +15,6 @@ numpy, so loading a checkpoint needs no scikit-learn pickle.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -96,26 +95,17 @@ def fit_density(features: np.ndarray, components: int = 8, dims: int = 32, seed:
 
 
 @torch.no_grad()
-def latent_of_scenes(model: torch.nn.Module, items: Iterable[SceneFeatures], batch_size: int = 64) -> np.ndarray:
+def latent_of_scenes(model: torch.nn.Module, items: list[SceneFeatures], batch_size: int = 64) -> np.ndarray:
     """Pooled latent features ``[N, 3D]`` of the agents present at the last observed step."""
     was = model.training
     model.eval()
     out: list[np.ndarray] = []
-    chunk: list[SceneFeatures] = []
     try:
-        for it in list(items) + [None]:
-            if it is not None:
-                chunk.append(it)
-                if len(chunk) < batch_size:
-                    continue
-            if not chunk:
-                break
-            b = collate(chunk)
+        for start in range(0, len(items), batch_size):
+            b = collate(items[start:start + batch_size])
             local, glob = model.encode(b)
             pi = model.decode(b, local, glob).pi
-            present = b.obs_valid[:, -1]
-            out.append(pool_latent(local, glob, pi)[present].numpy())
-            chunk = []
+            out.append(pool_latent(local, glob, pi)[b.obs_valid[:, -1]].numpy())
     finally:
         model.train(was)
     return np.concatenate(out) if out else np.zeros((0, 0))
