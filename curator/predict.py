@@ -7,8 +7,9 @@ prediction file and a score file describe agents identically.
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from model.metrics import agent_metrics
 from model.uncertainty import compute_uncertainty
 from storage.errors import DataError, EmptyInputError
 from storage.scenario import Scenario
-from storage.shards import iter_corpus
+from storage.shards import ShardReader, iter_corpus, shard_paths
 
 
 def _chunks(it: Iterable[Scenario], n: int) -> Iterator[list[Scenario]]:
@@ -156,9 +157,36 @@ def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: i
         yield pa.table(cols)
 
 
-def predict(model_path: Path, data: Path, out_file: Path, batch_size: int = 32) -> dict:
-    """``curator predict``: write predictions + uncertainties for every agent of a corpus (Parquet)."""
+def _counted(scenarios: Iterable[Scenario], on_scenario: Callable[[], None]) -> Iterator[Scenario]:
+    for scn in scenarios:
+        yield scn
+        on_scenario()
+
+
+def corpus_size(data: Path) -> int:
+    """Scenarios in a corpus or shard, from the shard footers (no track is decoded)."""
+    return sum(len(ShardReader(p).index) for p in shard_paths(data))
+
+
+def predict(model_path: Path, data: Path, out_file: Path, batch_size: int = 32, progress: bool = True) -> dict:
+    """``curator predict``: write predictions + uncertainties for every agent of a corpus (Parquet).
+
+    ``progress`` shows a tqdm bar of scenarios on stderr (like ``train``)."""
     lm = load_model(model_path)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=corpus_size(data), desc="predict", unit="scn", file=sys.stderr, dynamic_ncols=True)
+    try:
+        return _predict_to(lm, data, out_file, batch_size, (lambda: bar.update(1)) if bar else (lambda: None))
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _predict_to(lm: LoadedModel, data: Path, out_file: Path, batch_size: int,
+                on_scenario: Callable[[], None]) -> dict:
     out_file = Path(out_file)
     out_file.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{out_file.name}.", suffix=".tmp", dir=out_file.parent)
@@ -166,7 +194,7 @@ def predict(model_path: Path, data: Path, out_file: Path, batch_size: int = 32) 
     rows = 0
     writer = None
     try:
-        for table in predict_tables(lm, iter_corpus(data), batch_size=batch_size):
+        for table in predict_tables(lm, _counted(iter_corpus(data), on_scenario), batch_size=batch_size):
             if writer is None:
                 md = {b"curator.model": str(lm.path).encode(),
                       b"curator.modes_shape": f"K={lm.model_config.num_modes},T={lm.model_config.num_future},2".encode()}
