@@ -30,6 +30,9 @@ def serve(
     """Run the REST API (uvicorn) with an embedded job worker, on the catalogue of CURATOR_CATALOGUE."""
     import uvicorn
 
+    if not settings_of(ctx).data_roots:  # say it now, not as a 403 on the first POST /v1/shards
+        typer.echo("warning: CURATOR_DATA_ROOTS is not set: shard registration over the API (POST /v1/shards) "
+                   "will be refused; set it to the ':'-separated folders the server may read shards from", err=True)
     uvicorn.run(wiring.api_app(settings_of(ctx), workers=workers), host=host, port=port, log_level=log_level)
 
 
