@@ -65,3 +65,6 @@ __all__ = [
     "pack_json", "resolve_corpus_path", "resolve_roots", "resolve_shard_path", "resolve_url", "safe_url",
     "unpack_json", "utc_now",
 ]
+
+# tags and saved views (issue 20): imported so their tables are part of Base.metadata like the others
+from storage.catalogue import tags as _tags, views as _views  # noqa: E402,F401  (after Catalogue: they use it)

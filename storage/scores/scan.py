@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 
 from storage import uri as _uri
 from storage.errors import CorruptFileError, SchemaError, ValueRangeError
-from storage.scores.filters import ScoreFilters
+from storage.scores.filters import ScoreFilters, extra_conditions
 from storage.scores.schema import SCORE_FIELDS, SCORE_SCHEMA
 from storage.scores.snapshots import Snapshot, take_snapshot
 from storage.scores.sql import IDENTIFIER, ScanQuery, arrow_table, as_arrow_table, used_params
@@ -159,6 +159,7 @@ class ScoreScanner:
             join, meta_cols = _meta_join(mt, columns, register)
             sql_from += join
         where = self._conditions(f, columns, mt, params)
+        where += extra_conditions(f, columns, mt, params, register, self.root)
         return ScanQuery(sql_from, where, params, columns, meta_cols, register)
 
     def _conditions(self, f: ScoreFilters, columns: frozenset[str], mt: pa.Table | None,
