@@ -16,10 +16,11 @@ import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
+from fastapi_offline import FastAPIOffline
 
 from api import problems
-from api.deps import AppState
+from api.deps import AppState, reject_unknown_query
 from api.idempotency import IdempotencyMiddleware
 from api.limits import BodyLimitMiddleware
 from api.metrics import Metrics, MetricsMiddleware
@@ -38,6 +39,7 @@ from api.routers import (
     training,
 )
 from curator.settings import Settings
+from jobs.context import server_locations
 from jobs.queue import JobQueue
 from jobs.scheduler import PolicyScheduler
 from storage.catalogue import Catalogue, resolve_roots
@@ -56,6 +58,7 @@ rank agents by uncertainty, select scenarios under a budget and retrain on them.
   with another body is a `422`.
 * Errors are `application/problem+json` (RFC 9457).
 * Listings are cursor-paginated: pass `next_page_token` back as `page_token`.
+* A query parameter an endpoint does not declare is a `422` naming it (never silently ignored).
 """
 
 
@@ -81,6 +84,7 @@ def create_app(settings: Settings | None = None, *, workers: int = 1, scheduler:
         state = AppState(catalogue=cat, store=store, queue=queue, scores_root=sroot, runs_root=rroot,
                          data_roots=roots, archive_dir=s.archive_path)
         state.metrics = metrics
+        state.hidden = server_locations(cat.url, scores=sroot, runs=rroot, archive=s.archive_path)
         requeued = queue.requeue_expired()
         if requeued:
             log.warning("re-queued %d jobs of dead workers: %s", len(requeued), [j.id for j in requeued])
@@ -101,8 +105,10 @@ def create_app(settings: Settings | None = None, *, workers: int = 1, scheduler:
             store.close()
             cat.close()
 
-    app = FastAPI(title="curator", version="1", description=DESCRIPTION, lifespan=lifespan,
-                  openapi_url="/openapi.json", docs_url="/docs", redoc_url="/redoc")
+    # /docs and /redoc with Swagger UI / ReDoc assets from the fastapi-offline package (no CDN)
+    app = FastAPIOffline(title="curator", version="1", description=DESCRIPTION, lifespan=lifespan,
+                         openapi_url="/openapi.json", docs_url="/docs", redoc_url="/redoc",
+                         static_url="/docs-assets", dependencies=[Depends(reject_unknown_query)])
     problems.install(app)
     for r in (health, shards, models, scoring, scores, selections, training, evaluations, experiments, jobs, keys,
               curation):

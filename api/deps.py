@@ -2,12 +2,17 @@
 API-key authentication.
 
 Auth: ``Authorization: Bearer <key>`` on every endpoint but ``/healthz``. A missing, malformed, unknown
-or revoked key is a 401 with ``WWW-Authenticate: Bearer``; a key whose scope is below the endpoint's
-(``read`` < ``write`` < ``admin``: GETs need read, POSTs write, key management admin) is a 403.
+or revoked key is a 401 with ``WWW-Authenticate: Bearer`` (a key sent without the ``Bearer`` scheme, or
+under another scheme, is told so); a key whose scope is below the endpoint's (``read`` < ``write`` <
+``admin``: GETs need read, POSTs write, key management admin) is a 403.
+
+:func:`reject_unknown_query` (an app-wide dependency) makes a query parameter that the endpoint does
+not declare a 422 naming it, on every documented endpoint, instead of silently ignoring it.
 """
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from collections import OrderedDict
@@ -17,6 +22,7 @@ from typing import Annotated, Any
 
 from fastapi import Depends, Header, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
 from api.problems import Problem
@@ -45,6 +51,7 @@ class AppState:
     plot_lock: threading.Lock = field(default_factory=threading.Lock)
     keys: "LRU" = field(default_factory=lambda: LRU(1024))  # key digest -> (record, expiry): see authenticate
     known_runs: set = field(default_factory=set)  # scoring run ids seen to exist (runs are never deleted)
+    hidden: list = field(default_factory=list)  # jobs.context.server_locations: redacted from error details
 
 
 class LRU:
@@ -87,6 +94,21 @@ def _unauthorized(detail: str) -> Problem:
     return Problem(401, detail, headers={"WWW-Authenticate": 'Bearer realm="curator"'})
 
 
+_SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9_-]{0,19})\s+\S")
+
+
+def _no_bearer_detail(request: Request) -> str:
+    """Why there are no Bearer credentials: no header, a bare key, or another scheme (the key itself is
+    never echoed)."""
+    raw = request.headers.get("authorization", "").strip()
+    if not raw:
+        return "missing API key: send Authorization: Bearer <key>"
+    m = _SCHEME.match(raw)
+    if m is None or m.group(1).lower() == "bearer":  # one token (a bare key), or "Bearer" with nothing after
+        return "the Authorization header needs the Bearer scheme: send Authorization: Bearer <key>"
+    return f"unsupported Authorization scheme {m.group(1)!r}: send Authorization: Bearer <key>"
+
+
 KEY_TTL_S = 5.0  # a key revoked by another process (the CLI) stops working within this; via the API at once
 
 
@@ -94,7 +116,7 @@ async def authenticate(request: Request, creds: HTTPAuthorizationCredentials | N
     """The live key record. Verified keys are remembered for KEY_TTL_S (by digest, never the secret), so
     the hot path costs no database round trip and no thread hop."""
     if creds is None:
-        raise _unauthorized("missing API key: send Authorization: Bearer <key>")
+        raise _unauthorized(_no_bearer_detail(request))
     st: AppState = request.app.state.curator
     token = creds.credentials
     d = digest(token) if len(token) <= 200 else None
@@ -129,6 +151,40 @@ def require(scope: str):
 Reader = Annotated[ApiKeyRecord, Depends(require("read"))]
 Writer = Annotated[ApiKeyRecord, Depends(require("write"))]
 Admin = Annotated[ApiKeyRecord, Depends(require("admin"))]
+
+def _query_names(dependant) -> set[str]:
+    """The query parameter names (aliases) ``dependant`` and its sub-dependencies read, a query model's
+    fields included."""
+    names: set[str] = set()
+    for f in dependant.query_params:
+        model = f.field_info.annotation
+        if isinstance(model, type) and issubclass(model, BaseModel):
+            names.update(fi.alias or n for n, fi in model.model_fields.items())
+        else:
+            names.add(f.alias)
+    for sub in dependant.dependencies:
+        names |= _query_names(sub)
+    return names
+
+
+async def reject_unknown_query(request: Request) -> None:
+    """A 422 for a query parameter the matched endpoint does not declare (every route of the documented
+    API; the dashboard's static files are exempt)."""
+    route = request.scope.get("route")
+    if not request.query_params or route is None or not getattr(route, "include_in_schema", False):
+        return
+    allowed = getattr(route, "_curator_query_names", None)  # computed once per route
+    if allowed is None:
+        allowed = _query_names(route.dependant)
+        route._curator_query_names = allowed
+    unknown = sorted(set(request.query_params) - allowed)
+    if unknown:
+        takes = ", ".join(sorted(allowed)) or "none"
+        raise Problem(422, f"unknown query parameter {unknown[0]!r} (this endpoint takes: {takes})",
+                      title="Request validation failed", slug="validation-error", field=unknown[0],
+                      errors=[{"loc": ["query", u], "msg": "unknown query parameter", "type": "extra_forbidden"}
+                              for u in unknown])
+
 
 IdempotencyKey = Annotated[str | None, Header(
     alias="Idempotency-Key", max_length=255, pattern=r"^[\x21-\x7e]{1,255}$",

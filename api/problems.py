@@ -5,7 +5,9 @@ A problem body is ``{"type", "title", "status", "detail", "instance"}`` plus, wh
 maps by class (the most specific class wins), here and nowhere else: see :data:`HTTP_STATUS`.
 
 Unexpected exceptions become a 500 whose body names only a request id (the traceback goes to the
-server log, never to the client).
+server log, never to the client). No detail names the server's configuration: the catalogue URL and
+the score / runs / archive roots are replaced by placeholders (``<catalogue>``, ``<scores>``, ...), and an
+error about the catalogue itself shows only its problem (see :func:`public_detail`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from jobs.context import redact
 from storage.errors import (
     Cancelled,
     ConflictError,
@@ -105,12 +108,29 @@ def _clean_errors(errors: list[dict]) -> list[dict]:
     return out
 
 
+def _hidden(request: Request) -> list[tuple[str, str]]:
+    return getattr(getattr(request.app.state, "curator", None), "hidden", None) or []
+
+
+def public_detail(request: Request, exc: Exception) -> str:
+    """``str(exc)`` as a client may see it: an :class:`InputError` located in the server's own
+    configuration (the catalogue, a score or runs root) shows only its problem; every configured
+    location left in the text is replaced by its placeholder."""
+    hidden = _hidden(request)
+    text = str(exc)
+    path = getattr(exc, "path", None)
+    if isinstance(exc, InputError) and path and (path.startswith("catalogue") or redact(path, hidden) != path):
+        text = exc.problem
+    return redact(text, hidden)
+
+
 def install(app: FastAPI) -> None:
     """Register the exception handlers on ``app``."""
 
     @app.exception_handler(Problem)
     async def _problem(request: Request, exc: Problem):
-        return problem_response(exc.status, exc.detail, exc.title, exc.slug, request.url.path, exc.headers,
+        detail = None if exc.detail is None else redact(exc.detail, _hidden(request))
+        return problem_response(exc.status, detail, exc.title, exc.slug, request.url.path, exc.headers,
                                 **exc.extra)
 
     @app.exception_handler(StarletteHTTPException)
@@ -130,7 +150,8 @@ def install(app: FastAPI) -> None:
                                 errors=errors)
 
     async def _curator_error(request: Request, exc: CuratorError):
-        return problem_response(status_of(exc), str(exc), slug=_slug_of(exc), instance=request.url.path,
+        return problem_response(status_of(exc), public_detail(request, exc), slug=_slug_of(exc),
+                                instance=request.url.path,
                                 field=getattr(exc, "field", None))
 
     for cls in HTTP_STATUS:

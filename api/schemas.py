@@ -42,7 +42,7 @@ class Problem(BaseModel):
 
     model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [{
         "type": "https://curator.dev/problems/not-found", "title": "Not found", "status": 404,
-        "detail": "catalogue sqlite:///curator.db [shard_id]: shard 7 does not exist", "instance": "/v1/shards/7",
+        "detail": "shard 7 does not exist", "instance": "/v1/shards/7",
         "field": "shard_id"}]})
     type: str
     title: str

@@ -15,10 +15,30 @@ from pathlib import Path
 from typing import Protocol
 
 from jobs.queue import JobQueue, JobRecord
-from storage.catalogue import Catalogue
+from storage.catalogue import Catalogue, safe_url
 from storage.errors import Cancelled
 
 log = logging.getLogger("curator.jobs")
+
+
+def server_locations(catalogue_url: str | None, **roots: Path | str | None) -> list[tuple[str, str]]:
+    """``(text, placeholder)`` pairs of this server's configuration that clients must not see: the
+    catalogue URL (as given and as messages render it) and the named roots (``scores=...`` ->
+    ``<scores>``), longest first so a root inside another is replaced whole."""
+    pairs: list[tuple[str, str]] = []
+    if catalogue_url:
+        pairs += [(catalogue_url, "<catalogue>"), (safe_url(catalogue_url), "<catalogue>")]
+    for name, root in roots.items():
+        if root:
+            pairs += [(str(root), f"<{name}>"), (str(Path(root).resolve()), f"<{name}>")]
+    return sorted({p for p in pairs if len(p[0]) > 1}, key=lambda p: -len(p[0]))
+
+
+def redact(text: str, locations: list[tuple[str, str]]) -> str:
+    """``text`` with every server location replaced by its placeholder."""
+    for raw, placeholder in locations:
+        text = text.replace(raw, placeholder)
+    return text
 
 
 @dataclass

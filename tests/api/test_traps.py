@@ -1,0 +1,71 @@
+"""The API traps of issue 19, replayed against the real server of conftest.py: each test fails on the
+behaviour the issue reported (the curl commands in the comments replay them by hand)."""
+
+from __future__ import annotations
+
+import re
+
+import httpx
+
+from tests.api.test_service import is_problem
+
+
+# curl -H "Authorization: $KEY" localhost:8000/v1/shards  (no "Bearer")
+def test_authorization_without_bearer_is_named(server):
+    key = server.keys["read"]
+    for header, says in ((key, "needs the Bearer scheme"), (f"Token {key}", "unsupported Authorization scheme 'Token'"),
+                         ("Basic dXNlcjpwYXNz", "unsupported Authorization scheme 'Basic'")):
+        body = is_problem(httpx.get(server.base + "/v1/shards", headers={"Authorization": header}), 401)
+        assert says in body["detail"] and "Bearer <key>" in body["detail"], body
+        assert key not in body["detail"]  # the key is never echoed
+    assert "missing API key" in is_problem(httpx.get(server.base + "/v1/shards"), 401)["detail"]
+    assert httpx.get(server.base + "/v1/shards", headers={"Authorization": f"Bearer {key}"}).status_code == 200
+
+
+# curl -H "Authorization: Bearer $KEY" "localhost:8000/v1/scores?run=1&agg=max"
+def test_unknown_query_parameters_are_422_everywhere(server, reader, scored):
+    run = scored["run_id"]
+    for path, params in (("/v1/shards", {"limit": 5}), ("/v1/jobs", {"status": "succeeded"}),
+                         ("/v1/scores", {"run": run}), (f"/v1/scoring-runs/{run}", {}), ("/v1/models", {}),
+                         (f"/v1/scoring-runs/{run}/histogram", {"bins": 5}), ("/metrics", {})):
+        assert reader.get(path, params=params).status_code == 200, path
+        body = is_problem(reader.get(path, params={**params, "agg_typo": "max"}), 422)
+        assert body["field"] == "agg_typo" and "agg_typo" in body["detail"], (path, body)
+        assert body["errors"] == [{"loc": ["query", "agg_typo"], "msg": "unknown query parameter",
+                                   "type": "extra_forbidden"}]
+    # the endpoint says what it does take
+    assert "limit, page_token" in is_problem(reader.get("/v1/shards", params={"lmit": 1}), 422)["detail"]
+
+
+# curl -H "Authorization: Bearer $KEY" localhost:8000/v1/shards/987654
+def test_error_details_do_not_name_server_configuration(server, http, reader):
+    secrets = [server.url_db, str(server.db), str(server.root / "scores"), str(server.root / "runs")]
+    for r in (reader.get("/v1/shards/987654"), reader.get("/v1/models/987654"), reader.get("/v1/scoring-runs/987654"),
+              reader.get("/v1/scores", params={"run": 987654}), reader.get("/v1/selections/987654"),
+              http.post("/v1/training-jobs", json={"epochs": 1, "init_model": 987654}),
+              http.post("/v1/scoring-runs", json={"model_id": 987654})):
+        body = is_problem(r, 404)
+        assert not any(s in r.text for s in secrets) and "sqlite" not in r.text, r.text
+        assert re.search(r"\b987654\b", body["detail"]), body  # still says what is missing
+
+
+def test_redaction_replaces_every_configured_location(tmp_path):
+    from jobs.context import redact, server_locations
+
+    hidden = server_locations("sqlite:////srv/cat.db", scores=tmp_path / "s", runs="/srv/runs")
+    text = f"catalogue sqlite:////srv/cat.db: {tmp_path / 's'}/run=3 and /srv/runs/jobs/job-1 and /srv/data/x"
+    assert redact(text, hidden) == "catalogue <catalogue>: <scores>/run=3 and <runs>/jobs/job-1 and /srv/data/x"
+
+
+# curl localhost:8000/docs   (offline: every asset from this server, none from a CDN)
+def test_docs_work_offline(server):
+    page = httpx.get(server.base + "/docs")
+    assert page.status_code == 200 and "SwaggerUIBundle" in page.text
+    assets = re.findall(r'(?:src|href)="([^"]+)"', page.text)
+    assert assets and all(a.startswith("/") for a in assets), assets  # no https://cdn...
+    for a in assets:
+        r = httpx.get(server.base + a)
+        assert r.status_code == 200 and len(r.content) > 1000, a
+    assert "/openapi.json" in page.text and httpx.get(server.base + "/openapi.json").status_code == 200
+    redoc = httpx.get(server.base + "/redoc")
+    assert redoc.status_code == 200 and all(a.startswith("/") for a in re.findall(r'src="([^"]+)"', redoc.text))
