@@ -18,6 +18,7 @@ import pyarrow.parquet as pq
 
 from storage.errors import DataError, EmptyInputError
 from storage.scenario import Scenario
+from storage.shards.rejects import REJECTS_NAME, REPAIRS_NAME, IngestLog, read_jsonl
 from storage.shards import (
     MANIFEST_NAME,
     CorpusManifest,
@@ -116,37 +117,83 @@ def generate_corpus(out: Path, scenarios: int, shards: int, seed: int, config=No
 # ---------------------------------------------------------------------------------------------
 # ingest
 # ---------------------------------------------------------------------------------------------
-def iter_source(fmt: str, src: Path, workers: int = 2, min_agents: int = 1, stride: int = 1) -> Iterator[Scenario]:
+def iter_source(fmt: str, src: Path, workers: int = 2, min_agents: int = 1, stride: int = 1,
+                log: IngestLog | None = None) -> Iterator[Scenario]:
     """Scenarios of a real source; ``stride`` (ETH/UCY) is the step between window starts: 1 is
-    Social-GAN's protocol, 20 gives windows that share no frame (a pool without near-duplicates)."""
+    Social-GAN's protocol, 20 gives windows that share no frame (a pool without near-duplicates).
+    With ``log``, bad scenarios are quarantined into it (see :mod:`storage.shards.rejects`)."""
     if fmt == "av2":
         from storage.av2 import iter_av2_scenarios
 
-        return iter_av2_scenarios(Path(src), workers=workers)
+        return iter_av2_scenarios(Path(src), workers=workers, log=log)
     if fmt == "eth-ucy":
         from storage.eth_ucy import iter_eth_ucy_scenarios
 
-        return iter_eth_ucy_scenarios(Path(src), min_agents=min_agents, skip=stride)
+        return iter_eth_ucy_scenarios(Path(src), min_agents=min_agents, skip=stride, log=log)
     raise DataError(None, f"unknown format {fmt!r}; choose one of {', '.join(INGEST_FORMATS)}", "format")
+
+
+class _Tally:
+    """Counts what streams into the shards (scenarios without a map) and, in quarantine mode, turns a
+    repeated scenario id into a reject instead of a failed shard."""
+
+    def __init__(self, log: IngestLog | None):
+        self.log, self.without_map, self.seen = log, 0, set()
+
+    def __call__(self, scenarios: Iterator[Scenario]) -> Iterator[Scenario]:
+        for scn in scenarios:
+            if self.log is not None:
+                if scn.scenario_id in self.seen:
+                    self.log.reject(DataError(None, f"scenario_id {scn.scenario_id!r} was already ingested "
+                                                    f"from another file", "scenario_id"), scn.scenario_id)
+                    continue
+                self.seen.add(scn.scenario_id)
+            self.without_map += scn.map is None
+            yield scn
+
+
+def _all_rejected(log: IngestLog) -> DataError:
+    """Every scenario was rejected: the first one's error, saying so (nothing is written)."""
+    first = log.rejects[0].to_error()
+    return type(first)(first.path, f"{first.problem} (all {len(log.rejects)} scenario(s)/file(s) were rejected; "
+                                   f"nothing ingested)", first.field)
 
 
 def ingest_corpus(fmt: str, src: Path, out: Path, shard_size: int = 1000, workers: int = 2, min_agents: int = 1,
                   force: bool = False, progress: Callable[[int], None] | None = None,
-                  stride: int = 1) -> CorpusManifest:
-    """Convert a real dataset to shards. Streams; on any error nothing appears under ``out``."""
+                  stride: int = 1, strict: bool = False) -> CorpusManifest:
+    """Convert a real dataset to shards. Streams; on any error nothing appears under ``out``.
+
+    By default a bad scenario is quarantined: skipped, and recorded (file, scenario, track, reason)
+    in ``out/rejects.jsonl``; object_type flicker within a track is repaired to the track's majority
+    type (``out/repairs.jsonl``). ``strict`` refuses the whole corpus on the first problem instead.
+    The manifest's ``extra["ingest"]`` counts scenarios, rejects, flicker repairs and scenarios
+    without a map."""
     if shard_size <= 0:
         raise DataError(None, f"--shard-size must be > 0, got {shard_size}", "shard_size")
     if not Path(src).exists():
         raise DataError(src, "source path does not exist")
     if stride < 1:
         raise DataError(None, f"--stride must be >= 1, got {stride}", "stride")
-    it = iter_source(fmt, src, workers=workers, min_agents=min_agents, stride=stride)
+    log = None if strict else IngestLog()
+    tally = _Tally(log)
+    it = tally(iter_source(fmt, src, workers=workers, min_agents=min_agents, stride=stride, log=log))
     staging = _staging_dir(out, force)
     try:
-        manifest = write_corpus(staging, it, source=fmt, shard_size=shard_size,
-                                extra={"ingest": {"format": fmt, "src": str(Path(src).resolve()),
-                                                  "min_agents": min_agents, "stride": stride}},
-                                progress=progress)
+        info = {"format": fmt, "src": str(Path(src).resolve()), "min_agents": min_agents, "stride": stride,
+                "strict": strict}
+        try:
+            manifest = write_corpus(staging, it, source=fmt, shard_size=shard_size, extra={"ingest": info},
+                                    progress=progress)
+        except EmptyInputError:
+            if log is not None and log.rejects:
+                raise _all_rejected(log) from None
+            raise
+        info.update(scenarios=manifest.scenarios, without_map=tally.without_map,
+                    **(log.summary() if log is not None else {}))
+        if log is not None:
+            log.write(staging)
+        manifest.write(staging)
         _publish(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
@@ -179,6 +226,16 @@ def _shard_summary(reader: ShardReader) -> dict:
     }
 
 
+def _quarantine_summary(corpus: Path, shown: int = 20) -> dict:
+    """What the ingest left out or repaired (from ``rejects.jsonl`` / ``repairs.jsonl``), if anything."""
+    out: dict = {}
+    for key, name in (("rejects", REJECTS_NAME), ("flicker_repairs", REPAIRS_NAME)):
+        if (corpus / name).exists():
+            rows = read_jsonl(corpus / name)
+            out[key] = {"count": len(rows), "report": str(corpus / name), "first": rows[:shown]}
+    return out
+
+
 def inspect_path(path: Path) -> dict:
     """JSON-able summary of a shard or a corpus directory (reads footers and a few columns only)."""
     path = Path(path)
@@ -200,6 +257,8 @@ def inspect_path(path: Path) -> dict:
         man = CorpusManifest.load(path)
         total["source"] = man.source
         total["manifest_extra"] = man.extra
+    if path.is_dir():
+        total.update(_quarantine_summary(path))
     if len(per) > 1:
         total["per_shard"] = {p.name: {k: s[k] for k in ("scenarios", "agents", "bytes")} for p, s in per}
     return total

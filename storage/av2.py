@@ -19,7 +19,13 @@ these and ``observed`` are type-checked; the remaining metadata columns are not 
 present in the file is a valid (track, step); AV2's ``observed`` flag equals ``timestep < 50``.
 
 Every problem with the input raises a :class:`storage.errors.DataError` subclass whose message
-starts with the offending file's path.
+starts with the offending file's path (and whose ``track`` attribute names the track, when one
+track is at fault).
+
+Given an :class:`~storage.shards.rejects.IngestLog` (quarantine mode), a track whose
+``object_type`` flickers between frames (per-frame labels are normal in real perception logs) is
+set to its majority type and recorded in the log, and :func:`iter_av2_scenarios` records a bad
+scenario in the log and goes on with the next; without one (strict) both raise.
 """
 
 from __future__ import annotations
@@ -37,11 +43,11 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from storage import errors as _errors
 from storage.av2_map import parse_av2_map
 from storage.errors import CorruptFileError, DataError, EmptyInputError, NotFoundError, SchemaError
 from storage.errors import ValueRangeError
-from storage.scenario import AGENT_TYPE_CODE, AgentType, Scenario
+from storage.scenario import AGENT_TYPE_CODE, AGENT_TYPES, AgentType, Scenario
+from storage.shards.rejects import IngestLog, Reject, Repair
 
 __all__ = [
     "AV2_NUM_OBSERVED",
@@ -56,6 +62,7 @@ AV2_NUM_OBSERVED = 50  # 5 s observed at 10 Hz
 AV2_SAMPLE_RATE_HZ = 10.0
 
 _UNKNOWN_CODE = AGENT_TYPE_CODE[AgentType.UNKNOWN.value]
+_TYPE_NAMES = [t.value for t in AGENT_TYPES]
 
 _FLOAT_COLS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 _INT_COLS = ("object_category", "timestep")
@@ -147,6 +154,13 @@ def _read_table(path: Path, columns_of: Callable[[pa.Schema], list[str]]) -> pa.
         raise CorruptFileError(path, f"cannot decode Parquet data ({type(e).__name__}: {e})") from None
 
 
+def _track_error(cls: type[DataError], path: Path, problem: str, field: str, track) -> DataError:
+    """A DataError that also names the offending track (``err.track``, kept in rejects reports)."""
+    err = cls(path, problem, field)
+    err.track = str(track)
+    return err
+
+
 def _np(col: pa.ChunkedArray, path: Path, name: str, dtype) -> np.ndarray:
     if col.null_count:
         raise ValueRangeError(path, f"{col.null_count} null value(s) in column {name!r}", name)
@@ -167,13 +181,15 @@ def _single_str(table: pa.Table, name: str, path: Path, default: str) -> str:
     return str(uniq[0]) if uniq else default
 
 
-def read_av2_scenario(scenario_dir: Path, *, with_map: bool = True) -> Scenario:
+def read_av2_scenario(scenario_dir: Path, *, with_map: bool = True, log: IngestLog | None = None) -> Scenario:
     """Read one Argoverse 2 scenario folder (``<id>/scenario_<id>.parquet`` + optional map JSON).
 
     Returns a validated :class:`Scenario` with dense ``[N, T]`` arrays (T = ``num_timestamps``,
     110 for AV2), ``num_observed=50`` and ``sample_rate_hz=10``. Tracks keep the order in which
     they first appear in the Parquet file. ``map`` is ``None`` when the folder has no
-    ``log_map_archive_*.json`` (or ``with_map=False``).
+    ``log_map_archive_*.json`` (or ``with_map=False``). With ``log``, a track whose object_type
+    changes between frames gets its majority type and a :class:`Repair` in ``log.repairs`` (once
+    the whole scenario has read cleanly); without, it is a ValueRangeError naming the track.
     """
     scenario_dir = Path(scenario_dir)
     if not scenario_dir.exists():
@@ -192,7 +208,8 @@ def read_av2_scenario(scenario_dir: Path, *, with_map: bool = True) -> Scenario:
     ts, t = _time_steps(table, path, n)
     flat, valid = _scatter_index(track_code, ts, n, t, track_ids, path)
     positions, velocities, headings = _motion(table, path, flat, n * t, track_ids, track_code, ts)
-    category, agent_type = _track_attributes(table, path, track_code, n, n_rows)
+    repairs: list[Repair] | None = [] if log is not None else None
+    category, agent_type = _track_attributes(table, path, track_code, track_ids, n_rows, repairs)
 
     folder_id = scenario_dir.name
     scenario_id = _single_str(table, "scenario_id", path, folder_id)
@@ -220,11 +237,14 @@ def read_av2_scenario(scenario_dir: Path, *, with_map: bool = True) -> Scenario:
         city=city,
     )
     try:
-        return scen.validate(where=str(path))
+        scen.validate(where=str(path))
     except DataError:
         raise
     except Exception as e:  # pragma: no cover - validate only raises DataError today
         raise ValueRangeError(path, f"invalid scenario ({type(e).__name__}: {e})") from None
+    if log is not None:
+        log.repairs.extend(Repair(str(path), scenario_id, r.track, r.chosen, r.counts) for r in repairs)
+    return scen
 
 
 def _encode_tracks(table: pa.Table, path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -271,11 +291,11 @@ def _scatter_index(track_code: np.ndarray, ts: np.ndarray, n: int, t: int, track
     counts = np.bincount(flat, minlength=n * t)
     if counts.max() > 1:
         bad = int(np.flatnonzero(counts > 1)[0])
-        raise ValueRangeError(
-            path,
+        raise _track_error(
+            ValueRangeError, path,
             f"{int((counts > 1).sum())} duplicated (track_id, timestep) pair(s), first: "
             f"track {track_ids[bad // t]!r} timestep {bad % t}",
-            "track_id,timestep",
+            "track_id,timestep", track_ids[bad // t],
         )
     return flat, (counts == 1).reshape(n, t)
 
@@ -289,11 +309,11 @@ def _motion(table: pa.Table, path: Path, flat: np.ndarray, size: int, track_ids:
         finite = np.isfinite(v)
         if not finite.all():
             i = int(np.flatnonzero(~finite)[0])
-            raise ValueRangeError(
-                path,
+            raise _track_error(
+                ValueRangeError, path,
                 f"{int((~finite).sum())} NaN/inf value(s) in {name!r}, first: track "
                 f"{track_ids[track_code[i]]!r} timestep {int(ts[i])}",
-                name,
+                name, track_ids[track_code[i]],
             )
         vals[name] = v
 
@@ -308,10 +328,11 @@ def _motion(table: pa.Table, path: Path, flat: np.ndarray, size: int, track_ids:
     return positions, velocities, headings
 
 
-def _track_attributes(table: pa.Table, path: Path, track_code: np.ndarray, n: int,
-                      n_rows: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-track object category and agent type code (from each track's first row; both must be
-    constant within a track)."""
+def _track_attributes(table: pa.Table, path: Path, track_code: np.ndarray, track_ids: np.ndarray, n_rows: int,
+                      repairs: list[Repair] | None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-track object category (from each track's first row; must be constant within a track) and
+    agent type code (see :func:`_track_types`)."""
+    n = len(track_ids)
     first_row = np.full(n, n_rows, np.int64)
     np.minimum.at(first_row, track_code, np.arange(n_rows, dtype=np.int64))
 
@@ -320,9 +341,20 @@ def _track_attributes(table: pa.Table, path: Path, track_code: np.ndarray, n: in
         raise ValueRangeError(path, f"object_category outside 0..3 (min {cat_rows.min()}, max "
                                     f"{cat_rows.max()})", "object_category")
     category = cat_rows[first_row]
-    if not np.array_equal(category[track_code], cat_rows):
-        raise ValueRangeError(path, "object_category changes within a track", "object_category")
+    changed = np.flatnonzero(category[track_code] != cat_rows)
+    if changed.size:
+        tid = track_ids[track_code[changed[0]]]
+        raise _track_error(ValueRangeError, path, f"object_category changes within track {tid!r} "
+                                                  f"({np.unique(track_code[changed]).size} track(s) affected)",
+                           "object_category", tid)
+    return category, _track_types(table, path, track_code, track_ids, repairs)
 
+
+def _track_types(table: pa.Table, path: Path, track_code: np.ndarray, track_ids: np.ndarray,
+                 repairs: list[Repair] | None) -> np.ndarray:
+    """Per-track agent type code: the type of every row of the track. A track whose type changes
+    between rows gets its most frequent type (ties: the lower code) and a :class:`Repair` appended
+    to ``repairs``; with ``repairs=None`` (strict) it is a ValueRangeError naming the track."""
     ot_col = table.column("object_type")
     if ot_col.null_count:
         raise ValueRangeError(path, f"{ot_col.null_count} null value(s) in column 'object_type'",
@@ -332,10 +364,19 @@ def _track_attributes(table: pa.Table, path: Path, track_code: np.ndarray, n: in
     lut = np.array([AGENT_TYPE_CODE.get(str(s).lower(), _UNKNOWN_CODE)
                     for s in ot_enc.dictionary.to_pylist()] or [_UNKNOWN_CODE], np.int64)
     type_rows = lut[ot_enc.indices.to_numpy().astype(np.int64)]
-    agent_type = type_rows[first_row]
-    if not np.array_equal(agent_type[track_code], type_rows):
-        raise ValueRangeError(path, "object_type changes within a track", "object_type")
-    return category, agent_type
+    counts = np.zeros((len(track_ids), len(_TYPE_NAMES)), np.int64)
+    np.add.at(counts, (track_code, type_rows), 1)
+    agent_type = counts.argmax(axis=1)
+    flicker = np.flatnonzero((counts > 0).sum(axis=1) > 1)
+    if flicker.size and repairs is None:
+        tid = track_ids[flicker[0]]
+        seen = ", ".join(f"{_TYPE_NAMES[c]} x{counts[flicker[0], c]}" for c in np.flatnonzero(counts[flicker[0]]))
+        raise _track_error(ValueRangeError, path, f"object_type changes within track {tid!r} ({seen}; "
+                                                  f"{flicker.size} track(s) affected)", "object_type", tid)
+    for i in flicker:
+        repairs.append(Repair(str(path), "", str(track_ids[i]), _TYPE_NAMES[agent_type[i]],
+                              {_TYPE_NAMES[c]: int(counts[i, c]) for c in np.flatnonzero(counts[i])}))
+    return agent_type
 
 
 # ------------------------------------------------------------------------------------------------
@@ -371,27 +412,35 @@ def list_av2_scenarios(src: Path) -> list[Path]:
     return out
 
 
-# DataError subclasses do not survive pickling (their __init__ takes (path, problem, field) but
-# Exception pickles self.args = (message,)), so workers ship them back as plain tuples.
-def _read_chunk(paths: list[str]) -> tuple[list[Scenario], tuple | None]:
+def _read_one(path: Path, log: IngestLog | None) -> Scenario | None:
+    """One scenario; with ``log``, a bad one is recorded there (None returned) instead of raised."""
+    try:
+        return read_av2_scenario(path, log=log)
+    except DataError as e:
+        if log is None:
+            raise
+        log.reject(e, scenario=path.name)
+        return None
+
+
+# Workers hand back a Reject rather than raise: it keeps the error's track and class.
+def _read_chunk(paths: list[str], quarantine: bool) -> tuple[list[Scenario], IngestLog, Reject | None]:
     out: list[Scenario] = []
+    log = IngestLog()
     for p in paths:
+        if quarantine:
+            if (scn := _read_one(Path(p), log)) is not None:
+                out.append(scn)
+            continue
         try:
             out.append(read_av2_scenario(Path(p)))
         except DataError as e:
-            return out, (type(e).__name__, e.path, e.problem, e.field)
-    return out, None
+            return out, log, Reject.of(e, scenario=Path(p).name)
+    return out, log, None
 
 
-def _reraise(err: tuple) -> None:
-    cls_name, path, problem, field = err
-    cls = getattr(_errors, cls_name, DataError)
-    if not (isinstance(cls, type) and issubclass(cls, DataError)):
-        cls = DataError
-    raise cls(path, problem, field)
-
-
-def _iter_parallel(paths: list[Path], workers: int, chunksize: int | None) -> Iterator[Scenario]:
+def _iter_parallel(paths: list[Path], workers: int, chunksize: int | None,
+                   log: IngestLog | None) -> Iterator[Scenario]:
     if chunksize is None:
         chunksize = max(1, min(32, math.ceil(len(paths) / (workers * 8))))
     chunks = [[str(p) for p in paths[i : i + chunksize]] for i in range(0, len(paths), chunksize)]
@@ -404,25 +453,30 @@ def _iter_parallel(paths: list[Path], workers: int, chunksize: int | None) -> It
         nxt = 0
         while nxt < len(chunks) or pending:
             while nxt < len(chunks) and len(pending) < max_in_flight:
-                pending.append(pool.submit(_read_chunk, chunks[nxt]))
+                pending.append(pool.submit(_read_chunk, chunks[nxt], log is not None))
                 nxt += 1
-            scens, err = pending.popleft().result()
+            scens, chunk_log, err = pending.popleft().result()
+            if log is not None:
+                log.merge(chunk_log)
             yield from scens
             if err is not None:
-                _reraise(err)
+                raise err.to_error()
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def iter_av2_scenarios(src: Path, workers: int = 1, chunksize: int | None = None) -> Iterator[Scenario]:
+def iter_av2_scenarios(src: Path, workers: int = 1, chunksize: int | None = None,
+                       log: IngestLog | None = None) -> Iterator[Scenario]:
     """Stream the scenarios under ``src`` in sorted folder order.
 
     ``workers > 1`` reads in a spawn-context process pool (so the caller's ``__main__`` must be
     importable, as for any spawn pool), ``chunksize`` folders per task, with at most
     ``2 * workers`` tasks in flight (results are handed over in order and never accumulate
     beyond that window). The folder list is built eagerly, so a bad ``src`` raises at call time.
+    With ``log`` (quarantine), a bad scenario is recorded in ``log.rejects`` and skipped, and type
+    flicker is repaired (``log.repairs``); without, the first problem raises.
     """
     paths = list_av2_scenarios(src)
     if workers is None or workers <= 1 or len(paths) == 1:
-        return (read_av2_scenario(p) for p in paths)
-    return _iter_parallel(paths, int(workers), chunksize)
+        return (scn for p in paths if (scn := _read_one(p, log)) is not None)
+    return _iter_parallel(paths, int(workers), chunksize, log)

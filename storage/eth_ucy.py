@@ -29,8 +29,10 @@ from typing import Iterator
 
 import numpy as np
 
-from storage.errors import CorruptFileError, EmptyInputError, NotFoundError, SchemaError, ValueRangeError
+from storage.errors import CorruptFileError, DataError, EmptyInputError, NotFoundError, SchemaError
+from storage.errors import ValueRangeError
 from storage.scenario import AGENT_TYPE_CODE, AgentType, Scenario, TrackCategory
+from storage.shards.rejects import IngestLog
 
 __all__ = ["ETH_UCY_SAMPLE_RATE_HZ", "count_eth_ucy_windows", "iter_eth_ucy_scenarios",
            "list_eth_ucy_files", "read_eth_ucy_file"]
@@ -182,31 +184,51 @@ def _check_args(obs_len: int, pred_len: int, min_agents: int, skip: int) -> int:
 
 
 def iter_eth_ucy_scenarios(
-    src: Path, obs_len: int = 8, pred_len: int = 12, min_agents: int = 1, skip: int = 1
+    src: Path, obs_len: int = 8, pred_len: int = 12, min_agents: int = 1, skip: int = 1,
+    log: IngestLog | None = None,
 ) -> Iterator[Scenario]:
     """Stream one Scenario per kept window, file by file (sorted), window start ascending.
 
     ``src`` is a ``.txt`` file or a folder of them. Raises EmptyInputError (at call time) for a
     folder without .txt files, and (during iteration) when no file yields a single kept window.
+    With ``log`` (quarantine), a file that does not parse is recorded in ``log.rejects`` and
+    skipped (and so is a window that fails validation); without, the first problem raises.
     """
     seq_len = _check_args(obs_len, pred_len, min_agents, skip)
     files = list_eth_ucy_files(src)
-    return _iter(Path(src), files, seq_len, obs_len, min_agents, skip)
+    return _iter(Path(src), files, seq_len, obs_len, min_agents, skip, log)
+
+
+def _open(path: Path, log: IngestLog | None) -> "_File | None":
+    try:
+        data = read_eth_ucy_file(path)
+        return _File(path, data) if len(data) else None
+    except DataError as e:
+        if log is None:
+            raise
+        log.reject(e)
+        return None
 
 
 def _iter(src: Path, files: list[Path], seq_len: int, obs_len: int, min_agents: int,
-          skip: int) -> Iterator[Scenario]:
+          skip: int, log: IngestLog | None) -> Iterator[Scenario]:
     yielded = 0
     for path in files:
-        data = read_eth_ucy_file(path)
-        if not len(data):
+        f = _open(path, log)
+        if f is None:
             continue
-        f = _File(path, data)
         counts = f.full_counts(seq_len, skip)
         starts = f.window_starts(seq_len, skip)
         for s in starts[counts >= min_agents]:
-            yield f.window(int(s), seq_len, obs_len).validate(where=f"{path} (window at frame "
-                                                                   f"{f.frames[s]:g})")
+            scn = f.window(int(s), seq_len, obs_len)
+            try:
+                scn.validate(where=f"{path} (window at frame {f.frames[s]:g})")
+            except DataError as e:
+                if log is None:
+                    raise
+                log.reject(e, scenario=scn.scenario_id)
+                continue
+            yield scn
             yielded += 1
     if not yielded:
         raise EmptyInputError(src, f"no window of {seq_len} consecutive frames with >= {min_agents} "

@@ -10,10 +10,11 @@ import typer
 
 from curator.cli.app import app
 from curator.cli.output import print_json, progress_bar
+from storage.shards.rejects import REJECTS_NAME
 
 
-def _print_summary(man, out: Path, t0: float) -> None:
-    summary = man.to_dict()["totals"]
+def _print_summary(man, out: Path, t0: float, extra: dict | None = None) -> None:
+    summary = man.to_dict()["totals"] | (extra or {})
     summary["seconds"] = round(time.perf_counter() - t0, 2)
     summary["out"] = str(out)
     print_json(summary)
@@ -50,16 +51,27 @@ def ingest(
     force: bool = typer.Option(False, "--force", help="Replace an existing output directory."),
     stride: int = typer.Option(1, "--stride", help="ETH/UCY: steps between window starts (1 = Social-GAN; "
                                                    "20 = windows that share no frame)."),
+    strict: bool = typer.Option(False, "--strict", help="Refuse the whole corpus on the first bad scenario "
+                                                        "(default: quarantine it into OUT/rejects.jsonl)."),
 ) -> None:
-    """Convert real data (Argoverse 2 or ETH/UCY) to curator shards."""
+    """Convert real data (Argoverse 2 or ETH/UCY) to curator shards.
+
+    A bad scenario (unreadable or truncated Parquet, missing column, NaN positions, ...) is skipped and
+    named with its file, track and reason in OUT/rejects.jsonl; a track whose object_type flickers
+    between frames gets its majority type (OUT/repairs.jsonl). The summary counts both, and the
+    scenarios without a map."""
     from curator.corpus import ingest_corpus
 
     t0 = time.perf_counter()
     bar, update = progress_bar(0, f"ingest {fmt}")
     with bar:
         man = ingest_corpus(fmt, src, out, shard_size=shard_size, workers=workers, min_agents=min_agents,
-                            force=force, progress=update, stride=stride)
-    _print_summary(man, out, t0)
+                            force=force, progress=update, stride=stride, strict=strict)
+    counts = {k: man.extra["ingest"][k] for k in ("rejects", "flicker_repairs", "without_map")
+              if k in man.extra["ingest"]}
+    if counts.get("rejects"):
+        typer.echo(f"warning: {counts['rejects']} scenario(s)/file(s) rejected, see {out / REJECTS_NAME}", err=True)
+    _print_summary(man, out, t0, counts)
 
 
 @app.command()

@@ -143,3 +143,20 @@ def test_wiring_hands_each_setting_to_its_layer(tmp_path):
     with pytest.raises(InputError, match="unknown engine"):
         wiring.scoring_executor("spark")
     assert wiring.api_client(s) is None
+
+
+def test_ingest_quarantines_a_bad_file_and_strict_refuses(tmp_path, eth_ucy_dir):
+    src = tmp_path / "eth"
+    shutil.copytree(eth_ucy_dir / "zara1/test", src)
+    (src / "broken.txt").write_text("0\t1\t2.0\n10\t1\t2.0\t3.0\n")
+    proc = run("ingest", "--format", "eth-ucy", "--src", src, "--out", tmp_path / "q")
+    out = last_json(proc.stdout)
+    assert out["scored_agents"] == 2356 and out["rejects"] == 1 and out["without_map"] == out["scenarios"]
+    assert "1 scenario(s)/file(s) rejected" in proc.stderr and "rejects.jsonl" in proc.stderr
+    info = last_json(run("inspect", tmp_path / "q").stdout)
+    [rej] = info["rejects"]["first"]
+    assert rej["file"].endswith("broken.txt") and "line 1" in rej["reason"] and rej["error"] == "SchemaError"
+    assert info["manifest_extra"]["ingest"]["rejects"] == 1
+    _assert_clean_failure(run("ingest", "--format", "eth-ucy", "--src", src, "--out", tmp_path / "s", "--strict",
+                              check=False), "broken.txt")
+    assert not (tmp_path / "s").exists()
