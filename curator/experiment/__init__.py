@@ -34,10 +34,10 @@ steps), :mod:`.statistics`, :mod:`.investigation`, :mod:`.results` (``results.js
 """
 
 from curator.experiment.config import ExperimentConfig
-from curator.experiment.report import findings, paired_markdown, table_markdown, write_report
+from curator.experiment.report import findings, paired_markdown, summary_markdown, table_markdown, write_report
 from curator.experiment.runner import run_importance_sampling
 from curator.experiment.statistics import mean_std, paired_ci
 from curator.score import Cancelled
 
 __all__ = ["Cancelled", "ExperimentConfig", "findings", "mean_std", "paired_ci", "paired_markdown",
-           "run_importance_sampling", "table_markdown", "write_report"]
+           "run_importance_sampling", "summary_markdown", "table_markdown", "write_report"]

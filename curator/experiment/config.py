@@ -15,8 +15,13 @@ from model.hivt import ModelConfig
 from storage.errors import ValueRangeError
 
 STRATEGY_NAMES = {"random": "Random", "error": "Error", "uncertainty": "Uncertainty",
-                  "uncertainty-diverse": "Uncertainty-diverse"}
+                  "uncertainty-diverse": "Uncertainty-diverse", "novelty": "Novelty",
+                  "uncertainty-novelty": "U+novelty"}
 DEFAULT_STRATEGIES = ("random", "error", "uncertainty", "uncertainty-diverse")
+# strategies that rank by the Base's latent density: the Base's training fits it (model.novelty)
+NOVELTY_STRATEGIES = ("novelty", "uncertainty-novelty")
+SCENARIOS = ("iid", "shift")
+SCHEDULES = ("cosine", "constant", "plateau")
 METRICS = ("minADE", "wADE", "minFDE", "wFDE", "MR", "minADE_RAUC", "wADE_RAUC", "ECE")
 TABLE_METRICS = ("minADE", "wADE", "minFDE", "wFDE", "MR", "minADE_RAUC", "wADE_RAUC")
 METRIC_LABELS = {"minADE_RAUC": "minADE R-AUC", "wADE_RAUC": "wADE R-AUC"}
@@ -51,6 +56,12 @@ class ExperimentConfig:
     first_seed: int = 0
     seed_fraction: float = 0.5
     add_fraction: float = 0.25
+    # the learning curve: every strategy adds each of these fractions of the pool (None: [add_fraction])
+    budgets: list[float] | None = None
+    # "iid": the seed split is a seeded random draw of the pool; "shift": it is drawn only from the
+    # scenarios whose location (curator.experiment.locations) is in seed_locations
+    scenario: str = "iid"
+    seed_locations: list[str] | None = None
     strategies: list[str] = field(default_factory=lambda: list(DEFAULT_STRATEGIES))
     full: list[str] = field(default_factory=lambda: list(FULL_MODES))  # Full rows: from scratch / from Base
     head: str = "evidential"
@@ -60,6 +71,11 @@ class ExperimentConfig:
     batch_size: int = 32
     lr: float = 5e-4
     finetune_lr: float | None = None  # None: lr
+    # the learning-rate schedule and early stopping of every training (curator.train.TrainConfig);
+    # protocol v2 uses the reference recipes' plateau schedule, so early stopping ends each row
+    schedule: str = "cosine"
+    plateau_patience: int = 3
+    min_delta: float = 1e-3
     model: dict = field(default_factory=dict)  # ModelConfig overrides (embed_dim, num_modes, ...)
     features: dict = field(default_factory=dict)  # FeatureConfig overrides (max_lane_vectors, ...)
     agg: str = "max"  # per-scenario aggregation of U for selection
@@ -165,6 +181,37 @@ class ExperimentConfig:
         if self.seed_fraction + self.add_fraction > 1.0 + 1e-12:
             self._bad("add_fraction", f"seed_fraction + add_fraction = {self.seed_fraction + self.add_fraction:g} "
                                       "> 1: the unlabelled pool is smaller than the requested fraction")
+        self._validate_budgets()
+        self._validate_scenario()
+
+    def _validate_budgets(self) -> None:
+        if self.budgets is None:
+            return
+        self._names("budgets")
+        v = self.budgets
+        if not isinstance(v, (list, tuple)) or not v:
+            self._bad("budgets", "must be a non-empty list of pool fractions")
+        try:
+            v = [float(x) for x in v]
+        except (TypeError, ValueError):
+            self._bad("budgets", "must be numbers (fractions of the pool)")
+        if any(not math.isfinite(x) or x <= 0 or x > 1 for x in v) or len(set(v)) != len(v):
+            self._bad("budgets", "must be distinct fractions in (0, 1]")
+        if self.seed_fraction + max(v) > 1.0 + 1e-12:
+            self._bad("budgets", f"seed_fraction + {max(v):g} > 1: the unlabelled pool is smaller than the budget")
+        self.budgets = sorted(v)
+
+    def _validate_scenario(self) -> None:
+        if self.scenario not in SCENARIOS:
+            self._bad("scenario", f"one of {', '.join(SCENARIOS)}")
+        self._names("seed_locations")
+        locs = self.seed_locations
+        if self.scenario == "shift":
+            if not isinstance(locs, (list, tuple)) or not locs or not all(isinstance(x, str) for x in locs):
+                self._bad("seed_locations", "the shift scenario needs the locations its seed split may come from")
+            self.seed_locations = sorted(set(locs))
+        elif locs is not None:
+            self._bad("seed_locations", "only the shift scenario draws its seed split from some locations")
 
     def _validate_rows(self) -> None:
         self._names("strategies")
@@ -190,6 +237,10 @@ class ExperimentConfig:
         self._integer("batch_size", 1)
         self._number("lr", 0.0, 1.0)
         self._number("finetune_lr", 0.0, 1.0, none_ok=True)
+        if self.schedule not in SCHEDULES:
+            self._bad("schedule", f"one of {', '.join(SCHEDULES)}")
+        self._integer("plateau_patience", 1)
+        self._number("min_delta", 0.0, 1e3, lo_open=False)
 
     def _validate_overrides(self) -> None:
         for name, klass, fixed in (("model", ModelConfig, _FIXED_MODEL_FIELDS), ("features", FeatureConfig, set())):
@@ -217,6 +268,27 @@ class ExperimentConfig:
     @property
     def ft_epochs(self) -> int:
         return self.finetune_epochs or self.epochs
+
+    @property
+    def budget_fractions(self) -> list[float]:
+        """The added fractions of the pool, ascending (one point without ``budgets``)."""
+        return list(self.budgets) if self.budgets else [self.add_fraction]
+
+    @property
+    def headline_budget(self) -> float:
+        """The budget Base and Full rows are paired with Random at: +25 % when run, else the largest."""
+        b = self.budget_fractions
+        return min(b, key=lambda x: (abs(x - 0.25) > 1e-9, -x))
+
+    def row_name(self, strategy: str, budget: float) -> str:
+        """The model / step name of ``strategy`` at ``budget`` (a v1 run with one budget: the strategy)."""
+        if self.budgets is None:
+            return strategy
+        return f"{strategy}+{100 * budget:g}"
+
+    @property
+    def needs_novelty(self) -> bool:
+        return any(s in NOVELTY_STRATEGIES for s in self.strategies)
 
     def fingerprint(self) -> dict:
         """The configuration minus :data:`RUNTIME_FIELDS`: what a resumed run must match."""

@@ -121,7 +121,8 @@ def _picks(sel: dict[str, list[str]], scen_err: dict[str, float], latent: dict |
 def investigate(cfg: ExperimentConfig, scores_root: Path, sp: dict, seed_res: dict) -> dict:
     """The investigation of one seed (``seed_res``: the runner's per-seed result)."""
     run_id = seed_res["run_id"]
-    sel = {s: m.scenario_ids for s, m in seed_res["manifests"].items()}
+    # the headline budget's selections (the learning curve's other points differ only in size)
+    sel = {s: seed_res["manifests"][cfg.row_name(s, cfg.headline_budget)].scenario_ids for s in cfg.strategies}
     out: dict[str, Any] = {}
     with ScoreStore(scores_root) as store:
         snap, t = _score_table(store, run_id)
@@ -136,7 +137,23 @@ def investigate(cfg: ExperimentConfig, scores_root: Path, sp: dict, seed_res: di
         out["picks"] = _picks(sel, scen_err, latent)
         out["random_overlap_expectation"] = sp["n_add"] / max(len(seed_res["unlabelled"]), 1)
         out["behaviour_mix"] = behaviour_mix(t, sel)
+    out["location_mix"] = location_mix(sp.get("locations", {}), seed_res["unlabelled"], seed_res["seed_ids"], sel)
     return out
 
 
-__all__ = ["behaviour_mix", "investigate"]
+def location_mix(locations: dict[str, str], unlabelled: list[str], seed_ids: list[str],
+                 selections: dict[str, list[str]]) -> dict | None:
+    """Location shares (scenarios) of the unlabelled pool, the seed split and each selection."""
+    if not locations:
+        return None
+
+    def share(ids: list[str]) -> dict[str, float]:
+        locs = [locations[i] for i in ids if i in locations]
+        names = sorted(set(locations.values()))
+        return {n: (locs.count(n) / len(locs) if locs else 0.0) for n in names}
+
+    return {"pool": share(unlabelled), "seed_split": share(seed_ids),
+            "selections": {s: share(ids) for s, ids in selections.items()}}
+
+
+__all__ = ["behaviour_mix", "investigate", "location_mix"]

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from curator.experiment.config import METRIC_LABELS, STRATEGY_NAMES, TABLE_METRICS
+from curator.experiment.report_sections import (efficiency_lines, group_lines, location_mix_lines,
+                                                 summary_markdown)
 from curator.experiment.statistics import paired_ci
 from curator.plots import pyplot
 from storage.uri import atomic_write_bytes, atomic_write_json
@@ -101,9 +103,10 @@ def _vs_full(results: dict) -> list[str]:
             elif c["ci_high"] < 0:
                 tail = " More labelled data helps, so which scenarios are added can matter."
             else:
-                tail = (" With these seeds even doubling the labelled data is not resolved, so a difference between "
-                        "two choices of the added 25 % (a smaller effect) cannot be resolved either.")
-            out.append(f"Value of data: {fl} vs Base (twice the labelled data), minADE {_fmt_ci(c)} m — "
+                tail = (" With these seeds even the whole pool's gain over the Base is not resolved, so a difference "
+                        "between two choices of a smaller added budget (a smaller effect) cannot be resolved either.")
+            times = 1.0 / results["config"]["seed_fraction"]
+            out.append(f"Value of data: {fl} vs Base ({times:.2g}x the labelled data), minADE {_fmt_ci(c)} m — "
                        f"{_verdict(c)}." + tail)
     return out
 
@@ -151,40 +154,60 @@ def findings(results: dict) -> list[str]:
 # ---------------------------------------------------------------------------------------------
 # plots
 # ---------------------------------------------------------------------------------------------
-def _plot_learning_curves(results: dict, path: Path) -> Path:
+def _plot_training_curves(results: dict, path: Path) -> Path:
+    """Validation minFDE per epoch of every training (continuations start after the Base)."""
     plt = pyplot()
     hist = results["_histories"]
     order = [(results["rows"][lb]["model"], lb) for lb in results["row_order"]]
-    colours = plt.get_cmap("tab10")
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.6))
-    ax = axes[0]
+    colours = plt.get_cmap("tab20")
+    fig, ax = plt.subplots(figsize=(9, 4.6))
     for k, (name, label) in enumerate(order):
         for j, (seed, h) in enumerate(sorted(hist.items())):
             rows = h[name]
             offset = 0 if name in ("base", "full-scratch") else len(h["base"])
-            ep = [offset + r["epoch"] + 1 for r in rows]
-            v = [r.get("val_minFDE", np.nan) for r in rows]
-            ax.plot(ep, v, color=colours(k % 10), alpha=0.8, lw=1.6 if j == 0 else 0.8, marker="o",
+            ax.plot([offset + r["epoch"] + 1 for r in rows], [r.get("val_minFDE", np.nan) for r in rows],
+                    color=colours(k % 20), alpha=0.8, lw=1.6 if j == 0 else 0.8, marker="o",
                     ms=3 if j == 0 else 2, label=label if j == 0 else None)
     ax.set_xlabel("epoch (continuations start after the Base)")
     ax.set_ylabel("validation minFDE (m)")
-    ax.set_title("Learning curves (every seed; thick: first seed)")
-    ax.legend(fontsize=8)
+    ax.set_title("Training curves (every seed; thick: first seed)")
+    ax.legend(fontsize=7, ncol=2)
     ax.grid(alpha=0.3)
-    ax = axes[1]
-    cfg = results["config"]
-    for k, (name, label) in enumerate(order):
-        ms = results["rows"][label]["metrics"]["minADE"]
-        frac = cfg["seed_fraction"] if name == "base" else 1.0 if name.startswith("full") else \
-            cfg["seed_fraction"] + cfg["add_fraction"]
-        jitter = 0.004 * (k - len(order) / 2)
-        ax.errorbar([100 * (frac + jitter)], [ms["mean"]], yerr=[ms["std"]], fmt="o", capsize=4,
-                    color=colours(k % 10), label=label)
-    ax.set_xlabel("labelled share of the training pool (%)")
-    ax.set_ylabel("test minADE (m), mean ± std over seeds")
-    ax.set_title("Test error vs labelled data")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _plot_learning_curves(results: dict, path: Path) -> Path:
+    """Test minADE against the added share of the pool (the learning curve, Base at 0) and against
+    the labelled set's bytes (error per stored byte); Full rows as horizontal lines."""
+    plt = pyplot()
+    rows, colours = results["rows"], plt.get_cmap("tab10")
+    base = rows[results["row_order"][0]]
+    epb = results.get("error_per_byte") or {}
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.6))
+    strategies = list(dict.fromkeys(r["strategy"] for r in rows.values() if r.get("strategy")))
+    for k, strat in enumerate(strategies):
+        labels = [lb for lb in results["row_order"] if rows[lb].get("strategy") == strat]
+        xs = [0.0] + [100 * rows[lb]["budget"] for lb in labels]
+        ys = [base["metrics"]["minADE"]["mean"]] + [rows[lb]["metrics"]["minADE"]["mean"] for lb in labels]
+        es = [base["metrics"]["minADE"]["std"]] + [rows[lb]["metrics"]["minADE"]["std"] for lb in labels]
+        axes[0].errorbar(xs, ys, yerr=es, marker="o", capsize=3, color=colours(k % 10), label=STRATEGY_NAMES[strat])
+        if epb:
+            axes[1].plot([epb[lb]["labelled_MB"] for lb in [results["row_order"][0]] + labels],
+                         ys, marker="o", color=colours(k % 10), label=STRATEGY_NAMES[strat])
+    for j, lb in enumerate(lb for lb in results["row_order"] if rows[lb]["model"].startswith("full")):
+        for ax in axes:
+            ax.axhline(rows[lb]["metrics"]["minADE"]["mean"], color="k", ls="--" if j == 0 else ":", lw=1, label=lb)
+    axes[0].set_xlabel("added share of the pool (%)")
+    axes[0].set_title("Learning curve (mean ± std over seeds)")
+    axes[1].set_xlabel("labelled set on disk (MB)")
+    axes[1].set_title("Error per stored byte")
+    for ax in axes:
+        ax.set_ylabel("test minADE (m)")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -224,17 +247,26 @@ def _plot_behaviour_mix(results: dict, path: Path) -> Path | None:
 def _header_lines(results: dict, table: str) -> list[str]:
     """Provenance, the setup, Table II, the paired differences and the findings."""
     cfg, sp = results["config"], results["splits"]
+    budgets = cfg.get("budgets") or [cfg["add_fraction"]]
+    adds = ", ".join(f"+{100 * b:g}% = {n}" for b, n in zip(budgets, (sp.get("n_adds") or {"": sp["n_add"]}).values()))
+    scenario = ("i.i.d. (seed split drawn from the whole pool)" if cfg.get("scenario", "iid") == "iid" else
+                f"shift (seed split drawn only from {', '.join(cfg['seed_locations'])})")
     return [
         "# Importance-sampling experiment",
         "",
         f"Produced {results['date']} from commit `{results['git_commit']}`; seeds {results['seeds']}; "
-        f"training pool {sp['n_pool']} scenarios (seed split {sp['n_seed']}, "
-        f"{sp['n_add']} added per strategy = {100 * cfg['add_fraction']:g}% of the pool), validation {sp['n_val']}, "
+        f"scenario {scenario}; training pool {sp['n_pool']} scenarios (seed split {sp['n_seed']}, "
+        f"added per strategy: {adds}), validation {sp['n_val']}, "
         f"test {results['test_agents']} agents ({', '.join(map(str, sp['test']))}).",
-        f"Model: {cfg['head']} HiVT {json.dumps(cfg['model'])}, {cfg['epochs']} epochs (continuations "
-        f"{cfg['finetune_epochs'] or cfg['epochs']}), patience {cfg['patience']}, batch {cfg['batch_size']}, "
-        f"lr {cfg['lr']:g}; features {json.dumps(cfg['features'])}; selection by per-scenario {cfg['agg']} U.",
+        f"Model: {cfg['head']} HiVT {json.dumps(cfg['model'])}, epoch cap {cfg['epochs']} (continuations "
+        f"{cfg['finetune_epochs'] or cfg['epochs']}), {cfg.get('schedule', 'cosine')} schedule (plateau patience "
+        f"{cfg.get('plateau_patience')}), early stopping patience {cfg['patience']} (min delta "
+        f"{cfg.get('min_delta')}), batch {cfg['batch_size']}, lr {cfg['lr']:g}; features "
+        f"{json.dumps(cfg['features'])}; selection by per-scenario {cfg['agg']} U.",
         "",
+        "## Every row against Random (paired over seeds; Base and Full against Random at the headline budget)",
+        "",
+        summary_markdown(results),
         "## Table II (test set, mean ± std over seeds)",
         "",
         table,
@@ -288,7 +320,7 @@ def _investigation_lines(results: dict) -> list[str]:
             f"{_fmt(inv['spearman_u_minADE_scenario'], 2)}; Spearman(U_agent, minFDE) per agent: "
             f"{_fmt(inv['spearman_u_minFDE_agent'], 2)}. Random overlap expectation with the error picks: "
             f"{_fmt(inv['random_overlap_expectation'], 2)}.",
-        "", "![learning curves](learning_curves.png)", "",
+        "", "![learning curves](learning_curves.png)", "", "![training curves](training_curves.png)", "",
         "## Files", "",
         "- `results.json`: every number above, per seed (metrics, scoring run, selection hashes, epochs run).",
         "- `seed-<s>/selections/<strategy>.json`: the selection manifests (also in the catalogue).",
@@ -299,7 +331,8 @@ def _investigation_lines(results: dict) -> list[str]:
 def write_report(out: Path, results: dict) -> dict:
     """results.json, table.md, report.md and the PNGs into ``out``."""
     out = Path(out)
-    plots = [_plot_learning_curves(results, out / "learning_curves.png").name]
+    plots = [_plot_learning_curves(results, out / "learning_curves.png").name,
+             _plot_training_curves(results, out / "training_curves.png").name]
     bp = _plot_behaviour_mix(results, out / "behaviour_mix.png")
     if bp is not None:
         plots.append(bp.name)
@@ -309,9 +342,10 @@ def write_report(out: Path, results: dict) -> dict:
     atomic_write_json(out / "results.json", results)
     table = table_markdown(results)
     atomic_write_bytes(out / "table.md", table.encode())
-    lines = _header_lines(results, table) + _behaviour_lines(results) + _investigation_lines(results)
+    lines = (_header_lines(results, table) + efficiency_lines(results) + group_lines(results)
+             + location_mix_lines(results) + _behaviour_lines(results) + _investigation_lines(results))
     atomic_write_bytes(out / "report.md", "\n".join(lines).encode())
     return results
 
 
-__all__ = ["findings", "paired_markdown", "table_markdown", "write_report"]
+__all__ = ["findings", "paired_markdown", "summary_markdown", "table_markdown", "write_report"]

@@ -11,6 +11,9 @@ from pathlib import Path
 from typing import Any
 
 from curator.experiment.config import METRICS, STRATEGY_NAMES, ExperimentConfig
+from curator.experiment.efficiency import error_per_byte, label_efficiency, labelled_bytes
+from curator.experiment.groups import GROUP_KINDS
+from curator.experiment.locations import scenario_index
 from curator.experiment.statistics import mean_std, paired_ci
 from storage.uri import json_safe
 
@@ -27,33 +30,86 @@ def _git_commit() -> str | None:
         return None
 
 
-def row_labels(cfg: ExperimentConfig) -> list[tuple[str, str]]:
-    """(model name, table label) in table order."""
-    def pct(f: float) -> str:
-        return f"{100 * f:g}%"
+def _pct(f: float) -> str:
+    return f"{round(100 * f, 6):g}%"
 
-    rows = [("base", f"Base ({pct(cfg.seed_fraction)})")]
-    for s in cfg.strategies:
-        rows.append((s, f"{STRATEGY_NAMES[s]} {pct(cfg.seed_fraction + cfg.add_fraction)}"))
+
+def row_specs(cfg: ExperimentConfig) -> list[dict]:
+    """Every row in table order: model name, label, strategy (None: Base / Full) and added fraction."""
+    rows = [{"model": "base", "label": f"Base ({_pct(cfg.seed_fraction)})", "strategy": None, "budget": 0.0}]
+    for b in cfg.budget_fractions:
+        for s in cfg.strategies:
+            rows.append({"model": cfg.row_name(s, b), "label": f"{STRATEGY_NAMES[s]} {_pct(cfg.seed_fraction + b)}",
+                         "strategy": s, "budget": b})
     for m in cfg.full:
-        rows.append((f"full-{m}", f"Full 100% ({'scratch' if m == 'scratch' else 'from Base'})"))
+        rows.append({"model": f"full-{m}", "label": f"Full 100% ({'scratch' if m == 'scratch' else 'from Base'})",
+                     "strategy": None, "budget": 1.0 - cfg.seed_fraction})
     return rows
 
 
-def _paired(cfg: ExperimentConfig, labels: list[tuple[str, str]], per_seed: list[dict]) -> dict[str, dict]:
+def row_labels(cfg: ExperimentConfig) -> list[tuple[str, str]]:
+    """(model name, table label) in table order."""
+    return [(r["model"], r["label"]) for r in row_specs(cfg)]
+
+
+def _random_partner(cfg: ExperimentConfig, spec: dict) -> str:
+    """The Random row a row is paired with: Random at the same budget; Base and Full: at the headline budget."""
+    return cfg.row_name("random", spec["budget"] if spec["strategy"] else cfg.headline_budget)
+
+
+def _paired(cfg: ExperimentConfig, specs: list[dict], per_seed: list[dict]) -> dict[str, dict]:
     """Paired differences of every row against Random (when run) and the Base, per metric."""
     paired: dict[str, dict] = {}
-    for ref_name, ref_label in (("random", "Random"), ("base", "Base")):
-        if ref_name not in cfg.strategies and ref_name != "base":
+    for ref in ("random", "base"):
+        if ref == "random" and "random" not in cfg.strategies:
             continue
         block = {}
-        for name, label in labels:
-            if name == ref_name:
+        for spec in specs:
+            partner = _random_partner(cfg, spec) if ref == "random" else "base"
+            if spec["model"] == partner or (ref == "random" and spec["strategy"] == "random"):
                 continue
-            block[label] = {m: paired_ci([r["metrics"][name][m] for r in per_seed],
-                                         [r["metrics"][ref_name][m] for r in per_seed]) for m in METRICS}
-        paired[f"vs {ref_label}"] = block
+            block[spec["label"]] = {m: paired_ci([r["metrics"][spec["model"]][m] for r in per_seed],
+                                                 [r["metrics"][partner][m] for r in per_seed]) for m in METRICS}
+            block[spec["label"]]["against"] = partner
+        paired[f"vs {'Random' if ref == 'random' else 'Base'}"] = block
     return paired
+
+
+def _training_summary(name: str, per_seed: list[dict]) -> dict:
+    """Epochs run and what stopped the row's training in every seed (capped rows are counted)."""
+    ts = [r.get("trainings", {}).get(name, {}) for r in per_seed]
+    stops = [t.get("stopped_by") for t in ts]
+    return {"epochs_run": [t.get("epochs_run") for t in ts], "stopped_by": stops,
+            "capped": sum(1 for x in stops if x == "epoch cap")}
+
+
+def _group_summary(name: str, per_seed: list[dict]) -> dict:
+    """Per group kind and group: test minADE / minFDE mean +- std over the seeds that have it."""
+    out: dict[str, dict] = {}
+    for kind in GROUP_KINDS:
+        groups = sorted({g for r in per_seed for g in r.get("groups", {}).get(name, {}).get(kind, {})})
+        out[kind] = {g: {m: mean_std([r["groups"][name][kind].get(g, {}).get(m) for r in per_seed])
+                         for m in ("minADE", "minFDE", "agents")} for g in groups}
+    return out
+
+
+def _efficiency(cfg: ExperimentConfig, specs: list[dict], rows: dict, per_seed: list[dict]) -> dict:
+    """Label efficiency per strategy and error per stored byte per row (:mod:`.efficiency`)."""
+    sizes = {sid: v["size_bytes"] for sid, v in scenario_index(cfg.data).items()}
+    by_label = {}
+    for spec in specs:
+        n = spec["model"]
+        by_label[spec["label"]] = {"bytes": [labelled_bytes(r["train_ids"][n], sizes) for r in per_seed],
+                                   "minADE": rows[spec["label"]]["metrics"]["minADE"]["values"]}
+    base_label = specs[0]["label"]
+    full = next((s for s in specs if s["model"] == "full-base"), None)
+    eff = None
+    if full is not None:
+        curves = {s: [(sp["budget"], rows[sp["label"]]["metrics"]["minADE"]["mean"]) for sp in specs
+                      if sp["strategy"] == s] for s in cfg.strategies}
+        eff = label_efficiency(rows[base_label]["metrics"]["minADE"]["mean"], curves,
+                               rows[full["label"]]["metrics"]["minADE"]["mean"], cfg.seed_fraction)
+    return {"label_efficiency": eff, "error_per_byte": error_per_byte(by_label, base_label)}
 
 
 def _investigation_summary(cfg: ExperimentConfig, inv: list[dict]) -> dict[str, Any]:
@@ -99,8 +155,23 @@ def _behaviour_summary(cfg: ExperimentConfig, inv: list[dict]) -> dict | None:
     return behaviour
 
 
+def _location_summary(cfg: ExperimentConfig, inv: list[dict]) -> dict | None:
+    """Location shares of the pool, the seed split and each selection, mean over seeds."""
+    mixes = [i["location_mix"] for i in inv if i.get("location_mix")]
+    if not mixes:
+        return None
+    names = sorted(mixes[0]["pool"])
+
+    def avg(get) -> dict[str, float]:
+        return {n: mean_std([get(m).get(n, 0.0) for m in mixes])["mean"] for n in names}
+
+    return {"pool": avg(lambda m: m["pool"]), "seed_split": avg(lambda m: m["seed_split"]),
+            "selections": {s: avg(lambda m, s=s: m["selections"][s]) for s in cfg.strategies}}
+
+
 def _per_seed(per_seed: list[dict], inv: list[dict]) -> dict[str, dict]:
-    return {str(r["seed"]): {"metrics": r["metrics"], "scoring_run": r["run_id"],
+    return {str(r["seed"]): {"metrics": r["metrics"], "groups": r.get("groups"), "trainings": r.get("trainings"),
+                             "scoring_run": r["run_id"],
                              "selections": {s: {"content_sha256": m.content_sha256, "selection_id": m.selection_id,
                                                 "count": len(m.scenario_ids)} for s, m in r["manifests"].items()},
                              "epochs_run": {n: len(h) for n, h in r["histories"].items()},
@@ -112,26 +183,32 @@ def build_results(cfg: ExperimentConfig, sp: dict, per_seed: list[dict], inv: li
                   catalogue: str, scores_root: Path, elapsed_s: float) -> dict:
     """``per_seed``: the runner's result of every seed; ``inv``: their investigations (same order).
     The returned dict also holds ``_histories`` (for the plots; :func:`write_report` drops it)."""
-    labels = row_labels(cfg)
-    rows = {label: {"model": name, "metrics": {m: mean_std([r["metrics"][name].get(m) for r in per_seed])
-                                               for m in METRICS}}
-            for name, label in labels}
+    specs = row_specs(cfg)
+    rows = {sp["label"]: {"model": sp["model"], "strategy": sp["strategy"], "budget": sp["budget"],
+                          "labelled_fraction": cfg.seed_fraction + sp["budget"],
+                          "metrics": {m: mean_std([r["metrics"][sp["model"]].get(m) for r in per_seed])
+                                      for m in METRICS},
+                          "training": _training_summary(sp["model"], per_seed),
+                          "groups": _group_summary(sp["model"], per_seed)}
+            for sp in specs}
     res = {
         "experiment": "importance-sampling",
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d"),
         "git_commit": _git_commit(),
         "config": cfg.to_dict(),
-        "splits": {k: sp[k] for k in ("n_pool", "n_seed", "n_add")} | {"n_val": len(sp["val"]),
+        "splits": {k: sp[k] for k in ("n_pool", "n_seed", "n_add", "n_adds")} | {"n_val": len(sp["val"]),
                                                                         "n_test": len(sp["test"]) or None,
                                                                         "test": sp["test_paths"]},
         "test_agents": test_agents,
         "seeds": [r["seed"] for r in per_seed],
-        "row_order": [label for _, label in labels],
+        "row_order": [s["label"] for s in specs],
         "rows": rows,
-        "paired": _paired(cfg, labels, per_seed),
+        "paired": _paired(cfg, specs, per_seed),
+        **_efficiency(cfg, specs, rows, per_seed),
         "per_seed": _per_seed(per_seed, inv),
         "investigation": _investigation_summary(cfg, inv),
         "behaviour_mix": _behaviour_summary(cfg, inv),
+        "location_mix": _location_summary(cfg, inv),
         "catalogue": catalogue,
         "scores": str(scores_root),
         "elapsed_s_this_invocation": round(elapsed_s, 1),
@@ -143,4 +220,4 @@ def build_results(cfg: ExperimentConfig, sp: dict, per_seed: list[dict], inv: li
     return res
 
 
-__all__ = ["build_results", "json_safe", "row_labels"]
+__all__ = ["build_results", "json_safe", "row_labels", "row_specs"]

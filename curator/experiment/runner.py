@@ -23,7 +23,8 @@ from curator.experiment.progress import Progress
 from curator.experiment.report import write_report
 from curator.experiment.results import build_results
 from storage.uri import json_safe
-from curator.experiment.splits import plan_splits, seed_split, write_subset_corpus
+from curator.experiment.groups import group_metrics
+from curator.experiment.splits import budget_key, plan_splits, seed_split, write_subset_corpus
 from curator.experiment.training import (TrainingPool, history_len, run_training, task_epochs, training_result,
                                          training_task)
 from curator.score import Cancelled, register_model, score
@@ -57,9 +58,15 @@ def open_state(out: Path, cfg: ExperimentConfig) -> StepLog:
 
 def _total_units(cfg: ExperimentConfig) -> float:
     """Work units of a whole run (an epoch is one; the other steps are weighted by rough cost)."""
-    n_strat = len(cfg.strategies)
-    per_seed = cfg.epochs + 1 + 2 + 0.2 * n_strat + cfg.ft_epochs * n_strat + len(cfg.full) * cfg.epochs + 2
+    n_rows = len(cfg.strategies) * len(cfg.budget_fractions)
+    per_seed = cfg.epochs + 1 + 2 + 0.2 * n_rows + cfg.ft_epochs * n_rows + len(cfg.full) * cfg.epochs + 2
     return 2 + cfg.seeds * per_seed + 1
+
+
+def model_names(cfg: ExperimentConfig) -> list[str]:
+    """Every trained model of a seed, in table order: Base, each strategy at each budget, the Full rows."""
+    return (["base"] + [cfg.row_name(s, b) for b in cfg.budget_fractions for s in cfg.strategies]
+            + [f"full-{m}" for m in cfg.full])
 
 
 def _supervised(items) -> int:
@@ -130,11 +137,10 @@ class _Runner:
         if cfg.test_data is None:
             test_path = str(self.out / "test")
             write_subset_corpus(cfg.data, set(sp["test"]), self.out / "test", "experiment-test", cfg.shard_size)
-        d = {"pool": sp["pool"], "val": sp["val"], "test": sp["test"], "test_paths": cfg.test_data or [test_path],
-             "val_paths": cfg.val_data or cfg.data, "n_pool": sp["n_pool"], "n_seed": sp["n_seed"],
-             "n_add": sp["n_add"]}
+        d = {**sp, "test_paths": cfg.test_data or [test_path], "val_paths": cfg.val_data or cfg.data}
         atomic_write_json(f, d)
         self.state.finish("splits", {"n_pool": d["n_pool"], "n_seed": d["n_seed"], "n_add": d["n_add"],
+                                     "n_adds": d["n_adds"], "n_seed_candidates": len(d["seed_candidates"]),
                                      "n_val": len(d["val"]), "n_test": len(d["test"]) if d["test"] else None})
         return d
 
@@ -226,41 +232,44 @@ class _Runner:
         return run_id
 
     def _select(self, s: _Seed, sp: dict, run_id: int) -> dict[str, Manifest]:
-        """Every strategy picks ``n_add`` scenarios of the scored pool (manifest in the catalogue and as JSON)."""
+        """Every strategy picks each budget's count of the scored pool (manifest in the catalogue and as
+        JSON), keyed by row name."""
         manifests: dict[str, Manifest] = {}
-        for strat in self.cfg.strategies:
-            step = s.step(f"select/{strat}")
-            mpath = s.dir / "selections" / f"{strat}.json"
-            if self.state.done(step) and mpath.exists():
-                manifests[strat] = Manifest.read_json(mpath)
-                continue
-            man = self._select_one(s, sp, run_id, strat, mpath)
-            man.write_json(mpath)
-            man.write_parquet_ids(mpath.with_suffix(".parquet"))
-            manifests[strat] = man
-            self.state.finish(step, {"manifest": str(mpath), "content_sha256": man.content_sha256,
-                                     "selection_id": man.selection_id, "selected": len(man.scenario_ids)})
-            self.progress.advance(0.2, f"seed {s.seed}: selected {len(man.scenario_ids)} by {strat}")
+        for budget in self.cfg.budget_fractions:
+            n_add = sp["n_adds"][budget_key(budget)]
+            for strat in self.cfg.strategies:
+                name = self.cfg.row_name(strat, budget)
+                step = s.step(f"select/{name}")
+                mpath = s.dir / "selections" / f"{name}.json"
+                if self.state.done(step) and mpath.exists():
+                    manifests[name] = Manifest.read_json(mpath)
+                    continue
+                man = self._select_one(s, run_id, strat, n_add, mpath)
+                man.write_json(mpath)
+                man.write_parquet_ids(mpath.with_suffix(".parquet"))
+                manifests[name] = man
+                self.state.finish(step, {"manifest": str(mpath), "content_sha256": man.content_sha256,
+                                         "selection_id": man.selection_id, "selected": len(man.scenario_ids)})
+                self.progress.advance(0.2, f"seed {s.seed}: selected {len(man.scenario_ids)} by {strat}")
         self.progress.check_cancel(f"after selecting for seed {s.seed}")
         return manifests
 
-    def _select_one(self, s: _Seed, sp: dict, run_id: int, strat: str, mpath: Path) -> Manifest:
+    def _select_one(self, s: _Seed, run_id: int, strat: str, n_add: int, mpath: Path) -> Manifest:
         with ScoreStore(self.scores_root) as store:
             try:
-                return select(store, self.catalogue(), run_id, strat, str(sp["n_add"]), seed=s.seed,
+                return select(store, self.catalogue(), run_id, strat, str(n_add), seed=s.seed,
                               agg=self.cfg.agg, manifest_uri=str(mpath.resolve()))
             except DataError as e:
-                raise type(e)(e.path, f"selecting {sp['n_add']} scenarios ({strat}, seed {s.seed}) from the "
+                raise type(e)(e.path, f"selecting {n_add} scenarios ({strat}, seed {s.seed}) from the "
                                       f"scored pool: {e.problem}", e.field) from None
 
     def _train_rows(self, s: _Seed, sp: dict, base_model: Path, manifests: dict[str, Manifest]) -> None:
         """The Base continued on seed split + each selection; Full on the whole training pool."""
         cfg = self.cfg
         jobs: list[tuple[str, dict]] = []
-        for strat in cfg.strategies:
-            man = manifests[strat]
-            jobs.append((s.step(f"train/{strat}"), self._task(s, strat, s.seed_ids + man.scenario_ids, base_model,
-                                                              f"selection {man.content_sha256[:12]}")))
+        for name, man in manifests.items():
+            jobs.append((s.step(f"train/{name}"), self._task(s, name, s.seed_ids + man.scenario_ids, base_model,
+                                                             f"selection {man.content_sha256[:12]}")))
         for mode in cfg.full:
             jobs.append((s.step(f"train/full-{mode}"),
                          self._task(s, f"full-{mode}", s.seed_ids + s.unlabelled,
@@ -290,10 +299,11 @@ class _Runner:
             rep = evaluate(Path(test[0]), models, None, None, s.dir / "eval", batch_size=cfg.eval_batch_size,
                            threads=cfg.threads, plots=cfg.eval_plots and s.seed == cfg.first_seed, seed=s.seed)
             metrics = {n: {k: row.get(k) for k in METRICS + ("agents",)} for n, row in zip(names, rep["rows"])}
-            self.state.finish(step, {"metrics": json_safe(metrics), "agents": rep["num_agents"],
-                                     "scenarios": rep["num_scenarios"]})
+            groups = group_metrics(dict(zip(names, models)), test, batch_size=cfg.eval_batch_size)
+            self.state.finish(step, {"metrics": json_safe(metrics), "groups": json_safe(groups),
+                                     "agents": rep["num_agents"], "scenarios": rep["num_scenarios"]})
         self.progress.advance(2, f"seed {s.seed}: evaluated")
-        return self.state.result(step)["metrics"]
+        return self.state.result(step)
 
     def run_seed(self, sp: dict, seed: int) -> dict:
         s = _Seed(seed, self.out / f"seed-{seed}", *seed_split(sp, seed))
@@ -303,10 +313,15 @@ class _Runner:
         run_id = self._score_pool(s, base_model, shard_ids)
         manifests = self._select(s, sp, run_id)
         self._train_rows(s, sp, base_model, manifests)
-        names = ["base"] + list(self.cfg.strategies) + [f"full-{m}" for m in self.cfg.full]
-        metrics = self._evaluate(s, sp, names)
-        return {"seed": seed, "metrics": metrics, "run_id": run_id, "manifests": dict(manifests),
-                "seed_ids": s.seed_ids, "unlabelled": s.unlabelled,
+        names = model_names(self.cfg)
+        ev = self._evaluate(s, sp, names)
+        trainings = {n: self.state.result(s.step(f"train/{n}")) for n in names}
+        return {"seed": seed, "metrics": ev["metrics"], "groups": ev.get("groups", {}), "run_id": run_id,
+                "manifests": dict(manifests), "seed_ids": s.seed_ids, "unlabelled": s.unlabelled,
+                "trainings": {n: {k: t.get(k) for k in ("epochs_run", "stopped_by", "num_train")}
+                              for n, t in trainings.items()},
+                "train_ids": {"base": s.seed_ids, **{n: s.seed_ids + m.scenario_ids for n, m in manifests.items()},
+                              **{f"full-{m}": s.seed_ids + s.unlabelled for m in self.cfg.full}},
                 "histories": {n: json.loads((s.dir / "models" / n / "history.json").read_text())["history"]
                               for n in names}}
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from curator.experiment.config import ExperimentConfig
+from curator.experiment.locations import scenario_index
 from storage.errors import DataError, EmptyInputError
 from storage.shards import ShardReader, iter_corpus, shard_paths, write_corpus
 
@@ -64,26 +65,54 @@ def _held_out(cfg: ExperimentConfig, ids: list[str]) -> tuple[list[str], list[st
     return val, test, perm
 
 
-def _split_sizes(cfg: ExperimentConfig, n_pool: int) -> tuple[int, int]:
-    """(seed split, added per strategy) scenario counts for a training pool of ``n_pool``."""
+def _split_sizes(cfg: ExperimentConfig, n_pool: int) -> tuple[int, dict[str, int]]:
+    """(seed split, {budget key: added per strategy}) scenario counts for a training pool of ``n_pool``."""
     n_seed = int(round(cfg.seed_fraction * n_pool))
-    n_add = int(round(cfg.add_fraction * n_pool))
     if n_seed < 1:
         raise DataError(cfg.data[0], f"the training pool ({n_pool} scenarios) x seed_fraction "
                                      f"{cfg.seed_fraction:g} leaves an empty seed split", "seed_fraction")
-    if n_add < 1:
-        raise DataError(cfg.data[0], f"add_fraction {cfg.add_fraction:g} of the training pool ({n_pool} "
-                                     f"scenarios) selects no scenario", "add_fraction")
-    if n_add > n_pool - n_seed:
-        raise DataError(cfg.data[0], f"the unlabelled pool has {n_pool - n_seed} scenarios, fewer than the "
-                                     f"{n_add} requested (add_fraction {cfg.add_fraction:g} of a training pool of "
-                                     f"{n_pool})", "add_fraction")
-    return n_seed, n_add
+    field = "add_fraction" if cfg.budgets is None else "budgets"
+    adds = {}
+    for frac in cfg.budget_fractions:
+        n_add = int(round(frac * n_pool))
+        if n_add < 1:
+            raise DataError(cfg.data[0], f"{field} {frac:g} of the training pool ({n_pool} "
+                                         f"scenarios) selects no scenario", field)
+        if n_add > n_pool - n_seed:
+            raise DataError(cfg.data[0], f"the unlabelled pool has {n_pool - n_seed} scenarios, fewer than the "
+                                         f"{n_add} requested ({field} {frac:g} of a training pool of "
+                                         f"{n_pool})", field)
+        adds[budget_key(frac)] = n_add
+    return n_seed, adds
+
+
+def budget_key(frac: float) -> str:
+    """A budget as a JSON key (``"0.25"``)."""
+    return f"{frac:g}"
+
+
+def _seed_candidates(cfg: ExperimentConfig, pool: list[str], locations: dict[str, str], n_seed: int) -> list[str]:
+    """The pool scenarios the seed split may be drawn from: all (i.i.d.) or those at ``seed_locations`` (shift)."""
+    if cfg.scenario != "shift":
+        return pool
+    present = {locations[i] for i in pool}
+    missing = sorted(set(cfg.seed_locations) - present)
+    if missing:
+        raise DataError(cfg.data[0], f"seed location(s) {', '.join(missing)} do not occur in the training pool "
+                                     f"(its locations: {', '.join(sorted(present))})", "seed_locations")
+    allowed = set(cfg.seed_locations)
+    cand = [i for i in pool if locations[i] in allowed]
+    if len(cand) < n_seed:
+        raise DataError(cfg.data[0], f"the seed locations hold {len(cand)} pool scenarios, fewer than the seed "
+                                     f"split's {n_seed}", "seed_locations")
+    return cand
 
 
 def plan_splits(cfg: ExperimentConfig) -> dict:
     """The seed-independent sets: ``pool``, ``val``, ``test`` (ids, sorted; ``test`` empty when
-    ``test_data`` is given) and the sizes ``n_pool``, ``n_seed``, ``n_add``."""
+    ``test_data`` is given), ``seed_candidates`` (the pool ids a seed split may draw from), the
+    sizes ``n_pool``, ``n_seed``, ``n_adds`` (per budget key) and ``n_add`` (the headline budget's),
+    and ``locations`` of the pool scenarios."""
     ids = scenario_ids(cfg.data)
     if not ids:
         raise EmptyInputError(cfg.data[0], "the training data hold no scenarios")
@@ -92,15 +121,22 @@ def plan_splits(cfg: ExperimentConfig) -> dict:
         val = permuted(val, cfg.split_seed, _MAX_VAL)[: cfg.max_val]
     if cfg.max_pool is not None and len(pool) > cfg.max_pool:
         pool = permuted(pool, cfg.split_seed, _MAX_POOL)[: cfg.max_pool]
-    n_seed, n_add = _split_sizes(cfg, len(pool))
-    return {"pool": sorted(pool), "val": sorted(val), "test": sorted(test), "n_pool": len(pool), "n_seed": n_seed,
-            "n_add": n_add}
+    n_seed, n_adds = _split_sizes(cfg, len(pool))
+    pool = sorted(pool)
+    index = scenario_index(cfg.data)
+    locations = {i: index[i]["location"] for i in pool}
+    return {"pool": pool, "val": sorted(val), "test": sorted(test), "n_pool": len(pool), "n_seed": n_seed,
+            "n_adds": n_adds, "n_add": n_adds[budget_key(cfg.headline_budget)],
+            "seed_candidates": sorted(_seed_candidates(cfg, pool, locations, n_seed)), "locations": locations}
 
 
 def seed_split(splits: dict, seed: int) -> tuple[list[str], list[str]]:
-    """(labelled seed split, unlabelled pool) of the training pool for ``seed``, both sorted."""
-    perm = permuted(splits["pool"], seed, _SEED_SPLIT)
-    return sorted(perm[: splits["n_seed"]]), sorted(perm[splits["n_seed"]:])
+    """(labelled seed split, unlabelled pool) of the training pool for ``seed``, both sorted. The seed
+    split is a seeded draw of ``seed_candidates`` (the whole pool, or the shift scenario's locations);
+    the unlabelled pool is everything else."""
+    perm = permuted(splits.get("seed_candidates", splits["pool"]), seed, _SEED_SPLIT)
+    chosen = set(perm[: splits["n_seed"]])
+    return sorted(chosen), sorted(i for i in splits["pool"] if i not in chosen)
 
 
 def write_subset_corpus(paths: list[str], ids: set[str], out: Path, source: str, shard_size: int) -> dict:
@@ -127,4 +163,4 @@ def write_subset_corpus(paths: list[str], ids: set[str], out: Path, source: str,
     return {"path": str(out), "scenarios": man.scenarios, "shards": len(man.shards)}
 
 
-__all__ = ["permuted", "plan_splits", "scenario_ids", "seed_split", "write_subset_corpus"]
+__all__ = ["budget_key", "permuted", "plan_splits", "scenario_ids", "seed_split", "write_subset_corpus"]

@@ -38,28 +38,40 @@ def task_epochs(cfg: ExperimentConfig, task: dict) -> int:
     return cfg.ft_epochs if task["init"] else cfg.epochs
 
 
-def _train_config(cfg: ExperimentConfig, seed: int, finetune: bool) -> TrainConfig:
+def _train_config(cfg: ExperimentConfig, seed: int, finetune: bool, novelty: bool) -> TrainConfig:
     return TrainConfig(epochs=cfg.ft_epochs if finetune else cfg.epochs, batch_size=cfg.batch_size,
                        lr=(cfg.finetune_lr or cfg.lr) if finetune else cfg.lr, patience=cfg.patience, seed=seed,
-                       threads=cfg.threads, eval_batch_size=cfg.eval_batch_size,
-                       novelty=False)  # no v1 row ranks by novelty: the density fit would only cost time
+                       threads=cfg.threads, eval_batch_size=cfg.eval_batch_size, schedule=cfg.schedule,
+                       plateau_patience=cfg.plateau_patience, min_delta=cfg.min_delta,
+                       novelty=novelty)  # the density fit costs time: only the Base whose scores rank by it
 
 
 def run_training(task: dict, train_items, val_items, on_epoch: Callable[[dict], None] | None = None):
     cfg = ExperimentConfig.from_dict(task["config"])
+    novelty = task["name"] == "base" and cfg.needs_novelty
     return train([Path(p) for p in cfg.data], Path(task["out"]), head=cfg.head,
-                 config=_train_config(cfg, task["seed"], task["init"] is not None),
+                 config=_train_config(cfg, task["seed"], task["init"] is not None, novelty),
                  model_overrides=cfg.model or None, feature_config=cfg.feature_config(),
                  init=Path(task["init"]) if task["init"] else None, resume=True, progress=cfg.progress,
                  on_epoch=on_epoch, train_items=train_items, val_items=val_items, parent=task.get("parent"))
 
 
 def training_result(task: dict) -> dict:
-    """What the experiment's state records of a finished training."""
+    """What the experiment's state records of a finished training, with what stopped it."""
     run = Path(task["out"])
     hist = json.loads((run / "history.json").read_text())
+    cfg = ExperimentConfig.from_dict(task["config"])
     return {"model": str(run / "model.pt"), "epochs_run": len(hist["history"]), "best": hist["best"],
-            "num_train": len(task["train_ids"])}
+            "num_train": len(task["train_ids"]),
+            "stopped_by": stopped_by(hist["history"], task_epochs(cfg, task), cfg.patience)}
+
+
+def stopped_by(history: list[dict], cap: int, patience: int) -> str:
+    """``"early stopping"`` when ``patience`` epochs passed without improvement, else ``"epoch cap"``
+    (a row the cap ended is reported as capped: it had not converged by the protocol's rule)."""
+    if history and history[-1]["epoch"] - history[-1].get("best_epoch", history[-1]["epoch"]) >= patience:
+        return "early stopping"
+    return "epoch cap" if len(history) >= cap else "early stopping"
 
 
 def history_len(run_dir: Path) -> int:

@@ -247,3 +247,130 @@ def test_demo_runs_end_to_end_at_a_tiny_size(tmp_path, capsys):
     assert "| Uncertainty 75% |" in text and "serve --host 127.0.0.1 --port 8000" in text
     assert "done in" in text and (tmp_path / "demo" / "catalogue.db").exists()
     assert len(res["row_order"]) == 7
+
+
+# ------------------------------------------------------------------------------------------------
+# protocol v2: budgets (learning curve), the shift scenario, novelty rows, paired intervals vs Random
+# ------------------------------------------------------------------------------------------------
+V2 = {**TINY, "epochs": 1, "seed_fraction": 0.3, "budgets": [0.1, 0.25], "schedule": "plateau",
+      "plateau_patience": 1, "min_delta": 5e-3, "strategies": ["random", "uncertainty", "novelty"], "full": ["base"],
+      "scenario": "shift", "seed_locations": ["straight", "three_way"]}
+
+
+def _map_kinds(corpus: Path) -> dict[str, str]:
+    """Map layout of every scenario, read from the decoded scenarios (not the shard index the runner reads)."""
+    from storage.shards import iter_corpus
+
+    return {scn.scenario_id: scn.city.removeprefix("synth-") for scn in iter_corpus(corpus)}
+
+
+def test_shift_seed_split_draws_only_from_the_allowed_locations(corpus):
+    from curator.experiment.splits import plan_splits, seed_split
+
+    kinds = _map_kinds(corpus)
+    cfg = _cfg(corpus, **{k: V2[k] for k in ("seed_fraction", "budgets", "scenario", "seed_locations")})
+    sp = plan_splits(cfg)
+    assert set(kinds[i] for i in sp["pool"]) > {"straight", "three_way"}  # the pool holds the other maps too
+    for seed in (0, 1, 2):
+        seed_ids, unlabelled = seed_split(sp, seed)
+        assert len(seed_ids) == sp["n_seed"] == round(0.3 * sp["n_pool"])
+        assert {kinds[i] for i in seed_ids} <= {"straight", "three_way"}
+        assert not set(seed_ids) & set(unlabelled) and set(seed_ids) | set(unlabelled) == set(sp["pool"])
+        assert {kinds[i] for i in unlabelled} >= {"curve", "four_way"}
+    assert seed_split(sp, 0) != seed_split(sp, 1)  # every seed draws its own seed split
+    assert sp["n_adds"] == {"0.1": round(0.1 * sp["n_pool"]), "0.25": round(0.25 * sp["n_pool"])}
+    iid = plan_splits(_cfg(corpus, seed_fraction=0.3, budgets=[0.1, 0.25]))
+    seen = {kinds[i] for seed in range(3) for i in seed_split(iid, seed)[0]}
+    assert seen > {"straight", "three_way"}  # i.i.d.: the seed split comes from every layout
+
+
+def test_v2_config_errors_name_the_field(corpus):
+    for bad, field in (({"budgets": [0.1, 0.8]}, "budgets"), ({"budgets": [0.0]}, "budgets"),
+                       ({"scenario": "shift"}, "seed_locations"), ({"scenario": "drift"}, "scenario"),
+                       ({"seed_locations": ["straight"]}, "seed_locations"), ({"schedule": "sawtooth"}, "schedule"),
+                       ({"strategies": ["novelty", "magic"]}, "strategies")):
+        with pytest.raises(ValueRangeError) as e:
+            _cfg(corpus, seed_fraction=0.3, **bad)
+        assert e.value.field == field, (bad, str(e.value))
+    from curator.experiment.splits import plan_splits
+
+    with pytest.raises(DataError, match="do not occur in the training pool") as e:
+        plan_splits(_cfg(corpus, scenario="shift", seed_locations=["roundabout"]))
+    assert e.value.field == "seed_locations"
+
+
+def test_reach_fraction_interpolates_the_learning_curve():
+    from curator.experiment.efficiency import label_efficiency, reach_fraction
+
+    # Base 2.0 at 0, 1.6 at +10 %, 1.2 at +25 %: the target 1.4 is crossed halfway between 10 and 25 %
+    assert reach_fraction([(0.0, 2.0), (0.1, 1.6), (0.25, 1.2)], 1.4) == pytest.approx(0.175)
+    assert reach_fraction([(0.0, 2.0), (0.1, 1.6)], 1.5) is None
+    assert reach_fraction([(0.0, 1.0), (0.1, 1.6)], 1.5) == 0.0
+    eff = label_efficiency(2.0, {"random": [(0.1, 1.9)], "uncertainty": [(0.1, 1.6), (0.25, 1.2)]}, 1.4, 0.3)
+    assert not eff["random"]["reached"] and eff["random"]["best_minADE"] == 1.9
+    assert eff["uncertainty"]["labelled_fraction"] == pytest.approx(0.475)
+
+
+@pytest.fixture(scope="module")
+def v2_finished(corpus, tmp_path_factory) -> tuple[Path, dict, ExperimentConfig]:
+    cfg = _cfg(corpus, **V2)
+    out = tmp_path_factory.mktemp("exp") / "v2"
+    return out, run_importance_sampling(cfg, out), cfg
+
+
+def test_v2_every_strategy_adds_the_same_budget_and_is_paired_with_random(v2_finished):
+    from scipy import stats
+
+    out, res, cfg = v2_finished
+    n_pool, n_seed = res["splits"]["n_pool"], res["splits"]["n_seed"]
+    assert res["row_order"] == ["Base (30%)", "Random 40%", "Uncertainty 40%", "Novelty 40%", "Random 55%",
+                                "Uncertainty 55%", "Novelty 55%", "Full 100% (from Base)"]
+    for seed in ("0", "1"):
+        split = json.loads((out / f"seed-{seed}" / "split.json").read_text())
+        for budget in (0.1, 0.25):
+            for strat in cfg.strategies:
+                man = json.loads((out / f"seed-{seed}" / "selections" / f"{strat}+{100 * budget:g}.json").read_text())
+                assert len(man["scenario_ids"]) == round(budget * n_pool)  # every row adds the same count
+                assert set(man["scenario_ids"]) <= set(split["unlabelled"])
+                assert res["per_seed"][seed]["trainings"][f"{strat}+{100 * budget:g}"]["num_train"] == \
+                    n_seed + round(budget * n_pool)
+    # the Novelty rows ranked by the Base's latent density, fitted into the Base checkpoint
+    from model.checkpoint import load_model
+
+    assert load_model(out / "seed-0" / "models" / "base" / "model.pt").novelty is not None
+    man = json.loads((out / "seed-0" / "selections" / "novelty+10.json").read_text())
+    assert "novelty" in json.dumps(man["inputs"])
+    # paired 95 % intervals against Random at the same budget (Base / Full: at +25 %), checked
+    # against scipy's own paired t test
+    per_seed = [res["per_seed"][s]["metrics"] for s in ("0", "1")]
+    for label, c in res["paired"]["vs Random"].items():
+        row = res["rows"][label]
+        partner = c["against"]
+        assert partner == (f"random+{100 * row['budget']:g}" if row["strategy"] else "random+25")
+        x = [m[row["model"]]["minADE"] for m in per_seed]
+        y = [m[partner]["minADE"] for m in per_seed]
+        ci = stats.ttest_rel(x, y).confidence_interval(0.95)
+        assert c["minADE"]["ci_low"] == pytest.approx(ci.low, rel=1e-9, abs=1e-12)
+        assert c["minADE"]["ci_high"] == pytest.approx(ci.high, rel=1e-9, abs=1e-12)
+    # one epoch cap: every training is reported as capped, not as early-stopped
+    assert all(r["training"]["capped"] == 2 for r in res["rows"].values())
+
+
+def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus):
+    out, res, _ = v2_finished
+    splits = json.loads((out / "splits.json").read_text())
+    kinds = _map_kinds(corpus)
+    base = res["rows"]["Base (30%)"]
+    locs = base["groups"]["location"]
+    assert set(locs) == {kinds[i] for i in splits["test"]}
+    assert sum(g["agents"]["mean"] for g in locs.values()) == res["test_agents"]
+    assert set(base["groups"]["behaviour"]) and "lane_keeping" in base["groups"]["behaviour"]
+    assert set(res["label_efficiency"]) == {"random", "uncertainty", "novelty"}
+    epb = res["error_per_byte"]
+    assert epb["Random 55%"]["labelled_MB"] > epb["Random 40%"]["labelled_MB"] > epb["Base (30%)"]["labelled_MB"]
+    assert res["location_mix"]["seed_split"]["four_way"] == 0.0 and res["location_mix"]["seed_split"]["curve"] == 0.0
+    report = (out / "report.md").read_text()
+    for head in ("differs from Random?", "Label efficiency", "Error per stored byte", "Test minADE per location",
+                 "Test minADE per behaviour", "Location mix"):
+        assert head in report, head
+    assert (out / "learning_curves.png").stat().st_size > 0 and (out / "training_curves.png").stat().st_size > 0

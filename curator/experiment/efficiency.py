@@ -1,0 +1,67 @@
+"""Label efficiency in the units a data-ops team budgets in (protocol v2, "Statistics and reports").
+
+- **label efficiency** of a strategy: the smallest added fraction of the pool whose mean test minADE
+  reaches Full-from-Base's mean, by linear interpolation on the strategy's learning curve
+  (Base at 0, then each budget); "not reached" when no point of the curve reaches it.
+- **error per stored byte**: every row's mean test minADE against the mean bytes of its labelled
+  set (seed split + selection, the scenarios' on-disk bytes in the pool's shards), and the error
+  reduction per added megabyte against the Base — the "value" the retention planner trades
+  against storage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+MB = 1e6
+
+
+def reach_fraction(curve: list[tuple[float, float]], target: float) -> float | None:
+    """The smallest x at which the piecewise-linear ``curve`` ([(x, y)], x ascending) first has
+    ``y <= target``; None when it never does."""
+    pts = sorted(curve)
+    if not pts:
+        return None
+    if pts[0][1] <= target:
+        return float(pts[0][0])
+    for (x0, y0), (x1, y1) in zip(pts, pts[1:]):
+        if y1 <= target:
+            return float(x0 + (target - y0) * (x1 - x0) / (y1 - y0))  # y0 > target >= y1, so y1 < y0
+    return None
+
+
+def label_efficiency(base_mean: float, curves: dict[str, list[tuple[float, float]]], target: float,
+                     seed_fraction: float) -> dict[str, dict]:
+    """Per strategy (``curves``: its (added fraction, mean test minADE) points): the added and labelled
+    fractions needed to reach ``target`` (Full-from-Base's mean test minADE), or the best reached."""
+    out = {}
+    for strat, pts in curves.items():
+        curve = [(0.0, base_mean)] + list(pts)
+        f = reach_fraction(curve, target)
+        best = min(curve, key=lambda p: p[1])
+        out[strat] = {"reached": f is not None, "added_fraction": f,
+                      "labelled_fraction": None if f is None else seed_fraction + f,
+                      "best_minADE": best[1], "best_at_added_fraction": best[0], "target_minADE": target}
+    return out
+
+
+def labelled_bytes(train_ids: list[str], sizes: dict[str, int]) -> int:
+    return int(sum(sizes.get(i, 0) for i in train_ids))
+
+
+def error_per_byte(rows: dict[str, dict], base_label: str) -> dict[str, dict]:
+    """Per row: mean labelled MB, mean test minADE and the minADE reduction per added MB vs the Base.
+
+    ``rows[label]`` holds ``bytes`` (per seed) and ``minADE`` (per seed)."""
+    base = rows[base_label]
+    b_mb, b_err = float(np.mean(base["bytes"])) / MB, float(np.mean(base["minADE"]))
+    out = {}
+    for label, r in rows.items():
+        mb, err = float(np.mean(r["bytes"])) / MB, float(np.mean(r["minADE"]))
+        added = mb - b_mb
+        out[label] = {"labelled_MB": mb, "minADE": err, "added_MB": added,
+                      "minADE_gain_per_added_MB": (b_err - err) / added if added > 0 else None}
+    return out
+
+
+__all__ = ["error_per_byte", "label_efficiency", "labelled_bytes", "reach_fraction"]

@@ -1,0 +1,113 @@
+"""The protocol-v2 sections of the report, as Markdown: the summary table (every row with its paired
+95 % interval against Random and whether it differs), how each training stopped, label efficiency,
+error per stored byte, per-location / per-behaviour test error and the location mix of the selections."""
+
+from __future__ import annotations
+
+from curator.experiment.config import STRATEGY_NAMES
+
+
+def _ms(ms: dict | None, digits: int = 3) -> str:
+    if not ms or ms.get("mean") is None:
+        return "n/a"
+    return f"{ms['mean']:.{digits}f} ± {ms['std']:.{digits}f}"
+
+
+def differs(c: dict | None) -> str:
+    """The verdict of a paired interval of (row - Random): better / worse / no / one seed."""
+    if not c or c.get("ci_low") is None:
+        return "n/a (one seed)" if c and c.get("mean") is not None else "—"
+    if c["ci_high"] < 0:
+        return "yes: lower"
+    if c["ci_low"] > 0:
+        return "yes: higher"
+    return "no"
+
+
+def _stops(tr: dict) -> str:
+    ep = [e for e in tr.get("epochs_run", []) if e is not None]
+    span = f"{min(ep)}-{max(ep)}" if ep and min(ep) != max(ep) else (str(ep[0]) if ep else "?")
+    capped = tr.get("capped", 0)
+    return f"{span} ({capped} capped)" if capped else f"{span} (early-stopped)"
+
+
+def summary_markdown(results: dict) -> str:
+    """Every row: test minADE / minFDE, minADE minus Random's [95 % t interval], whether it differs
+    from Random with 95 % confidence, epochs run and whether the epoch cap ended any seed."""
+    vr = results["paired"].get("vs Random", {})
+    lines = ["| row | minADE | minFDE | minADE − Random [95 % CI] | differs from Random? | epochs (stop) |",
+             "|---|---|---|---|---|---|"]
+    for label in results["row_order"]:
+        r = results["rows"][label]
+        c = vr.get(label, {}).get("minADE")
+        if c is None:
+            ci, verdict = "(reference)", "—"
+        else:
+            ci = "n/a" if c.get("mean") is None else (f"{c['mean']:+.3f}" if c.get("ci_low") is None else
+                                                      f"{c['mean']:+.3f} [{c['ci_low']:+.3f}, {c['ci_high']:+.3f}]")
+            verdict = differs(c)
+            if vr[label].get("against") and r.get("strategy") is None:
+                ci += f" (vs {vr[label]['against']})"
+        lines.append(f"| {label} | {_ms(r['metrics']['minADE'])} | {_ms(r['metrics']['minFDE'])} | {ci} | "
+                     f"{verdict} | {_stops(r.get('training', {}))} |")
+    return "\n".join(lines) + "\n"
+
+
+def efficiency_lines(results: dict) -> list[str]:
+    eff, epb = results.get("label_efficiency"), results.get("error_per_byte")
+    lines: list[str] = []
+    if eff:
+        lines += ["## Label efficiency (added share of the pool needed to reach Full-from-Base's test minADE)", "",
+                  "| strategy | reached? | added share of pool | labelled share | best minADE (at added share) |",
+                  "|---|---|---|---|---|"]
+        for s, e in eff.items():
+            added = "not reached" if not e["reached"] else f"{100 * e['added_fraction']:.1f}%"
+            lab = "—" if not e["reached"] else f"{100 * e['labelled_fraction']:.1f}%"
+            lines.append(f"| {STRATEGY_NAMES[s]} | {'yes' if e['reached'] else 'no'} | {added} | {lab} | "
+                         f"{e['best_minADE']:.3f} ({100 * e['best_at_added_fraction']:g}%) |")
+        target = next(iter(eff.values()))["target_minADE"]
+        lines += ["", f"Target: Full-from-Base's mean test minADE {target:.3f} m (linear interpolation between "
+                      "Base at 0 and each budget).", ""]
+    if epb:
+        lines += ["## Error per stored byte (labelled set on disk)", "",
+                  "| row | labelled MB | test minADE | minADE gain vs Base per added MB |", "|---|---|---|---|"]
+        for label, e in epb.items():
+            g = "—" if e["minADE_gain_per_added_MB"] is None else f"{e['minADE_gain_per_added_MB']:+.4f}"
+            lines.append(f"| {label} | {e['labelled_MB']:.2f} | {e['minADE']:.3f} | {g} |")
+        lines.append("")
+    return lines
+
+
+def group_lines(results: dict) -> list[str]:
+    """Per-location and per-behaviour test minADE of every row (mean ± std over seeds)."""
+    lines: list[str] = []
+    for kind, title in (("location", "location"), ("behaviour", "behaviour (scored agents)")):
+        groups = sorted({g for r in results["rows"].values() for g in r.get("groups", {}).get(kind, {})})
+        if not groups:
+            continue
+        lines += [f"## Test minADE per {title}", "", "| row | " + " | ".join(groups) + " |",
+                  "|" + "---|" * (len(groups) + 1)]
+        for label in results["row_order"]:
+            g = results["rows"][label].get("groups", {}).get(kind, {})
+            lines.append(f"| {label} | " + " | ".join(_ms(g.get(x, {}).get("minADE")) for x in groups) + " |")
+        first = results["rows"][results["row_order"][0]]["groups"][kind]
+        lines += ["", "Agents per group: " + ", ".join(f"{x} {first[x]['agents']['mean']:.0f}" for x in groups
+                                                         if x in first), ""]
+    return lines
+
+
+def location_mix_lines(results: dict) -> list[str]:
+    lm = results.get("location_mix")
+    if not lm or len(lm["pool"]) < 2:
+        return []
+    names = sorted(lm["pool"], key=lambda n: -lm["pool"][n])
+    lines = ["## Location mix (share of scenarios; headline budget)", "",
+             "| set | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 1)]
+    sets = [("unlabelled pool", lm["pool"]), ("seed split", lm["seed_split"])]
+    sets += [(STRATEGY_NAMES[s], m) for s, m in lm["selections"].items()]
+    for title, m in sets:
+        lines.append(f"| {title} | " + " | ".join(f"{100 * (m.get(n) or 0):.1f}%" for n in names) + " |")
+    return lines + [""]
+
+
+__all__ = ["differs", "efficiency_lines", "group_lines", "location_mix_lines", "summary_markdown"]
