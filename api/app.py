@@ -114,6 +114,10 @@ def create_app(settings: Settings | None = None, *, workers: int = 1, scheduler:
               curation):
         app.include_router(r.router)
     app.include_router(__import__("api.routers.ui", fromlist=["router"]).router)  # /ui + its /v1 reads
+    from api.routers import curation_views  # issue 20: embeddings, similarity, duplicates, tags, views
+
+    for r in curation_views.ROUTERS:
+        app.include_router(r)
     app.add_middleware(IdempotencyMiddleware)
     # before the idempotency layer buffers a body
     app.add_middleware(BodyLimitMiddleware, max_bytes=s.max_body_bytes)

@@ -168,3 +168,24 @@ HANDLERS: dict[str, Handler] = {
     "importance-sampling": importance_sampling_job,
     "curation-round": curation_round_job,
 }
+
+
+def embedding_job(ctx: JobContext) -> dict:
+    """A 2-D projection of a scoring run's latent vectors, cached beside its score files (issue 20)."""
+    from curator.views.embeddings import compute_embedding
+    from jobs.payloads import EmbeddingPayload
+    from storage.scores import ScoreStore
+
+    p = parse(EmbeddingPayload, ctx.job.payload)
+    ctx.catalogue.get_run(p.run_id)  # NotFoundError when the run is gone
+    sources = {s.id: s.source for s in ctx.catalogue.iter_shards()}
+    with ScoreStore(ctx.scores_root) as store:
+        snap = store.snapshot(p.run_id)
+        ctx.progress(0.05, f"loading the {p.level} vectors of run {p.run_id}")
+        res = compute_embedding(store, snap, ctx.scores_root, p.method, p.level, p.seed, p.max_points,
+                                shard_sources=sources, on_progress=lambda f, m: ctx.progress(f, m))
+    ctx.log(f"embedding of run {p.run_id}: {res['method']} over {res['count']} of {res['total']} {p.level} points")
+    return res
+
+
+HANDLERS["embedding"] = embedding_job

@@ -191,3 +191,24 @@ def check_data_path(raw: str, roots: Iterable[Path | str] | None, field: str = "
     except OSError as e:  # e.g. a name too long for the file system
         raise ValueRangeError(repr(raw), e.strerror or str(e), field) from None
     return real
+
+
+# -- embedding (issue 20: curation views) ----------------------------------------------------------------
+class EmbeddingRequest(Payload):
+    """A 2-D projection of a scoring run's latent vectors (also the body of
+    ``POST /v1/scoring-runs/{id}/embeddings``); result ``{"path", "count", "method", "level", ...}``."""
+
+    method: Literal["pca", "tsne", "umap"] = Field("pca", description="pca always; tsne (openTSNE) and umap "
+                                                                      "(umap-learn) when installed")
+    level: Literal["scenario", "agent"] = Field("scenario", description="scenario: one point per scenario "
+                                                                        "(mean of its scored agents' vectors)")
+    seed: Seed32 = 0
+    max_points: int = Field(50_000, ge=10, le=500_000, description="a seeded sample of this many points "
+                                                                   "when the run has more")
+
+
+class EmbeddingPayload(EmbeddingRequest):
+    run_id: Id
+
+
+PAYLOADS["embedding"] = EmbeddingPayload

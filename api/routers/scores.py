@@ -6,13 +6,17 @@ from pathlib import Path as FsPath
 from typing import Annotated, Literal
 
 import orjson
-from fastapi import APIRouter, Path, Query, Response
+from fastapi import APIRouter, Depends, Path, Query, Response
 from starlette.concurrency import run_in_threadpool
 
+from api import pagination
 from api.deps import AppState, Reader, State
 from api.problems import Problem
 from api.routers.common import problems
+from api.routers.filter_params import filter_params
+from api.routers.views_common import filters_digest, resolve_filters
 from api.schemas import ScenarioScores, ScorePage
+from api.schemas_views import ScenarioScorePage
 from storage.errors import NotFoundError
 from storage.scores import SCORE_FIELDS, ScoreStore
 
@@ -70,37 +74,70 @@ async def _snapshot_async(st: AppState, run: int):
         return None
 
 
-@router.get("/v1/scores", response_model=ScorePage, responses=problems(401, 403, 404, 422),
-            summary="Agent scores of a run, best first (cursor-paginated)")
+@router.get("/v1/scores", response_model=ScorePage | ScenarioScorePage, responses=problems(401, 403, 404, 422),
+            summary="Agent (or per-scenario) scores of a run, best first (cursor-paginated)")
 async def list_scores(
-    st: State, who: Reader, run: RunId,
+    st: State, who: Reader, run: RunId, fp: Annotated[dict, Depends(filter_params)],
     order: Annotated[Literal["desc", "asc"], Query(description="desc: most uncertain first.")] = "desc",
     field: Annotated[Field, Query(description="The score to order by.")] = "u_agent",
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     page_token: Annotated[str | None, Query(max_length=2000)] = None,
-    behaviour: Annotated[list[Annotated[str, Query(max_length=255)]] | None,
-                         Query(description="Only agents with these behaviour labels (repeatable).")] = None,
-    shard: Annotated[list[Annotated[int, Query(ge=0, le=2**63 - 1)]] | None,
-                     Query(description="Only these shard ids (repeatable).")] = None,
+    level: Annotated[Literal["agent", "scenario"], Query(
+        description="agent: one row per agent; scenario: one row per scenario, its agents' field "
+                    "aggregated with agg.")] = "agent",
+    agg: Annotated[Literal["max", "mean", "focal"], Query(
+        description="level=scenario: max or mean over the scenario's agents that pass the filters, or the "
+                    "focal agent's.")] = "max",
 ) -> Response:
-    """Keyset pagination over ``(score, scenario_id, track_id, shard_id)``: rows present when paging
-    starts are visited exactly once, whatever is written meanwhile. The first pages of each query are
-    cached per score-file snapshot (score files are immutable; a new file changes the snapshot): a cache
-    hit runs on the event loop without a database round trip."""
+    """Agent level: keyset pagination over ``(score, scenario_id, track_id, shard_id)``: rows present when
+    paging starts are visited exactly once, whatever is written meanwhile. Scenario level: pages of the
+    per-scenario ranking (score, then scenario_id) of one score-file snapshot. The first pages of each
+    query are cached per snapshot (score files are immutable; a new file changes the snapshot).
+    Filters: see the parameters (``range=u_agent:2:``, ``agent_type``, ``has_map``, ``tag``, ``view``...)."""
     snap = await _snapshot_async(st, run)
     if snap is None:
-        return Response(_json({"run": run, "order": order, "field": field, "items": [], "next_page_token": None}),
-                        media_type="application/json")
-    beh = tuple(sorted(set(behaviour))) if behaviour else None
-    sh = tuple(sorted(set(shard))) if shard else None
-    key = ("scores", snap.digest, run, order, field, limit, page_token, beh, sh)
+        body = {"run": run, "order": order, "field": field, "items": [], "next_page_token": None}
+        if level == "scenario":
+            body.update(level="scenario", agg=agg)
+        return Response(_json(body), media_type="application/json")
+    simple = (not fp["tag"] and fp["view"] is None and set(fp["filters"]) <= {"behaviour", "shard"})
+    if level == "agent" and simple:  # the hot path: no catalogue look-ups
+        f = fp["filters"]
+        beh = tuple(sorted(set(f["behaviour"]))) if f.get("behaviour") else None
+        sh = tuple(sorted(set(f["shard"]))) if f.get("shard") else None
+        key = ("scores", snap.digest, run, order, field, limit, page_token, beh, sh)
+        body = st.cache.get(key)
+        if body is None:
+            res = await run_in_threadpool(st.store.page, run, order=field, limit=limit,
+                                          page_token=page_token or None, behaviour=list(beh) if beh else None,
+                                          shard=list(sh) if sh else None, ascending=order == "asc")
+            body = _json({"run": run, "order": order, "field": field, "items": res["items"],
+                          "next_page_token": res["next_page_token"]})
+            st.cache.put(key, body)
+        return Response(body, media_type="application/json")
+    return await run_in_threadpool(_filtered_scores, st, snap, run, order, field, limit, page_token, level, agg, fp)
+
+
+def _filtered_scores(st: AppState, snap, run: int, order: str, field: str, limit: int, page_token: str | None,
+                     level: str, agg: str, fp: dict) -> Response:
+    sf, meta = resolve_filters(st, fp, snap)
+    key = ("scores-f", snap.digest, run, order, field, limit, page_token, level, agg, filters_digest(sf))
     body = st.cache.get(key)
     if body is None:
-        res = await run_in_threadpool(st.store.page, run, order=field, limit=limit, page_token=page_token or None,
-                                      behaviour=list(beh) if beh else None, shard=list(sh) if sh else None,
-                                      ascending=order == "asc")
-        body = _json({"run": run, "order": order, "field": field, "items": res["items"],
-                      "next_page_token": res["next_page_token"]})
+        if level == "agent":
+            res = st.store.page(run, order=field, limit=limit, page_token=page_token or None, filters=sf, meta=meta,
+                                ascending=order == "asc")
+            out = {"run": run, "order": order, "field": field, "items": res["items"],
+                   "next_page_token": res["next_page_token"]}
+        else:
+            start = pagination.decode("scenario-scores", page_token) or 0
+            t = st.store.scenario_scores(snap, agg=agg, filters=sf, meta=meta, field=field,
+                                         limit=start + limit + 1, ascending=order == "asc")
+            items = t.slice(start, limit).to_pylist()
+            nxt = pagination.encode("scenario-scores", start + limit) if t.num_rows > start + limit else None
+            out = {"run": run, "level": "scenario", "agg": agg, "order": order, "field": field, "items": items,
+                   "next_page_token": nxt}
+        body = _json(out)
         st.cache.put(key, body)
     return Response(body, media_type="application/json")
 

@@ -1,0 +1,5 @@
+"""The curation-view routers (issue 20), registered together by :func:`api.app.create_app`."""
+
+from api.routers import embeddings
+
+ROUTERS = [embeddings.router]

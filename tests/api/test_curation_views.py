@@ -1,0 +1,126 @@
+"""The curation-view resources (issue 20) through a real server: scenario-level scores and filters,
+embeddings (a real job), lasso to tags and selections, similar scenes, near-duplicate groups, tags and
+saved views. Numbers are checked against independent computations on the score files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from tests.api.conftest import Server, client_for, make_keys, wait_job
+from tests.api.views_helpers import seed_run
+
+
+@pytest.fixture(scope="module")
+def views(tmp_path_factory):
+    srv = Server(tmp_path_factory.mktemp("views"), workers=1)
+    srv.keys = make_keys(srv.url_db)
+    srv.info = seed_run(srv.data, srv.url_db, srv.root / "scores")
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def c(views):
+    with client_for(views, "write") as cl:
+        yield cl
+
+
+def agent_rows(views) -> list[dict]:
+    out = []
+    for f in sorted((views.root / "scores" / f"run={views.info['run_id']}").glob("shard=*.parquet")):
+        out += pq.read_table(f).to_pylist()
+    return [r for r in out if r["scored"]]
+
+
+def test_scenario_level_scores_max_and_mean(views, c):
+    run = views.info["run_id"]
+    rows = agent_rows(views)
+    by: dict[str, list[float]] = {}
+    for r in rows:
+        by.setdefault(r["scenario_id"], []).append(r["u_agent"])
+    for agg, fn in (("max", max), ("mean", lambda v: sum(v) / len(v))):
+        got, token = [], None
+        while True:
+            params = {"run": run, "level": "scenario", "agg": agg, "limit": 17}
+            if token:
+                params["page_token"] = token
+            r = c.get("/v1/scores", params=params)
+            assert r.status_code == 200, r.text
+            body = r.json()
+            assert body["level"] == "scenario" and body["agg"] == agg
+            got += body["items"]
+            token = body["next_page_token"]
+            if not token:
+                break
+        assert [g["scenario_id"] for g in got] == sorted(by, key=lambda s: (-fn(by[s]), s))
+        assert {g["scenario_id"]: g["score"] for g in got} == pytest.approx({s: fn(v) for s, v in by.items()})
+        assert all(g["agents"] == len(by[g["scenario_id"]]) for g in got)
+
+
+def test_score_filters_in_the_query(views, c):
+    run = views.info["run_id"]
+    rows = agent_rows(views)
+    want = {(r["scenario_id"], r["track_id"]) for r in rows if 0.5 <= r["u_agent"] and r["agent_type"] == 1
+            and r["source"] == "src0"}
+    r = c.get("/v1/scores", params={"run": run, "range": "u_agent:0.5:", "agent_type": "pedestrian",
+                                    "source": "src0", "limit": 1000})
+    assert r.status_code == 200, r.text
+    assert {(x["scenario_id"], x["track_id"]) for x in r.json()["items"]} == want
+    # map presence comes from the shards: even scenarios were written with a map
+    r = c.get("/v1/scores", params={"run": run, "has_map": "false", "level": "scenario", "limit": 1000})
+    assert r.status_code == 200, r.text
+    assert r.json()["items"] and all(int(x["scenario_id"][-2:]) % 2 == 1 for x in r.json()["items"])
+    for bad in ({"range": "nope:1:2"}, {"range": "u_agent:3:1"}, {"agent_type": "tank"}, {"range": "u_agent:x:"}):
+        r = c.get("/v1/scores", params={"run": run, **bad})
+        assert r.status_code == 422, (bad, r.text)
+        assert r.headers["content-type"].startswith("application/problem+json")
+
+
+def test_embedding_job_points_and_lasso(views, c):
+    run = views.info["run_id"]
+    r = c.get(f"/v1/scoring-runs/{run}/embeddings", params={"method": "pca"})
+    assert r.status_code == 404 and r.json()["field"] == "method"
+    r = c.post(f"/v1/scoring-runs/{run}/embeddings", json={"method": "pca", "level": "scenario"})
+    assert r.status_code == 202, r.text
+    job = wait_job(c, r.json()["job"]["id"])
+    assert job["status"] == "succeeded", job
+    r = c.get(f"/v1/scoring-runs/{run}/embeddings", params={"method": "pca"})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    rows = agent_rows(views)
+    sids = sorted({x["scenario_id"] for x in rows})
+    assert body["count"] == body["total"] == len(sids) and [p["scenario_id"] for p in body["points"]] == sids
+    # PCA coordinates: the scenario means projected on their top-2 principal axes (up to sign)
+    lat = {}
+    for x in rows:
+        lat.setdefault(x["scenario_id"], []).append(x["latent"])
+    means = np.array([np.mean(lat[s], axis=0) for s in sids])
+    centred = means - means.mean(0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    ref = centred @ vt[:2].T
+    xy = np.array([[p["x"], p["y"]] for p in body["points"]])
+    for k in range(2):
+        assert np.allclose(np.abs(xy[:, k]), np.abs(ref[:, k]), atol=1e-3)
+    p0 = body["points"][0]
+    assert p0["u"] == pytest.approx(max(x["u_agent"] for x in rows if x["scenario_id"] == p0["scenario_id"]))
+    assert p0["source"] in ("src0", "src1") and "novelty" in p0 and "error" in p0
+    # filtered points: only scenarios with a map
+    r = c.get(f"/v1/scoring-runs/{run}/embeddings", params={"method": "pca", "has_map": "true"})
+    assert r.status_code == 200 and {int(p["scenario_id"][-2:]) % 2 for p in r.json()["points"]} == {0}
+    # lasso: to a new tag and a manual selection
+    picked = [p["scenario_id"] for p in body["points"][:5]] + ["not-a-scenario"]
+    r = c.post(f"/v1/scoring-runs/{run}/embeddings/lasso", json={"scenario_ids": picked, "tag": "lasso-a",
+                                                                  "selection": True})
+    assert r.status_code == 200, r.text
+    res = r.json()
+    assert res["count"] == 5 and res["unknown"] == ["not-a-scenario"] and res["tag"]["count"] == 5
+    sel = c.get(f"/v1/selections/{res['selection_id']}/ids").json()
+    assert sel["items"] == picked[:5]
+    r = c.get("/v1/scores", params={"run": run, "tag": "lasso-a", "level": "scenario"})
+    assert sorted(x["scenario_id"] for x in r.json()["items"]) == sorted(picked[:5])
+    assert c.post(f"/v1/scoring-runs/{run}/embeddings/lasso", json={"scenario_ids": ["x"]}).status_code == 422
+    r = c.post(f"/v1/scoring-runs/{run}/embeddings", json={"method": "nope"})
+    assert r.status_code == 422
