@@ -1,7 +1,8 @@
 """Selection budgets and manifests (split out of :mod:`curator.select`, which re-exports every name).
 
-:func:`parse_budget` reads a count (``"500"``), a fraction of the pool (``"0.25"`` or ``"25%"``,
-rounded half up) or bytes (``"200MB"``, ``"1.5GiB"``); :class:`Manifest` is a selection's request,
+:func:`parse_budget` reads a count (``500``, ``"500"``), a fraction of the pool (``0.25``, ``"0.25"`` or
+``"25%"``, rounded half up; a decimal of 1 or more is refused as ambiguous) or bytes (``"200MB"``,
+``"1.5GiB"``), or an explicit ``{"kind", "value"}``: the same rule for API JSON and CLI text; :class:`Manifest` is a selection's request,
 ordered ids, counts, bytes and content hash; :func:`read_subset_ids` reads the ids ``train --subset``
 takes.
 """
@@ -17,10 +18,12 @@ import tempfile
 from dataclasses import dataclass, field
 from decimal import ROUND_HALF_UP, Decimal, InvalidOperation
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Annotated, Any, Literal, Mapping, Sequence
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+from pydantic import ConfigDict, Field, StrictFloat, StrictInt
+from typing_extensions import TypedDict
 
 from storage.errors import CorruptFileError, DataError, NotFoundError, SchemaError, ValueRangeError
 from storage.shards import atomic_write_bytes
@@ -64,11 +67,43 @@ def _budget_error(text: str, problem: str) -> ValueRangeError:
     return ValueRangeError("budget", f"{text!r}: {problem}", "budget")
 
 
-def parse_budget(text: str | int | float | Budget) -> Budget:
-    """``"500"`` -> 500 scenarios; ``"0.25"`` / ``"25%"`` -> a quarter of the pool; ``"200MB"``,
-    ``"1.5GiB"`` -> bytes (KB/MB/GB/TB are powers of 1000, KiB/MiB/GiB/TiB powers of 1024)."""
+BUDGET_RULE = ("a whole number (500) is a count of scenarios; a decimal below 1 (0.25) or a percentage "
+               "(25%) is a fraction of the pool; a size (200MB, 1.5GiB) is bytes; or {\"kind\": "
+               "\"count\"|\"fraction\"|\"bytes\", \"value\": ...}")
+_WHOLE_POOL_HINT = "write 1 for one scenario, 100% for the whole pool"
+
+
+class ExplicitBudget(TypedDict):
+    """``{"kind": "count"|"fraction"|"bytes", "value": ...}``: the value read as that kind only."""
+
+    __pydantic_config__ = ConfigDict(extra="forbid")  # type: ignore[misc]
+    kind: Literal["count", "fraction", "bytes"]
+    value: StrictInt | StrictFloat | Annotated[str, Field(min_length=1, max_length=64)]
+
+
+# the request field of every budget (API bodies, policy specs): JSON numbers, strings and the explicit
+# object all reach parse_budget as given (strict: 1.0 stays a decimal, "7" stays a string)
+BudgetValue = Annotated[
+    Annotated[StrictInt, Field(ge=1, le=2**63 - 1)] | Annotated[StrictFloat, Field(gt=0, allow_inf_nan=False)]
+    | Annotated[str, Field(min_length=1, max_length=64)] | ExplicitBudget,
+    Field(description=f"A budget: {BUDGET_RULE}.", examples=[500, 0.25, "25%", "200MB",
+                                                             {"kind": "fraction", "value": 1}])]
+
+
+def parse_budget(text: str | int | float | Mapping | Budget) -> Budget:
+    """A selection budget, with one meaning whatever its type (API JSON numbers and strings, CLI text):
+
+    * a whole number, ``500`` or ``"500"``: that many scenarios;
+    * a decimal below 1, ``0.25`` or ``"0.25"``, or a percentage, ``"25%"``: that fraction of the pool
+      (rounded half up). A decimal of 1 or more (``"1.0"``, ``2.5``) is refused as ambiguous;
+      the whole pool is ``"100%"``;
+    * a size, ``"200MB"``, ``"1.5GiB"``: bytes (KB/MB/GB/TB are powers of 1000, KiB/MiB/GiB/TiB of 1024);
+    * explicitly, ``{"kind": "count"|"fraction"|"bytes", "value": ...}`` (a fraction value in (0, 1]).
+    """
     if isinstance(text, Budget):
         return text
+    if isinstance(text, Mapping):
+        return _parse_explicit(text)
     if isinstance(text, bool):
         raise _budget_error(str(text), "not a budget")
     if isinstance(text, int):
@@ -76,39 +111,85 @@ def parse_budget(text: str | int | float | Budget) -> Budget:
     elif isinstance(text, float):
         if not math.isfinite(text):
             raise _budget_error(str(text), "must be finite")
-        text = repr(text)
+        text = format(Decimal(repr(text)), "f")  # 1e-05 -> "0.00001"; 1.0 stays a decimal
     if not isinstance(text, str):
         raise _budget_error(repr(text), "not a budget")
     s = text.strip()
     if s.startswith("-"):
         raise _budget_error(text, "budget must be > 0")
     if _COUNT_RE.match(s):
-        n = int(s)
-        if n <= 0:
-            raise _budget_error(text, "budget must be > 0")
-        return Budget("count", n, s)
+        return _count(text, int(s))
     m = _PCT_RE.match(s)
-    if m or _FRACTION_RE.match(s):
-        try:
-            f = Decimal(m.group(1)) / 100 if m else Decimal(s)
-        except InvalidOperation:
-            raise _budget_error(text, "not a number") from None
-        if f <= 0:
-            raise _budget_error(text, "budget must be > 0")
-        if f > 1:
-            raise _budget_error(text, "a fraction budget must be at most 1 (the whole pool)")
-        return Budget("fraction", f, s)
+    if m:
+        return _fraction(text, Decimal(m.group(1)) / 100, s)
+    if _FRACTION_RE.match(s):
+        f = Decimal(s)
+        if f >= 1:
+            raise _budget_error(text, f"a decimal budget is a fraction of the pool and must be below 1 "
+                                      f"({_WHOLE_POOL_HINT})")
+        return _fraction(text, f, s)
     m = _BYTES_RE.match(s)
     if m:
         unit = m.group(2).lower()
         if unit not in _UNITS:
             raise _budget_error(text, f"unknown size unit {m.group(2)!r}")
-        b = int(Decimal(m.group(1)) * _UNITS[unit])
-        if b <= 0:
-            raise _budget_error(text, "budget must be > 0")
-        return Budget("bytes", b, s)
-    raise _budget_error(text, "not a budget: expected a count (500), a fraction (0.25 or 25%) or a size "
-                              "(200MB, 1.5GiB)")
+        return _bytes(text, int(Decimal(m.group(1)) * _UNITS[unit]), s)
+    raise _budget_error(text, f"not a budget: {BUDGET_RULE}")
+
+
+def _count(text: str, n: int) -> Budget:
+    if n <= 0:
+        raise _budget_error(text, "budget must be > 0")
+    return Budget("count", n, str(n))
+
+
+def _fraction(text: str, f: Decimal, shown: str) -> Budget:
+    if f <= 0:
+        raise _budget_error(text, "budget must be > 0")
+    if f > 1:
+        raise _budget_error(text, "a fraction budget must be at most 1 (the whole pool)")
+    return Budget("fraction", f, shown)
+
+
+def _bytes(text: str, b: int, shown: str) -> Budget:
+    if b <= 0:
+        raise _budget_error(text, "budget must be > 0")
+    return Budget("bytes", b, shown)
+
+
+def _parse_explicit(spec: Mapping) -> Budget:
+    """``{"kind", "value"}``: the value read as that kind only."""
+    shown = json.dumps(dict(spec), sort_keys=True, default=str)
+    if set(spec) != {"kind", "value"}:
+        raise _budget_error(shown, "an explicit budget has exactly the keys kind and value")
+    kind, value = spec["kind"], spec["value"]
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise _budget_error(shown, "value must be a number or a string")
+    text = value.strip() if isinstance(value, str) else value
+    if kind == "count":
+        if isinstance(text, float) and text.is_integer():
+            text = int(text)
+        if not (isinstance(text, int) or (isinstance(text, str) and _COUNT_RE.match(text))):
+            raise _budget_error(shown, "a count is a whole number of scenarios")
+        return _count(shown, int(text))
+    if kind == "fraction":
+        if isinstance(text, float) and not math.isfinite(text):
+            raise _budget_error(shown, "must be finite")
+        try:
+            f = Decimal(repr(text) if isinstance(text, float) else str(text))
+        except InvalidOperation:
+            raise _budget_error(shown, "a fraction is a number in (0, 1]") from None
+        if not f.is_finite():
+            raise _budget_error(shown, "must be finite")
+        return _fraction(shown, f, shown)
+    if kind == "bytes":
+        if isinstance(text, int):
+            return _bytes(shown, text, shown)
+        b = parse_budget(text) if isinstance(text, str) and _BYTES_RE.match(text) else None
+        if b is None:
+            raise _budget_error(shown, "bytes are a whole number or a size such as 200MB")
+        return b
+    raise _budget_error(shown, "kind must be count, fraction or bytes")
 
 
 # --------------------------------------------------------------------------------------------
@@ -169,6 +250,19 @@ class Manifest:
             raise
         return path
 
+    def write_ids(self, path: str | Path) -> Path:
+        """The ordered ids in the format of ``path``'s extension: ``.parquet`` (one ``scenario_id``
+        column, :meth:`write_parquet_ids`), ``.txt`` (one id a line) or ``.json`` (a list); every one
+        is what ``train --subset`` reads. (A full training manifest: :mod:`curator.selection_export`.)"""
+        path = check_ids_path(path)
+        suffix = path.suffix.lower()
+        if suffix == ".parquet":
+            return self.write_parquet_ids(path)
+        text = ("".join(f"{i}\n" for i in self.scenario_ids) if suffix == ".txt"
+                else json.dumps(self.scenario_ids) + "\n")
+        atomic_write_bytes(path, text.encode())
+        return path
+
     @staticmethod
     def from_dict(d: Mapping[str, Any], where: str | Path | None = None) -> "Manifest":
         try:
@@ -195,13 +289,51 @@ class Manifest:
         return Manifest.from_dict(d, path)
 
 
+IDS_SUFFIXES = (".parquet", ".txt", ".json")
+
+
+def check_ids_path(path: str | Path) -> Path:
+    """``path`` when its extension is one :meth:`Manifest.write_ids` writes, else a ValueRangeError."""
+    path = Path(path)
+    if path.suffix.lower() not in IDS_SUFFIXES:
+        raise ValueRangeError(path, f"--ids-out needs a .parquet, .txt or .json file, not "
+                                    f"{path.suffix or '(no extension)'!r} (for a CSV/JSONL training manifest use "
+                                    f"--export)", "ids_out")
+    return path
+
+
+def _manifest_ids(path: Path) -> list[str]:
+    """The ``scenario_id`` column of an exported training manifest (CSV with a header, or JSONL)."""
+    if path.suffix.lower() == ".csv":
+        import pyarrow.csv as pacsv
+
+        try:
+            t = pacsv.read_csv(path, convert_options=pacsv.ConvertOptions(column_types={"scenario_id": pa.string()}))
+        except (pa.ArrowException, OSError) as e:
+            raise CorruptFileError(path, f"not a CSV manifest ({e})") from None
+        if "scenario_id" not in t.column_names:
+            raise SchemaError(path, "CSV manifest has no scenario_id column", "scenario_id")
+        return [str(x) for x in t.column("scenario_id").to_pylist()]
+    ids = []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                ids.append(str(json.loads(line)["scenario_id"]))
+            except (ValueError, KeyError, TypeError) as e:
+                raise SchemaError(path, f"line {i}: not a manifest row with a scenario_id ({e})", "scenario_id") from None
+    return ids
+
+
 def read_subset_ids(path: str | Path) -> list[str]:
-    """Scenario ids for ``train --subset``: a ``write_parquet_ids`` file, a manifest JSON (hash
-    checked), a JSON list (or an object with ``selected_ids`` / ``ids`` / ``scenario_ids``), or text
-    with one id per line."""
+    """Scenario ids for ``train --subset``: a ``write_parquet_ids`` file or an exported training
+    manifest (Parquet, CSV or JSONL: its ``scenario_id`` column), a manifest JSON (hash checked), a
+    JSON list (or an object with ``selected_ids`` / ``ids`` / ``scenario_ids``), or text with one id
+    per line."""
     path = Path(path)
     if not path.exists():
         raise DataError(path, "subset file does not exist")
+    if path.suffix.lower() in (".csv", ".jsonl", ".ndjson"):
+        return _manifest_ids(path)
     if path.suffix == ".parquet":
         try:
             t = pq.read_table(path, columns=["scenario_id"])

@@ -93,3 +93,23 @@ def selection_ids(selection_id: PathId, st: State, who: Reader, request: Request
     nxt = pagination.encode("selection-ids", start + limit) if start + limit < len(id_list) else None
     return Response(SelectionIds(selection_id=selection_id, count=len(id_list), items=items,
                                  next_page_token=nxt).model_dump_json(), media_type="application/json")
+
+
+@router.get("/{selection_id}/export",
+            responses={**problems(401, 403, 404, 422),
+                       200: {"content": {"text/csv": {}, "application/x-ndjson": {}, PARQUET: {}},
+                             "description": "The training manifest as a file download."}},
+            summary="The selection as a training manifest (shard URI, scenario id, scores, behaviour): "
+                    "CSV, JSON Lines or Parquet")
+def export_selection(selection_id: PathId, st: State, who: Reader,
+                     format: Annotated[Literal["csv", "jsonl", "parquet"], Query(
+                         description="csv (with a header), jsonl (one JSON object a line) or parquet")] = "csv",
+                     ) -> Response:
+    """One row per selected scenario in selection order: ``rank, scenario_id, shard_id, shard_uri, score,
+    score_field, u_agent_max, u_agent_mean, agents, behaviour, behaviours, source, size_bytes,
+    minADE_mean`` (``curator selections export`` writes the same file)."""
+    from curator.selection_export import MEDIA_TYPES, encode_table, selection_table
+
+    table = selection_table(st.store, st.catalogue, selection_id)
+    return Response(encode_table(table, format), media_type=MEDIA_TYPES[format], headers={
+        "Content-Disposition": f'attachment; filename="selection-{selection_id}.{format}"'})

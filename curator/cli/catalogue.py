@@ -15,6 +15,7 @@ from curator.cli.output import print_json
 from curator.cli.remote import api_call, remote
 
 shards_app = command_group("shards", "Register and list shards in the catalogue.")
+selections_app = command_group("selections", "Selections: export one as a training manifest.")
 
 RUN_KEYS = ("id", "model_id", "status", "shard_count", "shards_done", "shards_failed", "rows", "error")
 
@@ -101,16 +102,31 @@ def select(
     shard: Optional[list[int]] = typer.Option(None, "--shard", help="Only these shard ids."),
     behaviour: Optional[str] = typer.Option(None, "--behaviour", help="Only agents with this behaviour label."),
     out: Optional[Path] = typer.Option(None, "--out", help="Write the manifest JSON here."),
-    ids_out: Optional[Path] = typer.Option(None, "--ids-out", help="Write the Parquet id list (for train --subset)."),
+    ids_out: Optional[Path] = typer.Option(None, "--ids-out", help="Write the id list for train --subset: "
+                                                                   ".parquet, .txt (one a line) or .json."),
+    export: Optional[Path] = typer.Option(None, "--export", help="Write the training manifest (shard URI, "
+                                                                 "scenario id, scores, behaviour) here."),
+    fmt: Optional[str] = typer.Option(None, "--format", help="--export format: parquet, jsonl or csv "
+                                                             "(default: by the file's extension)."),
 ) -> None:
     """Select scenarios under a budget; prints the manifest JSON including its SHA-256."""
+    from curator.select import Manifest
+    from curator.selection_export import export_format
+    from curator.selection_manifest import check_ids_path
+
+    export_fmt = export_format(export, fmt) if export is not None else None  # refused before selecting
+    if ids_out is not None:
+        check_ids_path(ids_out)
     if (c := remote(ctx)) is not None:
         filt = {k: v for k, v in (("source", [source] if source else None), ("shard", shard),
                                   ("behaviour", [behaviour] if behaviour else None)) if v}
         with c:
             man = api_call(c.create_selection, run, strategy, budget, seed, filt or None, agg, include_ids=True)
             if ids_out is not None:
-                Path(ids_out).write_bytes(api_call(c.selection_parquet, man["id"]))
+                Manifest(man["inputs"], man["scenario_ids"], {}, {}, man["content_sha256"]).write_ids(ids_out)
+            if export is not None:
+                _write_bytes(export, api_call(c._get, f"/v1/selections/{int(man['id'])}/export",
+                                              {"format": export_fmt}, raw=True))
         if out is not None:
             Path(out).write_text(json.dumps(man, indent=2, sort_keys=True) + "\n")
         typer.echo(f"selection {man['id']}: {man['count']} scenarios, sha256 {man['content_sha256']}", err=True)
@@ -121,10 +137,47 @@ def select(
     s = settings_of(ctx)
     filters = {k: v for k, v in (("source", source), ("shard", shard), ("behaviour", behaviour)) if v}
     res, man = run_select(s.scores_root, run, strategy, budget, seed, filters or None, agg, s.catalogue_url,
-                          out=out, ids_out=ids_out, return_manifest=True)
+                          out=out, return_manifest=True)
+    if ids_out is not None:
+        man.write_ids(ids_out)
+    if export is not None:
+        _export_local(s, man.selection_id, export, export_fmt)
     typer.echo(f"selection {res['selection_id']}: {len(man.scenario_ids)} scenarios, sha256 {man.content_sha256}",
                err=True)
     typer.echo(man.to_json(), nl=False)
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    from storage.uri import atomic_write_bytes
+
+    atomic_write_bytes(path, data)
+
+
+def _export_local(s, selection_id: int, path: Path, fmt: str | None) -> dict:
+    from curator.selection_export import selection_table, write_export
+
+    with wiring.score_store(s) as store, wiring.catalogue(s) as cat:
+        table = selection_table(store, cat, selection_id)
+    return write_export(table, path, fmt)
+
+
+@selections_app.command("export")
+def selections_export(
+    ctx: typer.Context,
+    selection_id: int = typer.Argument(..., help="Selection id (curator select prints it)."),
+    out: Path = typer.Option(..., "--out", help="File to write: .parquet, .jsonl or .csv."),
+    fmt: Optional[str] = typer.Option(None, "--format", help="parquet, jsonl or csv (default: by extension)."),
+) -> None:
+    """Export a selection as a training manifest: rank, shard URI, scenario id, scores, behaviour."""
+    from curator.selection_export import export_format
+
+    fmt = export_format(out, fmt)
+    if (c := remote(ctx)) is not None:
+        with c:
+            _write_bytes(out, api_call(c._get, f"/v1/selections/{selection_id}/export", {"format": fmt}, raw=True))
+        print_json({"path": str(out), "format": fmt, "selection_id": selection_id})
+        return
+    print_json(_export_local(settings_of(ctx), selection_id, out, fmt) | {"selection_id": selection_id})
 
 
 @app.command()
