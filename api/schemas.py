@@ -14,6 +14,7 @@ from typing import Annotated, Any, Literal, get_type_hints
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from jobs.payloads import BatchSize, Epochs, EvaluatePayload, Id, LearningRate, ScoreRequest, Seed32, TrainOptions
+from curator.selection_manifest import BudgetValue
 from jobs.queue import JobRecord
 from storage.catalogue import ModelRecord, RunRecord, RunShardRecord, SelectionRecord, ShardRecord
 from storage.keys import ApiKeyRecord
@@ -213,11 +214,12 @@ class SelectionCreate(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [
         {"run_id": 3, "strategy": "uncertainty", "budget": "25%", "seed": 0},
         {"run_id": 3, "strategy": "uncertainty-diverse", "budget": 500, "filters": {"behaviour": ["u_turn"]}},
-        {"run_id": 3, "strategy": "random", "budget": "200MB", "seed": 7}]})
+        {"run_id": 3, "strategy": "random", "budget": "200MB", "seed": 7},
+        {"run_id": 3, "strategy": "uncertainty", "budget": 0.1},
+        {"run_id": 3, "strategy": "uncertainty", "budget": {"kind": "fraction", "value": 1}}]})
     run_id: Id = Field(description="Scoring run to select from.")
     strategy: Literal["uncertainty", "random", "error", "uncertainty-diverse", "novelty", "uncertainty-novelty"]
-    budget: Annotated[str, Field(min_length=1, max_length=64)] | Annotated[int, Field(ge=1, le=2**63 - 1)] = Field(
-        description="A count (500), a fraction of the pool (\"0.25\" or \"25%\") or bytes (\"200MB\").")
+    budget: BudgetValue
     seed: int = Field(0, ge=0, le=2**63 - 1)
     agg: Literal["max", "mean", "focal"] = "max"
     filters: SelectionFilters | None = None

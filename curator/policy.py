@@ -35,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from curator.evaluate import evaluate
 from curator.score import Cancelled, register_model, score
 from curator.select import select
+from curator.selection_manifest import BudgetValue
 from curator.steps import StepLog
 from curator.train import TrainConfig, train
 from storage.catalogue import Catalogue, ModelRecord
@@ -91,7 +92,7 @@ class PolicySpec(BaseModel):
         "schedule": {"cron": "0 2 * * *"}}]})
     source: str = Field(..., description="directory where new shard files appear")
     strategy: str = "uncertainty"
-    budget: str = Field("0.25", description="count, fraction of the arrivals, or bytes (see selection)")
+    budget: BudgetValue = "0.25"  # of the arrivals; the same rule as a selection's budget
     seed: int = Field(0, ge=0)
     agg: Literal["max", "mean", "focal"] = "max"
     base_data: str | None = Field(None, description="corpus the first production model was trained on")

@@ -36,8 +36,8 @@ Strategies
         Deterministic: distances are computed elementwise (no BLAS reductions) and ties go to the
         lower candidate index (= higher U, then lower id).
 
-Budgets (:func:`parse_budget`): a count (``"500"``), a fraction of the pool (``"0.25"`` or ``"25%"``,
-rounded half up), or bytes (``"200MB"``, ``"1.5GiB"``: scenarios are taken in strategy order while
+Budgets (:func:`parse_budget`): a count (``500``), a fraction of the pool (``0.25`` or ``"25%"``,
+rounded half up; a decimal of 1 or more is refused as ambiguous), or bytes (``"200MB"``, ``"1.5GiB"``: scenarios are taken in strategy order while
 their ``size_bytes`` add up to at most the budget; the prefix stops at the first that does not fit).
 """
 

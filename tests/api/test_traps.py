@@ -69,3 +69,48 @@ def test_docs_work_offline(server):
     assert "/openapi.json" in page.text and httpx.get(server.base + "/openapi.json").status_code == 200
     redoc = httpx.get(server.base + "/redoc")
     assert redoc.status_code == 200 and all(a.startswith("/") for a in re.findall(r'src="([^"]+)"', redoc.text))
+
+
+# curl -H "$H" -H 'content-type: application/json' -X POST localhost:8000/v1/selections \
+#      -d '{"run_id": 1, "strategy": "uncertainty", "budget": 0.25}'
+def test_budget_has_one_meaning_for_numbers_strings_and_objects(http, scored):
+    def pick(budget):
+        r = http.post("/v1/selections", json={"run_id": scored["run_id"], "strategy": "uncertainty", "seed": 3,
+                                              "budget": budget, "include_ids": True})
+        assert r.status_code in (200, 201), (budget, r.text)
+        return r.json()["count"], r.json()["scenario_ids"], r.json()["budget"]
+
+    quarter = pick(0.25)
+    assert quarter[2] == {"kind": "fraction", "value": "0.25"} and quarter[0] > 1
+    for same in ("0.25", "25%", {"kind": "fraction", "value": 0.25}, {"kind": "fraction", "value": "0.25"}):
+        assert pick(same) == quarter, same
+    one = pick(1)
+    assert one[0] == 1 and pick("1") == one and pick({"kind": "count", "value": 1}) == one
+    whole = pick("100%")
+    assert whole[0] > quarter[0] and pick({"kind": "fraction", "value": 1})[:2] == whole[:2]
+    # a decimal of 1 or more could mean one scenario or the whole pool: refused, never guessed
+    for ambiguous in (1.0, "1.0", 2.5, "2.5"):
+        body = is_problem(http.post("/v1/selections", json={"run_id": scored["run_id"], "strategy": "uncertainty",
+                                                            "budget": ambiguous}), 422)
+        assert body["field"] == "budget" and "100% for the whole pool" in body["detail"], body
+    for bad in (0, -1, 0.0, True, [1], {"kind": "count"}, {"kind": "count", "value": 1, "x": 2}):
+        is_problem(http.post("/v1/selections", json={"run_id": scored["run_id"], "strategy": "uncertainty",
+                                                     "budget": bad}), 422)
+
+
+def test_cli_parses_budgets_like_the_api(server, scored, tmp_path):
+    """`curator select --budget` (local, on the server's catalogue) picks what the API picks for the same text."""
+    import json
+    import subprocess
+    import sys
+
+    from tests.api.conftest import REPO
+
+    env = {**server.env}
+    args = [sys.executable, "-m", "curator.cli", "select", "--run", str(scored["run_id"]), "--strategy",
+            "uncertainty", "--seed", "3"]
+    out = subprocess.run(args + ["--budget", "0.25"], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout[out.stdout.index("{"):])["inputs"]["budget"] == {"kind": "fraction", "value": "0.25"}
+    bad = subprocess.run(args + ["--budget", "1.0"], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "100% for the whole pool" in bad.stderr + bad.stdout

@@ -57,7 +57,11 @@ def scenario_table(st: ScoreStore, run: int = RUN, field: str = "u_agent") -> di
 @pytest.mark.parametrize("text,kind,value", [
     ("500", "count", 500), (" 7 ", "count", 7), (12, "count", 12),
     ("0.25", "fraction", Decimal("0.25")), ("25%", "fraction", Decimal("0.25")), (".5", "fraction", Decimal("0.5")),
-    ("1.0", "fraction", Decimal("1")), (0.1, "fraction", Decimal("0.1")),
+    ("100%", "fraction", Decimal("1")), (0.1, "fraction", Decimal("0.1")), (0.25, "fraction", Decimal("0.25")),
+    (1e-05, "fraction", Decimal("0.00001")), ({"kind": "count", "value": 3}, "count", 3),
+    ({"kind": "fraction", "value": 1}, "fraction", Decimal("1")), ({"kind": "fraction", "value": "0.5"}, "fraction",
+                                                                   Decimal("0.5")),
+    ({"kind": "bytes", "value": "2MB"}, "bytes", 2_000_000), ({"kind": "bytes", "value": 64}, "bytes", 64),
     ("200MB", "bytes", 200_000_000), ("1.5GiB", "bytes", 1_610_612_736), ("64kib", "bytes", 65_536),
     ("10 B", "bytes", 10), ("2tb", "bytes", 2 * 10**12),
 ])
@@ -68,7 +72,10 @@ def test_parse_budget(text, kind, value):
 
 
 @pytest.mark.parametrize("text,match", [
-    ("0", "> 0"), ("-5", "> 0"), ("0.0", "> 0"), ("0%", "> 0"), ("0MB", "> 0"), ("1.5", "at most 1"),
+    ("0", "> 0"), ("-5", "> 0"), ("0.0", "> 0"), ("0%", "> 0"), ("0MB", "> 0"), ("1.5", "below 1"),
+    ("1.0", "100% for the whole pool"), (1.0, "100% for the whole pool"), (2.5, "below 1"),
+    ({"kind": "fraction", "value": 2}, "at most 1"), ({"kind": "count", "value": 0.5}, "whole number"),
+    ({"kind": "count"}, "kind and value"), ({"kind": "items", "value": 1}, "kind must be"),
     ("150%", "at most 1"), ("abc", "not a budget"), ("10XB", "not a budget"), ("", "not a budget"),
     ("nan", "not a budget"), (float("inf"), "finite"), (True, "not a budget"), ("5 scenarios", "not a budget"),
 ])
@@ -223,10 +230,10 @@ def test_selection_refuses_bad_requests(store):
 
 
 def test_filters_restrict_the_pool(store):
-    m = select(store, None, RUN, "uncertainty", "1.0", filters={"shard": [1], "behaviour": "u_turn"})
+    m = select(store, None, RUN, "uncertainty", "100%", filters={"shard": [1], "behaviour": "u_turn"})
     assert all(s.startswith("s00001-") for s in m.scenario_ids)
     assert m.counts["pool"] == m.counts["selected"] < 50
-    focal = select(store, None, RUN, "uncertainty", "1.0", agg="focal")
+    focal = select(store, None, RUN, "uncertainty", "100%", agg="focal")
     assert focal.counts["pool"] == 200
 
 
@@ -323,7 +330,7 @@ def test_selection_is_recorded_in_the_catalogue(catalogue, tmp_path):
     assert again.selection_id == m.selection_id and again.to_json() == m.to_json()
     assert catalogue.counts()["selections"] == 1
     # metadata filters use the catalogue's shard metadata
-    only = select(st, catalogue, run_id, "uncertainty", "1.0", filters={"metadata": {"shard_name": "shard-1"}})
+    only = select(st, catalogue, run_id, "uncertainty", "100%", filters={"metadata": {"shard_name": "shard-1"}})
     assert only.counts["pool"] == 30 and all(s.startswith(f"s{shard_ids[1]:05d}-") for s in only.scenario_ids)
     st.write(999, 1, synthetic_score_table(1, 3))  # score files for a run the catalogue does not know
     with pytest.raises(NotFoundError, match="scoring run 999"):
