@@ -124,3 +124,33 @@ def test_embedding_job_points_and_lasso(views, c):
     assert c.post(f"/v1/scoring-runs/{run}/embeddings/lasso", json={"scenario_ids": ["x"]}).status_code == 422
     r = c.post(f"/v1/scoring-runs/{run}/embeddings", json={"method": "nope"})
     assert r.status_code == 422
+
+
+def scenario_means(views) -> tuple[list[str], np.ndarray]:
+    lat: dict[str, list] = {}
+    for x in agent_rows(views):
+        lat.setdefault(x["scenario_id"], []).append(x["latent"])
+    sids = sorted(lat)
+    return sids, np.array([np.mean(lat[s], axis=0) for s in sids])
+
+
+def test_similar_matches_brute_force_neighbours(views, c):
+    run = views.info["run_id"]
+    sids, means = scenario_means(views)
+    for q in (sids[0], sids[7], sids[-1]):
+        r = c.get(f"/v1/scoring-runs/{run}/similar", params={"scenario_id": q, "k": 6})
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert body["index"] == "usearch" and len(body["neighbours"]) == 6
+        i = sids.index(q)
+        d = np.sqrt(((means - means[i]) ** 2).sum(1))
+        order = [j for j in np.lexsort((np.array(sids, dtype=object), d)) if j != i][:6]
+        assert [n["scenario_id"] for n in body["neighbours"]] == [sids[j] for j in order]
+        assert [n["distance"] for n in body["neighbours"]] == pytest.approx([d[j] for j in order], rel=1e-5)
+    # a duplicate pair (scenarios 0 and 1 of a shard share their latent base) are each other's nearest
+    r = c.get(f"/v1/scoring-runs/{run}/similar", params={"scenario_id": "test-00000", "k": 1}).json()
+    assert r["neighbours"][0]["scenario_id"] == "test-00001"
+    r = c.get(f"/v1/scoring-runs/{run}/similar", params={"scenario_id": "nope"})
+    assert r.status_code == 404 and r.json()["field"] == "scenario_id"
+    assert c.get(f"/v1/scoring-runs/{run}/similar", params={"scenario_id": "x", "k": 0}).status_code == 422
+    assert c.get("/v1/scoring-runs/999/similar", params={"scenario_id": "x"}).status_code == 404
