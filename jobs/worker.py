@@ -16,11 +16,10 @@ import logging
 import os
 import socket
 import threading
-import traceback
 import uuid
 from pathlib import Path
 
-from jobs.context import Handler, JobContext
+from jobs.context import Handler, JobContext, redact, server_locations
 from jobs.handlers import HANDLERS
 from jobs.queue import DEFAULT_LEASE_S, JobQueue, JobRecord
 from storage.catalogue import Catalogue
@@ -47,6 +46,7 @@ class Worker:
         self._threads: list[threading.Thread] = []
         self._running: dict[int, JobContext] = {}
         self._lock = threading.Lock()
+        self._hidden = server_locations(catalogue.url, scores=self.scores_root, runs=self.runs_root)
 
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> "Worker":
@@ -119,16 +119,27 @@ class Worker:
             log.warning("worker %s lost job %s", self.id, job.id)
             return None
         except CuratorError as e:  # bad input, an unknown id, a bad state: retrying cannot help
-            ctx.log(f"error: {e}")
-            return self._finish(ctx, "failed", error=str(e), message="failed")
-        except Exception as e:  # a bug or an environment failure: record it whole
-            ctx.log(traceback.format_exc(limit=8))
-            return self._finish(ctx, "failed", error=f"{type(e).__name__}: {e}", message="failed")
+            return self._fail(ctx, self._reason(str(e)))
+        except Exception as e:  # a bug or an environment failure: the traceback goes to the server log only
+            log.error("job %s (%s) failed on %s", job.id, job.kind, self.id, exc_info=e)
+            return self._fail(ctx, self._reason(f"{type(e).__name__}: {e}") + " (traceback in the worker's log)")
         finally:
             beat_stop.set()
             beat.join(5)
             with self._lock:
                 self._running.pop(job.id, None)
+
+    REASON_CHARS = 300
+
+    def _reason(self, text: str) -> str:
+        """A failure as one line a client may see: the first line, no server paths, at most REASON_CHARS."""
+        line = next((ln.strip() for ln in text.splitlines() if ln.strip()), "failed")
+        line = redact(line, self._hidden)
+        return line if len(line) <= self.REASON_CHARS else line[:self.REASON_CHARS - 3] + "..."
+
+    def _fail(self, ctx: JobContext, reason: str) -> JobRecord | None:
+        ctx.log(f"failed: {reason}")
+        return self._finish(ctx, "failed", error=reason, message=f"failed: {reason}")
 
     def _cancel_requested(self, job_id: int) -> bool:
         try:

@@ -30,6 +30,30 @@ def model_horizon(config: dict) -> tuple[int | None, int | None]:
     return None, None
 
 
+def one_horizon(shards: Sequence, model=None, model_field: str = "init_model") -> tuple[int, int] | None:
+    """The ``(num_observed, num_future)`` that every one of ``shards`` (ShardRecords) shares, checked
+    against ``model``'s config when given; None when no shard records one. Shards of several horizons,
+    or a model of another: ValueRangeError naming ``shard_ids`` / ``model_field`` and the horizons.
+    (A training job over them would otherwise fail only in the worker, batching scenes of different
+    lengths.)"""
+    groups: dict[tuple[int, int], list[int]] = {}
+    for sh in shards:
+        if sh.num_observed is not None and sh.num_future is not None:
+            groups.setdefault((int(sh.num_observed), int(sh.num_future)), []).append(sh.id)
+    if len(groups) > 1:
+        parts = "; ".join(f"{o}+{f} steps: shards {ids[:5]}{' ...' if len(ids) > 5 else ''}"
+                          for (o, f), ids in sorted(groups.items()))
+        raise ValueRangeError(None, f"the training shards have {len(groups)} different horizons "
+                                    f"(observed+future) — {parts}; pass shard_ids of one horizon", "shard_ids")
+    horizon = next(iter(groups), None)
+    if model is not None and horizon is not None:
+        want = model_horizon(model.config or {})
+        if None not in want and tuple(int(x) for x in want) != horizon:
+            raise ValueRangeError(None, f"model {model.id} predicts {want[0]}+{want[1]} steps but the training "
+                                        f"shards have {horizon[0]}+{horizon[1]}", model_field)
+    return horizon
+
+
 def _mark_started(run: ScoringRunORM) -> None:
     if run.status == "queued":
         run.status, run.started_at = "running", utc_now()

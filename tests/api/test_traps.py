@@ -114,3 +114,39 @@ def test_cli_parses_budgets_like_the_api(server, scored, tmp_path):
     assert json.loads(out.stdout[out.stdout.index("{"):])["inputs"]["budget"] == {"kind": "fraction", "value": "0.25"}
     bad = subprocess.run(args + ["--budget", "1.0"], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "100% for the whole pool" in bad.stderr + bad.stdout
+
+
+# curl -H "$H" -H 'content-type: application/json' -X POST localhost:8000/v1/training-jobs -d '{"epochs": 1}'
+#   (with shards of two horizons registered: was 202, then a traceback in the worker)
+def test_training_jobs_are_validated_up_front(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from api.app import create_app
+    from curator.corpus import generate_corpus
+    from storage.catalogue import Catalogue
+    from storage.keys import create_key
+    from storage.synthetic import SyntheticConfig
+    from tests.api.conftest import SMALL
+
+    url = f"sqlite:///{tmp_path / 'c.db'}"
+    generate_corpus(tmp_path / "a", 4, 1, seed=1, config=SMALL, workers=1)
+    generate_corpus(tmp_path / "b", 4, 1, seed=2, workers=1,
+                    config=SyntheticConfig(num_observed=8, num_future=12, min_agents=3, max_agents=4))
+    with Catalogue(url) as cat:
+        key = create_key(cat, "write", "t")[1]
+        (a,), (b,) = cat.register_corpus(tmp_path / "a"), cat.register_corpus(tmp_path / "b")
+        short = cat.add_model(tmp_path / "m.pt", "evidential", config={"model": {"num_observed": 8, "num_future": 12}})
+    app = create_app(catalogue_url=url, scores_root=tmp_path / "s", data_roots=[tmp_path], runs_root=tmp_path / "r",
+                     workers=0, scheduler=False)
+    with TestClient(app, headers={"Authorization": f"Bearer {key}"}) as c:
+        body = is_problem(c.post("/v1/training-jobs", json={"epochs": 1}), 422)
+        assert body["field"] == "shard_ids" and "2 different horizons" in body["detail"], body
+        assert f"20+30 steps: shards [{a.id}]" in body["detail"] and f"8+12 steps: shards [{b.id}]" in body["detail"]
+        is_problem(c.post("/v1/training-jobs", json={"epochs": 1, "shard_ids": [a.id, b.id]}), 422)
+        body = is_problem(c.post("/v1/training-jobs", json={"epochs": 1, "shard_ids": [a.id], "init_model": short.id}),
+                          422)
+        assert body["field"] == "init_model" and "8+12" in body["detail"] and "20+30" in body["detail"], body
+        assert c.get("/v1/jobs").json()["items"] == []  # nothing was queued
+        ok = c.post("/v1/training-jobs", json={"epochs": 1, "shard_ids": [b.id], "init_model": short.id})
+        assert ok.status_code == 202, ok.text
+        assert c.post("/v1/training-jobs", json={"epochs": 1, "shard_ids": [a.id]}).status_code == 202

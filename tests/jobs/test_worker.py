@@ -96,7 +96,9 @@ def test_cancel_is_honoured_between_batches(corpus_and_model, tmp_path):
     assert len(keys) == len(set(keys)) == cat.get_run(run.id).rows
 
 
-def test_failures_are_recorded_not_retried(tmp_path):
+def test_failures_are_recorded_not_retried(tmp_path, caplog):
+    """A failed job shows a one-line reason (no traceback, no server path); the traceback is in the
+    worker's log."""
     cat = Catalogue(f"sqlite:///{tmp_path / 'cat.db'}")
     q = JobQueue(cat)
 
@@ -104,18 +106,24 @@ def test_failures_are_recorded_not_retried(tmp_path):
         raise DataError("x.parquet", "no such shard", "path")
 
     def bug(ctx):
-        raise ZeroDivisionError("oops")
+        raise ZeroDivisionError(f"oops in {tmp_path / 'r' / 'jobs' / 'x.pt'}\nsecond line of detail")
 
     w = Worker(cat, tmp_path / "s", tmp_path / "r", poll_s=0.05, handlers={"score": bad_input, "train": bug})
     a, _ = q.submit("score", {})
     b, _ = q.submit("train", {})
-    w.start()
-    try:
-        ja, jb = _wait(q, a.id), _wait(q, b.id)
-    finally:
-        w.stop()
-    assert ja.status == "failed" and "x.parquet" in ja.error and ja.attempts == 1
-    assert jb.status == "failed" and jb.error == "ZeroDivisionError: oops" and "Traceback" in jb.log_tail
+    with caplog.at_level("ERROR", logger="curator.jobs"):
+        w.start()
+        try:
+            ja, jb = _wait(q, a.id), _wait(q, b.id)
+        finally:
+            w.stop()
+    assert ja.status == "failed" and ja.error == "x.parquet [path]: no such shard" and ja.attempts == 1
+    assert jb.status == "failed" and jb.attempts == 1
+    assert jb.error == "ZeroDivisionError: oops in <runs>/jobs/x.pt (traceback in the worker's log)", jb.error
+    assert jb.message == f"failed: {jb.error}" and "\n" not in jb.error
+    assert "Traceback" not in jb.log_tail and str(tmp_path) not in jb.log_tail + jb.error
+    logged = [r for r in caplog.records if r.exc_info and f"job {b.id}" in r.getMessage()]
+    assert logged and logged[0].exc_info[0] is ZeroDivisionError  # the whole traceback, server side
 
 
 def _start_worker(env: dict, log: Path) -> subprocess.Popen:
