@@ -1,14 +1,15 @@
-"""``make demo``: the main job — the importance-sampling experiment on a fresh synthetic corpus.
+"""``make demo``: the main job — importance-sampling protocol v2 (docs/protocol-v2.md) at demo scale.
 
-The demo generates the synthetic long-tail corpus, then runs :func:`curator.experiment.
-run_importance_sampling` on it through the same pipeline the service uses (shards registered in a
-SQLite catalogue, the scoring pipeline into a score store, selections through ``curator.select``,
-the evaluation suite), all inside ``out``: ``out/catalogue.db``, ``out/scores/``, the report
-``out/report.md`` + ``results.json`` + PNGs. The default size finishes within 15 minutes on a
-2-core CPU; ``paper_scale`` is a much larger run (Argoverse-2 horizons, HiVT-64; hours).
+The demo generates three synthetic corpora with separate seeds (the pool, a validation set for
+early stopping and a test set), then runs :func:`curator.experiment.run_importance_sampling` on
+them through the same pipeline the service uses (shards registered in a SQLite catalogue, the
+scoring pipeline into a score store, selections through ``curator.select``, the evaluation suite),
+all inside ``out``: ``out/catalogue.db``, ``out/scores/``, the report ``out/report.md`` +
+``results.json`` + PNGs. It prints every row with its paired 95 % interval against Random and
+whether it differs. The default size is meant to finish within 15 minutes on a 2-core CPU;
+``paper_scale`` is a much larger run (Argoverse-2 horizons, HiVT-64, 5 seeds, three budgets; hours).
 Re-running with the same ``out`` resumes (finished steps are skipped); ``fresh`` starts over.
 """
-
 from __future__ import annotations
 
 import json
@@ -21,18 +22,27 @@ from pathlib import Path
 from storage.errors import DataError
 from storage.shards import MANIFEST_NAME
 
-# the default demo: 20+30 steps at 10 Hz, 6-12 agents, a small HiVT (about 113K parameters)
-DEMO_CORPUS = {"scenarios": 700, "shards": 2,
-               "synthetic": {"num_observed": 20, "num_future": 30, "min_agents": 6, "max_agents": 12}}
+# The default demo: importance-sampling protocol v2 (docs/protocol-v2.md) at demo scale — a pool,
+# a validation and a test corpus generated with separate seeds (20+30 steps at 10 Hz, 4-8 agents),
+# one budget (+25 % of the pool), 3 seeds, every row trained with the plateau schedule until early
+# stopping ends it, a small HiVT (about 113K parameters). Sized to the 15-minute budget: measured on
+# the shared 2-core box at load ~6, a 300-scene pool with 6-12 agents took ~400 s per seed.
+DEMO_CORPUS = {"pool": 200, "val": 50, "test": 100, "shards": 1,
+               "synthetic": {"num_observed": 20, "num_future": 30, "min_agents": 4, "max_agents": 8}}
 DEMO_EXPERIMENT = {
-    "seeds": 3, "epochs": 5, "patience": 4, "batch_size": 16, "lr": 1e-3, "test_fraction": 0.2, "val_fraction": 0.1,
+    "seeds": 3, "seed_fraction": 0.3, "budgets": [0.25], "scenario": "iid",
+    "strategies": ["random", "error", "uncertainty", "uncertainty-diverse", "novelty", "uncertainty-novelty"],
+    "full": ["scratch", "base"], "epochs": 30, "patience": 3, "schedule": "plateau", "plateau_patience": 1,
+    "min_delta": 5e-3, "batch_size": 16, "lr": 1e-3,
     "model": {"embed_dim": 32, "num_temporal_layers": 2, "num_global_layers": 1},
-    "features": {"lane_radius": 30.0, "max_lane_vectors": 256}, "shard_size": 250,
+    "features": {"lane_radius": 30.0, "max_lane_vectors": 128}, "shard_size": 250,
 }
-# --paper-scale: Argoverse-2 horizons (50+60), HiVT-64, a 10k-scene corpus
-PAPER_CORPUS = {"scenarios": 10000, "shards": 8, "synthetic": {}}
-PAPER_EXPERIMENT = {"seeds": 3, "epochs": 32, "patience": 6, "batch_size": 32, "lr": 5e-4, "test_fraction": 0.1,
-                    "val_fraction": 0.05, "model": {}, "features": {}, "shard_size": 1000}
+# --paper-scale: Argoverse-2 horizons (50+60), HiVT-64, a 10k-scene pool, the whole learning curve
+PAPER_CORPUS = {"pool": 10000, "val": 500, "test": 1000, "shards": 8, "synthetic": {}}
+PAPER_EXPERIMENT = {**DEMO_EXPERIMENT, "seeds": 5, "budgets": [0.1, 0.25, 0.5], "epochs": 300, "patience": 6,
+                    "plateau_patience": 2, "batch_size": 32, "model": {}, "features": {}, "shard_size": 1000}
+# the corpora's generator seeds: corpus_seed + offset (separately seeded, so no scene is in two sets)
+_SPLIT_SEEDS = {"pool": 0, "val": 1, "test": 2}
 
 
 def default_workers() -> int:
@@ -54,31 +64,45 @@ def _say(t0: float, msg: str) -> None:
     print(f"[demo {time.perf_counter() - t0:6.0f}s] {msg}", flush=True)
 
 
-def _corpus(out: Path, spec: dict, seed: int, t0: float) -> Path:
-    """Generate the corpus (reused when ``out/corpus`` already holds the same one)."""
+def _corpus(out: Path, name: str, scenarios: int, spec: dict, seed: int, t0: float) -> Path:
+    """Generate one corpus (reused when ``out/<name>`` already holds the same one)."""
     from curator.corpus import generate_corpus
     from storage.synthetic import SyntheticConfig
 
-    path = out / "corpus"
+    path = out / name
     cfg = SyntheticConfig(**spec["synthetic"])
-    want = {"seed": seed, "scenarios": spec["scenarios"], "shards": spec["shards"], "config": cfg.to_dict()}
+    shards = max(1, min(spec["shards"], scenarios // 100))
+    want = {"seed": seed, "scenarios": scenarios, "shards": shards, "config": cfg.to_dict()}
     if (path / MANIFEST_NAME).exists():
         man = json.loads((path / MANIFEST_NAME).read_text())
         if json.loads(json.dumps(man.get("extra", {}).get("generator"))) == json.loads(json.dumps(want)):
-            _say(t0, f"reusing the synthetic corpus in {path}")
+            _say(t0, f"reusing the synthetic {name} corpus in {path}")
             return path
-    _say(t0, f"generating {spec['scenarios']} synthetic scenarios -> {path}")
-    generate_corpus(path, scenarios=spec["scenarios"], shards=spec["shards"], seed=seed, config=cfg, force=True)
+    _say(t0, f"generating {scenarios} synthetic {name} scenarios -> {path}")
+    generate_corpus(path, scenarios=scenarios, shards=shards, seed=seed, config=cfg, force=True)
     return path
+
+
+def differing_rows(res: dict) -> tuple[list[str], list[str]]:
+    """(rows whose paired 95 % interval against Random excludes 0, rows whose interval contains it)."""
+    vr = res["paired"].get("vs Random", {})
+    yes, no = [], []
+    for label in res["row_order"]:
+        c = vr.get(label, {}).get("minADE")
+        if c is None or c.get("ci_low") is None:
+            continue
+        (yes if c["ci_high"] < 0 or c["ci_low"] > 0 else no).append(label)
+    return yes, no
 
 
 def run_demo(out: Path = Path("demo_out"), paper_scale: bool = False, fresh: bool = False, seeds: int | None = None,
              workers: int | None = None, corpus_seed: int = 0, scenarios: int | None = None,
              overrides: dict | None = None, quiet: bool = False) -> dict:
-    """Run the demo into ``out``; prints the table and how to open the report / start the API.
+    """Run the demo into ``out``; prints every row against Random and how to open the report / start the API.
 
-    ``scenarios`` and ``overrides`` (ExperimentConfig fields) resize it (tests)."""
-    from curator.experiment import ExperimentConfig, run_importance_sampling, table_markdown
+    ``scenarios`` (the pool; validation and test sets in proportion) and ``overrides``
+    (ExperimentConfig fields) resize it (tests)."""
+    from curator.experiment import ExperimentConfig, run_importance_sampling, summary_markdown
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -88,15 +112,16 @@ def run_demo(out: Path = Path("demo_out"), paper_scale: bool = False, fresh: boo
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     spec = dict(PAPER_CORPUS if paper_scale else DEMO_CORPUS)
-    if scenarios is not None:
-        spec["scenarios"] = scenarios
-    corpus = _corpus(out, spec, corpus_seed, t0)
+    if scenarios is not None:  # resize (tests): the pool, with validation and test sets in proportion
+        spec.update(pool=scenarios, val=max(8, scenarios // 4), test=max(8, scenarios * 2 // 5))
+    paths = {name: _corpus(out, name, spec[name], spec, corpus_seed + off, t0) for name, off in _SPLIT_SEEDS.items()}
     exp = dict(PAPER_EXPERIMENT if paper_scale else DEMO_EXPERIMENT)
     exp["workers"] = workers if workers is not None else default_workers()
     if seeds is not None:
         exp["seeds"] = seeds
     exp.update(overrides or {})
-    cfg = ExperimentConfig.from_dict({"data": [str(corpus)], **exp})
+    exp.update(val_data=[str(paths["val"])], test_data=[str(paths["test"])])
+    cfg = ExperimentConfig.from_dict({"data": [str(paths["pool"])], **exp})
     last = [-1.0]
 
     def on_progress(frac: float, msg: str) -> None:
@@ -104,15 +129,21 @@ def run_demo(out: Path = Path("demo_out"), paper_scale: bool = False, fresh: boo
             last[0] = frac
             _say(t0, f"{100 * frac:3.0f}% {msg}")
 
-    _say(t0, f"importance-sampling experiment: {cfg.seeds} seeds x (Base + {len(cfg.strategies)} strategies + "
-             f"{len(cfg.full)} Full), {cfg.epochs} epochs each, {cfg.workers} training processes")
+    _say(t0, f"importance-sampling protocol v2 ({cfg.scenario}): {cfg.seeds} seeds x (Base + "
+             f"{len(cfg.strategies)} strategies x {len(cfg.budget_fractions)} budget(s) + {len(cfg.full)} Full), "
+             f"plateau schedule until early stopping (cap {cfg.epochs} epochs), {cfg.workers} training processes")
     res = run_importance_sampling(cfg, out, on_progress=on_progress)
     elapsed = time.perf_counter() - t0
     res["demo_elapsed_s"] = round(elapsed, 1)
     print()
-    print(table_markdown(res))
-    for f in res.get("findings", [])[:12]:
-        print(f"  - {f}")
+    print(summary_markdown(res))
+    yes, no = differing_rows(res)
+    print(f"[demo] differ from Random with 95 % confidence (test minADE, paired over {len(res['seeds'])} seeds): "
+          f"{', '.join(yes) if yes else 'none'}")
+    print(f"[demo] not distinguishable from Random: {', '.join(no) if no else 'none'}")
+    capped = [lb for lb in res["row_order"] if res["rows"][lb]["training"]["capped"]]
+    print(f"[demo] rows the epoch cap ended in some seed (not converged by the protocol's rule): "
+          f"{', '.join(capped) if capped else 'none'}")
     cat = f"sqlite:///{out}/catalogue.db"
     print()
     print(f"[demo] done in {elapsed:.1f} s ({elapsed / 60:.1f} min)")

@@ -11,7 +11,7 @@ import typer
 
 from curator.cli.app import app, command_group, settings_of
 
-experiment_app = command_group("experiment", "Experiments (the paper's importance-sampling table).")
+experiment_app = command_group("experiment", "Experiments (the paper's importance-sampling table; protocol v2).")
 
 
 @experiment_app.command("importance-sampling")
@@ -67,6 +67,40 @@ def experiment_importance_sampling(
     typer.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
 
 
+@experiment_app.command("run")
+def experiment_run(
+    ctx: typer.Context,
+    protocol: str = typer.Option("v2", "--protocol", help="The written-down protocol to run (docs/protocol-v2.md)."),
+    dataset: str = typer.Option(..., "--dataset", help="pedestrian (ETH/UCY + Stanford Drone) or driving (synthetic)."),
+    scenario: str = typer.Option("iid", "--scenario", help="iid (random seed split) or shift (seed split from some locations)."),
+    out: Path = typer.Option(..., "--out", help="Experiment directory (re-running with the same --out resumes)."),
+    data_dir: Optional[Path] = typer.Option(None, "--data-dir", help="Where the prepared corpora go (default: OUT/../v2-data-DATASET)."),
+    shared: Path = typer.Option(Path("../shared/data"), "--shared", help="The real data (pedestrian)."),
+    seeds: int = typer.Option(5, "--seeds", help="Seeds (the protocol: 5; more adds seeds to a finished run)."),
+    workers: int = typer.Option(1, "--workers", help="Processes for the trainings after the Base (1 thread each)."),
+) -> None:
+    """A full protocol-v2 run: the data set's pool / validation / test prepared once, then every row at
+    +10 / +25 / +50 % with the reference recipe until early stopping, paired 95 % intervals vs Random."""
+    from curator.experiment import ExperimentConfig, run_importance_sampling, summary_markdown
+    from curator.experiment.protocol_v2 import DATASETS, prepare, v2_config
+    from storage.errors import ValueRangeError
+
+    if protocol != "v2":
+        raise ValueRangeError("--protocol", f"unknown protocol {protocol!r} (v2; v1 is `experiment importance-sampling`)",
+                              "protocol")
+    if dataset not in DATASETS:
+        raise ValueRangeError("--dataset", f"one of {', '.join(DATASETS)}, got {dataset!r}", "dataset")
+    work = data_dir or Path(out).resolve().parent / f"v2-data-{dataset}"
+    data = prepare(dataset, work, shared)
+    cfg = ExperimentConfig.from_dict(v2_config(dataset, scenario, data, seeds=seeds, workers=workers))
+    s = settings_of(ctx)
+    t0 = time.perf_counter()
+    res = run_importance_sampling(cfg, out, catalogue_url=s.given("catalogue_url"),
+                                  scores_root=s.given("scores_root"), data_roots=list(s.data_roots) if s.data_roots else None)
+    typer.echo(summary_markdown(res))
+    typer.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
+
+
 @app.command()
 def demo(
     out: Path = typer.Option(Path("demo_out"), "--out", help="Where the demo writes its corpus, catalogue and report."),
@@ -76,7 +110,7 @@ def demo(
     workers: Optional[int] = typer.Option(None, "--workers", help="Training processes (default: 2 when two cores are free, else 1)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the generated corpus."),
 ) -> None:
-    """The main job: the importance-sampling experiment on a freshly generated synthetic corpus."""
+    """The main job: importance-sampling protocol v2 at demo scale on freshly generated synthetic corpora."""
     from curator.demo import run_demo
 
     run_demo(out, paper_scale=paper_scale, fresh=fresh, seeds=seeds, workers=workers, corpus_seed=seed)

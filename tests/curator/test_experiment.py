@@ -238,15 +238,18 @@ def test_two_training_processes_give_the_same_numbers(corpus, finished, tmp_path
 
 
 @pytest.mark.slow
-def test_demo_runs_end_to_end_at_a_tiny_size(tmp_path, capsys):
+def test_demo_runs_protocol_v2_at_a_tiny_size(tmp_path, capsys):
     from curator.demo import run_demo
 
-    res = run_demo(tmp_path / "demo", fresh=True, seeds=2, workers=1, scenarios=60,
-                   overrides={k: v for k, v in TINY.items() if k != "seeds"})
+    res = run_demo(tmp_path / "demo", fresh=True, seeds=2, workers=1, scenarios=40,
+                   overrides={**{k: v for k, v in TINY.items() if k != "seeds"}, "epochs": 1})
     text = capsys.readouterr().out
-    assert "| Uncertainty 75% |" in text and "serve --host 127.0.0.1 --port 8000" in text
-    assert "done in" in text and (tmp_path / "demo" / "catalogue.db").exists()
-    assert len(res["row_order"]) == 7
+    assert "| Uncertainty 55% |" in text and "| U+novelty 55% |" in text and "differs from Random?" in text
+    assert "differ from Random with 95 % confidence" in text and "not distinguishable from Random" in text
+    assert "serve --host 127.0.0.1 --port 8000" in text and "done in" in text
+    assert (tmp_path / "demo" / "catalogue.db").exists()
+    assert len(res["row_order"]) == 9  # Base, six strategies at +25 %, Full from scratch and from Base
+    assert res["config"]["val_data"] and res["config"]["test_data"]  # separately seeded corpora
 
 
 # ------------------------------------------------------------------------------------------------
@@ -374,3 +377,29 @@ def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus
                  "Test minADE per behaviour", "Location mix"):
         assert head in report, head
     assert (out / "learning_curves.png").stat().st_size > 0 and (out / "training_curves.png").stat().st_size > 0
+
+
+def test_locations_of_the_pedestrian_recordings_and_the_held_out_stanford_videos():
+    from curator.experiment.locations import location_of
+    from curator.experiment.protocol_v2 import SHIFT_LOCATIONS, stanford_test_videos
+
+    for stem, loc in (("biwi_eth_train", "eth"), ("biwi_hotel_val", "hotel"), ("crowds_zara01", "zara"),
+                      ("crowds_zara03_train", "zara"), ("students001_train", "univ"), ("uni_examples_val", "univ"),
+                      ("bookstore_3", "bookstore"), ("deathCircle_0", "deathCircle"), ("nexus_10", "nexus")):
+        assert location_of(f"eth-ucy/{stem}", "") == loc, stem
+    assert location_of("synthetic", "synth-three_way") == "three_way"
+    stanford = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "trajnet" / "train" / "stanford"
+    if not stanford.exists():
+        pytest.skip("../shared/data is absent")
+    held = stanford_test_videos(stanford)
+    scenes = [location_of(f"eth-ucy/{p.stem}", "") for p in held]
+    assert len(scenes) == len(set(scenes))  # one video per scene ...
+    assert "coupa" not in scenes  # ... except coupa, whose only video stays in the pool
+    assert set(SHIFT_LOCATIONS["pedestrian"]) - {"eth", "hotel", "zara", "univ"} < set(scenes) | {"coupa"}
+
+
+def test_experiment_run_refuses_an_unknown_data_set_in_one_line(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "curator.cli", "experiment", "run", "--protocol", "v2", "--dataset",
+                        "boats", "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().count("\n") == 0 and "dataset" in p.stderr and not (tmp_path / "o").exists()
