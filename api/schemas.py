@@ -142,10 +142,30 @@ class ScoringRunCreate(ScoreRequest):
 RunShard = record_schema("RunShard", RunShardRecord)
 
 
-ScoringRun = record_schema("ScoringRun", RunRecord, shards=(list[RunShard], []), examples=[{
+class UQuality(BaseModel):
+    """Does the run's U rank errors? Over its scored agents with ground truth (none: numbers null)."""
+
+    model_config = ConfigDict(extra="allow")
+    signal: str = Field(description="The score the uncertainty strategy ranks by (u_top, else u_agent).")
+    labelled_agents: int
+    spearman_minADE: float | None = None
+    spearman_minFDE: float | None = None
+    gap_closure_minADE: float | None = Field(None, description="R-AUC gap closure: 0 random, 1 oracle.")
+    spearman_minADE_scenario: float | None = None
+    gap_closure_minADE_scenario: float | None = None
+    ranks_errors: bool | None = Field(None, description="false: selecting by U is close to random here.")
+    warning: str | None = Field(None, description="A plain sentence when U does not rank errors.")
+
+
+ScoringRun = record_schema("ScoringRun", RunRecord, shards=(list[RunShard], []),
+                           u_quality=(UQuality | None, None), examples=[{
         "id": 3, "model_id": 2, "status": "succeeded", "shard_count": 2, "shards_done": 2, "shards_failed": 0,
         "rows": 912, "error": None, "created_at": "2025-01-01T12:00:00+00:00",
-        "started_at": "2025-01-01T12:00:01+00:00", "finished_at": "2025-01-01T12:00:09+00:00", "shards": []}])
+        "started_at": "2025-01-01T12:00:01+00:00", "finished_at": "2025-01-01T12:00:09+00:00", "shards": [],
+        "u_quality": {"signal": "u_top", "labelled_agents": 912, "spearman_minADE": -0.16,
+                      "gap_closure_minADE": -0.2, "ranks_errors": False,
+                      "warning": "U does not rank errors on these labels (Spearman(U, minADE) = -0.16 < 0.1): "
+                                 "selecting by U here is close to selecting at random"}}])
 
 
 class ScoringRunAccepted(JobAccepted):

@@ -1,4 +1,5 @@
-"""``curator report --run RUN``: score distribution, behaviour enrichment, U-vs-error correlation."""
+"""``curator report --run RUN``: score distribution, behaviour enrichment, U-vs-error correlation, and
+the run's U quality (Spearman, R-AUC gap closure) with a plain warning when U does not rank errors."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from curator.signal_report import run_u_quality
 from storage.scores import ScoreStore
 
 
@@ -30,6 +32,7 @@ def run_report(store: ScoreStore, run_id: int, out: Path | None = None, top_frac
                               "scenario": store.correlation(run_id, level="scenario", agg=agg)}
     except Exception as exc:  # no ground truth in this run
         res["correlation"] = {"error": str(exc)}
+    res["u_quality"] = run_u_quality(store, run_id)  # does U rank errors? (warning: a plain sentence)
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)

@@ -8,14 +8,19 @@ per agent and per scenario), and does it flag data unlike the training set (AURO
 
 from __future__ import annotations
 
+import math
+import threading
 from collections.abc import Iterable
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.dataset as pads
 
 from model.checkpoint import LoadedModel
 from model.signal_quality import auroc, ranking_quality, ranking_warning
+from storage import uri as _uri
 from storage.scenario import Scenario
+from storage.scores import ScoreStore
 
 # signals that every single model produces per agent (predict_tables columns); novelty when fitted
 SIGNALS = ("u_agent", "u_top", "u_agent_prob", "aleatoric", "epistemic", "u_cls", "novelty")
@@ -30,6 +35,55 @@ def row_quality(signals: dict[str, np.ndarray], min_ade: np.ndarray, min_fde: np
 
 def quality_warning(quality: dict[str, dict[str, float]], signal: str = "u_agent") -> str | None:
     return ranking_warning(quality.get(signal, {}).get("spearman_minADE", float("nan")))
+
+
+def _finite_or_none(v):
+    return None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v
+
+
+_RUN_QUALITY: dict[tuple, dict] = {}  # (root, run, snapshot digest) -> result; score files are immutable
+_RUN_QUALITY_LOCK = threading.Lock()
+
+
+def run_u_quality(store: ScoreStore, run_id: int) -> dict:
+    """U quality of a scoring run on its labelled scored agents (those with a minADE): Spearman(U,
+    minADE / minFDE) per agent and per scenario, R-AUC gap closure, and ``warning``, a plain sentence
+    when U does not rank errors (:func:`model.signal_quality.ranking_warning`). ``signal`` is what the
+    uncertainty strategy ranks by (``u_top`` when the run has it, else ``u_agent``). Without labelled
+    agents the numbers are None and ``labelled_agents`` is 0. Cached per snapshot of the run's files."""
+    from curator.select import uncertainty_field
+
+    snap = store.snapshot(run_id)
+    key = (str(store.root), int(run_id), snap.digest)
+    with _RUN_QUALITY_LOCK:
+        if key in _RUN_QUALITY:
+            return dict(_RUN_QUALITY[key])
+    signal = uncertainty_field(store, snap)
+    have = store.columns(snap)
+    cols = ["scenario_id", signal] + [c for c in ("minADE", "minFDE") if c in have]
+    t = pa.table({c: pa.array([], pa.float64()) for c in cols}) if "minADE" not in have else _labelled(snap, cols)
+    res: dict = {"signal": signal, "labelled_agents": t.num_rows}
+    if t.num_rows:
+        err = {"minFDE": t["minFDE"].to_numpy()} if "minFDE" in cols else None
+        q = ranking_quality(t[signal].to_numpy(), t["minADE"].to_numpy(), t["scenario_id"].to_numpy(zero_copy_only=False),
+                            errors=err)
+        res.update({k: _finite_or_none(v) for k, v in q.items()})
+        res["warning"] = ranking_warning(q["spearman_minADE"])
+    else:
+        res["warning"] = None  # nothing to say without labels (the report says so in labelled_agents)
+    res["ranks_errors"] = None if not t.num_rows else res["warning"] is None
+    with _RUN_QUALITY_LOCK:
+        if len(_RUN_QUALITY) > 256:
+            _RUN_QUALITY.clear()
+        _RUN_QUALITY[key] = dict(res)
+    return res
+
+
+def _labelled(snap, cols: list[str]) -> pa.Table:
+    """The scored agents with ground truth of one snapshot (only ``cols``)."""
+    fs, _ = _uri.filesystem(snap.files[0])
+    ds = pads.dataset([_uri.filesystem(f)[1] for f in snap.files], format="parquet", filesystem=fs)
+    return ds.to_table(columns=cols, filter=pads.field("scored") & ~pads.field("minADE").is_null())
 
 
 def _signal_columns(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: int) -> dict[str, np.ndarray]:
@@ -82,4 +136,4 @@ def _f(v) -> str:
     return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.3f}"
 
 
-__all__ = ["SIGNALS", "new_source_detection", "quality_markdown", "quality_warning", "row_quality"]
+__all__ = ["SIGNALS", "new_source_detection", "quality_markdown", "quality_warning", "row_quality", "run_u_quality"]

@@ -56,4 +56,10 @@ def list_runs(st: State, who: Reader, limit: Limit = 100, page_token: Token = No
 @router.get("/{run_id}", response_model=ScoringRun, responses=problems(401, 403, 404, 422),
             summary="One scoring run with its per-shard status")
 def get_run(run_id: PathId, st: State, who: Reader) -> ScoringRun:
-    return ScoringRun(**st.catalogue.get_run(run_id).to_dict())
+    """``u_quality``: does the run's U rank errors (Spearman, R-AUC gap closure, a plain ``warning`` when
+    it does not), over its labelled agents; null before any shard is scored."""
+    from curator.signal_report import run_u_quality
+
+    rec = st.catalogue.get_run(run_id)
+    quality = run_u_quality(st.store, rec.id) if rec.shards_done else None
+    return ScoringRun(**rec.to_dict(), u_quality=quality)

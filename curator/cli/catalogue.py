@@ -69,8 +69,9 @@ def score(
             res = api_call(c.create_scoring_run, model_id, shards or None, batch_size)
             job = api_call(c.wait_for_job, res["job"]["id"], timeout=None) if wait else res["job"]
             d = api_call(c.get_scoring_run, res["scoring_run_id"])
+        _warn_u_quality(d.get("u_quality") or {})
         print_json({"job": {k: job[k] for k in ("id", "status", "progress", "message", "error")}} |
-                   {k: d[k] for k in RUN_KEYS})
+                   {k: d[k] for k in RUN_KEYS} | {"u_quality": d.get("u_quality")})
         typer.echo(d["id"])
         if job["status"] in ("failed", "cancelled") or d["status"] == "failed":
             raise typer.Exit(1)
@@ -83,7 +84,15 @@ def score(
         rec = run_score(cat, model_path=model, shard_ids=shards or None, run_id=run,
                         scores_root=s.scores_root, batch_size=batch_size, executor=executor)
     d = rec.to_dict()
-    print_json({k: d[k] for k in RUN_KEYS} | {"failed": [x for x in d["shards"] if x["status"] == "failed"]})
+    quality = None
+    if rec.shards_done:
+        from curator.signal_report import run_u_quality
+
+        with wiring.score_store(s) as store:
+            quality = run_u_quality(store, rec.id)
+        _warn_u_quality(quality)
+    print_json({k: d[k] for k in RUN_KEYS} | {"failed": [x for x in d["shards"] if x["status"] == "failed"],
+                                             "u_quality": quality})
     typer.echo(rec.id)
     if rec.status == "failed":
         raise typer.Exit(1)
@@ -191,4 +200,18 @@ def report(
     from curator.report import run_report
 
     with wiring.score_store(settings_of(ctx)) as store:
-        print_json(run_report(store, run, out, top_fraction))
+        res = run_report(store, run, out, top_fraction)
+    _warn_u_quality(res["u_quality"])
+    print_json(res)
+
+
+def _warn_u_quality(q: dict) -> None:
+    """The run's U quality on stderr, one line; the warning in plain words when U does not rank errors."""
+    if not q.get("labelled_agents"):
+        return
+    rho, gap = q.get("spearman_minADE"), q.get("gap_closure_minADE")
+    typer.echo(f"U quality ({q['signal']}, {q['labelled_agents']} labelled agents): Spearman(U, minADE) = "
+               f"{'n/a' if rho is None else f'{rho:.3f}'}, R-AUC gap closure = {'n/a' if gap is None else f'{gap:.3f}'}",
+               err=True)
+    if q.get("warning"):
+        typer.echo(f"WARNING: {q['warning']}", err=True)

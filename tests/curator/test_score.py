@@ -139,3 +139,48 @@ def test_cli_evaluate_writes_the_table(setup, tmp_path):
                           str(model), "--baselines", "ensemble", "--out", str(tmp_path / "rep2")],
                          capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "ensemble" in bad.stderr
+
+
+def test_run_u_quality_matches_an_independent_computation_and_cli_warns(setup, tmp_path):
+    import numpy as np
+    import pandas as pd
+    from scipy import stats
+
+    from curator.signal_report import run_u_quality
+    from model.metrics import r_auc, r_auc_references
+    from storage.scores import ScoreStore
+
+    d, model = setup
+    url = f"sqlite:///{tmp_path / 'c.db'}"
+    with Catalogue(url) as cat:
+        cat.register_corpus(d / "corpus")
+        run = score(cat, model, scores_root=tmp_path / "scores", progress=False)
+    with ScoreStore(tmp_path / "scores") as store:
+        q = run_u_quality(store, run.id)
+    df = pd.concat([pq.read_table(p).to_pandas() for p in (tmp_path / "scores").rglob("*.parquet")])
+    df = df[df.scored & df.minADE.notna()]
+    sig = q["signal"]
+    assert sig == ("u_top" if "u_top" in df else "u_agent") and q["labelled_agents"] == len(df) > 0
+    rho = stats.spearmanr(df[sig], df.minADE).statistic
+    assert q["spearman_minADE"] == pytest.approx(rho)
+    assert q["spearman_minFDE"] == pytest.approx(stats.spearmanr(df[sig], df.minFDE).statistic)
+    ref = r_auc_references(df.minADE.to_numpy())
+    gap = (ref["random"] - r_auc(df.minADE.to_numpy(), df[sig].to_numpy())) / (ref["random"] - ref["oracle"])
+    assert q["gap_closure_minADE"] == pytest.approx(gap)
+    per = df.groupby("scenario_id").agg(u=(sig, "max"), e=("minADE", "mean"))
+    assert q["spearman_minADE_scenario"] == pytest.approx(stats.spearmanr(per.u, per.e).statistic)
+    assert (q["warning"] is not None) == (rho < 0.1) and q["ranks_errors"] == (rho >= 0.1)
+    # the CLI's score and report print it, and the warning when U does not rank errors
+    cli = [sys.executable, "-m", "curator.cli", "--catalogue", url, "--scores", str(tmp_path / "scores")]
+    p = subprocess.run([*cli, "report", "--run", str(run.id)], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout)
+    assert rep["u_quality"]["spearman_minADE"] == pytest.approx(rho)
+    assert f"Spearman(U, minADE) = {rho:.3f}" in p.stderr
+    assert ("WARNING: U does not rank errors" in p.stderr) == (rho < 0.1)
+    p = subprocess.run([*cli, "score", "--model", str(model)], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert f"Spearman(U, minADE) = {rho:.3f}" in p.stderr  # same model, same shards: same numbers
+    out = p.stdout.strip()
+    assert json.loads(out[:out.rindex("}") + 1])["u_quality"]["labelled_agents"] == len(df)
+    assert np.isfinite(q["gap_closure_minADE"])
