@@ -230,8 +230,17 @@ class MultipleInputEmbedding(nn.Module):
                 parts.append(inputs.new_ones(E, 1))
                 o += c
             u = torch.cat(parts, dim=1)  # [E, sum(k+1)]
-        var = torch.mm(u, w.G).mul_(u)  # [E, sum(k+1)]
         sizes = [c + 1 for c in self.in_channels]
+        ln_a, ln_f = self.aggr_embed[0], self.aggr_embed[3]
+        if output in ("centred", "normalised") and _train_path(u, sizes):
+            from model.fused_embedding import FusedEdgeEmbedding  # noqa: PLC0415 - it imports this module
+
+            y, rstd = FusedEdgeEmbedding.apply(
+                u, categorical, w.G, w.W1, w.b1, w.W2, w.b2, ln_a.weight, ln_a.bias, w.Wa, w.ba,
+                n, eps, ln_a.eps, ln_f.eps,
+            )
+            return (y, rstd) if output == "centred" else y * rstd[:, None]
+        var = torch.mm(u, w.G).mul_(u)  # [E, sum(k+1)]
         if len(set(sizes)) == 1:
             k = sizes[0]
             inv = var.view(E, n, k).sum(dim=2, keepdim=True).add_(eps).rsqrt_()  # [E, n, 1]
@@ -244,7 +253,6 @@ class MultipleInputEmbedding(nn.Module):
             us = u * torch.cat(invs, dim=1)
         h = linear(us, w.W1, w.b1, relu=True)  # [E, n*D]: the branches after LN + ReLU
         s = linear(h, w.W2, w.b2, add=categorical)  # summed second Linears (+ categorical)
-        ln_a, ln_f = self.aggr_embed[0], self.aggr_embed[3]
         s = F.layer_norm(s, (D,), ln_a.weight, ln_a.bias, ln_a.eps).relu_()
         y = linear(s, w.Wa, w.ba)  # centred: the final LayerNorm's mean is 0 by construction
         if output == "affine":
@@ -257,6 +265,12 @@ class MultipleInputEmbedding(nn.Module):
                 return y * rstd[:, None]
             return y.mul_(rstd[:, None])
         raise ValueError(f"unknown output {output!r}")
+
+
+def _train_path(u: Tensor, sizes: list[int]) -> bool:
+    """Whether the hand-written backward applies: gradients wanted, the geometry input without
+    one (it never has one in the backbone), equal branch sizes."""
+    return torch.is_grad_enabled() and not u.requires_grad and len(set(sizes)) == 1
 
 
 @dataclass

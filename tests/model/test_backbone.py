@@ -271,6 +271,46 @@ def test_embeddings_fused_path_matches_reference() -> None:
     assert SingleInputEmbedding(2, 64)(a).shape == (500, 64)
 
 
+@pytest.mark.parametrize("with_categorical", [False, True])
+@pytest.mark.parametrize("use", ["both", "y", "rstd"])
+def test_fused_embedding_backward_matches_autograd_of_reference(with_categorical: bool, use: str) -> None:
+    """The training path's hand-written backward (model.fused_embedding) gives the gradients that
+    autograd gives through HiVT's own formulation, in float64, for either output alone or both."""
+    torch.manual_seed(1)
+    emb = MultipleInputEmbedding([2, 2], 16).double()
+    with torch.no_grad():
+        for p in emb.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    x = torch.randn(80, 4, dtype=torch.float64) * 4
+    cat = torch.randn(80, 16, dtype=torch.float64, requires_grad=True) if with_categorical else None
+    leaves = [*emb.parameters(), *([cat] if with_categorical else [])]
+    ln = emb.aggr_embed[3]
+    ref = emb([x[:, :2], x[:, 2:]], [cat] if with_categorical else None)
+    ref_y = (ref - ln.bias) / ln.weight  # y * rstd of the fused path
+    y, rstd = emb.fused(x, categorical=cat, output="centred")
+    assert y.grad_fn is not None and type(y.grad_fn).__name__ == "FusedEdgeEmbeddingBackward"
+    w = torch.randn(80, 16, dtype=torch.float64)
+    wr = torch.randn(80, dtype=torch.float64)
+    # rstd of the reference: 1 / std of the centred final-LayerNorm input, recomputed independently
+    lin = emb.aggr_embed[2]
+    h = sum(m(v) for m, v in zip(emb.module_list, (x[:, :2], x[:, 2:]))) + (cat if with_categorical else 0)
+    pre = lin(emb.aggr_embed[1](emb.aggr_embed[0](h)))
+    ref_rstd = torch.rsqrt(pre.var(dim=1, unbiased=False) + ln.eps)
+    def objective(yy, rr, normalised):
+        terms = {"y": (normalised * w).sum(), "rstd": (rr * wr).sum()}
+        return terms[use] if use != "both" else terms["y"] + terms["rstd"]
+    got = torch.autograd.grad(objective(y, rstd, y * rstd[:, None]), leaves, allow_unused=True)
+    want = torch.autograd.grad(objective(None, ref_rstd, ref_y), leaves, allow_unused=True)
+    for g_got, g_want in zip(got, want):
+        if g_got is None and g_want is None:
+            continue
+        torch.testing.assert_close(_zeros_if_none(g_got, g_want), _zeros_if_none(g_want, g_got), atol=1e-9, rtol=1e-7)
+
+
+def _zeros_if_none(g, other):
+    return torch.zeros_like(other) if g is None else g
+
+
 @pytest.mark.parametrize("with_map,drop", [(True, 0.0), (True, 0.25), (False, 0.2)])
 def test_matches_edge_list_reference(with_map: bool, drop: float) -> None:
     rng = np.random.default_rng(10)
