@@ -257,6 +257,23 @@ async function runs(refresh = true) {
   return state.cache.runs;
 }
 
+/** The end of a long URI ("…/zara1-test/"): where shards differ. */
+function shortUri(u, max = 44) { return u.length <= max ? u : "…" + u.slice(u.length - max + 1); }
+
+/** A shard's name made unique among the registered shards: the shortest tail of its URI's path that no
+ * other shard shares ("zara1-test/shard-00000" when three corpora each have a "shard-00000"). */
+function shardLabel(s, all = state.cache.shards || []) {
+  const parts = (u) => String(u || "").replace(/^[a-z0-9]+:\/\//i, "").replace(/\.tracks\.parquet$/, "")
+    .split("/").filter(Boolean);
+  const mine = parts(s.uri);
+  const others = all.filter((o) => o.id !== s.id).map((o) => parts(o.uri));
+  for (let n = 1; n <= mine.length; n++) {
+    const tail = mine.slice(-n).join("/");
+    if (!others.some((p) => p.slice(-n).join("/") === tail)) return n === 1 ? s.name : tail;
+  }
+  return `${s.name} (#${s.id})`;
+}
+
 function fillRunSelect(select, runList, selected) {
   const keep = selected || select.value;
   clear(select);
@@ -297,9 +314,10 @@ async function pageCatalogue() {
   const [sh, rs] = await Promise.all([shards(true), runs(true)]);
   const tbody = $("#shards-table tbody");
   rowsOrEmpty(tbody, sh.map((s) => el("tr", {},
-    td(String(s.id)), td(el("span", { title: s.uri, text: s.name })), td(s.source),
+    td(String(s.id)), td(el("span", { class: "shard-name", title: s.uri, text: shardLabel(s, sh) })),
+    td(el("span", { class: "uri", title: s.uri, text: shortUri(s.uri.replace(/\/[^/]*$/, "/")) })), td(s.source),
     tdNum(s.scenario_count), tdNum(s.agent_count), tdNum(s.scored_agent_count),
-    el("td", { class: "num", text: fmtBytes(s.bytes) }), td(fmtTime(s.registered_at)))), 8,
+    el("td", { class: "num", text: fmtBytes(s.bytes) }), td(fmtTime(s.registered_at)))), 9,
   "No shards registered yet (POST /v1/shards).");
   const tot = sh.reduce((a, s) => ({ n: a.n + s.scenario_count, ag: a.ag + s.agent_count, b: a.b + s.bytes }),
                         { n: 0, ag: 0, b: 0 });
@@ -397,7 +415,7 @@ async function pageRanking(params) {
   const [sh, rs] = await Promise.all([shards(), runs(!state.runsLoaded)]);
   state.runsLoaded = true;
   fillRunSelect($("#rank-run"), rs, params.get("run"));
-  fillSelect($("#rank-shard"), sh.map((s) => ({ value: s.id, label: `${s.id} · ${s.name}` })), "All shards",
+  fillSelect($("#rank-shard"), sh.map((s) => ({ value: s.id, label: `${s.id} · ${shardLabel(s, sh)}` })), "All shards",
              params.get("shard") || "");
   const sources = [...new Set(sh.map((s) => s.source))].sort();
   fillSelect($("#rank-source"), sources.map((s) => ({ value: s, label: s })), "All sources",
@@ -482,7 +500,7 @@ async function showRankPage(n) {
                    "aria-label": `Open scenario ${a.scenario_id} (rank ${rank})` }, a.scenario_id)),
       tdNum(a.u_agent), td(`${a.track_id}${a.focal ? " (focal)" : ""}`), td(a.behaviour || "–"),
       tdNum(a.aleatoric), tdNum(a.epistemic), tdNum(a.u_cls),
-      td(sh ? `${sh.id} · ${sh.name}` : String(a.shard_id)), td(sh ? sh.source : "–"));
+      td(sh ? `${sh.id} · ${shardLabel(sh)}` : String(a.shard_id)), td(sh ? sh.source : "–"));
   });
   rowsOrEmpty(tbody, rows, 10, "No scored scenarios match these filters.");
   const more = n + 1 < r.pages.length || r.buffer.length > 0 || !r.done;
@@ -491,47 +509,6 @@ async function showRankPage(n) {
   $("#rank-page").textContent = rows.length ? `Page ${n + 1}` + (r.done && !more ? " (last)" : "") : "";
   $("#rank-status").textContent = rows.length
     ? `Scenarios ${n * r.q.size + 1}–${n * r.q.size + rows.length} of run ${r.q.run}` : "";
-}
-
-// ---------------------------------------------------------------------------------------------------
-// one scene
-// ---------------------------------------------------------------------------------------------------
-async function pageScene(scenarioId, params) {
-  const run = params.get("run");
-  $("#scene-h").textContent = "Scenario " + scenarioId;
-  $("#scene-back").href = "#/ranking" + (run ? "?run=" + run : "");
-  const img = $("#scene-plot");
-  const status = $("#scene-plot-status");
-  img.hidden = true;
-  if (img.src) URL.revokeObjectURL(img.src);
-  img.removeAttribute("src");
-  status.hidden = false;
-  status.textContent = "Rendering the trajectory plot…";
-  const base = `/v1/scenarios/${encodeURIComponent(scenarioId)}?run=${encodeURIComponent(run || "")}`;
-  const info = await api(base);
-  $("#scene-meta").textContent = `Run ${info.run} · model ${info.model_id} · shard ${info.shard_id} · ` +
-    `max U_agent ${fmtNum(info.score_max)} · ${info.agents.length} agents`;
-  const tbody = $("#scene-agents tbody");
-  const maxU = info.score_max;
-  rowsOrEmpty(tbody, info.agents.map((a) => el("tr", { class: a.scored && a.u_agent === maxU ? "hot" : "" },
-    el("td", { class: "num", text: String(a.agent_index) }),
-    td(a.track_id + (a.focal ? " (focal)" : "") + (a.scored ? "" : " (not scored)")), td(a.behaviour || "–"),
-    tdNum(a.u_agent), tdNum(a.aleatoric), tdNum(a.epistemic), tdNum(a.u_cls), tdNum(a.minADE), tdNum(a.minFDE))),
-  9, "No agents.");
-  try {
-    const res = await api(base + "&plot=png", { raw: true, accept: "image/png" });
-    const blob = await res.blob();
-    if (parseHash().parts[1] !== scenarioId) return;  // navigated away meanwhile
-    img.src = URL.createObjectURL(blob);
-    img.alt = `Trajectory plot of scenario ${scenarioId}: observed history, ground truth, predicted modes ` +
-      `with probabilities and agents coloured by uncertainty, over the lane map.`;
-    await img.decode().catch(() => {});
-    img.hidden = false;
-    status.hidden = true;
-  } catch (e) {
-    status.textContent = "The plot could not be rendered: " + e.message;
-    if (!(e instanceof ApiError && e.status === 401)) throw e;
-  }
 }
 
 // ---------------------------------------------------------------------------------------------------

@@ -115,9 +115,9 @@ def test_ranking_pages_filters_and_opens_a_scene_with_its_plot(page, ui_server, 
     links.first.click()
     sid = order[0]
     expect(page.get_by_role("heading", name=f"Scenario {sid}")).to_be_visible()
-    img = page.get_by_role("img", name=re.compile("Trajectory plot"))
-    expect(img).to_be_visible(timeout=90_000)
-    assert page.evaluate("document.querySelector('#scene-plot').naturalWidth") > 200
+    plot = page.get_by_role("img", name=re.compile(f"Scene {sid}"))
+    expect(plot).to_be_visible(timeout=90_000)
+    assert plot.bounding_box()["width"] > 200
     info = api.get(f"/v1/scenarios/{sid}", params={"run": run}).json()
     expect(page.locator("#scene-agents tbody tr")).to_have_count(len(info["agents"]))
     top = max((a for a in info["agents"] if a["scored"]), key=lambda a: a["u_agent"])
