@@ -198,3 +198,50 @@ class ViewSelectionCreate(BaseModel):
                                                         "from the pool first")
     duplicate_threshold: float | None = Field(None, gt=0, le=1e6, description="latent distance (default: the "
                                                                               "run's automatic threshold)")
+
+
+# -- near-duplicate groups -------------------------------------------------------------------------
+class DuplicateGroup(BaseModel):
+    group: int
+    representative: str = Field(description="the scenario kept by deduplication (highest U of the group)")
+    source: str | None
+    size: int
+    scenario_ids: list[str] = Field(description="the representative first, then the others by id")
+    max_distance: float = Field(description="largest latent distance from the representative")
+
+
+class DuplicateGroupPage(BaseModel):
+    run: int
+    threshold: float
+    auto_threshold: bool
+    per_source: bool
+    scenarios: int
+    groups: int
+    grouped_scenarios: int
+    duplicates: int = Field(description="scenarios deduplication drops (grouped less representatives)")
+    items: list[DuplicateGroup]
+    next_page_token: str | None = None
+
+
+class DedupSelectionCreate(BaseModel):
+    """A selection from a pool without near-duplicates, or a copy of a selection without them."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, json_schema_extra={"examples": [
+        {"selection_id": 4}, {"strategy": "uncertainty", "budget": 100, "threshold": 0.5}]})
+    selection_id: Id | None = Field(None, description="deduplicate this selection (else: select from the pool)")
+    strategy: Literal["uncertainty", "random", "error", "uncertainty-diverse", "novelty",
+                      "uncertainty-novelty"] | None = None
+    budget: Annotated[str, Field(min_length=1, max_length=64)] | Annotated[int, Field(ge=1, le=2**63 - 1)] | None = None
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    agg: Literal["max", "mean", "focal"] = "max"
+    filters: ViewFilters | None = None
+    threshold: float | None = Field(None, gt=0, le=1e6, description="latent distance (default: automatic)")
+    per_source: bool = True
+
+
+class DedupSelection(BaseModel):
+    selection_id: int
+    created: bool
+    count: int
+    dropped: int
+    duplicates: dict = Field(description="threshold, groups and counts, as recorded in the manifest's inputs")

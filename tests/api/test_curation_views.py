@@ -154,3 +154,100 @@ def test_similar_matches_brute_force_neighbours(views, c):
     assert r.status_code == 404 and r.json()["field"] == "scenario_id"
     assert c.get(f"/v1/scoring-runs/{run}/similar", params={"scenario_id": "x", "k": 0}).status_code == 422
     assert c.get("/v1/scoring-runs/999/similar", params={"scenario_id": "x"}).status_code == 404
+
+
+def brute_groups(sids: list[str], means: np.ndarray, u: dict[str, float], source: dict[str, str], thr: float):
+    """The greedy groups computed independently: O(n^2) distances, representatives by descending U."""
+    n = len(sids)
+    d = np.sqrt(((means[:, None, :] - means[None, :, :]) ** 2).sum(-1))
+    order = sorted(range(n), key=lambda i: (-u[sids[i]], sids[i]))
+    taken, groups = set(), []
+    for i in order:
+        if i in taken:
+            continue
+        taken.add(i)
+        members = [j for j in range(n) if j not in taken and source[sids[j]] == source[sids[i]] and d[i, j] <= thr]
+        taken.update(members)
+        if members:
+            groups.append((sids[i], sorted(sids[j] for j in members)))
+    return groups
+
+
+def test_duplicate_groups_match_an_independent_grouping(views, c):
+    run = views.info["run_id"]
+    sids, means = scenario_means(views)
+    rows = agent_rows(views)
+    u = {s: max(r["u_agent"] for r in rows if r["scenario_id"] == s) for s in sids}
+    src = {r["scenario_id"]: r["source"] for r in rows}
+    r = c.get(f"/v1/scoring-runs/{run}/duplicates", params={"threshold": 0.2})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    want = brute_groups(sids, means, u, src, 0.2)
+    got = [(g["representative"], sorted(g["scenario_ids"][1:])) for g in body["items"]]
+    assert sorted(got) == sorted(want)
+    # the fixture's duplicate pairs (scenarios 2j, 2j+1 of each shard, j < 4) are exactly the groups
+    assert sorted(tuple(sorted(g["scenario_ids"])) for g in body["items"]) == sorted(
+        (f"test-{k * 1000 + 2 * j:05d}", f"test-{k * 1000 + 2 * j + 1:05d}") for k in range(2) for j in range(4))
+    assert body["groups"] == 8 and body["duplicates"] == 8 and body["auto_threshold"] is False
+    auto = c.get(f"/v1/scoring-runs/{run}/duplicates").json()
+    assert auto["auto_threshold"] is True and auto["threshold"] > 0
+    # a pool selection without duplicates: the dropped ones are recorded in the manifest
+    r = c.post(f"/v1/scoring-runs/{run}/duplicates/selections",
+               json={"strategy": "uncertainty", "budget": "100%", "threshold": 0.2})
+    assert r.status_code == 201, r.text
+    res = r.json()
+    assert res["count"] == len(sids) - 8 and res["dropped"] == 8
+    sel = c.get(f"/v1/selections/{res['selection_id']}").json()
+    dropped = {s for g in body["items"] for s in g["scenario_ids"] if s != g["representative"]}
+    assert set(sel["inputs"]["filters"]["exclude_scenarios"]) == dropped
+    assert sel["inputs"]["duplicates"]["groups"] == 8
+    ids = c.get(f"/v1/selections/{res['selection_id']}/ids", params={"limit": 1000}).json()["items"]
+    assert not set(ids) & dropped and len(ids) == len(sids) - 8
+    again = c.post(f"/v1/scoring-runs/{run}/duplicates/selections",
+                   json={"strategy": "uncertainty", "budget": "100%", "threshold": 0.2})
+    assert again.status_code == 200 and again.json()["selection_id"] == res["selection_id"]
+    # deduplicating an existing selection
+    full = c.post("/v1/selections", json={"run_id": run, "strategy": "random", "budget": 40, "seed": 1}).json()
+    r = c.post(f"/v1/scoring-runs/{run}/duplicates/selections", json={"selection_id": full["id"], "threshold": 0.2})
+    assert r.status_code == 201, r.text
+    before = c.get(f"/v1/selections/{full['id']}/ids").json()["items"]
+    after = c.get(f"/v1/selections/{r.json()['selection_id']}/ids").json()["items"]
+    assert after == [s for s in before if s not in {x for g in brute_groups(
+        sorted(before), np.array([means[sids.index(s)] for s in sorted(before)]), u, src, 0.2) for x in g[1]}]
+    assert c.post(f"/v1/scoring-runs/{run}/duplicates/selections", json={"budget": 3}).status_code == 422
+
+
+def test_tags_and_saved_views(views, c):
+    run = views.info["run_id"]
+    r = c.post("/v1/tags", json={"name": "by-hand"})
+    assert r.status_code == 201, r.text
+    tag = r.json()
+    assert c.post("/v1/tags", json={"name": "by-hand"}).status_code == 409
+    r = c.post(f"/v1/tags/{tag['id']}/scenarios", json={"scenario_ids": ["test-00003", "test-00004", "test-00005"]})
+    assert r.json() == {"tag_id": tag["id"], "added": 3, "removed": None, "count": 3}
+    r = c.post(f"/v1/tags/{tag['id']}/scenarios/remove", json={"scenario_ids": ["test-00004"]})
+    assert r.json()["removed"] == 1 and r.json()["count"] == 2
+    assert c.get(f"/v1/tags/{tag['id']}/scenarios").json()["items"] == ["test-00003", "test-00005"]
+    assert "by-hand" in [t["name"] for t in c.get("/v1/tags").json()["items"]]
+    assert c.get("/v1/tags/99999").status_code == 404
+    # a view: pedestrians (agent_type 1) of the tag with U >= 0
+    r = c.post("/v1/views", json={"name": "peds-by-hand", "tag": "by-hand",
+                                  "filters": {"agent_type": ["pedestrian"], "ranges": {"u_agent": {"min": 0}}}})
+    assert r.status_code == 201, r.text
+    view = r.json()
+    assert view["filters"] == {"scored_only": True, "agent_type": [1], "ranges": {"u_agent": {"min": 0.0}}}
+    rows = agent_rows(views)
+    want = {(x["scenario_id"], x["track_id"]) for x in rows
+            if x["scenario_id"] in ("test-00003", "test-00005") and x["agent_type"] == 1}
+    got = c.get("/v1/scores", params={"run": run, "view": view["id"], "limit": 1000}).json()["items"]
+    assert {(x["scenario_id"], x["track_id"]) for x in got} == want
+    r = c.post(f"/v1/views/{view['id']}/selections", json={"run_id": run, "strategy": "uncertainty", "budget": "100%"})
+    assert r.status_code == 201, r.text
+    sel = r.json()
+    assert sel["inputs"]["view"] == {"id": view["id"], "name": "peds-by-hand"}
+    ids = c.get(f"/v1/selections/{sel['id']}/ids").json()["items"]
+    assert sorted(ids) == sorted({s for s, _ in want})
+    assert c.post("/v1/views", json={"name": "bad", "filters": {"ranges": {"nope": {"min": 1}}}}).status_code == 422
+    assert c.post("/v1/views", json={"name": "peds-by-hand"}).status_code == 409
+    assert c.delete(f"/v1/views/{view['id']}").status_code == 204
+    assert c.get(f"/v1/views/{view['id']}").status_code == 404

@@ -1,0 +1,108 @@
+"""Near-duplicate scenarios: groups of scenarios of one source whose vectors (:mod:`curator.views.vectors`)
+lie within a latent distance ``threshold`` of the group's representative.
+
+Groups are made greedily, like non-maximum suppression: scenarios in descending U (ties by id); each one
+not yet grouped becomes a representative and takes every ungrouped scenario of its source within
+``threshold`` of it. So a group is a ball of radius ``threshold`` around its representative (never a
+chain of small steps that ends far from where it began, as single-linkage would give on a sliding
+window), and deduplication keeps the representatives: the scenario a U ranking would pick first.
+
+``threshold`` defaults to :data:`AUTO_FRACTION` of the median distance between random pairs of
+scenarios of the run (a scale-free default; pass an absolute distance to override)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from sklearn.neighbors import NearestNeighbors
+
+from curator.views.vectors import Vectors
+from storage.errors import ValueRangeError
+
+AUTO_FRACTION = 0.1
+AUTO_PAIRS = 20_000
+
+
+@dataclass
+class DuplicateGroups:
+    threshold: float
+    auto: bool
+    scenarios: int
+    groups: list[dict] = field(default_factory=list)  # only groups of 2+ scenarios
+
+    @property
+    def duplicates(self) -> list[str]:
+        """Every grouped scenario but the representatives: what deduplication drops."""
+        return sorted(s for g in self.groups for s in g["scenario_ids"] if s != g["representative"])
+
+    def summary(self) -> dict:
+        grouped = sum(g["size"] for g in self.groups)
+        return {"threshold": self.threshold, "auto_threshold": self.auto, "scenarios": self.scenarios,
+                "groups": len(self.groups), "grouped_scenarios": grouped, "duplicates": grouped - len(self.groups)}
+
+
+def auto_threshold(mat: np.ndarray, seed: int = 0) -> float:
+    """:data:`AUTO_FRACTION` x the median distance between random pairs of rows (seeded)."""
+    n = len(mat)
+    if n < 2:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    i, j = rng.integers(0, n, AUTO_PAIRS), rng.integers(0, n, AUTO_PAIRS)
+    keep = i != j
+    d = np.sqrt(((mat[i[keep]].astype(np.float64) - mat[j[keep]]) ** 2).sum(1))
+    return float(AUTO_FRACTION * np.median(d)) if d.size else 0.0
+
+
+def find_duplicates(vec: Vectors, threshold: float | None = None, per_source: bool = True,
+                    only: Sequence[str] | None = None) -> DuplicateGroups:
+    """The near-duplicate groups among ``vec`` (scenario level), restricted to ``only`` when given."""
+    if vec.level != "scenario":
+        raise ValueRangeError("duplicates", "duplicate groups are made of scenario vectors", "level")
+    if threshold is not None and (isinstance(threshold, bool) or not np.isfinite(threshold) or threshold <= 0):
+        raise ValueRangeError("duplicates", f"threshold={threshold!r} must be a positive distance", "threshold")
+    t, mat = vec.table, vec.matrix
+    rows = np.arange(t.num_rows)
+    if only is not None:
+        wanted = set(only)
+        rows = np.array([i for i, s in enumerate(t.column("scenario_id").to_pylist()) if s in wanted], np.int64)
+    auto = threshold is None
+    thr = auto_threshold(mat) if auto else float(threshold)
+    out = DuplicateGroups(thr, auto, len(rows))
+    if len(rows) < 2 or thr <= 0:
+        return out
+    sids = np.array(t.column("scenario_id").to_pylist(), dtype=object)
+    u = t.column("u").to_numpy(zero_copy_only=False)
+    src = np.array([s if s is not None else "" for s in t.column("source").to_pylist()], dtype=object)
+    keys = src[rows] if per_source else np.full(len(rows), "", dtype=object)
+    for key in sorted(set(keys)):
+        part = rows[keys == key]
+        out.groups += _greedy_groups(mat[part], sids[part], u[part], thr, key if per_source else None)
+    out.groups.sort(key=lambda g: (-g["size"], g["representative"]))
+    for k, g in enumerate(out.groups):
+        g["group"] = k
+    return out
+
+
+def _greedy_groups(mat: np.ndarray, sids: np.ndarray, u: np.ndarray, thr: float, source: str | None) -> list[dict]:
+    if len(mat) < 2:
+        return []
+    nn = NearestNeighbors(radius=thr).fit(mat.astype(np.float64))
+    dist, nbrs = nn.radius_neighbors(mat.astype(np.float64), radius=thr, sort_results=True)
+    order = np.lexsort((sids, -u))  # descending U, ties by scenario id
+    taken = np.zeros(len(mat), bool)
+    groups = []
+    for i in order:
+        if taken[i]:
+            continue
+        taken[i] = True
+        members = [j for j in nbrs[i] if not taken[j]]
+        if not members:
+            continue
+        taken[members] = True
+        d = {int(j): float(x) for j, x in zip(nbrs[i], dist[i])}
+        ids = [str(sids[i])] + sorted(str(sids[j]) for j in members)
+        groups.append({"representative": str(sids[i]), "source": source, "size": len(ids), "scenario_ids": ids,
+                       "max_distance": max(d[int(j)] for j in members)})
+    return groups
