@@ -155,6 +155,61 @@ function fail(e) {
   showAlert(e instanceof ApiError ? e.message : String(e && e.message ? e.message : e));
 }
 
+// ---------------------------------------------------------------------------------------------------
+// errors at the field they concern (problem+json `field`, or a validation error's `loc`)
+// ---------------------------------------------------------------------------------------------------
+/** [{field, msg}] a problem points at: its `field`, and each validation error's location (body.budget ->
+ * "budget", body.filters.behaviour -> "filters.behaviour"). */
+function problemFields(e) {
+  const p = (e && e.problem) || {};
+  const out = [];
+  if (p.field) out.push({ field: String(p.field), msg: p.detail || e.message });
+  for (const x of p.errors || []) {
+    const loc = (x.loc || []).map(String).filter((k) => !["body", "query", "path"].includes(k) && !/^\d+$/.test(k));
+    if (loc.length && !out.some((o) => o.field === loc.join("."))) out.push({ field: loc.join("."), msg: x.msg });
+  }
+  return out;
+}
+
+function markInvalid(input, message) {
+  input.setAttribute("aria-invalid", "true");
+  const id = input.id + "-error";
+  let p = document.getElementById(id);
+  if (!p) {
+    p = el("p", { id, class: "field-error", role: "alert" });
+    input.insertAdjacentElement("afterend", p);
+  }
+  p.textContent = message;
+  p.hidden = false;
+  const desc = (input.getAttribute("aria-describedby") || "").split(/\s+/).filter(Boolean);
+  if (!desc.includes(id)) input.setAttribute("aria-describedby", [...desc, id].join(" "));
+}
+
+function clearFormErrors(form) {
+  for (const i of form.querySelectorAll("[aria-invalid=true]")) i.removeAttribute("aria-invalid");
+  for (const p of form.querySelectorAll(".field-error, .form-error")) { p.hidden = true; p.textContent = ""; }
+}
+
+/** Show ``e`` in ``form``: at each input its problem names (``fields``: API field -> input selector), else
+ * as one line at the top of the form. Never the page banner; a 401 has already signed the user out. */
+function formError(form, e, fields = {}) {
+  clearFormErrors(form);
+  if (e instanceof ApiError && e.status === 401) return;
+  let first = null;
+  for (const h of e instanceof ApiError ? problemFields(e) : []) {
+    const key = Object.keys(fields).find((k) => h.field === k || h.field.startsWith(k + ".") || h.field.endsWith("." + k));
+    const input = key && $(fields[key]);
+    if (!input) continue;
+    markInvalid(input, h.msg.replace(/^\S+ \[[^\]]*\]: /, "").replace(/^[a-z_.]+: /i, ""));  // "budget [budget]: "
+    first = first || input;
+  }
+  if (first) { first.focus(); return; }
+  let box = form.querySelector(".form-error");
+  if (!box) { box = el("p", { class: "form-error error", role: "alert" }); form.prepend(box); }
+  box.textContent = e instanceof ApiError ? (e.problem.detail || e.message) : String(e && e.message ? e.message : e);
+  box.hidden = false;
+}
+
 function signedOut(message) {
   sessionStorage.removeItem(KEY_STORE);
   stopPolling();
@@ -394,7 +449,8 @@ async function drawHistogram(run, field) {
 async function drawMix(run) {
   const pct = Number($("#mix-top").value);
   const tbody = $("#mix-table tbody");
-  if (!(pct > 0 && pct <= 100)) { showAlert("The top fraction must be between 0 and 100 %."); return; }
+  clearFormErrors($("#mix-form"));
+  if (!(pct > 0 && pct <= 100)) { markInvalid($("#mix-top"), "The top fraction must be between 0 and 100 %."); return; }
   const mix = await api(`/v1/scoring-runs/${run}/behaviour-mix?top_fraction=${pct / 100}`);
   $("#mix-summary").textContent = `Top ${pct} % = ${fmtNum(mix.top_agents)} of ${fmtNum(mix.agents)} scored ` +
     `agents of run ${run}, ranked by U_agent. Lift = top share / pool share.`;
@@ -571,6 +627,9 @@ function budgetText(b) {
   return `${b.value} scenarios`;
 }
 
+const SELECTION_FIELDS = { run_id: "#sel-run", run: "#sel-run", strategy: "#sel-strategy", budget: "#sel-budget",
+                           seed: "#sel-seed", behaviour: "#sel-behaviour", filters: "#sel-behaviour" };
+
 async function createSelection(ev) {
   ev.preventDefault();
   const btn = $("#sel-create");
@@ -578,8 +637,14 @@ async function createSelection(ev) {
   try {
     body = { run_id: Number($("#sel-run").value), strategy: $("#sel-strategy").value, budget: budgetValue(),
              seed: Number($("#sel-seed").value || 0) };
-  } catch (e) { showAlert(e.message); $("#sel-budget").focus(); return; }
-  if (!body.run_id) { showAlert("Pick a scoring run first."); return; }
+  } catch (e) {
+    clearFormErrors($("#sel-form"));
+    markInvalid($("#sel-budget"), e.message);
+    $("#sel-budget").focus();
+    return;
+  }
+  clearFormErrors($("#sel-form"));
+  if (!body.run_id) { markInvalid($("#sel-run"), "Pick a scoring run first."); $("#sel-run").focus(); return; }
   const beh = $("#sel-behaviour").value;
   if (beh) body.filters = { behaviour: [beh] };
   btn.disabled = true;
@@ -591,7 +656,7 @@ async function createSelection(ev) {
     showManifest(man);
     await listSelections();
   } catch (e) {
-    if (!(e instanceof ApiError && e.status === 401)) fail(e);
+    formError($("#sel-form"), e, SELECTION_FIELDS);
   } finally {
     btn.disabled = false;
     btn.textContent = "Create selection";
@@ -646,7 +711,8 @@ async function launchRetrain(ev) {
   const m = state.manifest;
   if (!m) return;
   const epochs = Number($("#retrain-epochs").value);
-  if (!(epochs >= 1)) { showAlert("Epochs must be at least 1."); return; }
+  clearFormErrors($("#retrain-form"));
+  if (!(epochs >= 1)) { markInvalid($("#retrain-epochs"), "Epochs must be at least 1."); return; }
   const body = { selection: m.id, epochs };
   if (m.model_id) body.init_model = m.model_id;
   try {
@@ -655,7 +721,7 @@ async function launchRetrain(ev) {
     clear(st).append(`Queued ${res.job.kind} job `,
                      el("a", { href: `#/jobs/${res.job.id}`, text: `#${res.job.id}` }),
                      ` from selection ${m.id}` + (m.model_id ? ` (warm start from model ${m.model_id})` : "") + ".");
-  } catch (e) { if (!(e instanceof ApiError && e.status === 401)) fail(e); }
+  } catch (e) { formError($("#retrain-form"), e, { epochs: "#retrain-epochs" }); }
 }
 
 // ---------------------------------------------------------------------------------------------------
@@ -705,13 +771,21 @@ async function refreshJobs() {
     return el("tr", { dataset: { job: j.id, status: j.status }, class: j.id === state.jobId ? "selected" : "" },
       td(el("a", { href: `#/jobs/${j.id}`, text: `#${j.id}`, "aria-label": `Details of job ${j.id}` })),
       td(j.kind), td(statusBadge(j.status + (j.cancel_requested && live ? " (cancelling)" : ""))), progressCell(j),
-      td(el("span", { class: "message", text: j.error ? "error: " + j.error : j.message || "" })),
+      td(el("span", { class: "message", title: j.error || j.message || "",
+                      text: j.error ? "failed: " + oneLine(j.error) : j.message || "" })),
       td(fmtTime(j.created_at)),
       td(live ? el("button", { type: "button", class: "danger small", text: "Cancel", disabled: j.cancel_requested,
                                "aria-label": `Cancel job ${j.id}`, onclick: (ev) => cancelJob(j.id, ev.target) }) : ""));
   }), 7, "No jobs.");
   $("#jobs-updated").textContent = "Updated " + new Date().toLocaleTimeString("en-GB");
   if (detail) await showJobDetail(detail);
+}
+
+/** A job error as one line: the API gives one; an older job's traceback shows its last line (the exception). */
+function oneLine(text) {
+  const lines = String(text || "").split(/\r?\n/).map((l) => l.trim()).filter(Boolean);
+  if (!lines.length) return "";
+  return lines[0].startsWith("Traceback") ? lines[lines.length - 1] : lines[0];
 }
 
 async function cancelJob(id, button) {
@@ -737,12 +811,14 @@ async function showJobDetail(j) {
   $("#job-times").textContent = `${fmtTime(j.started_at)} / ${fmtTime(j.finished_at)}`;
   const err = $("#job-error");
   err.hidden = !j.error;
-  err.textContent = j.error ? "Error: " + j.error : "";
+  err.textContent = j.error ? (j.status === "failed" ? "Failed: " : "Error: ") + oneLine(j.error) : "";
   const log = $("#job-log");
   const atBottom = log.scrollTop + log.clientHeight >= log.scrollHeight - 4;
   log.textContent = j.log_tail || "(empty)";
   if (atBottom) log.scrollTop = log.scrollHeight;
-  $("#job-result").textContent = j.result ? JSON.stringify(j.result, null, 2) : "(none yet)";
+  $("#job-result").textContent = j.result ? JSON.stringify(j.result, null, 2)
+    : { failed: "No result: the job failed (the reason is above).", cancelled: "No result: the job was cancelled.",
+        succeeded: "The job returned no result." }[j.status] || "(none yet)";
   if (j.result && j.result.report_dir && state.reportFor !== j.id) {
     state.reportFor = j.id;
     await showReport(j.id);

@@ -444,8 +444,32 @@ async function downloadScenePng() {
 // similar scenes (shown when the server has the similarity endpoint)
 // ---------------------------------------------------------------------------------------------------
 async function similarScenes(scenarioId, run) {
-  if (typeof similarScenesFor !== "function") return;
-  await similarScenesFor(scenarioId, run);
+  const card = $("#scene-similar-card");
+  const status = $("#scene-similar-status");
+  const list = clear($("#scene-similar"));
+  card.hidden = false;
+  status.textContent = "Looking for scenes like this one…";
+  let res;
+  try {
+    res = await api(`/v1/scoring-runs/${encodeURIComponent(run)}/similar?scenario_id=${encodeURIComponent(scenarioId)}&k=8`);
+  } catch (e) {
+    if (scene.id !== scenarioId) return;
+    if (e instanceof ApiError && e.status === 404 && !e.problem.field) { card.hidden = true; return; }  // no such endpoint
+    status.textContent = "No similar scenes: " + (e.problem.detail || e.message);
+    return;
+  }
+  if (scene.id !== scenarioId) return;
+  const near = res.neighbours.filter((n) => n.scenario_id !== scenarioId);
+  status.textContent = near.length
+    ? `Nearest by latent distance (${res.index === "exact" ? "exact search" : res.index + " index, exact distances"}):`
+    : "No other scene in this run.";
+  for (const n of near) {
+    list.append(el("li", {},
+      el("a", { href: `#/scene/${encodeURIComponent(n.scenario_id)}?run=${run}`, class: "similar-link",
+                text: n.scenario_id }),
+      el("span", { class: "muted", text: ` · distance ${fmtNum(n.distance)} · U ${fmtNum(n.u)}` +
+        (n.behaviour ? ` · ${n.behaviour}` : "") })));
+  }
 }
 
 document.addEventListener("DOMContentLoaded", initScene);

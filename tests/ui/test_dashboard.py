@@ -188,7 +188,8 @@ def test_selection_manifest_hash_matches_the_api_and_launches_retraining(page, u
 def test_a_read_key_cannot_create_a_selection_and_says_why(page, ui_server, scored):
     login(page, ui_server.keys["read"], "#/selections")
     page.get_by_role("button", name="Create selection").click()
-    expect(page.locator("#alert")).to_contain_text("needs a write key")
+    expect(page.locator("#sel-form .form-error")).to_contain_text("needs a write key")  # in the form
+    expect(page.locator("#alert")).to_be_hidden()
 
 
 def test_jobs_progress_reaches_100_and_another_is_cancelled(page, ui_server, api, scored):
