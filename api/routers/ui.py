@@ -6,8 +6,8 @@ any other client. Only the files in ``api/ui/`` are served (a fixed list, no pat
 Content-Security-Policy (scripts and styles from this origin only, images from here or ``blob:``).
 
 This router also carries the small read-only ``/v1`` endpoints the dashboard needs
-(:mod:`api.routers.dashboard`, :mod:`api.routers.scene_view`), so the app registers them with one
-``include_router``.
+(:mod:`api.routers.dashboard`, :mod:`api.routers.scene_view`, :mod:`api.routers.selection_view`), so
+the app registers them with one ``include_router``.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from fastapi import APIRouter
 from fastapi.responses import FileResponse, RedirectResponse
 
 from api.problems import Problem
-from api.routers import dashboard, scene_view
+from api.routers import dashboard, scene_view, selection_view
 
 UI_DIR = Path(__file__).resolve().parents[1] / "ui"
 TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
@@ -32,6 +32,7 @@ HEADERS = {"Content-Security-Policy": CSP, "X-Content-Type-Options": "nosniff", 
 router = APIRouter()
 router.include_router(dashboard.router)
 router.include_router(scene_view.router)
+router.include_router(selection_view.router)
 
 
 def _files() -> dict[str, Path]:

@@ -291,7 +291,7 @@ async function route() {
   try {
     if (page === "ranking") { showPage("ranking"); await pageRanking(params); }
     else if (page === "scene" && parts[1]) { showPage("scene"); await pageScene(parts[1], params); }
-    else if (page === "selections") { showPage("selections"); await pageSelections(params); }
+    else if (page === "selections") { showPage("selections"); await pageSelections(params, parts[1]); }
     else if (page === "jobs") { showPage("jobs"); await pageJobs(parts[1] ? Number(parts[1]) : null); }
     else { showPage("catalogue"); await pageCatalogue(); }
   } catch (e) {
@@ -597,7 +597,7 @@ function budgetValue() {
   return raw.replace(/\s+/g, "");
 }
 
-async function pageSelections(params) {
+async function pageSelections(params, openId) {
   const rs = await runs(true);
   fillRunSelect($("#sel-run"), rs, params.get("run"));
   const run = $("#sel-run").value;
@@ -606,7 +606,8 @@ async function pageSelections(params) {
     fillSelect($("#sel-behaviour"), beh.map((b) => ({ value: b, label: b })), "Any behaviour");
   }
   await listSelections();
-  if (state.manifest) showManifest(state.manifest);
+  if (openId) await openSelection(Number(openId));
+  else if (state.manifest) showManifest(state.manifest);
 }
 
 async function listSelections() {
@@ -683,6 +684,7 @@ function showManifest(m) {
   $("#manifest-json").textContent = JSON.stringify(m, null, 2);
   $("#retrain-status").textContent = "";
   $("#manifest-h").setAttribute("tabindex", "-1");
+  browseSelection(m).catch(fail);  // browse.js: its scenes, behaviour mix against the pool, export
 }
 
 async function downloadIds(format) {
