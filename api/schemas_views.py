@@ -121,6 +121,7 @@ class Similar(BaseModel):
     scenario_id: str
     k: int
     index: str = Field(description="the index that answered: usearch (HNSW) or exact")
+    space: Literal["latent", "whitened"]
     neighbours: list[Neighbour]
 
 
@@ -198,6 +199,7 @@ class ViewSelectionCreate(BaseModel):
                                                         "from the pool first")
     duplicate_threshold: float | None = Field(None, gt=0, le=1e6, description="latent distance (default: the "
                                                                               "run's automatic threshold)")
+    duplicate_space: Literal["latent", "whitened"] = "whitened"
 
 
 # -- near-duplicate groups -------------------------------------------------------------------------
@@ -214,6 +216,7 @@ class DuplicateGroupPage(BaseModel):
     run: int
     threshold: float
     auto_threshold: bool
+    space: Literal["latent", "whitened"]
     per_source: bool
     scenarios: int
     groups: int
@@ -237,6 +240,7 @@ class DedupSelectionCreate(BaseModel):
     filters: ViewFilters | None = None
     threshold: float | None = Field(None, gt=0, le=1e6, description="latent distance (default: automatic)")
     per_source: bool = True
+    space: Literal["latent", "whitened"] = "whitened"
 
 
 class DedupSelection(BaseModel):

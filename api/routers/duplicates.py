@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, Query, Response
 
@@ -23,9 +23,12 @@ router = APIRouter(tags=["curation views"])
             responses=problems(401, 403, 404, 422), summary="Groups of near-duplicate scenarios (largest first)")
 def list_duplicates(
     run_id: PathId, st: State, who: Reader, fp: Annotated[dict, Depends(filter_params)],
-    threshold: Annotated[float | None, Query(gt=0, le=1e6, description="Latent distance; default: 0.1 x the "
-                                                                        "median distance of random pairs.")] = None,
+    threshold: Annotated[float | None, Query(gt=0, le=1e6, description="Distance in the chosen space; default: "
+                                                                        "0.2 x the median distance of random pairs.")] = None,
     per_source: Annotated[bool, Query(description="Group only scenarios of the same source.")] = True,
+    space: Annotated[Literal["latent", "whitened"], Query(
+        description="whitened (default): after PCA whitening of the run's scenario vectors (Mahalanobis distance; "
+                    "far more precise on ETH/UCY, see docs/results/duplicates.md); latent: the stored vectors.")] = "whitened",
     limit: Annotated[int, Query(ge=1, le=1000)] = 100, page_token: Token = None,
 ) -> Response:
     """A group is every not-yet-grouped scenario (of one source) within ``threshold`` of its
@@ -35,13 +38,13 @@ def list_duplicates(
     if snap is None:
         raise Problem(404, f"scoring run {run_id} has no score files yet", field="run_id")
     sf, meta = resolve_filters(st, fp, snap)
-    key = ("duplicates", snap.digest, run_id, threshold, per_source, filters_digest(sf), limit, page_token)
+    key = ("duplicates", snap.digest, run_id, threshold, per_source, space, filters_digest(sf), limit, page_token)
     body = st.cache.get(key)
     if body is None:
         only = None
         if sf.canonical() != {"scored_only": True}:
             only = st.store.scenario_scores(snap, filters=sf, meta=meta).column("scenario_id").to_pylist()
-        g = run_duplicates(st.store, st.catalogue, run_id, st.scores_root, threshold, per_source, only)
+        g = run_duplicates(st.store, st.catalogue, run_id, st.scores_root, threshold, per_source, only, space)
         start = pagination.decode("duplicate-groups", page_token) or 0
         nxt = pagination.encode("duplicate-groups", start + limit) if len(g.groups) > start + limit else None
         body = _json({"run": run_id, "per_source": per_source, **g.summary(), "items": g.groups[start:start + limit],
@@ -66,7 +69,7 @@ def dedup_selection(run_id: PathId, body: DedupSelectionCreate, st: State, who: 
             raise Problem(422, f"selection {body.selection_id} is of scoring run {sel.scoring_run_id}, not {run_id}",
                           field="selection_id")
         res, rec = deduplicate_selection(st.store, st.catalogue, body.selection_id, st.scores_root, body.threshold,
-                                         body.per_source)
+                                         body.per_source, body.space)
         info = res["inputs"]["deduplicated"]
         out = DedupSelection(selection_id=rec.id, created=rec.created, count=rec.count, dropped=info["dropped"],
                              duplicates=info)
@@ -78,7 +81,7 @@ def dedup_selection(run_id: PathId, body: DedupSelectionCreate, st: State, who: 
         sf, meta = resolve_filters(st, {"filters": filters}, st.store.snapshot(run_id))
         man, rec = select_without_duplicates(st.store, st.catalogue, run_id, st.scores_root, body.strategy,
                                              body.budget, body.seed, sf, body.agg, meta, body.threshold,
-                                             body.per_source)
+                                             body.per_source, space=body.space)
         info = man.inputs["duplicates"]
         out = DedupSelection(selection_id=rec.id, created=rec.created, count=rec.count, dropped=info["duplicates"],
                              duplicates=info)

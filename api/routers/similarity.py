@@ -3,11 +3,11 @@ and score snapshot, built on first use and cached beside the score files)."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
 
-from api.deps import State, Reader
+from api.deps import Reader, State
 from api.problems import Problem
 from api.routers.common import PathId, problems
 from api.routers.scores import _snapshot
@@ -25,13 +25,17 @@ def shard_sources(st):
             summary="Scenes like this one: nearest scenarios by latent distance, with distances")
 def similar(run_id: PathId, st: State, who: Reader,
             scenario_id: Annotated[str, Query(min_length=1, max_length=255)],
-            k: Annotated[int, Query(ge=1, le=MAX_K)] = 10) -> Similar:
+            k: Annotated[int, Query(ge=1, le=MAX_K)] = 10,
+            space: Annotated[Literal["latent", "whitened"], Query(
+                description="latent: Euclidean distance between the stored vectors; whitened: after PCA "
+                            "whitening of the run's scenario vectors (Mahalanobis distance).")] = "latent",
+            ) -> Similar:
     """Scenario vectors are the mean of each scenario's scored agents' latent vectors; ``distance`` is the
     exact Euclidean distance between them (the index proposes the candidates). The first call on a run
     builds its index (seconds for 1e5 scenarios); later calls reuse it until new score files arrive."""
     snap = _snapshot(st, run_id)
     if snap is None:
         raise Problem(404, f"scoring run {run_id} has no score files yet", field="run_id")
-    idx = scene_index(st.store, snap, st.scores_root, shard_sources(st))
-    return Similar(run=run_id, scenario_id=scenario_id, k=k, index=idx.kind,
+    idx = scene_index(st.store, snap, st.scores_root, shard_sources(st), space)
+    return Similar(run=run_id, scenario_id=scenario_id, k=k, index=idx.kind, space=space,
                    neighbours=idx.neighbours(scenario_id, k))

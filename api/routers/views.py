@@ -61,7 +61,7 @@ def select_from_view(view_id: PathId, body: ViewSelectionCreate, st: State, who:
     if body.exclude_duplicates:
         man, rec = select_without_duplicates(st.store, st.catalogue, body.run_id, st.scores_root, body.strategy,
                                              body.budget, body.seed, sf, body.agg, meta, body.duplicate_threshold,
-                                             extra_inputs=extra)
+                                             extra_inputs=extra, space=body.duplicate_space)
     else:
         man, rec = select_recorded(st.store, st.catalogue, body.run_id, body.strategy, body.budget, body.seed, sf,
                                    body.agg, meta, extra_inputs=extra)

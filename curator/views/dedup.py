@@ -18,11 +18,14 @@ from storage.scores import ScoreFilters, ScoreStore
 
 
 def run_duplicates(store: ScoreStore, cat: Catalogue, run_id: int, scores_root, threshold: float | None = None,
-                   per_source: bool = True, only=None) -> DuplicateGroups:
-    """The run's near-duplicate groups (its scenario vectors come from the similarity index's cache)."""
+                   per_source: bool = True, only=None, space: str = "whitened") -> DuplicateGroups:
+    """The run's near-duplicate groups in ``space`` (its scenario vectors come from the similarity
+    index's cache)."""
     snap = store.snapshot(run_id)
-    idx = scene_index(store, snap, scores_root, lambda: {s.id: s.source for s in cat.iter_shards()})
-    return find_duplicates(idx.vectors, threshold, per_source, only)
+    idx = scene_index(store, snap, scores_root, lambda: {s.id: s.source for s in cat.iter_shards()}, space)
+    groups = find_duplicates(idx.vectors, threshold, per_source, only)
+    groups.space = space
+    return groups
 
 
 def _record(cat: Catalogue, man: Manifest, run_id: int) -> SelectionRecord:
@@ -46,7 +49,7 @@ def select_recorded(store: ScoreStore, cat: Catalogue, run_id: int, strategy: st
     if duplicates is not None:
         man.inputs["duplicates"] = {**duplicates.summary(), "per_source": per_source,
                                     "method": "greedy balls around the highest-U scenario; scenario vectors = "
-                                              "mean of the scored agents' latent vectors"}
+                                              "mean of the scored agents' latent vectors, in the given space"}
     man.inputs.update(extra_inputs or {})
     man.content_sha256 = content_hash(man.inputs, man.scenario_ids)
     rec = _record(cat, man, run_id)
@@ -57,15 +60,17 @@ def select_recorded(store: ScoreStore, cat: Catalogue, run_id: int, strategy: st
 def select_without_duplicates(store: ScoreStore, cat: Catalogue, run_id: int, scores_root, strategy: str,
                               budget: Any, seed: int = 0, filters: ScoreFilters | None = None, agg: str = "max",
                               meta: Any = None, threshold: float | None = None, per_source: bool = True,
-                              extra_inputs: dict | None = None) -> tuple[Manifest, SelectionRecord]:
+                              extra_inputs: dict | None = None,
+                              space: str = "whitened") -> tuple[Manifest, SelectionRecord]:
     """``select`` over the pool less every near-duplicate but each group's representative; stored."""
-    groups = run_duplicates(store, cat, run_id, scores_root, threshold, per_source)
+    groups = run_duplicates(store, cat, run_id, scores_root, threshold, per_source, space=space)
     return select_recorded(store, cat, run_id, strategy, budget, seed, filters, agg, meta, extra_inputs, groups,
                            per_source)
 
 
 def deduplicate_selection(store: ScoreStore, cat: Catalogue, selection_id: int, scores_root,
-                          threshold: float | None = None, per_source: bool = True) -> tuple[dict, SelectionRecord]:
+                          threshold: float | None = None, per_source: bool = True,
+                          space: str = "whitened") -> tuple[dict, SelectionRecord]:
     """A new selection: ``selection_id``'s scenarios in their order, less the near-duplicates among them
     (groups made among the selection's own scenarios)."""
     src = cat.get_selection(selection_id, include_ids=True)
@@ -73,7 +78,8 @@ def deduplicate_selection(store: ScoreStore, cat: Catalogue, selection_id: int, 
         raise EmptyInputError(f"selection {selection_id}", "has no scoring run to take latent vectors from",
                               "selection_id")
     ids = list(src.scenario_ids or [])
-    groups = run_duplicates(store, cat, src.scoring_run_id, scores_root, threshold, per_source, only=ids)
+    groups = run_duplicates(store, cat, src.scoring_run_id, scores_root, threshold, per_source, only=ids,
+                            space=space)
     drop = set(groups.duplicates)
     kept = [s for s in ids if s not in drop]
     inputs = {**src.inputs, "deduplicated": {"from_selection": selection_id, "per_source": per_source,

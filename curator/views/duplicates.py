@@ -8,7 +8,10 @@ chain of small steps that ends far from where it began, as single-linkage would 
 window), and deduplication keeps the representatives: the scenario a U ranking would pick first.
 
 ``threshold`` defaults to :data:`AUTO_FRACTION` of the median distance between random pairs of
-scenarios of the run (a scale-free default; pass an absolute distance to override)."""
+scenarios of the run (a scale-free default; pass an absolute distance to override). The API groups
+whitened vectors by default (:func:`curator.views.vectors.whiten`): on the ETH/UCY stride-1 pool the
+stored latent space puts many unrelated slow scenes as close as overlapping windows, so grouping there
+drops mostly non-duplicates (docs/results/duplicates.md)."""
 
 from __future__ import annotations
 
@@ -21,7 +24,7 @@ from sklearn.neighbors import NearestNeighbors
 from curator.views.vectors import Vectors
 from storage.errors import ValueRangeError
 
-AUTO_FRACTION = 0.1
+AUTO_FRACTION = 0.2  # with whitened vectors: precision 0.94 on ETH/UCY overlaps (docs/results/duplicates.md)
 AUTO_PAIRS = 20_000
 
 
@@ -31,6 +34,7 @@ class DuplicateGroups:
     auto: bool
     scenarios: int
     groups: list[dict] = field(default_factory=list)  # only groups of 2+ scenarios
+    space: str = "whitened"  # the vectors' space (curator.views.vectors.SPACES)
 
     @property
     def duplicates(self) -> list[str]:
@@ -39,7 +43,8 @@ class DuplicateGroups:
 
     def summary(self) -> dict:
         grouped = sum(g["size"] for g in self.groups)
-        return {"threshold": self.threshold, "auto_threshold": self.auto, "scenarios": self.scenarios,
+        return {"threshold": self.threshold, "auto_threshold": self.auto, "space": self.space,
+                "scenarios": self.scenarios,
                 "groups": len(self.groups), "grouped_scenarios": grouped, "duplicates": grouped - len(self.groups)}
 
 

@@ -19,7 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from curator.views.derived import derived_path, write_atomic
-from curator.views.vectors import Vectors, load_vectors
+from curator.views.vectors import SPACES, Vectors, in_space, load_vectors
 from storage.errors import EmptyInputError, NotFoundError, ValueRangeError
 from storage.scores import ScoreStore, Snapshot
 
@@ -89,11 +89,15 @@ def _build_ann(mat: np.ndarray):
 
 
 def scene_index(store: ScoreStore, snap: Snapshot, scores_root: str | Path,
-                shard_sources: Mapping[int, str] | Callable[[], Mapping[int, str]] | None = None) -> SceneIndex:
-    """The run's scenario index for this snapshot: from the process cache, the cache files, or built
-    (and saved) now. ``shard_sources`` (or a function giving it) fills sources the score files lack."""
-    path = derived_path(scores_root, snap, "ann-scenario", "usearch")
-    key = str(path) if path is not None else f"{scores_root}|{snap.run_id}|{snap.digest}"
+                shard_sources: Mapping[int, str] | Callable[[], Mapping[int, str]] | None = None,
+                space: str = "latent") -> SceneIndex:
+    """The run's scenario index for this snapshot in ``space`` (latent: the vectors as stored; whitened:
+    :func:`curator.views.vectors.whiten`): from the process cache, the cache files, or built (and saved)
+    now. ``shard_sources`` (or a function giving it) fills sources the score files lack."""
+    if space not in SPACES:
+        raise ValueRangeError("similar", f"space {space!r} is not one of {', '.join(SPACES)}", "space")
+    path = derived_path(scores_root, snap, f"ann-scenario-{space}", "usearch")
+    key = str(path) if path is not None else f"{scores_root}|{snap.run_id}|{snap.digest}|{space}"
     with _LOCK:
         hit = _CACHE.get(key)
         if hit is not None:
@@ -101,17 +105,17 @@ def scene_index(store: ScoreStore, snap: Snapshot, scores_root: str | Path,
             return hit
         idx = _load(path, snap) if path is not None else None
         if idx is None:
-            idx = _build(store, snap, path, shard_sources)
+            idx = _build(store, snap, path, shard_sources, space)
         _CACHE[key] = idx
         while len(_CACHE) > _CACHE_SIZE:
             _CACHE.popitem(last=False)
         return idx
 
 
-def _build(store: ScoreStore, snap: Snapshot, path: Path | None, shard_sources) -> SceneIndex:
+def _build(store: ScoreStore, snap: Snapshot, path: Path | None, shard_sources, space: str) -> SceneIndex:
     if callable(shard_sources):  # looked up only when an index is built
         shard_sources = shard_sources()
-    vec = load_vectors(store, snap, "scenario", shard_sources=shard_sources)
+    vec = in_space(load_vectors(store, snap, "scenario", shard_sources=shard_sources), space)
     if len(vec) == 0:
         raise EmptyInputError(f"scoring run {snap.run_id}", "no scored agents with latent vectors")
     ann = _build_ann(vec.matrix)

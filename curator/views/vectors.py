@@ -93,3 +93,32 @@ def _by_scenario(t: pa.Table, mat: np.ndarray, snap: Snapshot) -> Vectors:
         "error": group_max("error"),
     })
     return Vectors("scenario", out, means, snap)
+
+
+SPACES = ("latent", "whitened")
+WHITEN_DIMS = 32
+
+
+def whiten(mat: np.ndarray, dims: int = WHITEN_DIMS) -> np.ndarray:
+    """The rows of ``mat`` in PCA-whitened coordinates (the top ``dims`` principal axes, each scaled to
+    unit variance over these rows): Euclidean distance there is the Mahalanobis distance of the
+    vectors' own covariance, so no dominant direction (overall speed, say) swamps the fine ones.
+    Deterministic (SVD; each axis' sign fixed by its largest loading)."""
+    n, d = mat.shape
+    k = max(1, min(dims, d, n - 1))
+    if n < 2:
+        return np.zeros((n, k), np.float32)
+    x = mat.astype(np.float64) - mat.mean(0, dtype=np.float64)
+    _, s, vt = np.linalg.svd(x, full_matrices=False)
+    vt = vt[:k] * np.sign(vt[:k][np.arange(k), np.abs(vt[:k]).argmax(1)])[:, None]
+    scale = s[:k] / np.sqrt(n - 1)
+    return (x @ vt.T / np.where(scale > 1e-12, scale, 1.0)).astype(np.float32)
+
+
+def in_space(vec: "Vectors", space: str) -> "Vectors":
+    """``vec`` with its matrix in ``space``: latent (as stored) or whitened (:func:`whiten`)."""
+    if space not in SPACES:
+        raise ValueError(f"space must be one of {SPACES}")
+    if space == "latent":
+        return vec
+    return Vectors(vec.level, vec.table, whiten(vec.matrix), vec.snapshot)

@@ -179,7 +179,7 @@ def test_duplicate_groups_match_an_independent_grouping(views, c):
     rows = agent_rows(views)
     u = {s: max(r["u_agent"] for r in rows if r["scenario_id"] == s) for s in sids}
     src = {r["scenario_id"]: r["source"] for r in rows}
-    r = c.get(f"/v1/scoring-runs/{run}/duplicates", params={"threshold": 0.2})
+    r = c.get(f"/v1/scoring-runs/{run}/duplicates", params={"threshold": 0.2, "space": "latent"})
     assert r.status_code == 200, r.text
     body = r.json()
     want = brute_groups(sids, means, u, src, 0.2)
@@ -189,11 +189,13 @@ def test_duplicate_groups_match_an_independent_grouping(views, c):
     assert sorted(tuple(sorted(g["scenario_ids"])) for g in body["items"]) == sorted(
         (f"test-{k * 1000 + 2 * j:05d}", f"test-{k * 1000 + 2 * j + 1:05d}") for k in range(2) for j in range(4))
     assert body["groups"] == 8 and body["duplicates"] == 8 and body["auto_threshold"] is False
-    auto = c.get(f"/v1/scoring-runs/{run}/duplicates").json()
-    assert auto["auto_threshold"] is True and auto["threshold"] > 0
+    auto = c.get(f"/v1/scoring-runs/{run}/duplicates").json()  # whitened space, automatic threshold
+    assert auto["auto_threshold"] is True and auto["threshold"] > 0 and auto["space"] == "whitened"
+    assert sorted(tuple(sorted(g["scenario_ids"])) for g in auto["items"]) == sorted(
+        tuple(sorted(g["scenario_ids"])) for g in body["items"])
     # a pool selection without duplicates: the dropped ones are recorded in the manifest
     r = c.post(f"/v1/scoring-runs/{run}/duplicates/selections",
-               json={"strategy": "uncertainty", "budget": "100%", "threshold": 0.2})
+               json={"strategy": "uncertainty", "budget": "100%", "threshold": 0.2, "space": "latent"})
     assert r.status_code == 201, r.text
     res = r.json()
     assert res["count"] == len(sids) - 8 and res["dropped"] == 8
@@ -204,11 +206,12 @@ def test_duplicate_groups_match_an_independent_grouping(views, c):
     ids = c.get(f"/v1/selections/{res['selection_id']}/ids", params={"limit": 1000}).json()["items"]
     assert not set(ids) & dropped and len(ids) == len(sids) - 8
     again = c.post(f"/v1/scoring-runs/{run}/duplicates/selections",
-                   json={"strategy": "uncertainty", "budget": "100%", "threshold": 0.2})
+                   json={"strategy": "uncertainty", "budget": "100%", "threshold": 0.2, "space": "latent"})
     assert again.status_code == 200 and again.json()["selection_id"] == res["selection_id"]
     # deduplicating an existing selection
     full = c.post("/v1/selections", json={"run_id": run, "strategy": "random", "budget": 40, "seed": 1}).json()
-    r = c.post(f"/v1/scoring-runs/{run}/duplicates/selections", json={"selection_id": full["id"], "threshold": 0.2})
+    r = c.post(f"/v1/scoring-runs/{run}/duplicates/selections", json={"selection_id": full["id"], "threshold": 0.2,
+                                                                           "space": "latent"})
     assert r.status_code == 201, r.text
     before = c.get(f"/v1/selections/{full['id']}/ids").json()["items"]
     after = c.get(f"/v1/selections/{r.json()['selection_id']}/ids").json()["items"]

@@ -76,3 +76,19 @@ def test_bad_queries_name_their_field(run):
     with pytest.raises(ValueRangeError) as e:
         idx.neighbours(next(iter(idx.positions)), 0)
     assert e.value.field == "k"
+
+
+def test_whitened_space_is_the_mahalanobis_distance(run):
+    st, snap, root = run
+    idx = scene_index(st, snap, root, space="whitened")
+    latent = scene_index(st, snap, root).vectors.matrix.astype(np.float64)
+    inv = np.linalg.inv(np.cov(latent, rowvar=False))  # D=12 < 32: every axis kept
+    for q in list(idx.positions)[:15]:
+        i = idx.positions[q]
+        diff = latent - latent[i]
+        d = np.sqrt(np.einsum("nd,de,ne->n", diff, inv, diff))
+        ids = np.array(idx.vectors.table.column("scenario_id").to_pylist(), dtype=object)
+        want = [ids[j] for j in np.lexsort((ids, d)) if j != i][:5]
+        got = idx.neighbours(q, 5)
+        assert [g["scenario_id"] for g in got] == want
+        assert [g["distance"] for g in got] == pytest.approx([d[idx.positions[w]] for w in want], rel=1e-4)
