@@ -113,12 +113,20 @@ class ModelPage(BaseModel):
 # -- jobs --------------------------------------------------------------------------------------------
 Job = record_schema("Job", JobRecord, exclude={"worker_id", "checkpoint", "idempotency_key"},
                     status=(Literal["queued", "running", "succeeded", "failed", "cancelled"], ...),
+                    lane=(Literal["short", "long"] | None, Field(None, description=(
+                        "short: scoring; long: training, evaluation, experiments, rounds. Each lane has its "
+                        "own worker threads: a scoring job never waits behind a training."))),
+                    queue_position=(int | None, Field(None, description=(
+                        "While queued: 1 = the next job of its lane to start."))),
+                    eta_s=(float | None, Field(None, description=(
+                        "Estimated seconds until it finishes (queued or running), from the durations of "
+                        "recent jobs of its kind and its progress; null when unknown."))),
                     examples=[{
         "id": 7, "kind": "score", "status": "running", "progress": 0.42, "message": "run 3: 2/5 shards",
         "payload": {"run_id": 3}, "result": None, "error": None, "log_tail": "attempt 1/3 on host:123\n",
         "attempts": 1, "max_attempts": 3, "cancel_requested": False, "created_at": "2025-01-01T12:00:00+00:00",
         "started_at": "2025-01-01T12:00:01+00:00", "finished_at": None,
-        "heartbeat_at": "2025-01-01T12:00:09+00:00"}])
+        "heartbeat_at": "2025-01-01T12:00:09+00:00", "lane": "short", "queue_position": None, "eta_s": 12.5}])
 
 
 class JobPage(BaseModel):

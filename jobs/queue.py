@@ -14,6 +14,10 @@ Life of a job::
        +---- lease expired (worker died), attempts < max_attempts
                          +---> failed ("worker lost ... after N attempts") otherwise
 
+* **Lanes**: every kind belongs to a lane (:data:`LANES`): ``short`` (scoring) or ``long`` (training,
+  retraining, evaluation, experiments, curation rounds). A worker runs each lane in its own threads,
+  so a scoring job never waits behind a long training; within a lane jobs start oldest first, which
+  is what a job's queue position counts (:mod:`jobs.eta`).
 * **Claim**: one transaction picks the oldest queued job (PostgreSQL: ``FOR UPDATE SKIP LOCKED``;
   SQLite: the ``BEGIN IMMEDIATE`` write lock serialises claimers) and sets it running with a lease
   (``worker_id`` + ``heartbeat_at``).
@@ -52,9 +56,18 @@ JOB_KINDS = tuple(PAYLOADS)  # train, score, retrain, evaluate, importance-sampl
 FINISHED = ("succeeded", "failed", "cancelled")
 DEFAULT_LEASE_S = 30.0  # the CLI and the API pass Settings.job_lease_s ($CURATOR_JOB_LEASE_S)
 LOG_TAIL_CHARS = 8000  # the log kept in the row: enough for the last ~100 lines
+SHORT_KINDS = ("score",)  # minutes at most, and what users wait for: never queued behind a training
+LANES: dict[str, tuple[str, ...]] = {"short": SHORT_KINDS,
+                                     "long": tuple(k for k in JOB_KINDS if k not in SHORT_KINDS)}
 
 
-__all__ = ["JOB_KINDS", "FINISHED", "DEFAULT_LEASE_S", "IdempotencyConflict", "LeaseLost", "JobRecord", "JobQueue",
+def lane_of(kind: str) -> str:
+    """The lane a job kind runs in (a kind added later without a lane is ``long``)."""
+    return "short" if kind in SHORT_KINDS else "long"
+
+
+__all__ = ["JOB_KINDS", "FINISHED", "DEFAULT_LEASE_S", "LANES", "lane_of", "IdempotencyConflict", "LeaseLost",
+           "JobRecord", "JobQueue",
            "payload_hash", "job_payload_jsonable"]
 
 

@@ -1,9 +1,12 @@
 """The job worker: claims jobs from the catalogue queue and runs their handlers.
 
-``Worker(...).start()`` runs ``concurrency`` threads in this process (what ``curator serve`` embeds);
-``curator worker`` runs the same class in the foreground of its own process. Threads are enough: the
-heavy lifting is torch / Arrow / DuckDB, which release the GIL, and the default concurrency is 1 on a
-2-core box (one training job saturates it). Run more ``curator worker`` processes to scale out.
+``Worker(...).start()`` runs ``concurrency`` threads per lane (:data:`jobs.queue.LANES`) in this
+process (what ``curator serve`` embeds); ``curator worker`` runs the same class in the foreground of its
+own process. A lane's threads claim only its kinds, so with the default (one thread per lane) a
+scoring job starts at once even while a long training runs, and trainings run one at a time (one
+saturates a 2-core box). Threads are enough: the heavy lifting is torch / Arrow / DuckDB, which
+release the GIL. Run more ``curator worker`` processes to scale out: leases keep every job on one
+worker at a time, whatever the number of processes and threads.
 
 Each running job has a heartbeat thread renewing its lease every ``lease_s / 4`` seconds, so a long
 epoch never looks like a dead worker; a handler reports progress and checks for cancellation through
@@ -21,7 +24,7 @@ from pathlib import Path
 
 from jobs.context import Handler, JobContext, redact, server_locations
 from jobs.handlers import HANDLERS
-from jobs.queue import DEFAULT_LEASE_S, JobQueue, JobRecord
+from jobs.queue import DEFAULT_LEASE_S, LANES, JobQueue, JobRecord
 from storage.catalogue import Catalogue
 from storage.errors import Cancelled, CuratorError, LeaseLost
 
@@ -31,17 +34,20 @@ __all__ = ["Worker", "JobContext", "Handler"]  # JobContext's old home: `from jo
 
 
 class Worker:
-    """Polls the queue and runs jobs in ``concurrency`` threads until :meth:`stop`."""
+    """Polls the queue and runs jobs in ``concurrency`` threads per lane until :meth:`stop` (``lanes``:
+    lane name -> kinds, default :data:`jobs.queue.LANES`; kinds without a handler are left alone)."""
 
     def __init__(self, catalogue: Catalogue, scores_root: Path, runs_root: Path, concurrency: int = 1,
                  poll_s: float = 0.5, lease_s: float = DEFAULT_LEASE_S, worker_id: str | None = None,
-                 handlers: dict[str, Handler] | None = None):
+                 handlers: dict[str, Handler] | None = None, lanes: dict[str, tuple[str, ...]] | None = None):
         self.cat = catalogue
         self.queue = JobQueue(catalogue, lease_s)
         self.scores_root, self.runs_root = Path(scores_root), Path(runs_root)
         self.concurrency, self.poll_s, self.lease_s = int(concurrency), float(poll_s), float(lease_s)
         self.id = worker_id or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.handlers = dict(handlers or HANDLERS)
+        self.lanes = {name: [k for k in kinds if k in self.handlers] for name, kinds in (lanes or LANES).items()}
+        self.lanes = {name: kinds for name, kinds in self.lanes.items() if kinds}
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._running: dict[int, JobContext] = {}
@@ -51,11 +57,16 @@ class Worker:
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> "Worker":
         self.queue.requeue_expired()
-        for i in range(self.concurrency):
-            t = threading.Thread(target=self._loop, name=f"curator-worker-{i}", daemon=True)
-            t.start()
-            self._threads.append(t)
+        for lane, kinds in self.lanes.items():
+            for i in range(self.concurrency):
+                t = threading.Thread(target=self._loop, args=(kinds,), name=f"curator-worker-{lane}-{i}", daemon=True)
+                t.start()
+                self._threads.append(t)
         return self
+
+    @property
+    def threads(self) -> int:
+        return self.concurrency * len(self.lanes)
 
     def request_stop(self) -> None:
         """Make :meth:`run_forever` return (and stop the workers); safe to call from a signal handler."""
@@ -85,11 +96,11 @@ class Worker:
             return sorted(self._running)
 
     # -- the loop --------------------------------------------------------------------------------
-    def _loop(self) -> None:
+    def _loop(self, kinds: list[str]) -> None:
         while not self._stop.is_set():
             try:
                 self.queue.requeue_expired()
-                job = self.queue.claim(self.id, kinds=list(self.handlers))
+                job = self.queue.claim(self.id, kinds=kinds)
             except Exception:  # database briefly unavailable: keep polling
                 log.exception("worker %s: claim failed", self.id)
                 job = None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import asdict
 from typing import Annotated
 
 from fastapi import Path, Query, Response
@@ -11,6 +12,7 @@ from pydantic import BaseModel
 from api import pagination
 from api.problems import Problem as ProblemError
 from api.schemas import Job, Problem
+from jobs.eta import Schedule, schedule
 from jobs.queue import IdempotencyConflict, JobRecord
 from storage.catalogue import resolve_roots
 
@@ -40,9 +42,16 @@ def keyset_page(resource: str, page_token: str | None, limit: int,
     return pagination.page(resource, rows, limit)
 
 
-def job_out(rec: JobRecord) -> Job:
+def job_schedule(st) -> Schedule:
+    """The queue's standing now, with the embedded worker's threads per lane as its slots."""
+    return schedule(st.queue, slots=st.worker.concurrency if st.worker is not None else 1)
+
+
+def job_out(rec: JobRecord, sched: Schedule | None = None) -> Job:
+    """The job resource; with ``sched`` also its lane, queue position and ETA."""
     d = rec.to_dict()
-    return Job(**{k: d[k] for k in Job.model_fields})
+    extra = asdict(sched.of(rec)) if sched is not None else {}
+    return Job(**{k: d[k] for k in Job.model_fields if k in d}, **extra)
 
 
 def accepted(response: Response, rec: JobRecord) -> None:

@@ -15,7 +15,8 @@ router = APIRouter(tags=["service"])
 def healthz(st: State, response: Response) -> Health:
     worker = None
     if st.worker is not None:
-        worker = {"threads": st.worker.concurrency, "running_jobs": st.worker.running_jobs}
+        worker = {"threads": st.worker.threads, "lanes": {k: st.worker.concurrency for k in st.worker.lanes},
+                  "running_jobs": st.worker.running_jobs}
     try:
         with st.catalogue.engine.connect() as c:
             c.execute(sa.text("SELECT 1")).scalar()

@@ -6,13 +6,14 @@ from fastapi import APIRouter, Query, Response
 
 from api import pagination
 from api.deps import IdempotencyKey, Reader, State, Writer
-from api.routers.common import READ, Limit, PathId, Token, job_out, problems
+from api.routers.common import READ, Limit, PathId, Token, job_out, job_schedule, problems
 from api.schemas import Job, JobPage
+from jobs.queue import JOB_KINDS
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 Status = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-Kind = Literal["train", "score", "retrain", "evaluate", "importance-sampling"]
+Kind = Literal[JOB_KINDS]  # type: ignore[valid-type]
 
 
 @router.get("", response_model=JobPage, responses=READ, summary="List jobs (newest first, cursor-paginated)")
@@ -24,13 +25,14 @@ def list_jobs(st: State, who: Reader, status: Annotated[Status | None, Query()] 
     rows, nxt = pagination.page("jobs", rows, limit)
     if nxt is None and len(rows) == 1000:
         nxt = pagination.encode("jobs", rows[-1].id)
-    return JobPage(items=[job_out(r) for r in rows], next_page_token=nxt)
+    sched = job_schedule(st)
+    return JobPage(items=[job_out(r, sched) for r in rows], next_page_token=nxt)
 
 
 @router.get("/{job_id}", response_model=Job, responses=problems(401, 403, 404, 422),
-            summary="One job: status, progress, message, log tail, result")
+            summary="One job: status, progress, queue position and ETA, message, log tail, result")
 def get_job(job_id: PathId, st: State, who: Reader) -> Job:
-    return job_out(st.queue.get(job_id))
+    return job_out(st.queue.get(job_id), job_schedule(st))
 
 
 @router.post("/{job_id}/cancel", status_code=202, response_model=Job, responses=problems(401, 403, 404, 409, 422),

@@ -7,7 +7,8 @@ from fastapi import APIRouter, Query, Response
 
 from api.deps import IdempotencyKey, Reader, State, Writer, job_key
 from api.problems import Problem
-from api.routers.common import READ, WRITE, Limit, PathId, Token, accepted, job_out, keyset_page, problems
+from api.routers.common import (READ, WRITE, Limit, PathId, Token, accepted, job_out, job_schedule, keyset_page,
+                                problems)
 from api.schemas import ScoringRun, ScoringRunAccepted, ScoringRunCreate, ScoringRunPage
 from jobs.payloads import ScorePayload
 
@@ -43,7 +44,7 @@ def create_run(body: ScoringRunCreate, st: State, who: Writer, response: Respons
     payload = ScorePayload(run_id=run.id, **body.model_dump(exclude={"model_id", "shard_ids"}))
     job, _ = st.queue.submit("score", payload.model_dump(mode="json"), idempotency_key=key)
     accepted(response, job)
-    return ScoringRunAccepted(job=job_out(job), scoring_run_id=int(job.payload["run_id"]))
+    return ScoringRunAccepted(job=job_out(job, job_schedule(st)), scoring_run_id=int(job.payload["run_id"]))
 
 
 @router.get("", response_model=ScoringRunPage, responses=READ, summary="List scoring runs (by id)")

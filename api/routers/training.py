@@ -6,7 +6,7 @@ from fastapi import APIRouter, Response
 
 from api.deps import IdempotencyKey, State, Writer
 from api.problems import Problem
-from api.routers.common import WRITE, accepted, job_out, submit
+from api.routers.common import WRITE, accepted, job_out, job_schedule, submit
 from api.schemas import JobAccepted, TrainingJobCreate
 from jobs.payloads import TrainOptions, TrainPayload
 from storage.catalogue.runs import one_horizon
@@ -59,4 +59,4 @@ def create_training_job(body: TrainingJobCreate, st: State, who: Writer, respons
                            selection_ids=sel_ids or None)
     rec = submit(st, who, kind, payload, idempotency_key)
     accepted(response, rec)
-    return JobAccepted(job=job_out(rec))
+    return JobAccepted(job=job_out(rec, job_schedule(st)))

@@ -23,8 +23,8 @@ def serve(
     ctx: typer.Context,
     host: str = typer.Option("127.0.0.1", "--host", help="Bind address (loopback by default)."),
     port: int = typer.Option(8000, "--port"),
-    workers: int = typer.Option(1, "--workers", help="Embedded job-worker threads (0: run `curator worker` "
-                                                     "processes instead)."),
+    workers: int = typer.Option(1, "--workers", help="Embedded job-worker threads per lane (short: scoring; "
+                                                     "long: the rest; 0: run `curator worker` processes instead)."),
     log_level: str = typer.Option("info", "--log-level"),
 ) -> None:
     """Run the REST API (uvicorn) with an embedded job worker, on the catalogue of CURATOR_CATALOGUE."""
@@ -39,7 +39,7 @@ def serve(
 @app.command()
 def worker(
     ctx: typer.Context,
-    concurrency: int = typer.Option(1, "--concurrency", help="Jobs run at once by this process."),
+    concurrency: int = typer.Option(1, "--concurrency", help="Threads per lane (short: scoring; long: the rest)."),
     poll: float = typer.Option(0.5, "--poll", help="Seconds between queue polls when idle."),
 ) -> None:
     """Run queued jobs (train, score, retrain, evaluate, experiments) until interrupted."""

@@ -294,7 +294,7 @@ def test_pagination_stable_under_concurrent_inserts(server, http, scored, corpus
 # -- health, metrics ----------------------------------------------------------------------------------
 def test_healthz_and_metrics(server, http, reader):
     h = httpx.get(server.base + "/healthz").json()
-    assert h["status"] == "ok" and h["revision"] and h["worker"]["threads"] == 1
+    assert h["status"] == "ok" and h["revision"] and h["worker"]["threads"] == 2  # one per lane (short, long)
     http.get("/v1/shards")
     http.get("/v1/shards/987654")
     m = reader.get("/metrics")

@@ -117,3 +117,61 @@ def test_training_survives_random_kills_bit_for_bit(corpus, tmp_path, seed):
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # bit for bit
     assert kills >= 1 and done.attempts == kills + 1
     print(f"seed {seed}: {kills} kills survived, resumed {done.attempts - 1} times")
+
+
+def _start(env: dict, log: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "curator.cli", "worker", "--poll", "0.1"], cwd=REPO, env=env,
+                            stdout=log.open("ab"), stderr=subprocess.STDOUT, start_new_session=True)
+
+
+@pytest.mark.slow
+def test_two_workers_under_kills_lose_and_duplicate_no_rows(corpus, tmp_path):
+    """Two `curator worker` processes (each with a short and a long lane) on one catalogue: a training
+    and two scoring runs, with one worker SIGKILLed mid-scoring at seeded random points and restarted.
+    Every run has exactly the uninterrupted run's rows, and scoring ran beside the training."""
+    corpus_dir, model_path = corpus
+    url = f"sqlite:///{tmp_path / 'cat.db'}"
+    cat = Catalogue(url)
+    cat.register_corpus(corpus_dir)
+    model = register_model(cat, model_path)
+    reference = _rows(tmp_path / "reference", score(cat, model_path, scores_root=tmp_path / "reference",
+                                                    batch_size=2, progress=False).id)
+    q = JobQueue(cat)
+    train, _ = q.submit("train", {**TRAIN, "epochs": 2}, max_attempts=10)
+    jobs = [q.submit("score", {"model_id": model.id, "batch_size": 2, "tag": i}, max_attempts=10)[0].id
+            for i in range(2)]
+    env, log, rng = _env(tmp_path, url), tmp_path / "w.log", random.Random(7)
+    procs = [_start(env, log), _start(env, log)]
+    kills, t0 = 0, time.time()
+    try:
+        while not all(q.get(j).finished for j in jobs + [train.id]):
+            assert time.time() - t0 < 400, [q.get(j) for j in jobs + [train.id]]
+            victim = rng.randrange(2)
+            target = rng.uniform(0.1, 0.8)
+            held = [q.get(j) for j in jobs]
+            if kills < 2 and any(j.status == "running" and f":{procs[victim].pid}:" in (j.worker_id or "")
+                                 and j.progress >= target for j in held):
+                os.killpg(procs[victim].pid, signal.SIGKILL)
+                procs[victim].wait()
+                kills += 1
+                procs[victim] = _start(env, log)
+            time.sleep(0.05)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                p.wait(30)
+    done = [q.get(j) for j in jobs]
+    assert all(j.status == "succeeded" for j in done) and q.get(train.id).status == "succeeded", \
+        ([j.error for j in done], log.read_text()[-3000:])
+    for j in done:
+        run = cat.get_run(j.result["scoring_run_id"])
+        got = _rows(tmp_path / "scores", run.id)
+        assert len(got) == len(set(got)) == run.rows == len(reference) and got == reference  # 0 lost, 0 duplicated
+    assert kills >= 1 and sum(j.attempts for j in done) >= len(done) + kills  # every kill hit a running attempt
+    # scoring was not queued behind the training: some scoring attempt started before the training finished
+    t = q.get(train.id)
+    assert min(j.started_at for j in done) < t.finished_at
+    workers = {ln.split(" on ")[1] for j in done for ln in (j.log_tail or "").splitlines() if ln.startswith("attempt")}
+    assert len(workers) >= 2, workers  # the jobs were spread over more than one worker process
+    print(f"{kills} kills, {sum(j.attempts for j in done)} scoring attempts on {len(workers)} workers")
