@@ -1,20 +1,17 @@
-"""Tags and saved views in the catalogue (SQLite here; PostgreSQL through the catalogue fixture in CI)."""
+"""Tags and saved views in the catalogue, on SQLite and PostgreSQL (the ``catalogue`` fixture)."""
 
 from __future__ import annotations
 
 import pytest
 
-from storage.catalogue import Catalogue
 from storage.catalogue.tags import add_to_tag, create_tag, find_tag, get_tag, list_tags, remove_from_tag, tag_scenarios
 from storage.catalogue.views import create_view, delete_view, get_view, list_views
 from storage.errors import ConflictError, NotFoundError, ValueRangeError
 
 
 @pytest.fixture
-def cat(tmp_path):
-    c = Catalogue(f"sqlite:///{tmp_path / 'c.db'}")
-    yield c
-    c.close()
+def cat(catalogue):
+    return catalogue
 
 
 def test_tags_add_remove_and_list(cat):
