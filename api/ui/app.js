@@ -257,7 +257,7 @@ async function signIn(ev) {
 // routing
 // ---------------------------------------------------------------------------------------------------
 const state = { cache: {}, poll: null, rank: null, manifest: null, jobId: null, runsLoaded: false };
-const PAGES = ["login", "catalogue", "ranking", "scene", "selections", "models", "jobs"];
+const PAGES = ["login", "catalogue", "ranking", "scene", "embeddings", "selections", "models", "jobs"];
 
 function showPage(name) {
   for (const p of PAGES) $("#page-" + p).hidden = p !== name;
@@ -270,7 +270,7 @@ function showPage(name) {
     else a.removeAttribute("aria-current");
   }
   const title = { login: "Sign in", catalogue: "Catalogue", ranking: "Ranked scenarios", scene: "Scenario",
-                  selections: "Selections", models: "Models", jobs: "Jobs" }[name];
+                  embeddings: "Embeddings", selections: "Selections", models: "Models", jobs: "Jobs" }[name];
   document.title = title + " · curator dashboard";
   if (name === "login") $("#api-key").focus();
 }
@@ -292,6 +292,7 @@ async function route() {
     if (page === "ranking") { showPage("ranking"); await pageRanking(params); }
     else if (page === "scene" && parts[1]) { showPage("scene"); await pageScene(parts[1], params); }
     else if (page === "selections") { showPage("selections"); await pageSelections(params, parts[1]); }
+    else if (page === "embeddings") { showPage("embeddings"); await pageEmbeddings(params); }
     else if (page === "models") { showPage("models"); await pageModels(parts[1] ? Number(parts[1]) : null); }
     else if (page === "jobs") { showPage("jobs"); await pageJobs(parts[1] ? Number(parts[1]) : null); }
     else { showPage("catalogue"); await pageCatalogue(); }

@@ -114,7 +114,8 @@ function showSceneHeader(info) {
   const unscored = info.agents.length - scoredRows.length;
   maxu.append("Max U", el("sub", {}, "agent"), " ", el("strong", { id: "scene-maxu-value", text: fmtNum(info.score_max) }),
               ` (track ${top.track_id}) over the ${scoredRows.length} scored agents` +
-              (unscored ? `; the ${unscored} agents marked “not scored” do not count.` : "."));
+              (unscored === 1 ? "; the agent marked “not scored” does not count."
+               : unscored ? `; the ${unscored} agents marked “not scored” do not count.` : "."));
 }
 
 function fillAgentTable(info) {

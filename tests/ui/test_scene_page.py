@@ -107,7 +107,7 @@ def test_scene_plot_links_tracks_and_rows_shows_modes_and_zooms(page, ui_server,
     expect(page.locator("#scene-tracks .modes").first).to_be_hidden()
     page.get_by_role("checkbox", name="Predicted modes").check()
     # colour by another score: the legend's scale follows
-    page.get_by_label("Colour by").select_option("epistemic")
+    page.locator("#page-scene").get_by_label("Colour by").select_option("epistemic")
     eps = [a["epistemic"] for a in predicted if a["scored"]]
     expect(page.locator("#scene-scale-hi")).to_have_text(f"{max(eps):.3f}")
 
