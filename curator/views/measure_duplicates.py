@@ -52,13 +52,14 @@ def prepare(out: Path, splits: list[str], model: str) -> int:
         cat.close()
 
 
-def overlap_pairs(splits: list[str], known: set[str]) -> dict[tuple[str, str], int]:
-    """(a, b) -> how many frames apart their windows start, for every overlapping pair of kept windows."""
+def overlap_pairs(splits: list[str], known: set[str], data: Path = DATA) -> dict[tuple[str, str], int]:
+    """(a, b) -> how many frames apart their windows start, for every overlapping pair of kept windows
+    (``known``: the scenario ids kept), counted in each file's sorted list of frame ids."""
     from storage.eth_ucy import list_eth_ucy_files, read_eth_ucy_file
 
     pairs: dict[tuple[str, str], int] = {}
     for name in splits:
-        for f in list_eth_ucy_files(DATA / name / "test"):
+        for f in list_eth_ucy_files(data / name / "test"):
             frames = np.unique(read_eth_ucy_file(f)[:, 0])
             idx = {f"{f.stem}-{int(round(fr)):06d}": i for i, fr in enumerate(frames)}
             mine = sorted((i, s) for s, i in idx.items() if s in known)
