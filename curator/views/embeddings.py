@@ -16,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from curator.views.derived import derived_path, write_atomic
-from curator.views.vectors import Vectors, load_vectors
+from curator.views.vectors import load_vectors
 from storage.errors import EmptyInputError, NotFoundError, ValueRangeError
 from storage.scores import ScoreStore, Snapshot
 
