@@ -469,6 +469,10 @@ async function drawMix(run) {
 // ---------------------------------------------------------------------------------------------------
 // ranking: scenes ordered by their max U_agent = first appearance in the agent ranking (desc)
 // ---------------------------------------------------------------------------------------------------
+const RANK_FIELDS = { range: "#rank-umin", ranges: "#rank-umin", u_agent: "#rank-umin", agent_type: "#rank-type",
+                      has_map: "#rank-map", tag: "#rank-tag", view: "#rank-view", shard: "#rank-shard",
+                      behaviour: "#rank-behaviour", run: "#rank-run" };
+
 async function pageRanking(params) {
   const [sh, rs] = await Promise.all([shards(), runs(!state.runsLoaded)]);
   state.runsLoaded = true;
@@ -485,14 +489,60 @@ async function pageRanking(params) {
                params.get("behaviour") || "");
   }
   if (params.get("size")) $("#rank-size").value = params.get("size");
+  await fillTagsAndViews(params);
   const key = JSON.stringify(rankQuery());
   if (!state.rank || state.rank.key !== key) resetRanking();
   await showRankPage(state.rank.page);
 }
 
+/** The tag and saved-view choices (the curation-views API; left empty on a server without it). */
+async function fillTagsAndViews(params) {
+  const [tags, views] = await Promise.all([listAll("/v1/tags").catch(() => []), listAll("/v1/views").catch(() => [])]);
+  state.cache.views = views;
+  fillSelect($("#rank-tag"), tags.map((t) => ({ value: t.name, label: `${t.name} (${t.count})` })), "Any scenes",
+             params.get("tag") || undefined);
+  fillSelect($("#rank-view"), views.map((v) => ({ value: v.id, label: v.name })), "None", params.get("view") || undefined);
+}
+
 function rankQuery() {
   return { run: $("#rank-run").value, shard: $("#rank-shard").value, behaviour: $("#rank-behaviour").value,
-           source: $("#rank-source").value, size: Number($("#rank-size").value) };
+           source: $("#rank-source").value, size: Number($("#rank-size").value), umin: $("#rank-umin").value.trim(),
+           umax: $("#rank-umax").value.trim(), agentType: $("#rank-type").value, hasMap: $("#rank-map").value,
+           tag: $("#rank-tag").value, view: $("#rank-view").value };
+}
+
+/** The ranking's filters as a saved view's body (ViewFilters + tag). */
+function rankViewBody(name) {
+  const q = rankQuery();
+  const f = {};
+  if (q.shard) f.shard = [Number(q.shard)];
+  if (q.source) f.source = [q.source];
+  if (q.behaviour) f.behaviour = [q.behaviour];
+  if (q.agentType) f.agent_type = [q.agentType];
+  if (q.hasMap) f.has_map = q.hasMap === "true";
+  if (q.umin || q.umax) {
+    f.ranges = { u_agent: {} };
+    if (q.umin) f.ranges.u_agent.min = Number(q.umin);
+    if (q.umax) f.ranges.u_agent.max = Number(q.umax);
+  }
+  const body = { name, filters: f };
+  if (q.tag) body.tag = q.tag;
+  return body;
+}
+
+async function saveView(ev) {
+  ev.preventDefault();
+  const form = $("#view-form");
+  const name = $("#view-name").value.trim();
+  clearFormErrors(form);
+  if (!name) { markInvalid($("#view-name"), "Name the view."); $("#view-name").focus(); return; }
+  try {
+    const v = await api("/v1/views", { method: "POST", body: rankViewBody(name) });
+    $("#view-status").textContent = `Saved view “${v.name}” (#${v.id}).`;
+    $("#view-name").value = "";
+    await fillTagsAndViews(new URLSearchParams({ view: String(v.id), tag: $("#rank-tag").value }));
+    $("#rank-view").value = "";
+  } catch (e) { formError(form, e, { name: "#view-name", ranges: "#rank-umin", tag: "#rank-tag" }); }
 }
 
 function resetRanking() {
@@ -512,6 +562,11 @@ function rankUrl(token) {
   const p = new URLSearchParams({ run: r.q.run, order: "desc", field: "u_agent", limit: "200" });
   for (const id of r.shardIds || []) p.append("shard", id);
   if (r.q.behaviour) p.append("behaviour", r.q.behaviour);
+  if (r.q.umin || r.q.umax) p.append("range", `u_agent:${r.q.umin}:${r.q.umax}`);
+  if (r.q.agentType) p.append("agent_type", r.q.agentType);
+  if (r.q.hasMap) p.append("has_map", r.q.hasMap);
+  if (r.q.tag) p.append("tag", r.q.tag);
+  if (r.q.view) p.append("view", r.q.view);
   if (token) p.set("page_token", token);
   return "/v1/scores?" + p.toString();
 }
@@ -964,10 +1019,18 @@ function init() {
         const beh = await behaviours(run);
         fillSelect($("#rank-behaviour"), beh.map((b) => ({ value: b, label: b })), "All behaviours");
       }
+      clearFormErrors($("#rank-form"));
       resetRanking();
       await showRankPage(0);
-    } catch (e) { fail(e); }
+    } catch (e) {
+      $("#rank-status").textContent = "";
+      rowsOrEmpty($("#rank-table tbody"), [], 10, "No results: fix the filters above.");
+      $("#rank-page").textContent = "";
+      $("#rank-prev").disabled = $("#rank-next").disabled = true;
+      formError($("#rank-form"), e, RANK_FIELDS);
+    }
   });
+  $("#view-form").addEventListener("submit", saveView);
   $("#rank-prev").addEventListener("click", () => showRankPage(state.rank.page - 1).catch(fail));
   $("#rank-next").addEventListener("click", () => showRankPage(state.rank.page + 1).catch(fail));
   $("#sel-form").addEventListener("submit", createSelection);
