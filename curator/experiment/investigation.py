@@ -129,6 +129,11 @@ def investigate(cfg: ExperimentConfig, scores_root: Path, sp: dict, seed_res: di
         out["spearman_agent"] = store.correlation(run_id, "u_agent", ("minADE", "minFDE"), level="agent")["spearman"]
         out["spearman_scenario"] = store.correlation(run_id, "u_agent", ("minADE", "minFDE"), level="scenario",
                                                      agg=cfg.agg)["spearman"]
+        # the ranking signal curator.select uses (u_top when the run has it) and novelty, when present
+        present = set(pq.read_schema(next(iter(snap.files))).names) if snap.files else set()
+        for fld in ("u_top", "novelty"):
+            out[f"spearman_{fld}_agent"] = (store.correlation(run_id, fld, ("minADE",), level="agent")["spearman"]
+                                            if fld in present else None)
         scen_err, uu, n_scored = _pool_errors(t)
         out["pool_scenario_minADE_mean"] = float(np.mean(list(scen_err.values()))) if scen_err else None
         out["pool_agents"] = n_scored

@@ -120,6 +120,11 @@ def _investigation_findings(results: dict) -> list[str]:
         strength = "strong" if rho >= 0.6 else "moderate" if rho >= 0.35 else "weak"
         out.append(f"U vs error on the pool (Base model): Spearman {rho:.2f} per agent, "
                    f"{rho_s:.2f} per scenario ({cfg['agg']}) — a {strength} rank correlation.")
+    for key, name in (("spearman_u_top_minADE_agent", "u_top (the U strategies' ranking signal)"),
+                      ("spearman_novelty_minADE_agent", "novelty")):
+        v = (inv.get(key) or {}).get("mean")
+        if v is not None:
+            out.append(f"{name} vs error on the pool: Spearman {v:.2f} per agent.")
     for s in cfg["strategies"]:
         p = inv["picks"].get(s, {})
         bits = []
@@ -318,7 +323,10 @@ def _investigation_lines(results: dict) -> list[str]:
     return lines + [
         "", f"Spearman(U_agent, minADE) over pool agents: {_fmt(inv['spearman_u_minADE_agent'], 2)}; per scenario: "
             f"{_fmt(inv['spearman_u_minADE_scenario'], 2)}; Spearman(U_agent, minFDE) per agent: "
-            f"{_fmt(inv['spearman_u_minFDE_agent'], 2)}. Random overlap expectation with the error picks: "
+            f"{_fmt(inv['spearman_u_minFDE_agent'], 2)}; Spearman(u_top, minADE) per agent (what the U strategies "
+            f"rank by): {_fmt(inv.get('spearman_u_top_minADE_agent') or {}, 2)}; Spearman(novelty, minADE) per "
+            f"agent: {_fmt(inv.get('spearman_novelty_minADE_agent') or {}, 2)}. Random overlap expectation with the "
+            f"error picks: "
             f"{_fmt(inv['random_overlap_expectation'], 2)}.",
         "", "![learning curves](learning_curves.png)", "", "![training curves](training_curves.png)", "",
         "## Files", "",

@@ -128,6 +128,8 @@ def _investigation_summary(cfg: ExperimentConfig, inv: list[dict]) -> dict[str, 
         "spearman_u_minADE_agent": avg(lambda i: i["spearman_agent"]["minADE"]),
         "spearman_u_minADE_scenario": avg(lambda i: i["spearman_scenario"]["minADE"]),
         "spearman_u_minFDE_agent": avg(lambda i: i["spearman_agent"]["minFDE"]),
+        "spearman_u_top_minADE_agent": avg(lambda i: i["spearman_u_top_agent"]["minADE"]),
+        "spearman_novelty_minADE_agent": avg(lambda i: i["spearman_novelty_agent"]["minADE"]),
         "picks": {s: {k: avg(lambda i, s=s, k=k: i["picks"][s][k]) for k in _PICK_KEYS} for s in cfg.strategies},
         "random_overlap_expectation": avg(lambda i: i["random_overlap_expectation"]),
     }
