@@ -56,12 +56,19 @@ def _linked(files: list[Path], folder: Path) -> Path:
 
 
 def stanford_test_videos(stanford: Path) -> list[Path]:
-    """One held-out video per Stanford scene (its last in name order); a scene with one video keeps
-    it in the pool (coupa: see the protocol's "Changes after writing")."""
+    """One held-out video per Stanford scene: the one of median size (bytes; the lower median for an
+    even count, ties by name), so the test video is neither a scene's 8-row fragment nor its
+    biggest recording. A scene with one video keeps it in the pool (coupa: see the protocol's
+    "Changes after writing")."""
     by_scene: dict[str, list[Path]] = {}
     for f in sorted(stanford.glob("*.txt")):
         by_scene.setdefault(f.stem.rsplit("_", 1)[0], []).append(f)
-    return [v[-1] for v in by_scene.values() if len(v) > 1]
+    held = []
+    for videos in by_scene.values():
+        if len(videos) > 1:
+            by_size = sorted(videos, key=lambda p: (p.stat().st_size, p.name))
+            held.append(by_size[(len(by_size) - 1) // 2])
+    return held
 
 
 def prepare_pedestrian(shared: Path, work: Path) -> dict[str, Path]:

@@ -395,6 +395,11 @@ def test_locations_of_the_pedestrian_recordings_and_the_held_out_stanford_videos
     scenes = [location_of(f"eth-ucy/{p.stem}", "") for p in held]
     assert len(scenes) == len(set(scenes))  # one video per scene ...
     assert "coupa" not in scenes  # ... except coupa, whose only video stays in the pool
+    for video in held:  # the scene's (lower) median-size video
+        sizes = [p.stat().st_size for p in stanford.glob(video.stem.rsplit("_", 1)[0] + "_*.txt")]
+        m = (len(sizes) - 1) // 2
+        assert sum(x < video.stat().st_size for x in sizes) <= m, video
+        assert sum(x > video.stat().st_size for x in sizes) <= len(sizes) - 1 - m, video
     assert set(SHIFT_LOCATIONS["pedestrian"]) - {"eth", "hotel", "zara", "univ"} < set(scenes) | {"coupa"}
 
 
