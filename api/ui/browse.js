@@ -12,7 +12,10 @@ const browse = { id: null, run: null, tokens: [null], page: 0 };
 async function browseSelection(m) {
   const card = $("#sel-browse");
   card.hidden = false;
-  if (browse.id !== m.id) Object.assign(browse, { id: m.id, run: m.scoring_run_id, tokens: [null], page: 0 });
+  if (browse.id !== m.id) {
+    Object.assign(browse, { id: m.id, run: m.scoring_run_id, tokens: [null], page: 0 });
+    $("#sel-dedup-status").textContent = "";
+  }
   $("#sel-browse-h").textContent = `Selection #${m.id}: its scenes`;
   await shards();  // their names in the scene list
   const [summary] = await Promise.all([api(`/v1/selections/${m.id}/summary`), showSelectedScenes(0)]);
@@ -76,7 +79,26 @@ async function exportSelection(format) {
   } catch (e) { fail(e); }
 }
 
+/** A copy of the selection without its near-duplicates (POST /v1/scoring-runs/{run}/duplicates/selections). */
+async function dedupSelection() {
+  const id = browse.id;
+  const out = $("#sel-dedup-status");
+  if (!id || browse.run === null) { out.textContent = "This selection has no scoring run to compare scenes in."; return; }
+  out.textContent = "Looking for near-duplicates…";
+  try {
+    const r = await api(`/v1/scoring-runs/${browse.run}/duplicates/selections`, { method: "POST", body: { selection_id: id } });
+    clear(out).append(`${r.dropped} near-duplicates dropped: `,
+                      el("a", { href: `#/selections/${r.selection_id}`, text: `selection #${r.selection_id}` }),
+                      ` (${fmtNum(r.count)} scenes)` + (r.created ? "." : ", which already existed."));
+    await listSelections();
+  } catch (e) {
+    out.textContent = "";
+    if (!(e instanceof ApiError && e.status === 401)) out.textContent = "Not deduplicated: " + (e.problem.detail || e.message);
+  }
+}
+
 function initBrowse() {
+  $("#sel-dedup").addEventListener("click", () => dedupSelection());
   $("#sel-scenes-prev").addEventListener("click", () => showSelectedScenes(browse.page - 1).catch(fail));
   $("#sel-scenes-next").addEventListener("click", () => showSelectedScenes(browse.page + 1).catch(fail));
   for (const b of document.querySelectorAll("#sel-browse button[data-format]")) {

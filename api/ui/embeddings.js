@@ -244,7 +244,40 @@ async function lassoTo({ tag, selection }) {
   } catch (e) { formError(form, e, { tag: "#emb-tag", scenario_ids: "#emb-tag" }); }
 }
 
+/** The run's near-duplicate groups (GET .../duplicates), largest first; a click picks a group's points. */
+async function findDuplicates() {
+  const run = $("#emb-run").value;
+  const box = $("#dup-summary");
+  const list = clear($("#dup-groups"));
+  if (!run) return;
+  const form = $("#dup-form");
+  clearFormErrors(form);
+  const th = $("#dup-threshold").value.trim();
+  box.textContent = "Grouping near-duplicate scenes…";
+  let g;
+  try {
+    g = await api(`/v1/scoring-runs/${encodeURIComponent(run)}/duplicates?limit=20` +
+                  (th ? "&threshold=" + encodeURIComponent(th) : ""));
+  } catch (e) {
+    box.textContent = "";
+    formError(form, e, { threshold: "#dup-threshold" });
+    return;
+  }
+  box.textContent = `${fmtNum(g.groups)} groups hold ${fmtNum(g.grouped_scenarios)} of ${fmtNum(g.scenarios)} scenes; ` +
+    `deduplication would drop ${fmtNum(g.duplicates)} (threshold ${fmtNum(g.threshold)}, ${g.space} space` +
+    (g.per_source ? ", within a source" : "") + ").";
+  for (const grp of g.items) {
+    list.append(el("li", { dataset: { group: grp.group } },
+      el("button", { type: "button", class: "link", text: `${grp.size} scenes like ${grp.representative}`,
+                     "aria-label": `Pick group ${grp.group} (${grp.size} scenes) on the plot`,
+                     onclick: () => { emb.picked = new Set(grp.scenario_ids); updatePicked(); } }),
+      el("span", { class: "muted", text: ` · max distance ${fmtNum(grp.max_distance)}` })));
+  }
+  if (!g.items.length) box.append(" No near-duplicates at this threshold.");
+}
+
 function initEmbeddings() {
+  $("#dup-form").addEventListener("submit", (ev) => { ev.preventDefault(); findDuplicates().catch(fail); });
   const root = $("#emb-svg");
   $("#emb-form").addEventListener("submit", (ev) => { ev.preventDefault(); showEmbedding().catch(fail); });
   $("#emb-compute").addEventListener("click", () => computeEmbedding().catch(fail));

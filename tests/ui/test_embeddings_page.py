@@ -77,3 +77,39 @@ def test_embeddings_scatter_box_select_to_tag_and_selection(page, ui_server, api
     want = [n["scenario_id"] for n in sim["neighbours"] if n["scenario_id"] != sid]
     expect(page.locator("#scene-similar a.similar-link")).to_have_text(want, timeout=60_000)
     shot(page, "scene-similar")
+
+
+def test_near_duplicate_groups_listed_and_picked_on_the_plot(page, ui_server, api, scored):
+    run = scored["run_id"]
+    login(page, ui_server.keys["write"], f"#/embeddings?run={run}&method=pca&level=scenario")
+    status = page.locator("#emb-status")
+    expect(status).to_contain_text(re.compile("No pca projection|points of run"))
+    if "No pca projection" in status.inner_text():
+        page.get_by_role("button", name="Compute projection").click()
+    expect(status).to_contain_text("points of run", timeout=180_000)
+    auto = api.get(f"/v1/scoring-runs/{run}/duplicates", params={"limit": 20}).json()
+    page.get_by_role("button", name="Find near-duplicates").click()
+    expect(page.locator("#dup-summary")).to_contain_text(f"{auto['groups']} groups hold {auto['grouped_scenarios']} of "
+                                                         f"{auto['scenarios']} scenes")
+    # a looser threshold (3x the automatic one) so that this small corpus has groups to pick
+    th = round(3 * auto["threshold"], 3)
+    g = api.get(f"/v1/scoring-runs/{run}/duplicates", params={"limit": 20, "threshold": th}).json()
+    assert g["items"], g
+    page.get_by_label("Distance threshold (empty: automatic)").fill(str(th))
+    page.get_by_role("button", name="Find near-duplicates").click()
+    expect(page.locator("#dup-summary")).to_contain_text(f"{g['groups']} groups hold {g['grouped_scenarios']} of "
+                                                         f"{g['scenarios']} scenes")
+    expect(page.locator("#dup-groups li")).to_have_count(len(g["items"]))
+    first = g["items"][0]
+    page.get_by_role("button", name=f"Pick group {first['group']} ({first['size']} scenes) on the plot").click()
+    picked = page.locator("#emb-points circle.picked").evaluate_all("cs => cs.map(c => c.dataset.scenario)")
+    assert set(picked) == set(first["scenario_ids"])
+    expect(page.locator("#emb-count")).to_have_text(f"{first['size']} scenes selected")
+    # a bad threshold at its field
+    page.get_by_label("Distance threshold (empty: automatic)").fill("-1")
+    page.get_by_role("button", name="Find near-duplicates").click()
+    expect(page.locator("#dup-threshold-error")).to_be_visible()
+    page.get_by_label("Distance threshold (empty: automatic)").fill(str(th))
+    page.get_by_role("button", name="Find near-duplicates").click()
+    expect(page.locator("#dup-threshold-error")).to_be_hidden()
+    shot(page, "embeddings-duplicates")

@@ -73,7 +73,7 @@ def test_the_selections_page_browses_a_selection_and_exports_it(page, ui_server,
     sid = selection["id"]
     s = api.get(f"/v1/selections/{sid}/summary").json()
     ids = api.get(f"/v1/selections/{sid}/ids").json()["items"]
-    login(page, ui_server.keys["read"], f"#/selections/{sid}")
+    login(page, ui_server.keys["write"], f"#/selections/{sid}")
     expect(page.locator("#manifest-count")).to_have_text(str(len(ids)))
     expect(page.locator("#sel-browse-count")).to_have_text(str(s["selected_scenarios"]))
     expect(page.locator("#sel-browse-pool")).to_have_text(str(s["pool_scenarios"]))
@@ -98,6 +98,14 @@ def test_the_selections_page_browses_a_selection_and_exports_it(page, ui_server,
     with page.expect_download() as dl:
         page.get_by_role("button", name="Export Parquet").click()
     assert open(dl.value.path(), "rb").read(4) == b"PAR1"
+    # without its near-duplicates: a new selection, what was dropped said
+    page.get_by_role("button", name="Drop near-duplicates (a new selection)").click()
+    link = page.locator("#sel-dedup-status a")
+    expect(link).to_have_text(re.compile(r"selection #\d+"))
+    new_id = int(link.inner_text().split("#")[1])
+    dropped = int(page.locator("#sel-dedup-status").inner_text().split()[0])
+    new_ids = api.get(f"/v1/selections/{new_id}/ids").json()["items"]
+    assert len(new_ids) == len(ids) - dropped and set(new_ids) <= set(ids)
     # a scene link opens the scene page of the selection's run
     page.get_by_role("button", name="Previous scenes").click()
     links.first.click()
