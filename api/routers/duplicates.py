@@ -44,7 +44,11 @@ def list_duplicates(
         only = None
         if sf.canonical() != {"scored_only": True}:
             only = st.store.scenario_scores(snap, filters=sf, meta=meta).column("scenario_id").to_pylist()
-        g = run_duplicates(st.store, st.catalogue, run_id, st.scores_root, threshold, per_source, only, space)
+        gkey = ("duplicate-groups", snap.digest, run_id, threshold, per_source, space, filters_digest(sf))
+        g = st.cache.get(gkey)  # one grouping serves every page
+        if g is None:
+            g = run_duplicates(st.store, st.catalogue, run_id, st.scores_root, threshold, per_source, only, space)
+            st.cache.put(gkey, g)
         start = pagination.decode("duplicate-groups", page_token) or 0
         nxt = pagination.encode("duplicate-groups", start + limit) if len(g.groups) > start + limit else None
         body = _json({"run": run_id, "per_source": per_source, **g.summary(), "items": g.groups[start:start + limit],

@@ -23,7 +23,7 @@ def run_duplicates(store: ScoreStore, cat: Catalogue, run_id: int, scores_root, 
     index's cache)."""
     snap = store.snapshot(run_id)
     idx = scene_index(store, snap, scores_root, lambda: {s.id: s.source for s in cat.iter_shards()}, space)
-    groups = find_duplicates(idx.vectors, threshold, per_source, only)
+    groups = find_duplicates(idx.vectors, threshold, per_source, only, ann=idx.ann)
     groups.space = space
     return groups
 

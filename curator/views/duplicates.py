@@ -26,6 +26,8 @@ from storage.errors import ValueRangeError
 
 AUTO_FRACTION = 0.2  # with whitened vectors: precision 0.94 on ETH/UCY overlaps (docs/results/duplicates.md)
 AUTO_PAIRS = 20_000
+EXACT_NEIGHBOURS = 20_000  # scenarios of one source grouped with exact radius search; above: HNSW candidates
+ANN_CANDIDATES = 64  # neighbours asked of the HNSW index per scenario (then filtered by exact distance)
 
 
 @dataclass
@@ -61,8 +63,11 @@ def auto_threshold(mat: np.ndarray, seed: int = 0) -> float:
 
 
 def find_duplicates(vec: Vectors, threshold: float | None = None, per_source: bool = True,
-                    only: Sequence[str] | None = None) -> DuplicateGroups:
-    """The near-duplicate groups among ``vec`` (scenario level), restricted to ``only`` when given."""
+                    only: Sequence[str] | None = None, ann=None) -> DuplicateGroups:
+    """The near-duplicate groups among ``vec`` (scenario level), restricted to ``only`` when given.
+    ``ann``: an HNSW index over ``vec.matrix`` (keys = row numbers, :mod:`curator.views.similarity`);
+    sources with more than :data:`EXACT_NEIGHBOURS` scenarios take their neighbours from it (the
+    :data:`ANN_CANDIDATES` nearest, kept when within the threshold) instead of an exact radius search."""
     if vec.level != "scenario":
         raise ValueRangeError("duplicates", "duplicate groups are made of scenario vectors", "level")
     if threshold is not None and (isinstance(threshold, bool) or not np.isfinite(threshold) or threshold <= 0):
@@ -83,20 +88,39 @@ def find_duplicates(vec: Vectors, threshold: float | None = None, per_source: bo
     keys = src[rows] if per_source else np.full(len(rows), "", dtype=object)
     for key in sorted(set(keys)):
         part = rows[keys == key]
-        out.groups += _greedy_groups(mat[part], sids[part], u[part], thr, key if per_source else None)
+        nbrs = _neighbours(mat, part, thr, ann)
+        out.groups += _greedy_groups(nbrs, sids[part], u[part], key if per_source else None)
     out.groups.sort(key=lambda g: (-g["size"], g["representative"]))
     for k, g in enumerate(out.groups):
         g["group"] = k
     return out
 
 
-def _greedy_groups(mat: np.ndarray, sids: np.ndarray, u: np.ndarray, thr: float, source: str | None) -> list[dict]:
-    if len(mat) < 2:
+def _neighbours(mat: np.ndarray, part: np.ndarray, thr: float, ann) -> tuple[list, list]:
+    """(distances, indices into ``part``) of every row of ``part`` within ``thr`` of each one."""
+    x = mat[part].astype(np.float64)
+    if ann is None or len(part) <= EXACT_NEIGHBOURS:
+        return NearestNeighbors(radius=thr).fit(x).radius_neighbors(x, radius=thr, sort_results=True)
+    local = np.full(len(mat), -1, np.int64)
+    local[part] = np.arange(len(part))
+    found = ann.search(np.ascontiguousarray(mat[part], dtype=np.float32), min(ANN_CANDIDATES, len(mat)))
+    dists, idxs = [], []
+    for i, keys in enumerate(np.asarray(found.keys, dtype=np.int64)):
+        cand = local[keys[keys >= 0]]
+        cand = np.unique(cand[cand >= 0])
+        d = np.sqrt(((x[cand] - x[i]) ** 2).sum(1))
+        keep = np.argsort(d[d <= thr], kind="stable")
+        dists.append(d[d <= thr][keep])
+        idxs.append(cand[d <= thr][keep])
+    return dists, idxs
+
+
+def _greedy_groups(nbrs_dist: tuple[list, list], sids: np.ndarray, u: np.ndarray, source: str | None) -> list[dict]:
+    if len(sids) < 2:
         return []
-    nn = NearestNeighbors(radius=thr).fit(mat.astype(np.float64))
-    dist, nbrs = nn.radius_neighbors(mat.astype(np.float64), radius=thr, sort_results=True)
+    dist, nbrs = nbrs_dist
     order = np.lexsort((sids, -u))  # descending U, ties by scenario id
-    taken = np.zeros(len(mat), bool)
+    taken = np.zeros(len(sids), bool)
     groups = []
     for i in order:
         if taken[i]:

@@ -1,13 +1,16 @@
 """Similar scenes: nearest neighbours of a scenario among a run's scenario vectors
 (:mod:`curator.views.vectors`), by Euclidean distance.
 
-An HNSW index (usearch) per run and score snapshot is built on first use and cached beside the score
-files (``ann-scenario-<digest>.usearch`` + the row attributes as Parquet); without usearch the search is
-exact (numpy). The index proposes candidates; their distances are then computed exactly from the
-vectors, so every distance returned is the true one (only a candidate could be missed)."""
+Up to :data:`EXACT_MAX` scenarios the search is exact (numpy: one pass over the vectors per query, a
+few milliseconds, faster than building an index). Above it an HNSW index (usearch) per run, space and
+score snapshot is built on first use and cached beside the score files (``ann-scenario-<space>-<digest>
+.usearch``; the row attributes and vectors as Parquet either way). The index proposes candidates; their
+distances are then computed exactly from the vectors, so every distance returned is the true one (only a
+candidate could be missed). Without usearch the search is always exact."""
 
 from __future__ import annotations
 
+import os
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Mapping
@@ -24,6 +27,7 @@ from storage.errors import EmptyInputError, NotFoundError, ValueRangeError
 from storage.scores import ScoreStore, Snapshot
 
 MAX_K = 1000
+EXACT_MAX = 50_000  # scenarios searched exactly (brute force) rather than through an HNSW index
 _CACHE: "OrderedDict[str, SceneIndex]" = OrderedDict()  # loaded indexes by cache path (a few per process)
 _CACHE_SIZE = 4
 _LOCK = threading.Lock()
@@ -80,11 +84,12 @@ class SceneIndex:
 
 def _build_ann(mat: np.ndarray):
     Index = _usearch()
-    if Index is None or len(mat) == 0:
+    if Index is None or len(mat) <= EXACT_MAX:
         return None
-    ix = Index(ndim=mat.shape[1], metric="l2sq", dtype="f32", connectivity=16, expansion_add=128,
+    ix = Index(ndim=mat.shape[1], metric="l2sq", dtype="f32", connectivity=16, expansion_add=64,
                expansion_search=128)
-    ix.add(np.arange(len(mat), dtype=np.int64), np.ascontiguousarray(mat, dtype=np.float32), threads=1)
+    ix.add(np.arange(len(mat), dtype=np.int64), np.ascontiguousarray(mat, dtype=np.float32),
+           threads=os.cpu_count() or 1)
     return ix
 
 
@@ -130,13 +135,16 @@ def _build(store: ScoreStore, snap: Snapshot, path: Path | None, shard_sources, 
 
 def _load(path: Path, snap: Snapshot) -> SceneIndex | None:
     rows = path.with_suffix(".parquet")
-    Index = _usearch()
-    if not rows.exists() or (Index is not None and not path.exists()):
+    if not rows.exists():
         return None
     t = pq.read_table(rows)
+    Index = _usearch()
+    wants_index = Index is not None and t.num_rows > EXACT_MAX
+    if wants_index and not path.exists():
+        return None
     col = t.column("latent").combine_chunks()
     mat = col.flatten().to_numpy(zero_copy_only=False).astype(np.float32).reshape(len(col), col.type.list_size)
-    ann = Index.restore(str(path)) if Index is not None else None
+    ann = Index.restore(str(path)) if wants_index else None
     return _index(Vectors("scenario", t.drop_columns(["latent"]), mat, snap), ann)
 
 

@@ -141,7 +141,7 @@ def test_similar_matches_brute_force_neighbours(views, c):
         r = c.get(f"/v1/scoring-runs/{run}/similar", params={"scenario_id": q, "k": 6})
         assert r.status_code == 200, r.text
         body = r.json()
-        assert body["index"] == "usearch" and len(body["neighbours"]) == 6
+        assert body["index"] == "exact" and len(body["neighbours"]) == 6  # 60 scenarios: below EXACT_MAX
         i = sids.index(q)
         d = np.sqrt(((means - means[i]) ** 2).sum(1))
         order = [j for j in np.lexsort((np.array(sids, dtype=object), d)) if j != i][:6]

@@ -54,3 +54,24 @@ def test_groups_are_balls_around_the_highest_u_not_chains():
     with pytest.raises(ValueRangeError) as e:
         find_duplicates(v, threshold=-1)
     assert e.value.field == "threshold"
+
+
+def test_hnsw_candidates_give_the_exact_groups_on_clear_duplicates(monkeypatch):
+    from curator.views import duplicates
+    from curator.views.similarity import EXACT_MAX, _build_ann
+
+    rng = np.random.default_rng(1)
+    base = rng.normal(size=(1500, 16)) * 3
+    pts = np.concatenate([base, base[:300] + rng.normal(size=(300, 16)) * 1e-3])  # 300 planted pairs
+    v = vectors(pts, u=list(rng.random(len(pts))))
+    exact = find_duplicates(v, threshold=0.05)
+    monkeypatch.setattr(duplicates, "EXACT_NEIGHBOURS", 100)
+    monkeypatch.setattr("curator.views.similarity.EXACT_MAX", 0)
+    ann = _build_ann(v.matrix)
+    assert ann is not None and EXACT_MAX > 0
+    approx = find_duplicates(v, threshold=0.05, ann=ann)
+    def strip(groups):
+        return [{k: v for k, v in g.items() if k != "max_distance"} for g in groups]
+
+    assert strip(approx.groups) == strip(exact.groups) and len(exact.groups) == 300
+    assert [g["max_distance"] for g in approx.groups] == pytest.approx([g["max_distance"] for g in exact.groups])

@@ -35,6 +35,7 @@ def brute(idx, sid: str, k: int):
 
 def test_index_and_exact_fallback_agree_with_brute_force(run, monkeypatch):
     st, snap, root = run
+    monkeypatch.setattr(similarity, "EXACT_MAX", 1000)  # index this run's 2100 scenarios
     idx = scene_index(st, snap, root)
     assert idx.kind == "usearch" and len(idx.vectors) == 2100
     rng = np.random.default_rng(0)
