@@ -27,10 +27,19 @@ Every finished step is recorded in ``out/state.json`` (atomic writes); re-runnin
 from its ``last.pt``. ``should_cancel`` is polled between steps and epochs and raises
 :class:`curator.score.Cancelled`.
 
-Modules: :mod:`.config` (the knobs and their validation), :mod:`.splits` (who is in which set),
-:mod:`.training` (trainings in process or in worker processes), :mod:`.runner` (the resumable
-steps), :mod:`.statistics`, :mod:`.investigation`, :mod:`.results` (``results.json``) and
-:mod:`.report` (tables, findings, plots, ``report.md``).
+Protocol v2 (docs/protocol-v2.md) is the same runner with ``budgets`` (a learning curve: one model
+per strategy and budget, step names ``<strategy>+<percent>``), ``scenario="shift"`` (the seed split
+drawn only from ``seed_locations``), the novelty strategies (the Base fits its latent density), the
+plateau schedule with early stopping and, in the report, every row against Random at its budget,
+label efficiency, error per stored byte and per-location / per-behaviour test error.
+
+Modules: :mod:`.config` (the knobs and their validation), :mod:`.locations` (where a scenario was
+recorded), :mod:`.splits` (who is in which set), :mod:`.training` (trainings in process or in worker
+processes), :mod:`.runner` (the resumable steps), :mod:`.groups` (per-location / per-behaviour test
+error), :mod:`.statistics`, :mod:`.efficiency` (label efficiency, error per byte),
+:mod:`.investigation`, :mod:`.results` (``results.json``), :mod:`.report` and
+:mod:`.report_sections` (tables, findings, plots, ``report.md``) and :mod:`.protocol_v2` (the full
+runs' data and configurations).
 """
 
 from curator.experiment.config import ExperimentConfig
