@@ -27,6 +27,11 @@ def test_wrong_key_shows_an_error_not_a_blank_page(page, ui_server):
     shot(page, "login-wrong-key")
     # a key revoked mid-session: the next call sends the user back to sign in, with the reason
     login(page, ui_server.keys["read"])
+    # the catalogue's calls done first (a key revoked while they run would sign out before the click)
+    expect(page.locator("#histogram")).not_to_be_empty()
+    expect(page.locator("#histogram")).not_to_contain_text("Loading")
+    if page.locator("#runs-table tbody td.empty").count() == 0:
+        expect(page.locator("#mix-summary")).not_to_be_empty()
     page.evaluate("sessionStorage.setItem('curator.apiKey', 'cur_revoked')")
     page.get_by_role("link", name="Jobs").click()
     expect(page.locator("#login-error")).to_contain_text("invalid or revoked")
