@@ -38,6 +38,7 @@ def evaluate(
     plots: bool = True,
     progress: bool = False,
     ood_data: Path | None = None,
+    device: str | None = None,
 ) -> dict:
     """Evaluate ``models`` (+ ``baselines``) on corpus ``data``; write the report into ``out``.
 
@@ -58,6 +59,7 @@ def evaluate(
             threads=threads,
             plots=plots,
             progress=progress,
+            device=device,
             ood_data=ood_data,
         )
     )

@@ -18,6 +18,7 @@ import pyarrow.parquet as pq
 import torch
 
 from model.checkpoint import LoadedModel, load_model
+from model.device import encode_decode
 from model.error_regression import pool_latent
 from model.features import build_features, collate, to_world
 from model.metrics import agent_metrics
@@ -104,8 +105,7 @@ def predict_tables(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: i
         return chunk, collate([build_features(s, lm.feature_config) for s in chunk])
 
     for chunk, b in _prefetch(map(prepare, _chunks(scenarios, batch_size))):
-        local_embed, global_embed = model.encode(b)
-        out = model.decode(b, local_embed, global_embed)
+        local_embed, global_embed, out = encode_decode(model, b)  # on the model's device, back on the CPU
         unc = compute_uncertainty(out)
         present = b.obs_valid[:, -1]
         keep = present & (b.scored if scored_only else torch.ones_like(present))
@@ -168,11 +168,12 @@ def corpus_size(data: Path) -> int:
     return sum(len(ShardReader(p).index) for p in shard_paths(data))
 
 
-def predict(model_path: Path, data: Path, out_file: Path, batch_size: int = 32, progress: bool = True) -> dict:
+def predict(model_path: Path, data: Path, out_file: Path, batch_size: int = 32, progress: bool = True,
+            device: str | None = None) -> dict:
     """``curator predict``: write predictions + uncertainties for every agent of a corpus (Parquet).
 
     ``progress`` shows a tqdm bar of scenarios on stderr (like ``train``)."""
-    lm = load_model(model_path)
+    lm = load_model(model_path, device=device)
     bar = None
     if progress:
         from tqdm import tqdm

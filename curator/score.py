@@ -148,16 +148,20 @@ def run_shard_task(task: ShardTask, lm: LoadedModel | None = None, should_cancel
 
 
 class LocalExecutor:
-    """Scores shard tasks one after another in this process (the default engine)."""
+    """Scores shard tasks one after another in this process (the default engine), with the model
+    on ``device`` (``model.device.resolve_device``)."""
 
     name = "local"
+
+    def __init__(self, device: str | None = None) -> None:
+        self.device = device
 
     def run(self, tasks: Sequence[ShardTask], should_cancel: Callable[[], bool] | None = None,
             on_batch: Callable[[ShardTask, int], None] | None = None) -> Iterator[ShardOutcome]:
         lm = None
         for t in tasks:
             if lm is None and score_file_rows(score_path(Path(t.scores_root), t.run_id, t.shard_id)) is None:
-                lm = load_model(Path(t.model_uri))
+                lm = load_model(Path(t.model_uri), device=self.device)
             yield run_shard_task(t, lm, should_cancel,
                                  None if on_batch is None else (lambda n, t=t: on_batch(t, n)))
 

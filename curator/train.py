@@ -24,6 +24,7 @@ from torch import nn
 
 from model.checkpoint import attach_novelty, load_model, read_checkpoint, save_checkpoint
 from model.decoder import HEADS
+from model.device import autocast, encode_decode, float32, model_device, resolve_device
 from model.features import Batch, FeatureConfig, SceneFeatures, build_features, collate
 from model.hivt import HiVT, ModelConfig
 from model.losses import LossConfig, TrajectoryLoss
@@ -36,6 +37,10 @@ from storage.shards import atomic_write_json, iter_corpus
 from curator.train_distributed import (_all_reduce_mean, _dist_rank_world, _free_port,  # noqa: F401
                                         _result_from_run_dir, init_from_launcher_env, train_distributed,
                                         train_ensemble)
+
+
+VAL_SOURCES = {"given": "the validation data given", "parent": "the parent checkpoint's validation scenes",
+               "held out": "held out of the training data"}
 
 
 @dataclass
@@ -58,6 +63,8 @@ class TrainConfig:
     threads: int | None = None  # torch intra-op threads; None leaves torch's setting
     eval_batch_size: int = 64
     novelty: bool = True  # fit the latent density (model.novelty) on the training set into model.pt
+    device: str = "cpu"  # cpu, cuda, cuda:N or auto (model.device.resolve_device)
+    mixed_precision: bool = False  # bf16 autocast of the forward on CUDA (losses stay float32)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -190,7 +197,7 @@ def evaluate_features(model: HiVT, items: list[SceneFeatures], batch_size: int =
     by_size = sorted(items, key=lambda it: it.num_agents)  # less padding; the means do not depend on order
     for chunk in batches(by_size, batch_size):
         b = collate(chunk)
-        out = model(b)
+        out = encode_decode(model, b)[2]
         mask = b.y_valid.all(-1) & (b.scored if scored_only else torch.ones_like(b.scored))
         if not mask.any():
             continue
@@ -225,26 +232,38 @@ def _source(data) -> Path | None:
 
 def _split_items(data, fcfg: FeatureConfig, cfg: TrainConfig, subset: list[str] | None, val,
                  train_items: list[SceneFeatures] | None, val_items: list[SceneFeatures] | None,
-                 progress: bool) -> tuple[list[SceneFeatures], list[SceneFeatures]]:
-    """The training and validation scenes: given, read from ``data`` (and ``val``), or held out."""
+                 progress: bool, parent_val_ids: list[str] | None = None
+                 ) -> tuple[list[SceneFeatures], list[SceneFeatures], str]:
+    """The training and validation scenes and where the validation set came from: given (``val``
+    or ``val_items``), the parent checkpoint's (``parent_val_ids`` found in ``data``: a retrained
+    model is validated on the scenes its parent was, so the two compare), or held out of ``data``."""
     ids = set(subset) if subset is not None else None
+    source = "given"
     if train_items is None:
-        items = load_scene_features(data, fcfg, ids, progress=progress)
+        want = ids | set(parent_val_ids) if ids is not None and parent_val_ids and val is None else ids
+        items = load_scene_features(data, fcfg, want, progress=progress)
         if ids is not None:
             missing = ids - {it.scenario_id for it in items}
             if missing:
                 raise DataError(_source(data),
                                 f"{len(missing)} subset ids not found in the data, e.g. {sorted(missing)[:3]}")
+        parent_val = set(parent_val_ids or ()) if val is None else set()
         if val is not None:
             train_items, val_items = items, load_scene_features(val, fcfg)
+        elif parent_val and any(it.scenario_id in parent_val for it in items):
+            val_items = [it for it in items if it.scenario_id in parent_val]
+            train_items = [it for it in items if it.scenario_id not in parent_val]
+            source = "parent"
         else:
             train_items, val_items = split_train_val(items, cfg.val_fraction, cfg.seed)
+            source = "held out"
     elif val_items is None:
         train_items, val_items = split_train_val(train_items, cfg.val_fraction, cfg.seed)
+        source = "held out"
     train_items = [it for it in train_items if it.y_valid.any()]
     if not train_items:
         raise EmptyInputError(_source(data), "no scenario with a supervised agent to train on")
-    return train_items, val_items
+    return train_items, val_items, source
 
 
 def _build_model(head: str, horizon: tuple[int, int], init: Path | None, init_payload: dict | None,
@@ -288,6 +307,7 @@ class _TrainingRun:
                  fcfg: FeatureConfig, loss_config: LossConfig | None, train_items: list[SceneFeatures],
                  val_items: list[SceneFeatures], sources: list[str], lineage: dict):
         self.cfg, self.head, self.out = cfg, head, out
+        self.device = model_device(model)
         self.model, self.mcfg, self.fcfg = model, mcfg, fcfg
         self.train_items, self.val_items = train_items, val_items
         # Distributed data parallel when this process is one rank of a process group (train_distributed):
@@ -304,6 +324,8 @@ class _TrainingRun:
         self.best = {"epoch": -1, cfg.monitor: math.inf}
         self.bad_epochs = 0
         self.start_epoch = 0
+        self.on_batch: Callable[[int, int], None] | None = None
+        self.batches_done = 0
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.last_path, self.model_path = out / "last.pt", out / "model.pt"
         self.meta_base = {"train_config": cfg.to_dict(), "loss_config": asdict(self.loss_fn.config),
@@ -352,7 +374,11 @@ class _TrainingRun:
                     continue
                 chunk = chunk[rank::world]
             b: Batch = collate(chunk)
-            losses = self.loss_fn(self.forward(b), b.y, b.y_valid, epoch=epoch)
+            if self.device.type != "cpu":
+                b = b.to(self.device)
+            with autocast(self.device, cfg.mixed_precision):
+                out = self.forward(b)
+            losses = self.loss_fn(float32(out), b.y, b.y_valid, epoch=epoch)
             loss = losses["loss"]
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"non-finite loss at epoch {epoch}: {({k: float(v) for k, v in losses.items()})}")
@@ -364,6 +390,9 @@ class _TrainingRun:
             for k in ("loss", "reg", "cls"):
                 sums[k] = sums.get(k, 0.0) + float(losses[k].detach())
             n_batches += 1
+            self.batches_done += 1
+            if self.on_batch is not None:
+                self.on_batch(self.batches_done, self.batches_total)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(epoch=epoch, loss=f"{float(loss.detach()):.3f}")
@@ -409,9 +438,15 @@ class _TrainingRun:
             "best": self.best, "bad_epochs": self.bad_epochs, "epoch": epoch, "data_hash": self.meta_base["data_hash"]})
         atomic_write_json(self.out / "history.json", {"history": self.history, "best": self.best})
 
+    @property
+    def batches_total(self) -> int:
+        """Optimiser steps until the epoch cap (an estimate: size buckets may cut a few more batches)."""
+        return self.cfg.epochs * math.ceil(len(self.train_items) / self.cfg.batch_size)
+
     def run(self, progress: bool, on_epoch: Callable[[dict], None] | None) -> None:
         """The epochs from ``start_epoch`` until the epoch cap or early stopping."""
         bar = None
+        self.batches_done = self.start_epoch * math.ceil(len(self.train_items) / self.cfg.batch_size)
         if progress and self.writer:
             from tqdm import tqdm
 
@@ -447,34 +482,46 @@ def train(
     val: Path | list[Path] | None = None, resume: bool = False, progress: bool = True,
     on_epoch: Callable[[dict], None] | None = None, train_items: list[SceneFeatures] | None = None,
     val_items: list[SceneFeatures] | None = None, parent: str | None = None,
+    on_batch: Callable[[int, int], None] | None = None,
 ) -> TrainResult:
     """Train one model into run directory ``out``; see the module docstring for what it writes.
 
     ``train_items``/``val_items`` let callers that already hold features (the experiment) skip
-    re-reading the corpus. ``on_epoch`` receives each epoch's history row (job progress, cancel).
+    re-reading the corpus. ``on_epoch`` receives each epoch's history row (job progress, cancel),
+    ``on_batch`` ``(batches done, batches at the epoch cap)`` after every optimiser step.
     """
     cfg = config or TrainConfig()
     if head not in HEADS:
         raise DataError(None, f"unknown head {head!r}; choose one of {', '.join(HEADS)}", "head")
+    device = resolve_device(cfg.device)  # before any data is read
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     init_payload = read_checkpoint(init) if init else None
     fcfg = feature_config or (FeatureConfig(**init_payload["feature_config"]) if init_payload else FeatureConfig())
-    train_items, val_items = _split_items(data, fcfg, cfg, subset, val, train_items, val_items, progress)
+    parent_val_ids = (init_payload.get("meta") or {}).get("val_ids") if init_payload else None
+    train_items, val_items, val_source = _split_items(data, fcfg, cfg, subset, val, train_items, val_items,
+                                                      progress, parent_val_ids)
+    if progress:
+        print(f"train: {len(train_items)} training scenes, {len(val_items)} validation scenes "
+              f"({VAL_SOURCES[val_source]}), up to {cfg.epochs} epochs (early stopping: patience {cfg.patience})",
+              file=sys.stderr)
     seed_everything(cfg.seed)
     horizon = (train_items[0].num_observed, train_items[0].num_future)
     mcfg, model = _build_model(head, horizon, init, init_payload, model_overrides)
+    model.to(device)
     n_params = sum(p.numel() for p in model.parameters())
     sources = [str(p) for p in ([data] if isinstance(data, (str, Path)) else (data or []))]
     lineage = {"parent": parent or (str(init) if init else None),
-               "subset_size": len(subset) if subset is not None else None, "parameters": n_params}
+               "subset_size": len(subset) if subset is not None else None, "parameters": n_params,
+               "val_ids": sorted(it.scenario_id for it in val_items), "val_source": val_source}
     run = _TrainingRun(cfg, head, out, model, mcfg, fcfg, loss_config, train_items, val_items, sources,
                        lineage)
     if resume:
         run.resume()
     run.write_config()
+    run.on_batch = on_batch
     run.run(progress, on_epoch)
     run.finish()
     return TrainResult(run_dir=out, model_path=run.model_path, history=run.history, best=run.best,

@@ -8,6 +8,7 @@ does not fit: ValueRangeError naming the field) and returns a JSON-able result.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 from curator.score import register_model, score
@@ -115,8 +116,17 @@ def train_job(ctx: JobContext) -> dict:
         ctx.progress(0.98 * (row["epoch"] + 1) / max(cfg.epochs, 1), msg, checkpoint={"epoch": row["epoch"]})
         ctx.check_cancel()
 
+    last_beat = [0.0]
+
+    def on_batch(done: int, total: int) -> None:  # progress between epochs, at most every 2 s
+        if time.monotonic() - last_beat[0] < 2.0:
+            return
+        last_beat[0] = time.monotonic()
+        ctx.progress(0.98 * min(done / max(total, 1), 1.0), f"batch {done} of at most {total}")
+        ctx.check_cancel()  # the next attempt resumes from the last finished epoch (last.pt)
+
     res = train(data, out, head=p.head, config=cfg, model_overrides=p.model or None, init=init, subset=subset,
-                resume=resume, progress=False, on_epoch=on_epoch)
+                resume=resume, progress=False, on_epoch=on_epoch, on_batch=on_batch)
     model = register_model(cat, res.model_path, parent_id=p.init_model_id,
                            training_selection_id=sel_ids[0] if sel_ids else None)
     return {"model_id": model.id, "run_dir": str(res.run_dir), "best": res.best, "num_train": res.num_train}

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import torch
 
+from model.device import resolve_device
 from model.features import FeatureConfig
 from model.hivt import HiVT, ModelConfig
 from model.novelty import NoveltyDensity
@@ -106,8 +107,9 @@ def read_checkpoint(path: Path) -> dict:
     return payload
 
 
-def load_model(path: Path, dropout_at_inference: bool = False) -> LoadedModel:
-    """Rebuild the model from a checkpoint file (or a run directory holding ``model.pt``)."""
+def load_model(path: Path, dropout_at_inference: bool = False, device: str | torch.device | None = None) -> LoadedModel:
+    """Rebuild the model from a checkpoint file (or a run directory holding ``model.pt``), on
+    ``device`` (``model.device.resolve_device``; default CPU)."""
     payload = read_checkpoint(path)
     mcfg = ModelConfig.from_dict(payload["model_config"])
     fcfg = FeatureConfig(**payload["feature_config"])
@@ -116,7 +118,7 @@ def load_model(path: Path, dropout_at_inference: bool = False) -> LoadedModel:
         model.load_state_dict(payload["state_dict"])
     except RuntimeError as exc:
         raise CorruptFileError(payload["_path"], f"weights do not match the stored configuration ({exc})") from None
-    model.eval()
+    model.to(resolve_device(device)).eval()
     if dropout_at_inference:
         for m in model.modules():
             if isinstance(m, torch.nn.Dropout):

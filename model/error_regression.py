@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from model.device import encode_decode
 from model.features import Batch
 
 TARGETS = ("minADE", "wADE")
@@ -46,8 +47,7 @@ def latent_features(model: nn.Module, batch: Batch) -> Tensor:
     was = model.training
     model.eval()
     try:
-        local, glob = model.encode(batch)  # [A, D], [K, A, D]
-        out = model.decoder(local, glob)
+        local, glob, out = encode_decode(model, batch)  # [A, D], [K, A, D], on the model's device
     finally:
         model.train(was)
     return pool_latent(local, glob, out.pi)

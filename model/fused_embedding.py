@@ -34,6 +34,7 @@ class FusedEdgeEmbedding(torch.autograd.Function):
     """
 
     @staticmethod
+    @torch.amp.custom_fwd(device_type="cuda", cast_inputs=torch.float32)
     def forward(ctx, u, categorical, G, W1, b1, W2, b2, wA, bA, Wa, ba, n: int, eps1: float, epsA: float,
                 epsF: float) -> tuple[Tensor, Tensor]:
         E = u.shape[0]
@@ -53,6 +54,7 @@ class FusedEdgeEmbedding(torch.autograd.Function):
         return y, rstd
 
     @staticmethod
+    @torch.amp.custom_bwd(device_type="cuda")
     def backward(ctx, gy: Tensor | None, grstd: Tensor | None):
         u, inv, us, h, s, rstd_a, t, y, rstd, b1, W2, wA, Wa = ctx.saved_tensors
         n = ctx.n

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from scipy.special import logsumexp
 
+from model.device import encode_decode
 from model.error_regression import pool_latent
 from model.features import SceneFeatures, collate
 
@@ -103,8 +104,8 @@ def latent_of_scenes(model: torch.nn.Module, items: list[SceneFeatures], batch_s
     try:
         for start in range(0, len(items), batch_size):
             b = collate(items[start:start + batch_size])
-            local, glob = model.encode(b)
-            pi = model.decode(b, local, glob).pi
+            local, glob, dec = encode_decode(model, b)
+            pi = dec.pi
             out.append(pool_latent(local, glob, pi)[b.obs_valid[:, -1]].numpy())
     finally:
         model.train(was)

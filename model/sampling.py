@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from model.device import encode_decode, model_device
 from model.decoder import DecoderOutput
 from model.features import Batch
 
@@ -234,10 +235,11 @@ def mc_dropout_outputs(
     _set_dropout(model, dropout)
     outs = []
     try:
-        with torch.random.fork_rng(devices=[]):
+        dev = model_device(model)
+        with torch.random.fork_rng(devices=[dev] if dev.type == "cuda" else []):
             torch.manual_seed(seed)
             for _ in range(passes):
-                outs.append(model(batch))
+                outs.append(encode_decode(model, batch)[2])
     finally:
         _set_dropout(model, False)
         model.train(was_training)
@@ -275,7 +277,7 @@ def ensemble_outputs(models: Sequence[torch.nn.Module], batch: Batch) -> list[De
     outs = []
     for m in models:
         m.eval()
-        outs.append(m(batch))
+        outs.append(encode_decode(m, batch)[2])
     return outs
 
 

@@ -60,6 +60,7 @@ def score(
     actors: Optional[int] = typer.Option(None, "--actors", help="Ray actor-pool size (default: one per CPU/GPU)."),
     model_id: Optional[int] = typer.Option(None, "--model-id", help="--server: the catalogue id of the model."),
     wait: bool = typer.Option(True, "--wait/--no-wait", help="--server: wait for the scoring job to finish."),
+    device: str = typer.Option("cpu", "--device", help="--engine local: cpu, cuda, cuda:N or auto."),
 ) -> None:
     """Score shards by U_agent into the score store; prints the scoring run id as the last line."""
     if (c := remote(ctx)) is not None:
@@ -79,7 +80,7 @@ def score(
     from curator.score import score as run_score
 
     s = settings_of(ctx)
-    executor = wiring.scoring_executor(engine, address, actors)  # checked before the catalogue opens
+    executor = wiring.scoring_executor(engine, address, actors, device)  # checked before the catalogue opens
     with wiring.catalogue(s) as cat:
         rec = run_score(cat, model_path=model, shard_ids=shards or None, run_id=run,
                         scores_root=s.scores_root, batch_size=batch_size, executor=executor)

@@ -53,12 +53,16 @@ def policy_scheduler(settings: Settings, cat):
     return PolicyScheduler(cat, job_queue(settings, cat))
 
 
-def scoring_executor(engine: str, address: str | None = None, actors: int | None = None):
-    """None for the local engine (:func:`curator.score.score` runs in this process), else a Ray executor."""
+def scoring_executor(engine: str, address: str | None = None, actors: int | None = None, device: str = "cpu"):
+    """The local executor (this process, the model on ``device``) or a Ray executor."""
     if engine not in ENGINES:
         raise ValueRangeError(None, f"unknown engine {engine!r} (local or ray)", "engine")
     if engine == "local":
-        return None
+        from curator.score import LocalExecutor
+        from model.device import resolve_device
+
+        resolve_device(device)  # a clear error before the catalogue opens
+        return LocalExecutor(device)
     from curator.score_ray import RayExecutor
 
     return RayExecutor(address=address, num_actors=actors)

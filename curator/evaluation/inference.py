@@ -15,6 +15,7 @@ import torch
 from curator.evaluation.features import FeatureSet
 from curator.evaluation.inputs import EvaluationInputError
 from model.checkpoint import LoadedModel
+from model.device import encode_decode
 from model.error_regression import ErrorRegressor, ErrorRegressorConfig, pool_latent
 from model.features import Batch
 from model.metrics import agent_metrics
@@ -27,14 +28,13 @@ def run_single(lm: LoadedModel, fs: FeatureSet) -> dict:
     """Forward + uncertainty per batch (timed), latent features (timed separately)."""
     model = lm.model
     model.eval()
-    compute_uncertainty(model(fs.batches[0]))  # warm-up, untimed
+    compute_uncertainty(encode_decode(model, fs.batches[0])[2])  # warm-up, untimed
     loc, pi, u, up, lat, lat_all = [], [], [], [], [], []
     parts: dict[str, list[np.ndarray]] = {"u_top": [], "aleatoric": [], "epistemic": [], "u_cls": []}
     sec, sec_latent = 0.0, 0.0
     for b, m in zip(fs.batches, fs.masks):
         t0 = time.perf_counter()
-        local, glob = model.encode(b)
-        out = model.decode(b, local, glob)  # == model(b)
+        local, glob, out = encode_decode(model, b)  # == model(b), on the model's device
         unc = compute_uncertainty(out)
         t1 = time.perf_counter()
         z = pool_latent(local, glob, out.pi)
@@ -76,7 +76,7 @@ def alt_signals(lm: LoadedModel, base: dict) -> dict[str, np.ndarray]:
 def _sampled_outputs(b: Batch, i: int, mc_model, passes: int, seed: int, members) -> list:
     if mc_model is not None:
         return mc_dropout_outputs(mc_model, b, passes, seed=seed + i)
-    return [m(b) for m in members]
+    return [encode_decode(m, b)[2] for m in members]
 
 
 @torch.no_grad()
@@ -100,8 +100,8 @@ def run_clustered(
         u.append(res.u_agent[m].numpy())
         pv.append(res.pass_var[m].numpy())
         if members:
-            local, glob = members[0].encode(b)
-            lat.append(pool_latent(local, glob, members[0].decoder(local, glob).pi)[m].numpy())
+            local, glob, out0 = encode_decode(members[0], b)
+            lat.append(pool_latent(local, glob, out0.pi)[m].numpy())
     return {
         "loc": np.concatenate(loc),
         "pi": np.concatenate(pi),

@@ -91,7 +91,7 @@ def parse_baselines(baselines: Sequence[str] | str | None) -> list[str]:
     return names
 
 
-def _load_ensemble(path: Path, label: str, ens_file: Path) -> ModelSpec:
+def _load_ensemble(path: Path, label: str, ens_file: Path, device: str | None = None) -> ModelSpec:
     try:
         info = json.loads(ens_file.read_text())
         members = [path / m for m in info["members"]]
@@ -103,7 +103,7 @@ def _load_ensemble(path: Path, label: str, ens_file: Path) -> ModelSpec:
     for m in members:
         if not m.exists():
             raise NotFoundError(m, f"ensemble member listed in {ens_file} does not exist")
-        lms.append(load_model(m))
+        lms.append(load_model(m, device=device))
     first = lms[0]
     for m, lm in zip(members[1:], lms[1:]):
         mc, fc = lm.model_config, first.model_config
@@ -116,16 +116,16 @@ def _load_ensemble(path: Path, label: str, ens_file: Path) -> ModelSpec:
     return ModelSpec(path=path, label=label, kind="ensemble", members=lms)
 
 
-def load_spec(path: Path) -> ModelSpec:
-    """A checkpoint, run directory or ``reference:`` name -> its loaded model(s)."""
+def load_spec(path: Path, device: str | None = None) -> ModelSpec:
+    """A checkpoint, run directory or ``reference:`` name -> its loaded model(s), on ``device``."""
     label = model_label(path) if not str(path).startswith(REFERENCE_PREFIX) else str(path)
     path = resolve_checkpoint(path)
     if not path.exists():
         raise NotFoundError(path, "model checkpoint or run directory does not exist")
     ens_file = path / "ensemble.json" if path.is_dir() else None
     if ens_file is not None and ens_file.exists():
-        return _load_ensemble(path, label, ens_file)
-    return ModelSpec(path=path, label=label, kind="single", members=[load_model(path)])
+        return _load_ensemble(path, label, ens_file, device)
+    return ModelSpec(path=path, label=label, kind="single", members=[load_model(path, device=device)])
 
 
 def read_corpus(path: Path, what: str) -> list[Scenario]:

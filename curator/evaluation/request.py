@@ -43,6 +43,7 @@ class EvaluationRequest:
         progress: print one line per row to stderr.
         ood_data: a corpus from another source: every single model's signals (U and its parts,
             novelty) get the AUROC for telling its agents from the evaluation set's.
+        device: where the models run (``model.device.resolve_device``: cpu, cuda, cuda:N, auto).
     """
 
     data: Path
@@ -58,12 +59,13 @@ class EvaluationRequest:
     plots: bool = True
     progress: bool = False
     ood_data: Path | None = None
+    device: str | None = None
 
     def validate(self) -> EvaluationPlan:
         """All argument checks, in order; raises :class:`storage.errors.DataError` subclasses."""
         names = self._check_options()
         models = self._check_paths()
-        specs = [load_spec(p) for p in models]
+        specs = [load_spec(p, self.device) for p in models]
         singles = [s for s in specs if s.kind == "single"]
         _check_baselines_have_models(names, specs, singles)
         train_data = self.train_data if "error-regression" in names else None  # not needed otherwise

@@ -136,10 +136,19 @@ def test_warm_start_and_subset(tmp_path, small_corpus):
     ids = [f"test-{i:05d}" for i in range(0, 24, 2)]
     (tmp_path / "ids.txt").write_text("\n".join(ids))
     assert read_subset_ids(tmp_path / "ids.txt") == ids
-    res = train(small_corpus, tmp_path / "warm", head="evidential", config=TrainConfig(epochs=1, **FAST),
-                init=base.model_path, subset=ids, progress=False)
-    assert res.num_train + res.num_val == 12
-    assert load_model(res.model_path).meta["parent"] == str(base.model_path)
+    batches_seen: list[tuple[int, int]] = []
+    res = train(small_corpus, tmp_path / "warm", head="evidential", config=TrainConfig(epochs=2, **FAST),
+                init=base.model_path, subset=ids, progress=False, on_batch=lambda d, t: batches_seen.append((d, t)))
+    parent_meta, meta = load_model(base.model_path).meta, load_model(res.model_path).meta
+    assert meta["parent"] == str(base.model_path)
+    # the retrained model is validated on its parent's validation scenes (not carved out of the subset),
+    # so its validation numbers compare with the parent's
+    assert parent_meta["val_source"] == "held out" and len(parent_meta["val_ids"]) == base.num_val > 0
+    assert meta["val_source"] == "parent" and meta["val_ids"] == parent_meta["val_ids"]
+    assert res.num_train == len(set(ids) - set(parent_meta["val_ids"]))
+    # per-batch progress: every optimiser step, counting up to the epoch cap's total
+    assert [d for d, _ in batches_seen] == list(range(1, len(batches_seen) + 1))
+    assert len({t for _, t in batches_seen}) == 1 and batches_seen[-1][0] <= batches_seen[0][1]
     with pytest.raises(Exception, match="head"):
         train(small_corpus, tmp_path / "bad", head="laplace", config=TrainConfig(epochs=1, **FAST),
               init=base.model_path, progress=False)
@@ -165,6 +174,30 @@ def test_train_and_predict_cli(tmp_path, small_corpus):
     p = subprocess.run([*cli, "predict", "--model", tmp_path / "nope.pt", "--data", small_corpus, "--out",
                         tmp_path / "x.parquet"], capture_output=True, text=True)
     assert p.returncode == 2 and "nope.pt" in p.stderr
+
+
+def test_cli_retraining_registers_lineage_and_keeps_the_parents_cap(tmp_path, small_corpus):
+    """A named catalogue registers CLI-trained models; a retraining names its parent and, without
+    --epochs, takes the parent's epoch cap (said on stderr)."""
+    cli = [sys.executable, "-m", "curator.cli", "--catalogue", f"sqlite:///{tmp_path / 'cat.db'}"]
+    common = ["--data", small_corpus, "--head", "evidential", "--embed-dim", "16", "--batch-size", "8"]
+    p = subprocess.run([*cli, "train", *common, "--out", tmp_path / "parent", "--epochs", "2"],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    parent = json.loads(p.stdout)
+    assert parent["model_id"] is not None and "registered as model" in p.stderr
+    (tmp_path / "ids.txt").write_text("\n".join(f"test-{i:05d}" for i in range(0, 24, 2)))
+    p = subprocess.run([*cli, "train", *common, "--out", tmp_path / "child", "--init", tmp_path / "parent",
+                        "--subset", tmp_path / "ids.txt"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    child = json.loads(p.stdout)
+    assert "epochs: 2 (the parent's cap" in p.stderr and child["epochs_run"] <= 2
+    assert "the parent checkpoint's validation scenes" in p.stderr
+    assert f"(parent model {parent['model_id']})" in p.stderr
+    p = subprocess.run([*cli, "models", "list"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    by_id = {m["id"]: m for m in json.loads(p.stdout)}
+    assert by_id[child["model_id"]]["parent_id"] == parent["model_id"]
 
 
 @pytest.mark.slow

@@ -1,0 +1,101 @@
+"""Where the model runs: ``--device cpu|cuda|cuda:N|auto`` for train, score, predict and evaluate.
+
+Data stay on the CPU (features, collation, score files); a batch is copied to the device just before
+the forward and the outputs come back just after, so everything around the model is device-blind.
+On CUDA, the backbone's forward may run under bf16 autocast (``mixed_precision``); the losses, the
+uncertainty formulas and the hand-written edge-embedding node stay in float32, where the evidential
+terms (digamma, log-gamma, small variances) need the range.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from collections.abc import Iterator
+
+import torch
+from torch import Tensor
+
+from storage.errors import InputError
+
+DEVICES = "cpu, cuda, cuda:N or auto"
+
+
+def resolve_device(name: str | torch.device | None) -> torch.device:
+    """``None``/``"cpu"`` -> CPU; ``"auto"`` -> CUDA when available; ``"cuda[:N]"`` -> that GPU,
+    with a clear error (field ``device``) when PyTorch sees none."""
+    if isinstance(name, torch.device):
+        return name
+    if name in (None, "", "cpu"):
+        return torch.device("cpu")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise InputError(None, f"unknown device {name!r} (choose {DEVICES})", "device") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError(None, f"device {name!r} asked for, but this PyTorch build sees no CUDA GPU "
+                                   f"(torch {torch.__version__}); use --device cpu", "device")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise InputError(None, f"device {name!r}: only {torch.cuda.device_count()} GPU(s) visible", "device")
+    elif dev.type != "cpu":
+        raise InputError(None, f"unsupported device {name!r} (choose {DEVICES})", "device")
+    return dev
+
+
+def model_device(model: torch.nn.Module) -> torch.device:
+    p = next(model.parameters(), None)
+    return p.device if p is not None else torch.device("cpu")
+
+
+def autocast(device: torch.device, mixed_precision: bool) -> contextlib.AbstractContextManager:
+    """bf16 autocast for a CUDA forward when asked for; a no-op elsewhere (the CPU here has no
+    fast bf16, and fp32 is the reference)."""
+    if mixed_precision and device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def to_cpu_float(obj):
+    """A tensor, a dataclass of tensors or a tuple of those, on the CPU with floating tensors in
+    float32 (what the score files and metrics expect); CPU float32 input is returned as is."""
+    if isinstance(obj, Tensor):
+        if obj.is_floating_point() and obj.dtype not in (torch.float32, torch.float64):
+            obj = obj.float()
+        return obj if obj.device.type == "cpu" else obj.cpu()
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.replace(obj, **{f.name: to_cpu_float(getattr(obj, f.name))
+                                           for f in dataclasses.fields(obj) if f.init})
+    if isinstance(obj, tuple):
+        return tuple(to_cpu_float(o) for o in obj)
+    return obj
+
+
+def float32(obj):
+    """A tensor or dataclass of tensors with low-precision floating tensors cast to float32, on
+    their device (autocast outputs before the losses)."""
+    if isinstance(obj, Tensor):
+        return obj.float() if obj.is_floating_point() and obj.dtype != torch.float32 else obj
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.replace(obj, **{f.name: float32(getattr(obj, f.name))
+                                           for f in dataclasses.fields(obj) if f.init})
+    return obj
+
+
+def on_device(batches, device: torch.device) -> Iterator:
+    """The batches copied to ``device`` (unchanged on the CPU)."""
+    for b in batches:
+        yield b if device.type == "cpu" else b.to(device)
+
+
+def encode_decode(model: torch.nn.Module, batch, mixed_precision: bool = False):
+    """``(local, global, DecoderOutput)`` of a CPU batch, computed on the model's device, returned
+    on the CPU in float32 (the decoder heads always run in float32)."""
+    dev = model_device(model)
+    b = batch if dev.type == "cpu" else batch.to(dev)
+    with autocast(dev, mixed_precision):
+        local, glob = model.encode(b)
+    out = model.decode(b, local.float(), glob.float())
+    return to_cpu_float((local, glob, out))
