@@ -26,7 +26,7 @@ from storage.errors import ValueRangeError
 
 AUTO_FRACTION = 0.2  # with whitened vectors: precision 0.94 on ETH/UCY overlaps (docs/results/duplicates.md)
 AUTO_PAIRS = 20_000
-EXACT_NEIGHBOURS = 20_000  # scenarios of one source grouped with exact radius search; above: HNSW candidates
+EXACT_NEIGHBOURS = 100_000  # per source: exact radius search up to here (100k: ~3 min either way here), HNSW candidates above
 ANN_CANDIDATES = 64  # neighbours asked of the HNSW index per scenario (then filtered by exact distance)
 
 
