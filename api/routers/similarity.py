@@ -31,8 +31,9 @@ def similar(run_id: PathId, st: State, who: Reader,
                             "whitening of the run's scenario vectors (Mahalanobis distance).")] = "latent",
             ) -> Similar:
     """Scenario vectors are the mean of each scenario's scored agents' latent vectors; ``distance`` is the
-    exact Euclidean distance between them (the index proposes the candidates). The first call on a run
-    builds its index (seconds for 1e5 scenarios); later calls reuse it until new score files arrive."""
+    exact Euclidean distance between them. Up to 50k scenarios the search is exact; above, the first call
+    on a run builds an HNSW index (about a minute per 1e5 scenarios) that later calls reuse until new score
+    files arrive."""
     snap = _snapshot(st, run_id)
     if snap is None:
         raise Problem(404, f"scoring run {run_id} has no score files yet", field="run_id")

@@ -1,8 +1,8 @@
 """Similar scenes: nearest neighbours of a scenario among a run's scenario vectors
 (:mod:`curator.views.vectors`), by Euclidean distance.
 
-Up to :data:`EXACT_MAX` scenarios the search is exact (numpy: one pass over the vectors per query, a
-few milliseconds, faster than building an index). Above it an HNSW index (usearch) per run, space and
+Up to :data:`EXACT_MAX` scenarios the search is exact (numpy: one pass over the vectors per query, well
+under 0.1 s there; building an index would cost a minute). Above it an HNSW index (usearch) per run, space and
 score snapshot is built on first use and cached beside the score files (``ann-scenario-<space>-<digest>
 .usearch``; the row attributes and vectors as Parquet either way). The index proposes candidates; their
 distances are then computed exactly from the vectors, so every distance returned is the true one (only a
