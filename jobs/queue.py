@@ -56,7 +56,7 @@ JOB_KINDS = tuple(PAYLOADS)  # train, score, retrain, evaluate, importance-sampl
 FINISHED = ("succeeded", "failed", "cancelled")
 DEFAULT_LEASE_S = 30.0  # the CLI and the API pass Settings.job_lease_s ($CURATOR_JOB_LEASE_S)
 LOG_TAIL_CHARS = 8000  # the log kept in the row: enough for the last ~100 lines
-SHORT_KINDS = ("score",)  # minutes at most, and what users wait for: never queued behind a training
+SHORT_KINDS = ("score", "embedding")  # minutes at most, and what users wait for: never queued behind a training
 LANES: dict[str, tuple[str, ...]] = {"short": SHORT_KINDS,
                                      "long": tuple(k for k in JOB_KINDS if k not in SHORT_KINDS)}
 
