@@ -664,6 +664,9 @@ async function pageSelections(params, openId) {
     const beh = await behaviours(run);
     fillSelect($("#sel-behaviour"), beh.map((b) => ({ value: b, label: b })), "Any behaviour");
   }
+  const views = await listAll("/v1/views").catch(() => []);
+  fillSelect($("#sel-view"), views.map((v) => ({ value: String(v.id), label: v.name })), "None: the whole run",
+             params.get("view") || undefined);
   await listSelections();
   if (openId) await openSelection(Number(openId));
   else if (state.manifest) showManifest(state.manifest);
@@ -688,7 +691,8 @@ function budgetText(b) {
 }
 
 const SELECTION_FIELDS = { run_id: "#sel-run", run: "#sel-run", strategy: "#sel-strategy", budget: "#sel-budget",
-                           seed: "#sel-seed", behaviour: "#sel-behaviour", filters: "#sel-behaviour" };
+                           seed: "#sel-seed", behaviour: "#sel-behaviour", filters: "#sel-behaviour",
+                           view: "#sel-view", view_id: "#sel-view" };
 
 async function createSelection(ev) {
   ev.preventDefault();
@@ -706,11 +710,17 @@ async function createSelection(ev) {
   clearFormErrors($("#sel-form"));
   if (!body.run_id) { markInvalid($("#sel-run"), "Pick a scoring run first."); $("#sel-run").focus(); return; }
   const beh = $("#sel-behaviour").value;
+  const view = $("#sel-view").value;
+  if (view && beh) {  // a view's filters are the pool; a second filter here would be ignored silently
+    markInvalid($("#sel-behaviour"), "A saved view holds its own filters: clear this or the view.");
+    $("#sel-behaviour").focus();
+    return;
+  }
   if (beh) body.filters = { behaviour: [beh] };
   btn.disabled = true;
   btn.textContent = "Selecting…";
   try {
-    const man = await api("/v1/selections", { method: "POST", body });
+    const man = await api(view ? `/v1/views/${view}/selections` : "/v1/selections", { method: "POST", body });
     hideAlert();
     state.manifest = man;
     showManifest(man);

@@ -77,3 +77,37 @@ def test_ranking_range_tag_and_saved_view(page, ui_server, api, scored):
     expect(links).to_have_text(_scenes(agents)[:20])
     expect(page.locator("#rank-umin-error")).to_be_hidden()
     assert re.match(r"Page 1", page.locator("#rank-page").inner_text())
+
+
+def test_a_selection_starts_from_a_saved_view(page, ui_server, api, scored):
+    """The selections form can start from a saved view: the selection is drawn from the view's pool
+    only (checked against the run's scores through the API), and a second filter beside the view is
+    refused at its field."""
+    run = scored["run_id"]
+    agents = _agents(api, run)
+    us = sorted(a["u_agent"] for a in agents)
+    hi = round(us[len(us) // 3], 3)  # the lower third of the agents
+    r = api.post("/v1/views", json={"name": "lower-third", "filters": {"ranges": {"u_agent": {"max": hi}}}})
+    assert r.status_code in (200, 201), r.text
+    view_id = r.json()["id"]
+    login(page, ui_server.keys["write"], "#/selections")
+    sp = page.locator("#page-selections")
+    sp.get_by_label("Scoring run").select_option(str(run))
+    sp.get_by_label("Strategy").select_option("random")
+    sp.get_by_label("Start from saved view").select_option(str(view_id))
+    sp.get_by_label("Number of scenarios").fill("5")
+    page.get_by_role("button", name="Create selection").click()
+    expect(page.locator("#manifest-count")).to_have_text("5")
+    sel = max(api.get("/v1/selections").json()["items"], key=lambda s: s["id"])
+    ids = api.get(f"/v1/selections/{sel['id']}/ids").json()["items"]
+    pool = set(_scenes(agents, lambda a: a["u_agent"] <= hi))
+    assert len(ids) == 5 and set(ids) <= pool
+    shot(page, "selection-from-view")
+    # a behaviour filter beside the view is said at that field
+    beh = sp.locator("#sel-behaviour")
+    options = [o for o in beh.locator("option").all_inner_texts() if o != "Any behaviour"]
+    if options:
+        beh.select_option(label=options[0])
+        page.get_by_role("button", name="Create selection").click()
+        expect(beh).to_have_attribute("aria-invalid", "true")
+        expect(page.locator("#alert")).to_be_hidden()
