@@ -53,6 +53,16 @@ class AppState:
     known_runs: set = field(default_factory=set)  # scoring run ids seen to exist (runs are never deleted)
     hidden: list = field(default_factory=list)  # jobs.context.server_locations: redacted from error details
 
+    def loaded_model(self, uri: str):
+        """The checkpoint at ``uri``, loaded once and kept in :attr:`models` (scene views and plots)."""
+        lm = self.models.get(uri)
+        if lm is None:
+            from model.checkpoint import load_model
+
+            lm = load_model(Path(uri))
+            self.models.put(uri, lm)
+        return lm
+
 
 class LRU:
     """A small thread-safe LRU map (response caches keyed by immutable snapshots)."""

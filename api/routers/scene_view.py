@@ -13,7 +13,6 @@ The PNG of ``GET /v1/scenarios/{id}?plot=png`` stays for reports.
 
 from __future__ import annotations
 
-from pathlib import Path as FsPath
 from typing import Annotated
 
 import numpy as np
@@ -96,12 +95,8 @@ def _finite(v) -> float | None:
 def _predictions(st: AppState, model, scn) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """agent_index -> (probs [K], modes [K, T, 2]) from the run's model on this one scene."""
     from curator.predict import predict_tables
-    from model.checkpoint import load_model
 
-    lm = st.models.get(model.uri)
-    if lm is None:
-        lm = load_model(FsPath(model.uri))
-        st.models.put(model.uri, lm)
+    lm = st.loaded_model(model.uri)
     out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for t in predict_tables(lm, [scn], batch_size=1, include_modes=True):
         probs = np.asarray(t.column("mode_probs").to_pylist(), np.float64)

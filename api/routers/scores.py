@@ -180,17 +180,13 @@ def _plot(st: AppState, info: dict) -> bytes:
 
     from curator.plots import plot_scene
     from curator.predict import predict_tables
-    from model.checkpoint import load_model
     from storage.shards import ShardReader
 
     shard = st.catalogue.get_shard(int(info["shard_id"]))
     model = st.catalogue.get_model(int(info["model_id"]))
     scn = ShardReader(shard.path).read(info["scenario_id"])
     with st.plot_lock:  # matplotlib's pyplot state is global; one plot at a time
-        lm = st.models.get(model.uri)
-        if lm is None:
-            lm = load_model(FsPath(model.uri))
-            st.models.put(model.uri, lm)
+        lm = st.loaded_model(model.uri)
         tables = list(predict_tables(lm, [scn], batch_size=1, include_modes=True))
         pred = pa.concat_tables(tables) if tables else []
         with tempfile.TemporaryDirectory() as d:
