@@ -23,7 +23,8 @@ def last_json(stdout: str) -> dict:
 
 
 @pytest.mark.parametrize("sub", ["", "generate", "ingest", "inspect", "demo", "train", "predict", "evaluate", "score",
-                                 "select", "report", "shards", "shards add", "shards list"])
+                                 "select", "report", "shards", "shards add", "shards list",
+                                 "selections", "selections export"])
 def test_help_on_every_subcommand(sub):
     proc = run(*sub.split(), "--help")
     assert "Usage" in proc.stdout
