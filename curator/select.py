@@ -316,7 +316,7 @@ def run_select(scores_root: str | Path, run_id: int, strategy: str, budget: str,
                filters: Mapping[str, Any] | None = None, agg: str = "max", catalogue_url: str | None = None,
                use_catalogue: bool = True, out: str | Path | None = None,
                ids_out: str | Path | None = None, return_manifest: bool = False):
-    """CLI entry point: select, write the manifest JSON (``out``) and the id Parquet (``ids_out``),
+    """CLI entry point: select, write the manifest JSON (``out``) and the id list (``ids_out``, by extension),
     record it in the catalogue; returns a JSON-able summary."""
     from storage.catalogue import Catalogue
 
@@ -327,7 +327,7 @@ def run_select(scores_root: str | Path, run_id: int, strategy: str, budget: str,
         if out is not None:
             man.write_json(out)
         if ids_out is not None:
-            man.write_parquet_ids(ids_out)
+            man.write_ids(ids_out)  # by extension: .parquet, .txt, .json
         if cat is not None:
             rec = cat.create_selection(strategy=strategy, budget=man.inputs["budget"], seed=seed, inputs=man.inputs,
                                        scenario_ids=man.scenario_ids, content_sha256=man.content_sha256,

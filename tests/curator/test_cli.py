@@ -161,3 +161,14 @@ def test_ingest_quarantines_a_bad_file_and_strict_refuses(tmp_path, eth_ucy_dir)
     _assert_clean_failure(run("ingest", "--format", "eth-ucy", "--src", src, "--out", tmp_path / "s", "--strict",
                               check=False), "broken.txt")
     assert not (tmp_path / "s").exists()
+
+
+def test_server_that_is_not_up_is_one_line_not_a_traceback():
+    import socket
+
+    with socket.socket() as s:  # a free loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = run("--server", f"http://127.0.0.1:{port}", "jobs", "list", check=False)
+    assert proc.returncode == 1, proc.stderr
+    assert proc.stderr.startswith("error: cannot reach the server") and "Traceback" not in proc.stderr
