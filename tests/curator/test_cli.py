@@ -140,7 +140,9 @@ def test_wiring_hands_each_setting_to_its_layer(tmp_path):
         assert wiring.job_queue(s, cat).lease_s == 7
         w = wiring.worker(s, cat)
         assert (w.lease_s, w.runs_root, w.scores_root) == (7, tmp_path / "runs", tmp_path / "s")
-    assert wiring.scoring_executor("local") is None
+    local = wiring.scoring_executor("local")
+    assert local.name == "local" and local.device == "cpu"
+    assert wiring.scoring_executor("local", device="auto").device == "auto"
     with pytest.raises(InputError, match="unknown engine"):
         wiring.scoring_executor("spark")
     assert wiring.api_client(s) is None
