@@ -56,7 +56,7 @@ def test_groups_are_balls_around_the_highest_u_not_chains():
     assert e.value.field == "threshold"
 
 
-def test_hnsw_candidates_give_the_exact_groups_on_clear_duplicates(monkeypatch):
+def test_hnsw_candidates_find_exact_groups_on_clear_duplicates(monkeypatch):
     from curator.views import duplicates
     from curator.views.similarity import EXACT_MAX, _build_ann
 
@@ -70,8 +70,12 @@ def test_hnsw_candidates_give_the_exact_groups_on_clear_duplicates(monkeypatch):
     ann = _build_ann(v.matrix)
     assert ann is not None and EXACT_MAX > 0
     approx = find_duplicates(v, threshold=0.05, ann=ann)
-    def strip(groups):
-        return [{k: v for k, v in g.items() if k != "max_distance"} for g in groups]
-
-    assert strip(approx.groups) == strip(exact.groups) and len(exact.groups) == 300
-    assert [g["max_distance"] for g in approx.groups] == pytest.approx([g["max_distance"] for g in exact.groups])
+    # HNSW is approximate (and its parallel build is not deterministic): every group it finds is an
+    # exact group with the exact distance, and it finds almost all of them - recall, not equality
+    exact_by_ids = {tuple(g["scenario_ids"]): g for g in exact.groups}
+    found = {tuple(g["scenario_ids"]): g for g in approx.groups}
+    assert len(exact.groups) == 300 and set(found) <= set(exact_by_ids)
+    assert len(found) >= 294, f"HNSW recall {len(found)}/300"
+    for ids, g in found.items():
+        assert g["max_distance"] == pytest.approx(exact_by_ids[ids]["max_distance"])
+        assert g["representative"] == exact_by_ids[ids]["representative"]
