@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-from collections.abc import Iterator
 
 import torch
 from torch import Tensor
@@ -58,36 +57,33 @@ def autocast(device: torch.device, mixed_precision: bool) -> contextlib.Abstract
     return contextlib.nullcontext()
 
 
-def to_cpu_float(obj):
-    """A tensor, a dataclass of tensors or a tuple of those, on the CPU with floating tensors in
-    float32 (what the score files and metrics expect); CPU float32 input is returned as is."""
+def _map_tensors(obj, fn):
+    """``fn`` applied to every tensor of ``obj`` (a tensor, a dataclass of tensors, a tuple of those)."""
     if isinstance(obj, Tensor):
-        if obj.is_floating_point() and obj.dtype not in (torch.float32, torch.float64):
-            obj = obj.float()
-        return obj if obj.device.type == "cpu" else obj.cpu()
+        return fn(obj)
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return dataclasses.replace(obj, **{f.name: to_cpu_float(getattr(obj, f.name))
+        return dataclasses.replace(obj, **{f.name: _map_tensors(getattr(obj, f.name), fn)
                                            for f in dataclasses.fields(obj) if f.init})
     if isinstance(obj, tuple):
-        return tuple(to_cpu_float(o) for o in obj)
+        return tuple(_map_tensors(o, fn) for o in obj)
     return obj
+
+
+def _cpu_float(t: Tensor) -> Tensor:
+    if t.is_floating_point() and t.dtype not in (torch.float32, torch.float64):
+        t = t.float()
+    return t if t.device.type == "cpu" else t.cpu()
+
+
+def to_cpu_float(obj):
+    """``obj``'s tensors on the CPU with low-precision floating ones in float32 (what the score files
+    and metrics expect); CPU float32/float64 tensors are returned as they are."""
+    return _map_tensors(obj, _cpu_float)
 
 
 def float32(obj):
-    """A tensor or dataclass of tensors with low-precision floating tensors cast to float32, on
-    their device (autocast outputs before the losses)."""
-    if isinstance(obj, Tensor):
-        return obj.float() if obj.is_floating_point() and obj.dtype != torch.float32 else obj
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return dataclasses.replace(obj, **{f.name: float32(getattr(obj, f.name))
-                                           for f in dataclasses.fields(obj) if f.init})
-    return obj
-
-
-def on_device(batches, device: torch.device) -> Iterator:
-    """The batches copied to ``device`` (unchanged on the CPU)."""
-    for b in batches:
-        yield b if device.type == "cpu" else b.to(device)
+    """``obj``'s floating tensors cast to float32, on their device (autocast outputs before the losses)."""
+    return _map_tensors(obj, lambda t: t.float() if t.is_floating_point() and t.dtype != torch.float32 else t)
 
 
 def encode_decode(model: torch.nn.Module, batch, mixed_precision: bool = False):
