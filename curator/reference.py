@@ -157,14 +157,15 @@ def _stopped_by(history: list[dict], train_cfg: dict) -> str:
     last, best = history[-1]["epoch"], history[-1]["best_epoch"]
     if last + 1 >= train_cfg["epochs"]:
         return f"the epoch cap ({train_cfg['epochs']})"
-    return f"early stopping ({last - best} epochs without a {train_cfg['min_delta']} gain after epoch {best})"
+    return (f"early stopping ({train_cfg['patience']} epochs without a {train_cfg['min_delta']} gain; "
+            f"best epoch {best})")
 
 
 def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str = "") -> Path:
     """Evaluate a finished recipe run on its test (and new-source) data and ship it: the checkpoint
     into ``model/reference_models/<name>/`` with ``card.md``, ``metrics.json`` and the curve PNG."""
     from curator.evaluate import evaluate
-    from curator.train import fit_novelty_into, load_scene_features
+    from curator.train import calibrate_modes_into, fit_novelty_into, load_scene_features
     from model.checkpoint import load_model
 
     recipe_info = json.loads((Path(out) / "recipe.json").read_text())
@@ -173,8 +174,12 @@ def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str
     data = {k: [Path(p) for p in v] for k, v in recipe_info["data"].items()}
     run = Path(out) / "run"
     lm = load_model(run / "model.pt")
-    if lm.novelty is None:  # a run trained before novelty existed: fit it now on the same data
+    uncalibrated = lm.head == "evidential" and lm.model_config.mode_temperature is None and bool(data.get("val"))
+    if uncalibrated:  # a run trained before mode calibration existed: fit it on its validation data
+        calibrate_modes_into(run / "model.pt", load_scene_features(data["val"], lm.feature_config))
+    if lm.novelty is None or uncalibrated:  # (re)fit on the same data: the latent pools with pi
         fit_novelty_into(run / "model.pt", load_scene_features(data["train"], lm.feature_config), seed=0)
+    lm = load_model(run / "model.pt")
     report = evaluate(data["test"][0], [run / "model.pt"], None, None, Path(out) / "eval", batch_size=32,
                       ood_data=data["ood"][0] if data.get("ood") else None, plots=False, progress=True)
     target = REFERENCE_DIR / name
@@ -183,7 +188,8 @@ def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str
     history = json.loads((run / "history.json").read_text())
     _plot_curve(history["history"], target / "curve.png", name)
     report["constant_velocity"] = constant_velocity_metrics(data["test"][0])
-    card = model_card(name, recipe_info, history, report, commit, lm.meta.get("train_config") or RECIPES[name].train)
+    card = model_card(name, recipe_info, history, report, commit, lm.meta.get("train_config") or RECIPES[name].train,
+                      lm.meta.get("checkpoint_note", ""))
     atomic_write_bytes(target / "card.md", card.encode())
     atomic_write_json(target / "metrics.json", json_safe(_card_metrics(history, report)))
     return target
@@ -221,7 +227,8 @@ def _card_metrics(history: dict, report: dict) -> dict:
             "constant_velocity_test": report.get("constant_velocity")}
 
 
-def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit: str, train_cfg: dict) -> str:
+def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit: str, train_cfg: dict,
+               checkpoint_note: str = "") -> str:
     from curator.signal_report import quality_markdown
 
     recipe = RECIPES[name]
@@ -239,6 +246,7 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
              f"- commit: {commit or 'n/a'}",
              f"- stopped by: {_stopped_by(hist, train_cfg)}; {len(hist)} epochs, best epoch {best['epoch']}",
              f"- validation (best epoch): {val}",
+             *([f"- checkpoint: {checkpoint_note}"] if checkpoint_note else []),
              f"- test ({report['data']}, {row['agents']} agents): {test}",
              "- constant velocity on the same test agents: "
              + " / ".join(f"{k} {v:.3f}" for k, v in (report.get("constant_velocity") or {}).items()),

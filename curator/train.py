@@ -22,13 +22,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from model.checkpoint import attach_novelty, load_model, read_checkpoint, save_checkpoint
+from model.checkpoint import attach_novelty, load_model, read_checkpoint, save_checkpoint, set_mode_temperature
 from model.decoder import HEADS
 from model.device import autocast, encode_decode, float32, model_device, resolve_device
 from model.features import Batch, FeatureConfig, SceneFeatures, collate
 from model.hivt import HiVT, ModelConfig
 from model.losses import LossConfig, TrajectoryLoss
 from model.metrics import agent_metrics
+from model.mode_calibration import fit_model_temperature
 from model.novelty import fit_model_novelty
 from storage.errors import DataError
 from storage.shards import atomic_write_json
@@ -61,6 +62,7 @@ class TrainConfig:
     threads: int | None = None  # torch intra-op threads; None leaves torch's setting
     eval_batch_size: int = 64
     novelty: bool = True  # fit the latent density (model.novelty) on the training set into model.pt
+    calibrate_modes: bool = True  # evidential: fit the mode-probability temperature on validation data
     device: str = "cpu"  # cpu, cuda, cuda:N or auto (model.device.resolve_device)
     mixed_precision: bool = False  # bf16 autocast of the forward on CUDA (losses stay float32)
 
@@ -200,6 +202,7 @@ class _TrainingRun:
         self.opt, self.sched = _make_optimizer(model, cfg)
         self.history: list[dict] = []
         self.best = {"epoch": -1, cfg.monitor: math.inf}
+        self.patience_ref = math.inf  # the score of the last min_delta gain (what patience counts from)
         self.bad_epochs = 0
         self.start_epoch = 0
         self.on_batch: Callable[[int, int], None] | None = None
@@ -231,6 +234,7 @@ class _TrainingRun:
         self.gen.set_state(ts["generator"])
         _set_rng_state(ts["rng"])
         self.history, self.best, self.bad_epochs = ts["history"], ts["best"], ts["bad_epochs"]
+        self.patience_ref = ts.get("patience_ref", self.best.get(self.cfg.monitor, math.inf))
         self.start_epoch = ts["epoch"] + 1
 
     def write_config(self) -> None:
@@ -292,14 +296,19 @@ class _TrainingRun:
             self.sched.step(score)
         else:
             self.sched.step()
-        improved = score < self.best[cfg.monitor] - cfg.min_delta
+        # model.pt is the best epoch seen (any gain), while only a gain of min_delta restarts the
+        # patience (as Keras' EarlyStopping): small late gains are kept, they just do not extend
+        # training. Keeping only min_delta gains lost them, and with them most of U's ranking
+        # quality, which goes on improving after minFDE flattens (docs/results/u-ablation-training.md).
+        improved = score < self.best[cfg.monitor]
         if improved:
             self.best = {"epoch": row["epoch"], cfg.monitor: score,
                          **{f"val_{k}": v for k, v in val_metrics.items()}}
-            self.bad_epochs = 0
+        if score < self.patience_ref - cfg.min_delta:
+            self.patience_ref, self.bad_epochs = score, 0
         else:
             self.bad_epochs += 1
-        row["best_epoch"] = self.best["epoch"]
+        row["best_epoch"], row["epochs_since_gain"] = self.best["epoch"], self.bad_epochs
         self.history.append(row)
         return improved
 
@@ -313,7 +322,7 @@ class _TrainingRun:
         save_checkpoint(self.last_path, self.model, self.mcfg, self.fcfg, meta, training_state={
             "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
             "generator": self.gen.get_state(), "rng": _rng_state(), "history": self.history,
-            "best": self.best, "bad_epochs": self.bad_epochs, "epoch": epoch, "data_hash": self.meta_base["data_hash"]})
+            "best": self.best, "bad_epochs": self.bad_epochs, "patience_ref": self.patience_ref, "epoch": epoch, "data_hash": self.meta_base["data_hash"]})
         atomic_write_json(self.out / "history.json", {"history": self.history, "best": self.best})
 
     @property
@@ -349,7 +358,9 @@ class _TrainingRun:
         if self.writer and not self.model_path.exists():  # no epoch ran (e.g. epochs=0): the initial weights
             save_checkpoint(self.model_path, self.model, self.mcfg, self.fcfg,
                             {**self.meta_base, "history": self.history, "best": self.best})
-        if self.writer and self.cfg.novelty:
+        if self.writer and self.cfg.calibrate_modes and self.head == "evidential" and self.val_items:
+            calibrate_modes_into(self.model_path, self.val_items)
+        if self.writer and self.cfg.novelty:  # after the temperature: the latent pools with pi
             fit_novelty_into(self.model_path, self.train_items, self.cfg.seed)
 
 
@@ -411,6 +422,15 @@ def _epoch_line(row: dict, monitor: str, improved: bool) -> str:
     mark = "*" if improved else " "
     return (f"epoch {row['epoch']:3d}{mark} loss {row['train_loss']:.3f}  val {val or '-'}  lr {row['lr']:.2e}  "
             f"{row['seconds']:.0f}s (best {monitor} at epoch {row['best_epoch']})")
+
+
+def calibrate_modes_into(model_path: Path, val_items: list[SceneFeatures]) -> float | None:
+    """Fit the evidential checkpoint's mode-probability temperature on ``val_items`` and store it."""
+    lm = load_model(model_path)
+    lm.model.decoder.mode_temperature = None  # fit on the raw evidence logits
+    temperature = fit_model_temperature(lm.model, val_items)
+    set_mode_temperature(model_path, temperature)
+    return temperature
 
 
 def fit_novelty_into(model_path: Path, items: list[SceneFeatures], seed: int = 0) -> None:

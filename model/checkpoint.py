@@ -128,6 +128,14 @@ def load_model(path: Path, dropout_at_inference: bool = False, device: str | tor
                        path=payload["_path"], novelty=novelty)
 
 
+def set_mode_temperature(path: Path, temperature: float | None) -> Path:
+    """Rewrite a checkpoint with ``model_config.mode_temperature`` set (weights unchanged)."""
+    payload = read_checkpoint(path)
+    target = Path(payload.pop("_path"))
+    payload["model_config"] = {**payload["model_config"], "mode_temperature": temperature}
+    return _atomic_save(payload, target)
+
+
 def attach_novelty(path: Path, novelty: NoveltyDensity) -> Path:
     """Rewrite a checkpoint file with ``novelty`` stored in it (weights and metadata unchanged)."""
     payload = read_checkpoint(path)

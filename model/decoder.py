@@ -107,6 +107,8 @@ class MultiModalDecoder(nn.Module):
         evidence_eps: epsilon added to nu, alpha - 1 and beta of the NIG head (keeps them strictly
             inside their domains, REFERENCE 1.1 pitfalls).
         max_evidence: upper clamp of the Dirichlet evidence (overflow guard only).
+        mode_temperature: evidential head: pi = softmax(logits / T) instead of alpha / S (see
+            ``ModelConfig.mode_temperature``); None keeps alpha / S.
     """
 
     def __init__(
@@ -118,6 +120,7 @@ class MultiModalDecoder(nn.Module):
         min_scale: float = 1e-3,
         evidence_eps: float = 1e-6,
         max_evidence: float = 1e6,
+        mode_temperature: float | None = None,
     ) -> None:
         super().__init__()
         if head not in HEADS:
@@ -129,6 +132,7 @@ class MultiModalDecoder(nn.Module):
         self.min_scale = min_scale
         self.evidence_eps = evidence_eps
         self.max_evidence = max_evidence
+        self.mode_temperature = mode_temperature
 
         D, T = embed_dim, future_steps
         self.aggr_embed = nn.Sequential(nn.Linear(2 * D, D), nn.LayerNorm(D), nn.ReLU(inplace=True))
@@ -192,7 +196,10 @@ class MultiModalDecoder(nn.Module):
 
         evidence = F.softplus(mode_logits).clamp(max=self.max_evidence)  # [A, K], >= 0
         dir_alpha = evidence + 1.0
-        pi = dir_alpha / dir_alpha.sum(dim=-1, keepdim=True)
+        if self.mode_temperature is None:
+            pi = dir_alpha / dir_alpha.sum(dim=-1, keepdim=True)
+        else:
+            pi = torch.softmax(mode_logits / self.mode_temperature, dim=-1)
         return DecoderOutput(
             loc=loc, pi=pi, mode_logits=mode_logits, nu=nu, alpha=alpha,
             beta=beta, evidence=evidence, dirichlet_alpha=dir_alpha,

@@ -63,6 +63,11 @@ class ModelConfig:
     # a mode is then a path of small steps rather than T independent points, so under-trained
     # modes are smooth instead of jagged. False (absolute points) is what checkpoints before it had.
     cumulative: bool = True
+    # Evidential head only: mode probabilities softmax(logit / T) with T fitted on validation data
+    # after training (temperature scaling, Guo et al. 2017; model.mode_calibration) instead of the
+    # Dirichlet mean alpha / S, which the misleading-evidence KL flattens to ~1 / K so that they
+    # are badly under-confident. None: alpha / S. U_cls = K / S is unchanged either way.
+    mode_temperature: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -111,7 +116,8 @@ class HiVT(nn.Module):
         if decoder is None:
             from model.decoder import MultiModalDecoder
 
-            decoder = MultiModalDecoder(cfg.head, cfg.embed_dim, cfg.num_future, cfg.num_modes)
+            decoder = MultiModalDecoder(cfg.head, cfg.embed_dim, cfg.num_future, cfg.num_modes,
+                                        mode_temperature=cfg.mode_temperature)
         self.decoder = decoder
 
     def encode(self, batch: Batch) -> tuple[Tensor, Tensor]:

@@ -69,7 +69,8 @@ def training_result(task: dict) -> dict:
 def stopped_by(history: list[dict], cap: int, patience: int) -> str:
     """``"early stopping"`` when ``patience`` epochs passed without improvement, else ``"epoch cap"``
     (a row the cap ended is reported as capped: it had not converged by the protocol's rule)."""
-    if history and history[-1]["epoch"] - history[-1].get("best_epoch", history[-1]["epoch"]) >= patience:
+    if history and history[-1].get("epochs_since_gain", history[-1]["epoch"] - history[-1].get(
+            "best_epoch", history[-1]["epoch"])) >= patience:
         return "early stopping"
     return "epoch cap" if len(history) >= cap else "early stopping"
 

@@ -43,6 +43,7 @@ def test_ship_a_finished_run_with_card(tmp_path, monkeypatch):
     assert "commit: abc1234" in card and "the epoch cap (2)" in card and "## U quality" in card
     lm = load_model("reference:driving")  # resolved through the (patched) shipped folder
     assert lm.novelty is not None  # fitted at ship time: the run was trained without it
+    assert lm.model_config.mode_temperature > 0  # fitted at the end of training on its validation split
     metrics = json.loads((target / "metrics.json").read_text())
     assert metrics["epochs_run"] == 2 and metrics["test"]["agents"] > 0
 
@@ -72,4 +73,4 @@ def test_shipped_reference_reproduces_its_card(name, shared_data, tmp_path):
     for k in ("minADE", "minFDE", "ECE", "spearman_minADE", "gap_closure_minADE"):
         assert row[k] == pytest.approx(card["test"][k], abs=1e-4), k
     assert row["agents"] == card["test"]["agents"]
-    assert card["best"]["epoch"] < card["epochs_run"] - 1  # early stopping ended it, not the last epoch
+    assert card["epochs_run"] < ref.RECIPES[name].train["epochs"]  # early stopping ended it, not the cap

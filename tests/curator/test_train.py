@@ -97,6 +97,27 @@ def test_checkpoint_round_trip_gives_identical_predictions(tmp_path, small_corpu
     assert len(hist["history"]) == 2
 
 
+def test_model_pt_is_the_best_epoch_while_patience_counts_min_delta_gains(tmp_path, small_corpus):
+    """A gain smaller than min_delta does not extend training, but its weights are the ones kept:
+    with a min_delta no gain can reach, training stops after `patience` epochs past the first and
+    model.pt holds the epoch of the lowest validation minFDE."""
+    cfg = TrainConfig(epochs=12, batch_size=8, threads=1, patience=3, min_delta=100.0, lr=2e-3, schedule="constant",
+                      novelty=False)
+    res = train(small_corpus, tmp_path / "run", head="laplace", config=cfg, model_overrides={"embed_dim": 32},
+                progress=False)
+    fde = [r["val_minFDE"] for r in res.history]
+    assert len(fde) == 4  # epoch 0, then three epochs without a 100 m gain
+    assert [r["epochs_since_gain"] for r in res.history] == [0, 1, 2, 3]
+    best = int(np.argmin(fde))
+    assert best > 0, fde  # a later epoch improved a little (otherwise the test shows nothing)
+    lm = load_model(res.model_path)
+    assert lm.meta["best"]["epoch"] == best and res.best["epoch"] == best
+    items = load_scene_features(small_corpus, lm.feature_config)
+    val_ids = set(lm.meta["val_ids"])
+    again = evaluate_features(lm.model, [it for it in items if it.scenario_id in val_ids], cfg.eval_batch_size)
+    assert again["minFDE"] == pytest.approx(fde[best], rel=1e-6)
+
+
 def test_same_seed_gives_identical_training(tmp_path, small_corpus):
     cfg = TrainConfig(epochs=2, seed=7, **FAST)
     kw = dict(head="laplace", config=cfg, model_overrides={"embed_dim": 32}, progress=False)
