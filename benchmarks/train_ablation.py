@@ -42,6 +42,10 @@ U_TOP = "U_cls x top-mode total mean_t"
 U_PAPER = "u_agent (paper: U_cls-weighted mean)"
 
 
+def run_name(variant: str, seed: int) -> str:
+    return variant if seed == 0 else f"{variant}-seed{seed}"
+
+
 def train_variant(name: str, data: list[Path], val: Path, out: Path, embed_dim: int, max_epochs: int,
                   seed: int = 0) -> Path:
     from curator.reference import RECIPES
@@ -51,7 +55,7 @@ def train_variant(name: str, data: list[Path], val: Path, out: Path, embed_dim: 
 
     recipe = RECIPES["pedestrian"]
     loss, model = VARIANTS[name]
-    run_dir = out / (name if seed == 0 else f"{name}-seed{seed}")
+    run_dir = out / run_name(name, seed)
     if (run_dir / "done.json").exists():
         return run_dir
     cfg = TrainConfig(**{**recipe.train, "epochs": max_epochs, "novelty": False, "seed": seed})
@@ -92,19 +96,24 @@ def mode_statistics(model_path: Path, data: Path) -> dict:
     return res
 
 
-def evaluate_variant(name: str, run_dir: Path, val: Path, seed: int = 0) -> dict:
+def evaluate_variant(name: str, run_dir: Path, val: Path, seed: int = 0, checkpoint: str = "model.pt") -> dict:
+    """``checkpoint``: model.pt (the kept epoch) or last.pt (the final epoch)."""
     import u_ablation
+
+    from model.checkpoint import read_checkpoint
 
     hist = json.loads((run_dir / "history.json").read_text())
     rows = hist["history"] if isinstance(hist, dict) else hist
-    best = min(rows, key=lambda r: r.get("val_minFDE", float("inf")))
-    u = u_ablation.run(run_dir / "model.pt", val)
+    kept = read_checkpoint(run_dir / checkpoint)["meta"]
+    epoch = kept["history"][-1]["epoch"] if checkpoint == "last.pt" else kept["best"]["epoch"]
+    best = next(r for r in rows if r["epoch"] == epoch)
+    u = u_ablation.run(run_dir / checkpoint, val)
     pick = {k: u["variants"][k] for k in (U_TOP, U_PAPER, "total mean_t top mode", "aleatoric mean_t top mode",
                                           "epistemic mean_t top mode", "total mean_t mean over modes", "1 - max p")}
-    return {"variant": name, "seed": seed, "loss": VARIANTS[name][0], "model": VARIANTS[name][1],
-            **json.loads((run_dir / "done.json").read_text()),
+    return {"variant": name, "seed": seed, "checkpoint": checkpoint, "checkpoint_epoch": epoch,
+            "loss": VARIANTS[name][0], "model": VARIANTS[name][1], **json.loads((run_dir / "done.json").read_text()),
             "val_minADE": best.get("val_minADE"), "val_minFDE": best.get("val_minFDE"),
-            "signals": pick, **mode_statistics(run_dir / "model.pt", val),
+            "signals": pick, **mode_statistics(run_dir / checkpoint, val),
             "evidence_quantiles_1_50_99": u["evidence_quantiles_1_50_99"]}
 
 
@@ -113,15 +122,31 @@ def markdown(results: list[dict], args) -> str:
              f"Pedestrian reference recipe at HiVT-{args.embed_dim}, K = 20, trained on "
              f"`{', '.join(p.name for p in args.data)}`, early-stopped and evaluated on `{args.val.name}`; "
              "`benchmarks/train_ablation.py`.", "",
-             "| variant | epochs (stopped by) | val minADE / minFDE | u_top Spearman / gap | paper u_agent Spearman / gap "
+             "| variant | epochs (stopped by) | checkpoint (epoch) | val minADE / minFDE | u_top Spearman / gap | paper u_agent Spearman / gap "
              "| Dirichlet S median | top-mode accuracy | median max p |",
-             "|---|---|---:|---:|---:|---:|---:|---:|"]
+             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in results:
         t, p = r["signals"][U_TOP], r["signals"][U_PAPER]
-        lines.append(f"| {r['variant']} (seed {r['seed']}) | {r['epochs']} ({r['stopped_by']}) | {r['val_minADE']:.3f} / {r['val_minFDE']:.3f} "
+        lines.append(f"| {r['variant']} (seed {r['seed']}) | {r['epochs']} ({r['stopped_by']}) "
+                     f"| {r['checkpoint']} ({r['checkpoint_epoch']}) | {r['val_minADE']:.3f} / {r['val_minFDE']:.3f} "
                      f"| {t['spearman_minADE']:.3f} / {t['gap_closure']:.3f} | {p['spearman_minADE']:.3f} / {p['gap_closure']:.3f} "
                      f"| {r.get('dirichlet_S_median', float('nan')):.2f} | {r['top_mode_accuracy']:.3f} | {r['median_max_p']:.3f} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(summary(results) + [""] + lines) + "\n"
+
+
+def summary(results: list[dict]) -> list[str]:
+    """Per variant and checkpoint: u_top Spearman over seeds (mean, min, max) and val minFDE."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["variant"], r["checkpoint"]), []).append(r)
+    lines = ["| variant | checkpoint | seeds | u_top Spearman mean [min, max] | u_top gap mean | val minFDE mean |",
+             "|---|---|---:|---:|---:|---:|"]
+    for (v, ck), rs in groups.items():
+        sp = np.array([r["signals"][U_TOP]["spearman_minADE"] for r in rs])
+        gap = np.mean([r["signals"][U_TOP]["gap_closure"] for r in rs])
+        fde = np.mean([r["val_minFDE"] for r in rs])
+        lines.append(f"| {v} | {ck} | {len(rs)} | {sp.mean():.3f} [{sp.min():.3f}, {sp.max():.3f}] | {gap:.3f} | {fde:.3f} |")
+    return lines
 
 
 def main() -> None:
@@ -133,19 +158,23 @@ def main() -> None:
     ap.add_argument("--embed-dim", type=int, default=32)
     ap.add_argument("--max-epochs", type=int, default=60)
     ap.add_argument("--seeds", type=int, nargs="*", default=[0])
+    ap.add_argument("--checkpoints", nargs="+", default=["model.pt"], choices=["model.pt", "last.pt"])
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--evaluate-only", action="store_true", help="evaluate the finished runs, train nothing")
     ap.add_argument("--md", type=Path)
     args = ap.parse_args()
     torch.set_num_threads(1)
     with ProcessPoolExecutor(args.jobs) as pool:
+        runs = [(v, s) for s in args.seeds for v in args.variants
+                if not args.evaluate_only or (args.out / run_name(v, s) / "done.json").exists()]
         futs = {(v, s): pool.submit(train_variant, v, args.data, args.val, args.out, args.embed_dim,
-                                    args.max_epochs, s)
-                for s in args.seeds for v in args.variants}
+                                    args.max_epochs, s) for v, s in runs}
         results = []
         for (v, s), f in futs.items():
-            r = evaluate_variant(v, f.result(), args.val, s)
-            results.append(r)
-            print(json.dumps(r), flush=True)
+            for ck in args.checkpoints:
+                r = evaluate_variant(v, f.result(), args.val, s, ck)
+                results.append(r)
+                print(json.dumps(r), flush=True)
     (args.out / f"results-{'-'.join(map(str, args.seeds))}.json").write_text(json.dumps(results, indent=1))
     if args.md:
         args.md.write_text(markdown(results, args))

@@ -161,7 +161,8 @@ def _stopped_by(history: list[dict], train_cfg: dict) -> str:
             f"best epoch {best})")
 
 
-def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str = "") -> Path:
+def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str = "",
+                   refit_novelty: bool = False) -> Path:
     """Evaluate a finished recipe run on its test (and new-source) data and ship it: the checkpoint
     into ``model/reference_models/<name>/`` with ``card.md``, ``metrics.json`` and the curve PNG."""
     from curator.evaluate import evaluate
@@ -177,7 +178,7 @@ def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str
     uncalibrated = lm.head == "evidential" and lm.model_config.mode_temperature is None and bool(data.get("val"))
     if uncalibrated:  # a run trained before mode calibration existed: fit it on its validation data
         calibrate_modes_into(run / "model.pt", load_scene_features(data["val"], lm.feature_config))
-    if lm.novelty is None or uncalibrated:  # (re)fit on the same data: the latent pools with pi
+    if lm.novelty is None or uncalibrated or refit_novelty:  # (re)fit on the same data: the latent pools with pi
         fit_novelty_into(run / "model.pt", load_scene_features(data["train"], lm.feature_config), seed=0)
     lm = load_model(run / "model.pt")
     report = evaluate(data["test"][0], [run / "model.pt"], None, None, Path(out) / "eval", batch_size=32,

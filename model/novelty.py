@@ -72,8 +72,12 @@ class NoveltyDensity:
         return cls(**arrays, fitted_on=int(d.get("fitted_on", 0)))
 
 
-def fit_density(features: np.ndarray, components: int = 8, dims: int = 32, seed: int = 0) -> NoveltyDensity:
-    """Fit the density on ``[N, F]`` training features."""
+def fit_density(features: np.ndarray, components: int = 32, dims: int = 64, seed: int = 0) -> NoveltyDensity:
+    """Fit the density on ``[N, F]`` training features.
+
+    32 components on 64 principal directions: the best of 30 estimators on a validation pair of
+    sources (AUROC 0.736 vs 0.699 for 8 on 32, k-NN 0.693; docs/results/novelty-ablation.md).
+    Small training sets get fewer components (at least 4 x dims agents per component)."""
     from sklearn.decomposition import PCA
     from sklearn.mixture import GaussianMixture
 

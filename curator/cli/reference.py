@@ -43,6 +43,8 @@ def reference_ship(
     name: str = typer.Argument(..., help="pedestrian or driving."),
     out: Path = typer.Option(..., "--out", help="The work directory `reference train` used."),
     shared: Path = typer.Option(Path("../shared/data"), "--shared", help="The real data (new-source sets)."),
+    refit_novelty: bool = typer.Option(False, "--refit-novelty",
+                                       help="Fit the novelty density again (after its estimator changed)."),
 ) -> None:
     """Evaluate the finished run (test + new-source data) and copy it with its card into the package."""
     from curator.reference import ship_reference
@@ -52,4 +54,5 @@ def reference_ship(
                                 check=False).stdout.strip()
     except OSError:
         commit = ""
-    print_json({"shipped": str(ship_reference(name, out, shared=shared if shared.exists() else None, commit=commit))})
+    print_json({"shipped": str(ship_reference(name, out, shared=shared if shared.exists() else None, commit=commit,
+                                                      refit_novelty=refit_novelty))})
