@@ -75,8 +75,9 @@ class NoveltyDensity:
 def fit_density(features: np.ndarray, components: int = 32, dims: int = 64, seed: int = 0) -> NoveltyDensity:
     """Fit the density on ``[N, F]`` training features.
 
-    32 components on 64 principal directions: the best of 30 estimators on a validation pair of
-    sources (AUROC 0.736 vs 0.699 for 8 on 32, k-NN 0.693; docs/results/novelty-ablation.md).
+    32 components on 64 principal directions: the best of 53 feature x estimator combinations on a
+    validation pair of sources (AUROC 0.736 vs 0.699 for 8 on 32, k-NN 0.693;
+    docs/results/novelty-ablation.md).
     Small training sets get fewer components (at least 4 x dims agents per component)."""
     from sklearn.decomposition import PCA
     from sklearn.mixture import GaussianMixture
