@@ -190,7 +190,7 @@ def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str
     _plot_curve(history["history"], target / "curve.png", name)
     report["constant_velocity"] = constant_velocity_metrics(data["test"][0])
     card = model_card(name, recipe_info, history, report, commit, lm.meta.get("train_config") or RECIPES[name].train,
-                      lm.meta.get("checkpoint_note", ""))
+                      lm.meta.get("checkpoint_note", ""), lm.meta.get("loss_config") or {})
     atomic_write_bytes(target / "card.md", card.encode())
     atomic_write_json(target / "metrics.json", json_safe(_card_metrics(history, report)))
     return target
@@ -229,7 +229,7 @@ def _card_metrics(history: dict, report: dict) -> dict:
 
 
 def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit: str, train_cfg: dict,
-               checkpoint_note: str = "") -> str:
+               checkpoint_note: str = "", loss_config: dict | None = None) -> str:
     from curator.signal_report import quality_markdown
 
     recipe = RECIPES[name]
@@ -240,6 +240,7 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
     lines = [f"# Reference model `{name}` (`reference:{name}`)", "", recipe.description, "",
              f"- head: {recipe.head}; model: `{json.dumps(recipe.model)}`; features: `{json.dumps(recipe.features)}`",
              f"- training: `{json.dumps(recipe.train)}`",
+             *([f"- loss (as trained): `{json.dumps(loss_config)}`"] if loss_config else []),
              f"- data: " + "; ".join(f"{k}: {', '.join(Path(p).name for p in v)}"
                                      for k, v in recipe_info["data"].items()),
              f"- command: `curator reference train {name} --out runs/reference-{name}` then "

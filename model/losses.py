@@ -19,8 +19,12 @@ Design choices (defaults of ``LossConfig``):
   terms vanish and the KL only penalises evidence (nu, alpha) away from ~0. As in that code the
   KL is multiplied by |y - gamma| (penalise evidence where the error is large), switchable with
   ``nig_kl_error_weighted``.
-* ``lambda3 = 1.0`` with annealing ``min(1, epoch / anneal_epochs)``, ``anneal_epochs = 10``
-  (Sensoy et al.).
+* ``lambda3 = 0.1`` with annealing ``min(1, epoch / anneal_epochs)``, ``anneal_epochs = 10``
+  (Sensoy et al. use 1.0). With K = 20 modes and a one-hot winner the misleading-evidence KL at
+  1.0 drives the mode evidence to ~0 (S ~ K); at 0.1 U_top ranked validation errors better in 3 of
+  3 seeds (Spearman 0.533 vs 0.500 at the final epoch) and the paper's U_agent is no longer
+  inverted; at 0 the evidence grows where errors are large and U inverts (-0.42).
+  docs/results/u-ablation-training.md.
 * ``lambda4 = 1.0``: classification weight; applied to the soft-target CE of the softmax heads as
   well, so the Laplace head reproduces HiVT's loss (reg + cls) exactly at the default.
 * ``dirichlet_target = "onehot"``: the Dirichlet is trained on the one-hot best mode (Sensoy's
@@ -211,7 +215,7 @@ class LossConfig:
 
     lambda1: float = 0.01
     lambda2: float = 0.0
-    lambda3: float = 1.0
+    lambda3: float = 0.1
     lambda4: float = 1.0
     anneal_epochs: int = 10
     dirichlet_target: str = "onehot"
