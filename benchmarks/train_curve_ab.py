@@ -10,6 +10,8 @@ whose ``sys.path`` starts with that tree, once per torch seed (``--seeds``: othe
 masks, the same initial weights). The trees agree "within noise" when their same-seed curves
 (smoothed over ``--window`` steps) are on average no further apart than two seeds of one tree
 are; the paired difference of the final-window losses says whether one tree ends lower.
+The loss is each tree's default at epoch 0, where the Dirichlet KL is annealed to 0, so a changed
+default Dirichlet weight (lambda3 1.0 -> 0.1 in 25cadd2) does not enter the comparison.
 """
 
 from __future__ import annotations
