@@ -45,11 +45,12 @@ def _rank(rank: int, world: int, port: int, threads: int, config: str, head: str
     import torch.distributed as dist
 
     from benchmarks.bench_model import make_batches
-    from benchmarks.bench_train_step import CONFIGS, _optimizer
+    from benchmarks.bench_train_step import CONFIGS, _optimizer, _trainer_float_mode
     from model.hivt import HiVT, ModelConfig
     from model.losses import TrajectoryLoss
 
     torch.set_num_threads(threads)
+    _trainer_float_mode()
     if world > 1:
         dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
     spec = CONFIGS[config]

@@ -41,6 +41,7 @@ def measure(tree: str, config: str, head: str, steps: int, threads: int) -> dict
     from model.losses import TrajectoryLoss
 
     torch.set_num_threads(threads)
+    _trainer_float_mode()
     spec = CONFIGS[config]
     batches = make_batches(
         2, spec["batch"], spec["agents"], spec["obs"], spec["fut"], spec["lanes"], seed=2,
@@ -71,6 +72,16 @@ def measure(tree: str, config: str, head: str, steps: int, threads: int) -> dict
     if not str(Path(model_pkg.__file__).resolve()).startswith(str(Path(tree).resolve())):
         raise RuntimeError(f"imported {model_pkg.__file__}, not the tree {tree}")
     return {"wall_s": statistics.median(wall), "cpu_s": statistics.median(cpu), "batch": spec["batch"]}
+
+
+def _trainer_float_mode() -> None:
+    """What the tree's trainer sets for the process before training (``model.device.flush_denormals``
+    since it exists; nothing before)."""
+    try:
+        from model.device import flush_denormals  # type: ignore[attr-defined]
+    except ImportError:
+        return
+    flush_denormals()
 
 
 def _optimizer(tree: str, model):

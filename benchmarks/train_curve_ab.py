@@ -32,14 +32,23 @@ def curve(tree: str, config: str, head: str, steps: int, seed: int) -> list[floa
     """Run inside a subprocess whose ``sys.path`` starts with ``tree``: the loss at every step."""
     import torch
 
+    import importlib.util
+
     sys.path.insert(0, tree)
-    sys.path.insert(1, str(HERE))  # this tree's benchmark helpers (they only build inputs)
+    sys.path.insert(1, str(HERE))
     from benchmarks.bench_model import make_batches
-    from benchmarks.bench_train_step import CONFIGS, _optimizer
+
+    # this tree's step helpers by path (the other tree may have an older copy); what they import at
+    # call time (the optimiser, the float mode) comes from ``tree``
+    spec_ = importlib.util.spec_from_file_location("_bench_train_step", HERE / "benchmarks" / "bench_train_step.py")
+    bts = importlib.util.module_from_spec(spec_)
+    spec_.loader.exec_module(bts)
+    CONFIGS, _optimizer, _trainer_float_mode = bts.CONFIGS, bts._optimizer, bts._trainer_float_mode
     from model.hivt import HiVT, ModelConfig
     from model.losses import TrajectoryLoss
 
     torch.set_num_threads(1)
+    _trainer_float_mode()
     spec = CONFIGS[config]
     batches = make_batches(8, spec["batch"], spec["agents"], spec["obs"], spec["fut"], spec["lanes"], seed=2,
                            hz=spec.get("hz", 10.0), agent_radius=spec.get("agent_radius", 24.0))

@@ -24,7 +24,7 @@ from torch import nn
 
 from model.checkpoint import attach_novelty, load_model, read_checkpoint, save_checkpoint, set_mode_temperature
 from model.decoder import HEADS
-from model.device import autocast, encode_decode, float32, model_device, resolve_device
+from model.device import autocast, encode_decode, float32, flush_denormals, model_device, resolve_device
 from model.features import Batch, FeatureConfig, SceneFeatures, collate
 from model.hivt import HiVT, ModelConfig
 from model.losses import LossConfig, TrajectoryLoss
@@ -385,6 +385,7 @@ def train(
     device = resolve_device(cfg.device)  # before any data is read
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    flush_denormals()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     init_payload = read_checkpoint(init) if init else None

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from model.device import flush_denormals
 from storage.errors import DataError
 from storage.shards import atomic_write_json
 
@@ -64,6 +65,7 @@ def _ddp_rank(rank: int, world: int, port: int, threads: int, args: tuple, kwarg
 
     from curator.train import train
 
+    flush_denormals()  # before the intra-op threads exist (they inherit it)
     torch.set_num_threads(threads)
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
     try:

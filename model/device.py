@@ -20,6 +20,16 @@ from storage.errors import InputError
 DEVICES = "cpu, cuda, cuda:N or auto"
 
 
+def flush_denormals() -> bool:
+    """Treat subnormal floats (below ~1.2e-38 in float32) as zero on this process's CPU (x86 FTZ/DAZ).
+
+    Early in training some gradients and Adam moments fall that low, and an x86 core computes on them
+    10-100x slower: one backward GEMM of the local encoder ran at 7 instead of 58 GFLOP/s, ~6 % of an
+    Av1- or ETH/UCY-sized training step (docs/results/training-speed.md). Values that small carry
+    nothing a float32 sum keeps. Returns False where the CPU cannot do it (nothing changes then)."""
+    return bool(torch.set_flush_denormal(True))
+
+
 def resolve_device(name: str | torch.device | None) -> torch.device:
     """``None``/``"cpu"`` -> CPU; ``"auto"`` -> CUDA when available; ``"cuda[:N]"`` -> that GPU,
     with a clear error (field ``device``) when PyTorch sees none."""

@@ -33,6 +33,9 @@ from curator.cli.errors import run_app  # noqa: E402
 
 def main() -> None:
     """The console script ``curator``."""
+    from model.device import flush_denormals
+
+    flush_denormals()  # before any parallel op, so that every intra-op thread inherits it
     run_app(app)
 
 

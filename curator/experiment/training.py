@@ -23,6 +23,7 @@ from curator.experiment.config import ExperimentConfig
 from curator.experiment.progress import Progress
 from curator.steps import utc_now
 from curator.train import TrainConfig, load_scene_features, train
+from model.device import flush_denormals
 from storage.errors import DataError
 from storage.uri import atomic_write_bytes, atomic_write_json
 
@@ -90,6 +91,7 @@ _WORKER_FEATURES: dict = {}  # per worker process: the features of the last trai
 
 
 def _worker_init(threads: int) -> None:  # pragma: no cover - runs in a child process
+    flush_denormals()  # before the intra-op threads exist (they inherit it)
     torch.set_num_threads(threads)
     parent = os.getppid()
 
