@@ -24,7 +24,7 @@ from torch import nn
 
 from model.checkpoint import attach_novelty, load_model, read_checkpoint, save_checkpoint, set_mode_temperature
 from model.decoder import HEADS
-from model.device import autocast, encode_decode, float32, flush_denormals, model_device, resolve_device
+from model.device import autocast, encode_decode, float32, flushed_denormals, model_device, resolve_device
 from model.features import Batch, FeatureConfig, SceneFeatures, collate
 from model.hivt import HiVT, ModelConfig
 from model.losses import LossConfig, TrajectoryLoss
@@ -385,7 +385,6 @@ def train(
     device = resolve_device(cfg.device)  # before any data is read
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    flush_denormals()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     init_payload = read_checkpoint(init) if init else None
@@ -412,7 +411,8 @@ def train(
         run.resume()
     run.write_config()
     run.on_batch = on_batch
-    run.run(progress, on_epoch)
+    with flushed_denormals():  # the loop only: the rest of a library caller's process keeps IEEE floats
+        run.run(progress, on_epoch)
     run.finish()
     return TrainResult(run_dir=out, model_path=run.model_path, history=run.history, best=run.best,
                        num_train=len(train_items), num_val=len(val_items), parameters=n_params)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+from collections.abc import Iterator
 
 import torch
 from torch import Tensor
@@ -26,8 +27,30 @@ def flush_denormals() -> bool:
     Early in training some gradients and Adam moments fall that low, and an x86 core computes on them
     10-100x slower: one backward GEMM of the local encoder ran at 7 instead of 58 GFLOP/s, ~6 % of an
     Av1- or ETH/UCY-sized training step (docs/results/training-speed.md). Values that small carry
-    nothing a float32 sum keeps. Returns False where the CPU cannot do it (nothing changes then)."""
+    nothing a float32 sum keeps. Returns False where the CPU cannot do it (nothing changes then).
+    For the whole of a dedicated process (the CLI, experiment workers, DDP ranks); library code
+    uses :func:`flushed_denormals`."""
     return bool(torch.set_flush_denormal(True))
+
+
+def denormals_flushed() -> bool:
+    """Whether this thread flushes subnormal float32 values to zero (a one-element product runs on
+    the calling thread)."""
+    return float(torch.tensor([1e-39], dtype=torch.float32) * 1.0) == 0.0
+
+
+@contextlib.contextmanager
+def flushed_denormals() -> Iterator[bool]:
+    """:func:`flush_denormals` on this thread for the block, then back to what it was: library
+    callers (a server, a test process with Hypothesis, which refuses to run without subnormals)
+    keep IEEE floats outside it. Threads created inside the block inherit the setting and keep it."""
+    was = denormals_flushed()
+    ok = flush_denormals()
+    try:
+        yield ok
+    finally:
+        if ok and not was:
+            torch.set_flush_denormal(False)
 
 
 def resolve_device(name: str | torch.device | None) -> torch.device:
