@@ -78,6 +78,7 @@ def experiment_run(
     shared: Path = typer.Option(Path("../shared/data"), "--shared", help="The real data (pedestrian)."),
     seeds: int = typer.Option(5, "--seeds", help="Seeds (the protocol: 5; more adds seeds to a finished run)."),
     workers: int = typer.Option(1, "--workers", help="Processes for the trainings after the Base (1 thread each)."),
+    records: Optional[Path] = typer.Option(None, "--records", help="Keep every finished seed's record here (seed-<s>.json) and use the ones found: commit it to carry a long run to another machine."),
 ) -> None:
     """A full protocol-v2 run: the data set's pool / validation / test prepared once, then every row at
     +10 / +25 / +50 % with the reference recipe until early stopping, paired 95 % intervals vs Random."""
@@ -96,7 +97,8 @@ def experiment_run(
     s = settings_of(ctx)
     t0 = time.perf_counter()
     res = run_importance_sampling(cfg, out, catalogue_url=s.given("catalogue_url"),
-                                  scores_root=s.given("scores_root"), data_roots=list(s.data_roots) if s.data_roots else None)
+                                  scores_root=s.given("scores_root"), data_roots=list(s.data_roots) if s.data_roots else None,
+                                  records=records)
     typer.echo(summary_markdown(res))
     typer.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
 

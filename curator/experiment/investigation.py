@@ -122,7 +122,7 @@ def investigate(cfg: ExperimentConfig, scores_root: Path, sp: dict, seed_res: di
     """The investigation of one seed (``seed_res``: the runner's per-seed result)."""
     run_id = seed_res["run_id"]
     # the headline budget's selections (the learning curve's other points differ only in size)
-    sel = {s: seed_res["manifests"][cfg.row_name(s, cfg.headline_budget)].scenario_ids for s in cfg.strategies}
+    sel = {s: seed_res["manifests"][cfg.row_name(s, cfg.headline_budget)]["scenario_ids"] for s in cfg.strategies}
     out: dict[str, Any] = {}
     with ScoreStore(scores_root) as store:
         snap, t = _score_table(store, run_id)

@@ -14,6 +14,7 @@ from curator.experiment.config import METRICS, STRATEGY_NAMES, ExperimentConfig
 from curator.experiment.efficiency import error_per_byte, label_efficiency, labelled_bytes
 from curator.experiment.groups import GROUP_KINDS
 from curator.experiment.locations import scenario_index
+from curator.experiment.seed_records import train_ids
 from curator.experiment.statistics import mean_std, paired_ci
 from storage.uri import json_safe
 
@@ -99,7 +100,7 @@ def _efficiency(cfg: ExperimentConfig, specs: list[dict], rows: dict, per_seed: 
     by_label = {}
     for spec in specs:
         n = spec["model"]
-        by_label[spec["label"]] = {"bytes": [labelled_bytes(r["train_ids"][n], sizes) for r in per_seed],
+        by_label[spec["label"]] = {"bytes": [labelled_bytes(train_ids(r, n), sizes) for r in per_seed],
                                    "minADE": rows[spec["label"]]["metrics"]["minADE"]["values"]}
     base_label = specs[0]["label"]
     full = next((s for s in specs if s["model"] == "full-base"), None)
@@ -174,8 +175,8 @@ def _location_summary(cfg: ExperimentConfig, inv: list[dict]) -> dict | None:
 def _per_seed(per_seed: list[dict], inv: list[dict]) -> dict[str, dict]:
     return {str(r["seed"]): {"metrics": r["metrics"], "groups": r.get("groups"), "trainings": r.get("trainings"),
                              "scoring_run": r["run_id"],
-                             "selections": {s: {"content_sha256": m.content_sha256, "selection_id": m.selection_id,
-                                                "count": len(m.scenario_ids)} for s, m in r["manifests"].items()},
+                             "selections": {s: {"content_sha256": m["content_sha256"], "selection_id": m["selection_id"],
+                                                "count": len(m["scenario_ids"])} for s, m in r["manifests"].items()},
                              "epochs_run": {n: len(h) for n, h in r["histories"].items()},
                              "investigation": inv[k]}
             for k, r in enumerate(per_seed)}

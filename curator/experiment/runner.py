@@ -3,7 +3,9 @@ catalogue), its scores, the selections, the trainings and the evaluation; then t
 
 Every finished step is recorded in ``out/state.json`` (a :class:`curator.steps.StepLog`), keyed
 ``splits``, ``seed<s>/split``, ``seed<s>/train/base``, ``seed<s>/pool``, ``seed<s>/score``,
-``seed<s>/select/<strategy>``, ``seed<s>/train/<row>``, ``seed<s>/eval`` and ``report``.
+``seed<s>/select/<strategy>``, ``seed<s>/train/<row>``, ``seed<s>/eval`` and ``report``. A finished
+seed also leaves ``out/seed-<s>/record.json`` (and a copy in the records directory, when one is given):
+the report is built from those records alone, so a seed with a record is never run again.
 """
 
 from __future__ import annotations
@@ -22,8 +24,8 @@ from curator.experiment.investigation import investigate
 from curator.experiment.progress import Progress
 from curator.experiment.report import write_report
 from curator.experiment.results import build_results
-from storage.uri import json_safe
 from curator.experiment.groups import group_metrics
+from curator.experiment.seed_records import read_record, record_name, write_record
 from curator.experiment.splits import budget_key, plan_splits, seed_split, write_subset_corpus
 from curator.experiment.training import (TrainingPool, history_len, run_training, task_epochs, training_result,
                                          training_task)
@@ -34,7 +36,7 @@ from curator.train import load_scene_features
 from storage.catalogue import Catalogue
 from storage.errors import DataError, EmptyInputError
 from storage.scores import ScoreStore
-from storage.uri import atomic_write_json
+from storage.uri import atomic_write_json, json_safe
 
 STATE_NAME = "state.json"
 STATE_VERSION = 1
@@ -56,11 +58,14 @@ def open_state(out: Path, cfg: ExperimentConfig) -> StepLog:
     return log
 
 
-def _total_units(cfg: ExperimentConfig) -> float:
-    """Work units of a whole run (an epoch is one; the other steps are weighted by rough cost)."""
+def _seed_units(cfg: ExperimentConfig) -> float:
+    """Work units of one seed (an epoch is one; the other steps are weighted by rough cost)."""
     n_rows = len(cfg.strategies) * len(cfg.budget_fractions)
-    per_seed = cfg.epochs + 1 + 2 + 0.2 * n_rows + cfg.ft_epochs * n_rows + len(cfg.full) * cfg.epochs + 2
-    return 2 + cfg.seeds * per_seed + 1
+    return cfg.epochs + 1 + 2 + 0.2 * n_rows + cfg.ft_epochs * n_rows + len(cfg.full) * cfg.epochs + 2
+
+
+def _total_units(cfg: ExperimentConfig) -> float:
+    return 2 + cfg.seeds * _seed_units(cfg) + 1
 
 
 def model_names(cfg: ExperimentConfig) -> list[str]:
@@ -89,8 +94,9 @@ class _Seed:
 
 class _Runner:
     def __init__(self, cfg: ExperimentConfig, out: Path, catalogue_url: str | None, scores_root: Path | None,
-                 on_progress, should_cancel, data_roots: list[str | Path] | None = None):
-        self.cfg, self.out, self.data_roots = cfg, out, data_roots
+                 on_progress, should_cancel, data_roots: list[str | Path] | None = None,
+                 records: Path | None = None):
+        self.cfg, self.out, self.data_roots, self.records = cfg, out, data_roots, records
         self.catalogue_url = catalogue_url or f"sqlite:///{(out / 'catalogue.db').resolve()}"
         self.scores_root = Path(scores_root) if scores_root is not None else out / "scores"
         self.state = open_state(out, cfg)
@@ -305,8 +311,8 @@ class _Runner:
         self.progress.advance(2, f"seed {s.seed}: evaluated")
         return self.state.result(step)
 
-    def run_seed(self, sp: dict, seed: int) -> dict:
-        s = _Seed(seed, self.out / f"seed-{seed}", *seed_split(sp, seed))
+    def run_seed(self, sp: dict, s: _Seed) -> dict:
+        """Every step of one seed; its JSON-ready result (what its record keeps)."""
         self._write_seed_split(s)
         base_model = self._train_base(s, sp)
         shard_ids = self._register_pool(s)
@@ -316,21 +322,39 @@ class _Runner:
         names = model_names(self.cfg)
         ev = self._evaluate(s, sp, names)
         trainings = {n: self.state.result(s.step(f"train/{n}")) for n in names}
-        return {"seed": seed, "metrics": ev["metrics"], "groups": ev.get("groups", {}), "run_id": run_id,
-                "manifests": dict(manifests), "seed_ids": s.seed_ids, "unlabelled": s.unlabelled,
+        return {"seed": s.seed, "metrics": ev["metrics"], "groups": ev.get("groups", {}), "run_id": run_id,
+                "test_agents": ev["agents"],
+                "manifests": {n: {"content_sha256": m.content_sha256, "selection_id": m.selection_id,
+                                  "scenario_ids": list(m.scenario_ids)} for n, m in manifests.items()},
+                "seed_ids": s.seed_ids, "unlabelled": s.unlabelled,
                 "trainings": {n: {k: t.get(k) for k in ("epochs_run", "stopped_by", "num_train")}
                               for n, t in trainings.items()},
-                "train_ids": {"base": s.seed_ids, **{n: s.seed_ids + m.scenario_ids for n, m in manifests.items()},
-                              **{f"full-{m}": s.seed_ids + s.unlabelled for m in self.cfg.full}},
                 "histories": {n: json.loads((s.dir / "models" / n / "history.json").read_text())["history"]
                               for n in names}}
+
+    def seed_record(self, sp: dict, seed: int) -> dict:
+        """A seed's record (:mod:`.seed_records`): read from ``out`` or the records directory when one
+        is there, else the seed is run and its record written to both."""
+        s = _Seed(seed, self.out / f"seed-{seed}", *seed_split(sp, seed))
+        paths = [s.dir / "record.json"] + ([self.records / record_name(seed)] if self.records else [])
+        for p in paths:
+            rec = read_record(p, self.cfg, sp, seed, s.seed_ids)
+            if rec is not None:
+                for q in paths:
+                    if not q.exists():
+                        q.parent.mkdir(parents=True, exist_ok=True)
+                        atomic_write_json(q, rec)
+                self.progress.advance(_seed_units(self.cfg), f"seed {seed}: from its record {p}")
+                return rec
+        res = self.run_seed(sp, s)
+        return write_record(paths, self.cfg, sp, {**res, "investigation": investigate(self.cfg, self.scores_root,
+                                                                                       sp, res)})
 
     # -- the whole thing --------------------------------------------------------------------------------
     def _report(self, sp: dict, per_seed: list[dict]) -> dict:
         cfg = self.cfg
-        inv = [investigate(cfg, self.scores_root, sp, r) for r in per_seed]
-        test_agents = self.state.result(f"seed{per_seed[0]['seed']}/eval")["agents"]
-        results = build_results(cfg, sp, per_seed, inv, test_agents, catalogue=self.catalogue_url,
+        inv = [r["investigation"] for r in per_seed]
+        results = build_results(cfg, sp, per_seed, inv, per_seed[0]["test_agents"], catalogue=self.catalogue_url,
                                 scores_root=self.scores_root, elapsed_s=self.progress.elapsed_s)
         write_report(self.out, results)
         self.state.finish("report", {"results": str(self.out / "results.json")})
@@ -348,7 +372,7 @@ class _Runner:
             per_seed = []
             for seed in self.cfg.seed_values:
                 self.progress.check_cancel(f"before seed {seed}")
-                per_seed.append(self.run_seed(sp, seed))
+                per_seed.append(self.seed_record(sp, seed))
             self.progress.check_cancel("before the report")
             return self._report(sp, per_seed)
         finally:
@@ -359,7 +383,8 @@ class _Runner:
 def run_importance_sampling(cfg: ExperimentConfig, out: Path, catalogue_url: str | None = None,
                             scores_root: Path | None = None, data_roots: list[str | Path] | None = None,
                             on_progress: Callable[[float, str], None] | None = None,
-                            should_cancel: Callable[[], bool] | None = None) -> dict:
+                            should_cancel: Callable[[], bool] | None = None,
+                            records: Path | None = None) -> dict:
     """Run (or resume) the experiment into ``out``; returns the results.json content.
 
     The catalogue defaults to ``sqlite:///<out>/catalogue.db`` and the score store to
@@ -367,6 +392,8 @@ def run_importance_sampling(cfg: ExperimentConfig, out: Path, catalogue_url: str
     ``on_progress(fraction, message)`` is called after every step and epoch;
     ``should_cancel()`` is polled between them and raises :class:`curator.score.Cancelled`
     (finished steps stay recorded: running again with the same ``out`` resumes).
+    ``records``: a directory that keeps every finished seed's record (``seed-<s>.json``), also read
+    on start, so a run carries over to a fresh ``out`` or machine (:mod:`.seed_records`).
     """
     if isinstance(cfg, dict):
         cfg = ExperimentConfig.from_dict(cfg)
@@ -374,4 +401,5 @@ def run_importance_sampling(cfg: ExperimentConfig, out: Path, catalogue_url: str
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "config.json", cfg.to_dict())
-    return _Runner(cfg, out, catalogue_url, scores_root, on_progress, should_cancel, data_roots).run()
+    return _Runner(cfg, out, catalogue_url, scores_root, on_progress, should_cancel, data_roots,
+                   None if records is None else Path(records)).run()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -193,6 +194,31 @@ def test_rerunning_a_finished_experiment_redoes_nothing(corpus, finished):
         if step != "report":
             assert after["steps"][step]["finished_at"] == info["finished_at"], step
     assert again["rows"] == res["rows"]
+
+
+def test_a_run_carries_over_to_a_fresh_out_through_its_seed_records(corpus, finished, tmp_path):
+    """Only the seeds' records (no models, shards, scores or state) -> the same results, nothing trained."""
+    out, ref = finished
+    records = tmp_path / "records"
+    records.mkdir()
+    for seed in (0, 1):
+        shutil.copy(out / f"seed-{seed}" / "record.json", records / f"seed-{seed}.json")
+    fresh = tmp_path / "fresh"
+    res = run_importance_sampling(_cfg(corpus), fresh, records=records)
+    assert not list(fresh.rglob("*.pt")) and not (fresh / "seed-0" / "models").exists()
+    for key in ("rows", "paired", "investigation", "label_efficiency", "error_per_byte", "per_seed"):
+        assert res[key] == ref[key], key
+    assert (fresh / "seed-1" / "record.json").exists()  # copied into the new out too
+
+    # a record is only used for its own configuration, splits and seed split
+    with pytest.raises(DataError, match="another configuration.*lr"):
+        run_importance_sampling(_cfg(corpus, lr=2e-3), tmp_path / "other-lr", records=records)
+    rec = json.loads((records / "seed-1.json").read_text())
+    rec["seed_ids"] = rec["seed_ids"][1:]
+    (records / "seed-1.json").write_text(json.dumps(rec))
+    with pytest.raises(DataError, match="seed split") as e:
+        run_importance_sampling(_cfg(corpus), tmp_path / "tampered", records=records)
+    assert "seed-1.json" in str(e.value)
 
 
 def test_cancel_mid_training_then_resume_reproduces_the_uninterrupted_run(corpus, finished, tmp_path):

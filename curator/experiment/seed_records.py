@@ -1,0 +1,84 @@
+"""A finished seed as one small JSON record: everything the report needs from it (test metrics, the
+selections, training histories, the investigation), without models, shards or scores.
+
+A protocol-v2 run takes many hours; a record written when a seed finishes can be committed and copied
+into a fresh ``--out`` on another machine, where the runner uses it instead of training the seed again.
+A record is used only for the configuration and splits it was made with (checked on load)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from curator.experiment.config import ExperimentConfig
+from storage.errors import DataError
+from storage.uri import atomic_write_json, json_safe
+
+RECORD_VERSION = 1
+# where the data lies is not what the seed is: these may differ between machines
+_PATH_FIELDS = ("data", "test_data", "val_data")
+
+
+def record_name(seed: int) -> str:
+    return f"seed-{seed}.json"
+
+
+def portable_fingerprint(cfg: ExperimentConfig) -> dict:
+    """The resumable fingerprint without the data paths."""
+    fp = cfg.fingerprint()
+    for k in _PATH_FIELDS:
+        fp.pop(k, None)
+    return fp
+
+
+def splits_digest(sp: dict) -> str:
+    """SHA-256 of the scenario ids of pool, seed candidates, validation and test (sorted)."""
+    ids = {k: sorted(sp.get(k) or []) for k in ("pool", "seed_candidates", "val", "test")}
+    return hashlib.sha256(json.dumps(ids, sort_keys=True).encode()).hexdigest()
+
+
+def write_record(paths: list[Path], cfg: ExperimentConfig, sp: dict, record: dict) -> dict:
+    """Stamp ``record`` with its version, configuration and splits digest; write it to every path."""
+    full = json_safe({**record, "record_version": RECORD_VERSION, "fingerprint": portable_fingerprint(cfg),
+                      "splits_sha256": splits_digest(sp)})
+    for p in paths:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(p, full)
+    return full
+
+
+def read_record(path: Path, cfg: ExperimentConfig, sp: dict, seed: int, seed_ids: list[str]) -> dict | None:
+    """The record at ``path`` when there is one; a record of another configuration, splits or seed
+    split is an error (naming what differs), never silently mixed into a run."""
+    if not path.exists():
+        return None
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise DataError(path, f"unreadable seed record: {e}") from None
+    if rec.get("record_version") != RECORD_VERSION:
+        raise DataError(path, f"seed record version {rec.get('record_version')} != {RECORD_VERSION}",
+                        "record_version")
+    fp = portable_fingerprint(cfg)
+    old = rec.get("fingerprint") or {}
+    diff = sorted(k for k in set(old) | set(fp) if old.get(k) != fp.get(k))
+    if diff:
+        raise DataError(path, f"seed record of another configuration ({', '.join(diff)} differ)", "fingerprint")
+    if rec.get("splits_sha256") != splits_digest(sp):
+        raise DataError(path, "seed record of other splits (pool / validation / test ids differ)", "splits_sha256")
+    if rec.get("seed") != seed or rec.get("seed_ids") != seed_ids:
+        raise DataError(path, f"seed record does not hold seed {seed}'s seed split", "seed_ids")
+    return rec
+
+
+def train_ids(rec: dict, name: str) -> list[str]:
+    """The scenarios model ``name`` of a seed was trained on (seed split + selection, or the whole pool)."""
+    if name == "base":
+        return rec["seed_ids"]
+    if name.startswith("full-"):
+        return rec["seed_ids"] + rec["unlabelled"]
+    return rec["seed_ids"] + rec["manifests"][name]["scenario_ids"]
+
+
+__all__ = ["portable_fingerprint", "read_record", "record_name", "splits_digest", "train_ids", "write_record"]
