@@ -44,37 +44,22 @@ def _rank(rank: int, world: int, port: int, threads: int, config: str, head: str
     import torch
     import torch.distributed as dist
 
-    from benchmarks.bench_model import make_batches
-    from benchmarks.bench_train_step import CONFIGS, _optimizer, _trainer_float_mode
-    from model.hivt import HiVT, ModelConfig
-    from model.losses import TrajectoryLoss
+    from benchmarks.bench_train_step import CONFIGS, train_step, training_setup
 
-    torch.set_num_threads(threads)
-    _trainer_float_mode()
+    # every rank builds the same 2 * world batches and takes every other one
+    model, batches, loss_fn, opt = training_setup(str(REPO), config, head, threads, 2 * world)
     if world > 1:
         dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
     spec = CONFIGS[config]
-    batches = make_batches(2 * world, spec["batch"], spec["agents"], spec["obs"], spec["fut"], spec["lanes"],
-                           seed=2, hz=spec.get("hz", 10.0), agent_radius=spec.get("agent_radius", 24.0))
     mine = batches[rank::world]
-    torch.manual_seed(0)
-    model = HiVT(ModelConfig(num_observed=spec["obs"], num_future=spec["fut"], num_modes=spec["K"], head=head))
-    model.train()
     # as the trainer wraps it (curator/train.py): maps without lanes leave the lane encoder unused
     net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model
-    loss_fn, opt = TrajectoryLoss(head), _optimizer(str(REPO), model)
-
-    def step(b) -> None:
-        opt.zero_grad(set_to_none=True)
-        loss_fn(net(b), b.y, b.y_valid)["loss"].backward()
-        opt.step()
-
-    step(mine[0])
+    train_step(net, loss_fn, opt, mine[0])
     if world > 1:
         dist.barrier()
     (b0, m0), t0, c0 = _cpu_times(), time.perf_counter(), time.process_time()
     for i in range(steps):
-        step(mine[i % len(mine)])
+        train_step(net, loss_fn, opt, mine[i % len(mine)])
     if world > 1:
         dist.barrier()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0

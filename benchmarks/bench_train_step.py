@@ -31,11 +31,12 @@ CONFIGS = {
 }
 
 
-def measure(tree: str, config: str, head: str, steps: int, threads: int) -> dict:
-    """Run inside a subprocess whose ``sys.path`` starts with ``tree``."""
+def training_setup(tree: str, config: str, head: str, threads: int, n_batches: int):
+    """(model, batches, loss, optimiser) of a benchmark configuration, built in this process the same
+    way by every benchmark: the tree's trainer float mode, ``n_batches`` seeded batches, the model
+    from torch seed 0, the tree's own optimiser. ``sys.path`` must already start with ``tree``."""
     import torch
 
-    sys.path.insert(0, tree)
     from benchmarks.bench_model import make_batches
     from model.hivt import HiVT, ModelConfig
     from model.losses import TrajectoryLoss
@@ -43,35 +44,44 @@ def measure(tree: str, config: str, head: str, steps: int, threads: int) -> dict
     torch.set_num_threads(threads)
     _trainer_float_mode()
     spec = CONFIGS[config]
-    batches = make_batches(
-        2, spec["batch"], spec["agents"], spec["obs"], spec["fut"], spec["lanes"], seed=2,
-        hz=spec.get("hz", 10.0), agent_radius=spec.get("agent_radius", 24.0),
-    )
+    batches = make_batches(n_batches, spec["batch"], spec["agents"], spec["obs"], spec["fut"], spec["lanes"], seed=2,
+                           hz=spec.get("hz", 10.0), agent_radius=spec.get("agent_radius", 24.0))
     torch.manual_seed(0)
     model = HiVT(ModelConfig(num_observed=spec["obs"], num_future=spec["fut"], num_modes=spec["K"], head=head))
     model.train()
-    loss_fn = TrajectoryLoss(head)
-    opt = _optimizer(tree, model)
+    return model, batches, TrajectoryLoss(head), _optimizer(tree, model)
 
-    def step(b) -> float:
-        opt.zero_grad(set_to_none=True)
-        loss = loss_fn(model(b), b.y, b.y_valid)["loss"]
-        loss.backward()
-        opt.step()
-        return float(loss.detach())
 
-    step(batches[0])
-    wall, cpu = [], []
-    for i in range(steps):
-        t0, c0 = time.perf_counter(), time.process_time()
-        step(batches[i % 2])
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
+def train_step(net, loss_fn, opt, b) -> float:
+    """One optimiser step on batch ``b``; the loss."""
+    opt.zero_grad(set_to_none=True)
+    loss = loss_fn(net(b), b.y, b.y_valid)["loss"]
+    loss.backward()
+    opt.step()
+    return float(loss.detach())
+
+
+def check_tree(tree: str) -> None:
+    """Refuse a measurement that imported the model from somewhere other than ``tree``."""
     import model as model_pkg
 
     if not str(Path(model_pkg.__file__).resolve()).startswith(str(Path(tree).resolve())):
         raise RuntimeError(f"imported {model_pkg.__file__}, not the tree {tree}")
-    return {"wall_s": statistics.median(wall), "cpu_s": statistics.median(cpu), "batch": spec["batch"]}
+
+
+def measure(tree: str, config: str, head: str, steps: int, threads: int) -> dict:
+    """Run inside a subprocess whose ``sys.path`` starts with ``tree``."""
+    sys.path.insert(0, tree)
+    model, batches, loss_fn, opt = training_setup(tree, config, head, threads, 2)
+    train_step(model, loss_fn, opt, batches[0])
+    wall, cpu = [], []
+    for i in range(steps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        train_step(model, loss_fn, opt, batches[i % 2])
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    check_tree(tree)
+    return {"wall_s": statistics.median(wall), "cpu_s": statistics.median(cpu), "batch": CONFIGS[config]["batch"]}
 
 
 def _trainer_float_mode() -> None:

@@ -30,45 +30,21 @@ HERE = Path(__file__).resolve().parents[1]
 
 def curve(tree: str, config: str, head: str, steps: int, seed: int) -> list[float]:
     """Run inside a subprocess whose ``sys.path`` starts with ``tree``: the loss at every step."""
-    import torch
-
     import importlib.util
+
+    import torch
 
     sys.path.insert(0, tree)
     sys.path.insert(1, str(HERE))
-    from benchmarks.bench_model import make_batches
-
-    # this tree's step helpers by path (the other tree may have an older copy); what they import at
-    # call time (the optimiser, the float mode) comes from ``tree``
+    # this tree's setup helpers by path (the other tree may have an older copy); what they import at
+    # call time (model, batches, optimiser, float mode) comes from ``tree``
     spec_ = importlib.util.spec_from_file_location("_bench_train_step", HERE / "benchmarks" / "bench_train_step.py")
     bts = importlib.util.module_from_spec(spec_)
     spec_.loader.exec_module(bts)
-    CONFIGS, _optimizer, _trainer_float_mode = bts.CONFIGS, bts._optimizer, bts._trainer_float_mode
-    from model.hivt import HiVT, ModelConfig
-    from model.losses import TrajectoryLoss
-
-    torch.set_num_threads(1)
-    _trainer_float_mode()
-    spec = CONFIGS[config]
-    batches = make_batches(8, spec["batch"], spec["agents"], spec["obs"], spec["fut"], spec["lanes"], seed=2,
-                           hz=spec.get("hz", 10.0), agent_radius=spec.get("agent_radius", 24.0))
-    torch.manual_seed(0)  # the same initial weights for every run
-    model = HiVT(ModelConfig(num_observed=spec["obs"], num_future=spec["fut"], num_modes=spec["K"], head=head))
-    model.train()
-    loss_fn, opt = TrajectoryLoss(head), _optimizer(tree, model)
+    model, batches, loss_fn, opt = bts.training_setup(tree, config, head, 1, 8)  # the same initial weights
     torch.manual_seed(seed)  # dropout masks
-    losses = []
-    for i in range(steps):
-        b = batches[i % len(batches)]
-        opt.zero_grad(set_to_none=True)
-        loss = loss_fn(model(b), b.y, b.y_valid)["loss"]
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-    import model as model_pkg
-
-    if not str(Path(model_pkg.__file__).resolve()).startswith(str(Path(tree).resolve())):
-        raise RuntimeError(f"imported {model_pkg.__file__}, not the tree {tree}")
+    losses = [bts.train_step(model, loss_fn, opt, batches[i % len(batches)]) for i in range(steps)]
+    bts.check_tree(tree)
     return losses
 
 
