@@ -79,6 +79,7 @@ def experiment_run(
     seeds: int = typer.Option(5, "--seeds", help="Seeds (the protocol: 5; more adds seeds to a finished run)."),
     workers: int = typer.Option(1, "--workers", help="Processes for the trainings after the Base (1 thread each)."),
     records: Optional[Path] = typer.Option(None, "--records", help="Keep every finished seed's record here (seed-<s>.json) and use the ones found: commit it to carry a long run to another machine."),
+    report_only: bool = typer.Option(False, "--report-only", help="Only write the report of the seeds that have a record (interim when some are missing); train nothing."),
 ) -> None:
     """A full protocol-v2 run: the data set's pool / validation / test prepared once, then every row at
     +10 / +25 / +50 % with the reference recipe until early stopping, paired 95 % intervals vs Random."""
@@ -98,7 +99,9 @@ def experiment_run(
     t0 = time.perf_counter()
     res = run_importance_sampling(cfg, out, catalogue_url=s.given("catalogue_url"),
                                   scores_root=s.given("scores_root"), data_roots=list(s.data_roots) if s.data_roots else None,
-                                  records=records)
+                                  records=records, report_only=report_only)
+    if res.get("interim"):
+        typer.echo(f"interim: seeds {res['seeds']} have a record, {res['interim']['seeds_missing']} do not")
     typer.echo(summary_markdown(res))
     typer.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
 

@@ -256,9 +256,14 @@ def _header_lines(results: dict, table: str) -> list[str]:
     adds = ", ".join(f"+{100 * b:g}% = {n}" for b, n in zip(budgets, (sp.get("n_adds") or {"": sp["n_add"]}).values()))
     scenario = ("i.i.d. (seed split drawn from the whole pool)" if cfg.get("scenario", "iid") == "iid" else
                 f"shift (seed split drawn only from {', '.join(cfg['seed_locations'])})")
+    interim = results.get("interim")
+    warning = ([f"**Interim report: {len(results['seeds'])} of the {len(interim['seeds_planned'])} planned seeds "
+                f"(missing {interim['seeds_missing']}). Not the protocol's result; intervals are wider than "
+                f"the finished run's.**", ""] if interim else [])
     return [
         "# Importance-sampling experiment",
         "",
+        *warning,
         f"Produced {results['date']} from commit `{results['git_commit']}`; seeds {results['seeds']}; "
         f"scenario {scenario}; training pool {sp['n_pool']} scenarios (seed split {sp['n_seed']}, "
         f"added per strategy: {adds}), validation {sp['n_val']}, "

@@ -332,36 +332,52 @@ class _Runner:
                 "histories": {n: json.loads((s.dir / "models" / n / "history.json").read_text())["history"]
                               for n in names}}
 
-    def seed_record(self, sp: dict, seed: int) -> dict:
-        """A seed's record (:mod:`.seed_records`): read from ``out`` or the records directory when one
-        is there, else the seed is run and its record written to both."""
-        s = _Seed(seed, self.out / f"seed-{seed}", *seed_split(sp, seed))
-        paths = [s.dir / "record.json"] + ([self.records / record_name(seed)] if self.records else [])
+    def _seed(self, sp: dict, seed: int) -> _Seed:
+        return _Seed(seed, self.out / f"seed-{seed}", *seed_split(sp, seed))
+
+    def _record_paths(self, s: _Seed) -> list[Path]:
+        return [s.dir / "record.json"] + ([self.records / record_name(s.seed)] if self.records else [])
+
+    def find_record(self, sp: dict, s: _Seed) -> dict | None:
+        """The seed's record from ``out`` or the records directory (copied to the other), or None."""
+        paths = self._record_paths(s)
         for p in paths:
-            rec = read_record(p, self.cfg, sp, seed, s.seed_ids)
+            rec = read_record(p, self.cfg, sp, s.seed, s.seed_ids)
             if rec is not None:
                 for q in paths:
                     if not q.exists():
                         q.parent.mkdir(parents=True, exist_ok=True)
                         atomic_write_json(q, rec)
-                self.progress.advance(_seed_units(self.cfg), f"seed {seed}: from its record {p}")
+                self.progress.advance(_seed_units(self.cfg), f"seed {s.seed}: from its record {p}")
                 return rec
+        return None
+
+    def seed_record(self, sp: dict, seed: int) -> dict:
+        """A seed's record (:mod:`.seed_records`): the one found, else the seed is run and its record
+        written to ``out`` and the records directory."""
+        s = self._seed(sp, seed)
+        rec = self.find_record(sp, s)
+        if rec is not None:
+            return rec
         res = self.run_seed(sp, s)
-        return write_record(paths, self.cfg, sp, {**res, "investigation": investigate(self.cfg, self.scores_root,
-                                                                                       sp, res)})
+        return write_record(self._record_paths(s), self.cfg, sp,
+                            {**res, "investigation": investigate(self.cfg, self.scores_root, sp, res)})
 
     # -- the whole thing --------------------------------------------------------------------------------
-    def _report(self, sp: dict, per_seed: list[dict]) -> dict:
+    def _report(self, sp: dict, per_seed: list[dict], missing: list[int] | None = None) -> dict:
         cfg = self.cfg
         inv = [r["investigation"] for r in per_seed]
         results = build_results(cfg, sp, per_seed, inv, per_seed[0]["test_agents"], catalogue=self.catalogue_url,
                                 scores_root=self.scores_root, elapsed_s=self.progress.elapsed_s)
+        if missing:
+            results["interim"] = {"seeds_missing": missing, "seeds_planned": list(cfg.seed_values)}
         write_report(self.out, results)
-        self.state.finish("report", {"results": str(self.out / "results.json")})
+        if not missing:
+            self.state.finish("report", {"results": str(self.out / "results.json")})
         self.progress.advance(1, "report written")
         return results
 
-    def run(self) -> dict:
+    def run(self, report_only: bool = False) -> dict:
         prev = torch.get_num_threads()
         torch.set_num_threads(self.cfg.threads)
         try:
@@ -369,6 +385,8 @@ class _Runner:
             sp = self.splits()
             self.progress.advance(2, f"splits: pool {sp['n_pool']}, seed split {sp['n_seed']}, add {sp['n_add']}, "
                                      f"val {len(sp['val'])}")
+            if report_only:
+                return self._interim_report(sp)
             per_seed = []
             for seed in self.cfg.seed_values:
                 self.progress.check_cancel(f"before seed {seed}")
@@ -379,12 +397,21 @@ class _Runner:
             torch.set_num_threads(prev)
             self.close()
 
+    def _interim_report(self, sp: dict) -> dict:
+        """The report of the seeds that have a record; runs nothing. Marked interim when seeds are missing."""
+        found = {seed: self.find_record(sp, self._seed(sp, seed)) for seed in self.cfg.seed_values}
+        per_seed = [r for r in found.values() if r is not None]
+        if not per_seed:
+            where = [str(self.out)] + ([str(self.records)] if self.records else [])
+            raise EmptyInputError(where[-1], f"no seed record to report on (looked in {' and '.join(where)})")
+        return self._report(sp, per_seed, [seed for seed, r in found.items() if r is None])
+
 
 def run_importance_sampling(cfg: ExperimentConfig, out: Path, catalogue_url: str | None = None,
                             scores_root: Path | None = None, data_roots: list[str | Path] | None = None,
                             on_progress: Callable[[float, str], None] | None = None,
                             should_cancel: Callable[[], bool] | None = None,
-                            records: Path | None = None) -> dict:
+                            records: Path | None = None, report_only: bool = False) -> dict:
     """Run (or resume) the experiment into ``out``; returns the results.json content.
 
     The catalogue defaults to ``sqlite:///<out>/catalogue.db`` and the score store to
@@ -394,6 +421,8 @@ def run_importance_sampling(cfg: ExperimentConfig, out: Path, catalogue_url: str
     (finished steps stay recorded: running again with the same ``out`` resumes).
     ``records``: a directory that keeps every finished seed's record (``seed-<s>.json``), also read
     on start, so a run carries over to a fresh ``out`` or machine (:mod:`.seed_records`).
+    ``report_only``: build the report from the seeds that have a record and run nothing (an interim
+    report when some are missing: ``results["interim"]`` lists them).
     """
     if isinstance(cfg, dict):
         cfg = ExperimentConfig.from_dict(cfg)
@@ -402,4 +431,4 @@ def run_importance_sampling(cfg: ExperimentConfig, out: Path, catalogue_url: str
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "config.json", cfg.to_dict())
     return _Runner(cfg, out, catalogue_url, scores_root, on_progress, should_cancel, data_roots,
-                   None if records is None else Path(records)).run()
+                   None if records is None else Path(records)).run(report_only)

@@ -16,7 +16,7 @@ import pytest
 
 from curator.experiment import ExperimentConfig, paired_ci, run_importance_sampling
 from curator.score import Cancelled
-from storage.errors import DataError, ValueRangeError
+from storage.errors import DataError, EmptyInputError, ValueRangeError
 
 TINY = {
     "seeds": 2, "epochs": 2, "patience": 5, "batch_size": 16, "lr": 1e-3, "test_fraction": 0.2, "val_fraction": 0.15,
@@ -209,6 +209,18 @@ def test_a_run_carries_over_to_a_fresh_out_through_its_seed_records(corpus, fini
     for key in ("rows", "paired", "investigation", "label_efficiency", "error_per_byte", "per_seed"):
         assert res[key] == ref[key], key
     assert (fresh / "seed-1" / "record.json").exists()  # copied into the new out too
+
+    # an interim report from the seeds that have a record; nothing is trained
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    shutil.copy(records / "seed-0.json", partial / "seed-0.json")
+    with pytest.raises(EmptyInputError, match="no seed record"):
+        run_importance_sampling(_cfg(corpus), tmp_path / "none", records=tmp_path / "nothing", report_only=True)
+    interim = run_importance_sampling(_cfg(corpus), tmp_path / "interim", records=partial, report_only=True)
+    assert interim["seeds"] == [0] and interim["interim"] == {"seeds_missing": [1], "seeds_planned": [0, 1]}
+    assert interim["per_seed"]["0"] == ref["per_seed"]["0"]
+    assert "Interim report: 1 of the 2 planned seeds" in (tmp_path / "interim" / "report.md").read_text()
+    assert not list((tmp_path / "interim").rglob("*.pt"))
 
     # a record is only used for its own configuration, splits and seed split
     with pytest.raises(DataError, match="another configuration.*lr"):
