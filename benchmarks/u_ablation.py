@@ -4,8 +4,11 @@ validation data only. Prints JSON; with --out also writes a Markdown table.
     .venv/bin/python benchmarks/u_ablation.py --model runs/reference-pedestrian/run/model.pt \
         --data runs/reference-pedestrian/data/zara1-val --out docs/results/u_ablation_pedestrian.md
 
-For each variant: Spearman(signal, minADE) per agent, R-AUC gap closure, and the coefficient of
-variation of the signal (a flat U has CV ~ 0). Evidence collapse: quantiles of nu, alpha, beta and
+For each variant: Spearman(signal, minADE) per agent, R-AUC gap closure, the coefficient of
+variation of the signal (a flat U has CV ~ 0), and Spearman within recordings (the agent-weighted
+mean over the recordings of the scenario ids' prefix, ``<recording>-<frame>``): a validation set of
+several recordings rewards a signal that only tells easy recordings from hard ones, while a test
+set of one recording (zara1/test) asks for the ranking inside one. Evidence collapse: quantiles of nu, alpha, beta and
 of the Dirichlet strength S (nu -> 0 or alpha -> 1 everywhere means the NIG carries no evidence).
 Evaluated agents: scored, present at the last observed step, with a fully valid future.
 """
@@ -88,23 +91,39 @@ def run(model_path: Path, data: Path, batch_size: int = 64) -> dict:
         if out.head == "evidential":
             ev["S"].append(out.dirichlet_alpha[m].sum(-1).numpy())
     e = np.concatenate(err)
+    recording = np.asarray([str(i).rsplit("-", 1)[0] for i in np.concatenate(sid)], dtype=object)
     table = {}
     for k, v in sig.items():
         s = np.concatenate(v)
         table[k] = {"spearman_minADE": spearman(s, e), "gap_closure": gap_closure(s, e),
-                    "cv": float(s.std() / abs(s.mean())) if s.mean() else float("nan")}
+                    "cv": float(s.std() / abs(s.mean())) if s.mean() else float("nan"),
+                    "spearman_within_recording": within_groups(s, e, recording)}
     q = (0.01, 0.5, 0.99)
     evidence = {k: np.quantile(np.concatenate(v), q).round(4).tolist() for k, v in ev.items() if v}
     return {"model": str(model_path), "data": str(data), "agents": int(e.size), "variants": table,
             "evidence_quantiles_1_50_99": evidence}
 
 
+def within_groups(signal: np.ndarray, error: np.ndarray, group: np.ndarray, min_agents: int = 20) -> float:
+    """Agent-weighted mean of Spearman(signal, error) inside each group of at least ``min_agents``."""
+    rs, ws = [], []
+    for g in np.unique(group):
+        m = group == g
+        if m.sum() >= min_agents:
+            r = spearman(signal[m], error[m])
+            if np.isfinite(r):
+                rs.append(r)
+                ws.append(m.sum())
+    return float(np.average(rs, weights=ws)) if rs else float("nan")
+
+
 def markdown(res: dict) -> str:
     rows = sorted(res["variants"].items(), key=lambda kv: -np.nan_to_num(kv[1]["spearman_minADE"], nan=-9))
     lines = [f"# U aggregation ablation on validation data", "",
              f"model `{res['model']}`, data `{res['data']}`, {res['agents']} agents (scored, full future)", "",
-             "| signal | Spearman(minADE) | gap closure | CV |", "|---|---:|---:|---:|"]
-    lines += [f"| {k} | {v['spearman_minADE']:.3f} | {v['gap_closure']:.3f} | {v['cv']:.3f} |" for k, v in rows]
+             "| signal | Spearman(minADE) | gap closure | CV | Spearman within recordings |", "|---|---:|---:|---:|---:|"]
+    lines += [f"| {k} | {v['spearman_minADE']:.3f} | {v['gap_closure']:.3f} | {v['cv']:.3f} | "
+              f"{v['spearman_within_recording']:.3f} |" for k, v in rows]
     lines += ["", "Evidence quantiles (1 %, 50 %, 99 %): " + json.dumps(res["evidence_quantiles_1_50_99"])]
     return "\n".join(lines) + "\n"
 
