@@ -34,6 +34,10 @@ from model.uncertainty import compute_uncertainty, nig_uncertainty  # noqa: E402
 from storage.shards import iter_corpus  # noqa: E402
 
 
+U_TOP = "U_cls x top-mode total mean_t"  # u_top, what curator ranks by
+SPEED = "reference: speed at the last observed step"
+
+
 def variants(out, unc) -> dict[str, torch.Tensor]:
     """Per-agent signals [A] from one decoder output (see the module docstring)."""
     if out.head == "laplace":
@@ -58,7 +62,7 @@ def variants(out, unc) -> dict[str, torch.Tensor]:
     mean_end = (pi.unsqueeze(-1) * end).sum(1, keepdim=True)
     v["mode spread (prob-weighted endpoint sd)"] = ((pi * ((end - mean_end) ** 2).sum(-1)).sum(-1)).sqrt()
     v["1 - max p"] = 1.0 - pi.max(-1).values
-    v["U_cls x top-mode total mean_t"] = (K / out.dirichlet_alpha.sum(-1) if out.head == "evidential"
+    v[U_TOP] = (K / out.dirichlet_alpha.sum(-1) if out.head == "evidential"
                                           else unc.u_cls) * parts["total"].mean(-1)[rows, best]
     return v
 
@@ -80,7 +84,7 @@ def run(model_path: Path, data: Path, batch_size: int = 64) -> dict:
             continue
         signals = variants(out, unc)
         # not a U: a trivial reference a signal should beat (displacement over the last observed step)
-        signals["reference: speed at the last observed step"] = b.x[:, -1].norm(dim=-1)
+        signals[SPEED] = b.x[:, -1].norm(dim=-1)
         for k, val in signals.items():
             sig.setdefault(k, []).append(val[m].numpy().astype(np.float64))
         err.append(agent_metrics(out.loc[m], b.y[m], b.y_valid[m], out.pi[m])["minADE"])
@@ -98,10 +102,16 @@ def run(model_path: Path, data: Path, batch_size: int = 64) -> dict:
         table[k] = {"spearman_minADE": spearman(s, e), "gap_closure": gap_closure(s, e),
                     "cv": float(s.std() / abs(s.mean())) if s.mean() else float("nan"),
                     "spearman_within_recording": within_groups(s, e, recording)}
+    speed = np.concatenate(sig[SPEED])
+    per_recording = {}
+    for r in np.unique(recording):
+        m = recording == r
+        per_recording[r] = {"agents": int(m.sum()), "minADE": float(e[m].mean()), "speed": float(speed[m].mean()),
+                            **{f"spearman {k}": spearman(np.concatenate(sig[k])[m], e[m]) for k in (U_TOP, SPEED)}}
     q = (0.01, 0.5, 0.99)
     evidence = {k: np.quantile(np.concatenate(v), q).round(4).tolist() for k, v in ev.items() if v}
     return {"model": str(model_path), "data": str(data), "agents": int(e.size), "variants": table,
-            "evidence_quantiles_1_50_99": evidence}
+            "per_recording": per_recording, "evidence_quantiles_1_50_99": evidence}
 
 
 def within_groups(signal: np.ndarray, error: np.ndarray, group: np.ndarray, min_agents: int = 20) -> float:
