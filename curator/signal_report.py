@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 
 from model.checkpoint import LoadedModel
-from model.signal_quality import auroc, ranking_quality, ranking_warning
+from model.signal_quality import auroc_interval, ranking_quality, ranking_warning
 from storage import uri as _uri
 from storage.scenario import Scenario
 from storage.scores import ScoreStore
@@ -103,7 +103,9 @@ def new_source_detection(lm: LoadedModel, known: list[Scenario], new: list[Scena
     a = _signal_columns(lm, known, batch_size)
     b = _signal_columns(lm, new, batch_size)
     out = {"agents_known": int(len(next(iter(a.values()), []))), "agents_new": int(len(next(iter(b.values()), [])))}
-    out["auroc"] = {name: auroc(a[name], b[name]) for name in SIGNALS if name in a and name in b}
+    ci = {name: auroc_interval(a[name], b[name]) for name in SIGNALS if name in a and name in b}
+    out["auroc"] = {name: c["auroc"] for name, c in ci.items()}
+    out["auroc_ci95"] = {name: [c["ci_low"], c["ci_high"]] for name, c in ci.items()}
     return out
 
 
@@ -127,9 +129,15 @@ def quality_markdown(rows: list[dict]) -> list[str]:
                   "|---|" + "---:|" * len(SIGNALS) + "---:|"]
         for r in ood:
             ns = r["new_source"]
-            cells = [_f(ns["auroc"].get(s)) for s in SIGNALS]
+            cells = [_f(ns["auroc"].get(s)) + _ci(ns.get("auroc_ci95", {}).get(s)) for s in SIGNALS]
             lines.append(f"| {r['name']} | " + " | ".join(cells) + f" | {ns['agents_known']} / {ns['agents_new']} |")
+        lines += ["", "[95 % DeLong interval; it treats agents as independent, so it is too narrow when the new "
+                      "source is a few scenes.]"]
     return lines
+
+
+def _ci(c) -> str:
+    return "" if not c or any(v is None or not np.isfinite(v) for v in c) else f" [{c[0]:.2f}, {c[1]:.2f}]"
 
 
 def _f(v) -> str:

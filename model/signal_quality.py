@@ -6,7 +6,9 @@ a new source from the known one? Pure numpy/scipy; one number each, NaN when und
 - R-AUC gap closure: (R-AUC_random - R-AUC_signal) / (R-AUC_random - R-AUC_oracle); 0 is a random
   ranking, 1 the error itself, negative worse than random (REFERENCE section 3 for R-AUC).
 - AUROC(signal; new source vs known): the probability that a random agent of the new source gets a
-  higher signal than a random agent of the known set (ties count half); 0.5 is no detection.
+  higher signal than a random agent of the known set (ties count half); 0.5 is no detection. Its
+  95 % interval is DeLong's (DeLong et al. 1988; midrank form, Sun & Xu 2014), which treats agents
+  as independent: agents of one scene are not, so a new source of few scenes gets too narrow a one.
 """
 
 from __future__ import annotations
@@ -73,6 +75,29 @@ def auroc(signal_known, signal_new) -> float:
     return float(u_new / (a.size * b.size))
 
 
+def _finite(x) -> np.ndarray:
+    x = np.asarray(x, np.float64).ravel()
+    return x[np.isfinite(x)]
+
+
+def auroc_interval(signal_known, signal_new, level: float = 0.95) -> dict[str, float]:
+    """AUROC with its DeLong standard error and normal interval (clipped to [0, 1])."""
+    a, b = _finite(signal_known), _finite(signal_new)
+    n, m = a.size, b.size
+    nan = {"auroc": float("nan"), "se": float("nan"), "ci_low": float("nan"), "ci_high": float("nan")}
+    if n < 2 or m < 2:
+        return nan | ({"auroc": auroc(a, b)} if n and m else {})
+    z = stats.rankdata(np.concatenate([b, a]))
+    # structural components: v_new[i] = share of known agents below new agent i (ties half), and
+    # v_known[j] = share of new agents above known agent j
+    v_new = (z[:m] - stats.rankdata(b)) / n
+    v_known = 1.0 - (z[m:] - stats.rankdata(a)) / m
+    auc = float(v_new.mean())
+    se = math.sqrt(v_new.var(ddof=1) / m + v_known.var(ddof=1) / n)
+    half = stats.norm.ppf(0.5 + level / 2.0) * se
+    return {"auroc": auc, "se": se, "ci_low": max(0.0, auc - half), "ci_high": min(1.0, auc + half)}
+
+
 def ranking_quality(signal, error, scenario_ids=None, errors: dict | None = None) -> dict[str, float]:
     """Spearman (per agent, and per scenario when ids are given) and R-AUC gap closure of one signal.
 
@@ -98,5 +123,5 @@ def ranking_warning(rho: float) -> str | None:
     return None
 
 
-__all__ = ["WEAK_RANKING_RHO", "auroc", "gap_closure", "per_scenario", "ranking_quality", "ranking_warning",
+__all__ = ["WEAK_RANKING_RHO", "auroc", "auroc_interval", "gap_closure", "per_scenario", "ranking_quality", "ranking_warning",
            "spearman"]

@@ -263,8 +263,10 @@ def test_u_quality_and_new_source_detection(setup, tmp_path):
     ns = row["new_source"]
     assert ns["agents_known"] > 0 and ns["agents_new"] > 0
     assert set(ns["auroc"]) == set(q) and all(0.0 <= v <= 1.0 for v in ns["auroc"].values())
+    for name, (lo, hi) in ns["auroc_ci95"].items():  # DeLong's interval around each AUROC
+        assert 0.0 <= lo <= ns["auroc"][name] <= hi <= 1.0, name
     md = (tmp_path / "q" / "table.md").read_text()
-    assert "## U quality" in md and "## New-source detection" in md
+    assert "## U quality" in md and "## New-source detection" in md and "DeLong" in md
     assert json.loads((tmp_path / "q" / "metrics.json").read_text())["ood_data"] == str(ood)
     with pytest.raises(NotFoundError):
         evaluate(data, [runs["evidential"]], None, None, tmp_path / "x", ood_data=root / "nope")

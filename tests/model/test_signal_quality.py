@@ -3,10 +3,11 @@
 import math
 
 import numpy as np
+from scipy import stats
 import pytest
 
 from model.metrics import r_auc, r_auc_references
-from model.signal_quality import auroc, gap_closure, per_scenario, ranking_quality, ranking_warning, spearman
+from model.signal_quality import auroc, auroc_interval, gap_closure, per_scenario, ranking_quality, ranking_warning, spearman
 
 
 def _pearson_of_ranks(a, b):
@@ -33,6 +34,27 @@ def test_auroc_equals_brute_force_pair_count_with_ties():
     assert auroc(known, new) == pytest.approx(pairs, abs=1e-12)
     assert auroc(known, known) == pytest.approx(0.5)
     assert auroc([0.0, 1.0], [2.0, 3.0]) == 1.0 and auroc([2.0, 3.0], [0.0, 1.0]) == 0.0
+
+
+def test_auroc_interval_matches_pairwise_delong_and_covers_the_true_value():
+    rng = np.random.default_rng(3)
+    known = rng.integers(0, 6, 50).astype(float)  # ties
+    new = rng.integers(2, 8, 30).astype(float)
+    # DeLong by the O(n m) definition of the structural components
+    psi = (new[:, None] > known[None, :]) + 0.5 * (new[:, None] == known[None, :])
+    v_new, v_known = psi.mean(1), psi.mean(0)
+    se = math.sqrt(v_new.var(ddof=1) / new.size + v_known.var(ddof=1) / known.size)
+    r = auroc_interval(known, new)
+    assert r["auroc"] == pytest.approx(psi.mean(), abs=1e-12) and r["se"] == pytest.approx(se, rel=1e-10)
+    assert r["ci_low"] == pytest.approx(psi.mean() - 1.959964 * se, abs=1e-5)
+    # Monte Carlo: two normals one sd apart, AUROC = Phi(1 / sqrt 2); few new agents, as in a real scene
+    true = float(stats.norm.cdf(1.0 / math.sqrt(2.0)))
+    hits = 0
+    for _ in range(400):
+        ci = auroc_interval(rng.normal(0.0, 1.0, 300), rng.normal(1.0, 1.0, 25))
+        hits += ci["ci_low"] <= true <= ci["ci_high"]
+    assert 0.91 <= hits / 400 <= 0.98
+    assert math.isnan(auroc_interval([1.0], [2.0, 3.0])["se"])
 
 
 def test_gap_closure_is_zero_for_random_one_for_oracle():
