@@ -162,11 +162,12 @@ def _stopped_by(history: list[dict], train_cfg: dict) -> str:
 
 
 def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str = "",
-                   refit_novelty: bool = False) -> Path:
+                   refit_novelty: bool = False, recalibrate: bool = False) -> Path:
     """Evaluate a finished recipe run on its test (and new-source) data and ship it: the checkpoint
-    into ``model/reference_models/<name>/`` with ``card.md``, ``metrics.json`` and the curve PNG."""
+    into ``model/reference_models/<name>/`` with ``card.md``, ``metrics.json`` and the curve PNG.
+    ``recalibrate`` fits the mode temperature again by the recipe's rule (then the novelty density)."""
     from curator.evaluate import evaluate
-    from curator.train import calibrate_modes_into, fit_novelty_into, load_scene_features
+    from curator.train import TrainConfig, calibrate_modes_into, fit_novelty_into, load_scene_features
     from model.checkpoint import load_model
 
     recipe_info = json.loads((Path(out) / "recipe.json").read_text())
@@ -175,9 +176,11 @@ def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str
     data = {k: [Path(p) for p in v] for k, v in recipe_info["data"].items()}
     run = Path(out) / "run"
     lm = load_model(run / "model.pt")
-    uncalibrated = lm.head == "evidential" and lm.model_config.mode_temperature is None and bool(data.get("val"))
-    if uncalibrated:  # a run trained before mode calibration existed: fit it on its validation data
-        calibrate_modes_into(run / "model.pt", load_scene_features(data["val"], lm.feature_config))
+    uncalibrated = (lm.head == "evidential" and (recalibrate or lm.model_config.mode_temperature is None)
+                    and bool(data.get("val")))
+    if uncalibrated:  # trained before (this rule of) mode calibration existed: fit it on its validation data
+        rule = TrainConfig(**RECIPES[name].train).mode_calibration
+        calibrate_modes_into(run / "model.pt", load_scene_features(data["val"], lm.feature_config), rule)
     if lm.novelty is None or uncalibrated or refit_novelty:  # (re)fit on the same data: the latent pools with pi
         fit_novelty_into(run / "model.pt", load_scene_features(data["train"], lm.feature_config), seed=0)
     lm = load_model(run / "model.pt")
@@ -190,7 +193,8 @@ def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str
     _plot_curve(history["history"], target / "curve.png", name)
     report["constant_velocity"] = constant_velocity_metrics(data["test"][0])
     card = model_card(name, recipe_info, history, report, commit, lm.meta.get("train_config") or RECIPES[name].train,
-                      lm.meta.get("checkpoint_note", ""), lm.meta.get("loss_config") or {})
+                      lm.meta.get("checkpoint_note", ""), lm.meta.get("loss_config") or {},
+                      lm.model_config.mode_temperature, lm.meta.get("mode_calibration", "nll"))
     atomic_write_bytes(target / "card.md", card.encode())
     atomic_write_json(target / "metrics.json", json_safe(_card_metrics(history, report)))
     return target
@@ -229,7 +233,8 @@ def _card_metrics(history: dict, report: dict) -> dict:
 
 
 def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit: str, train_cfg: dict,
-               checkpoint_note: str = "", loss_config: dict | None = None) -> str:
+               checkpoint_note: str = "", loss_config: dict | None = None, temperature: float | None = None,
+               mode_rule: str = "nll") -> str:
     from curator.signal_report import quality_markdown
 
     recipe = RECIPES[name]
@@ -249,6 +254,8 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
              f"- stopped by: {_stopped_by(hist, train_cfg)}; {len(hist)} epochs, best epoch {best['epoch']}",
              f"- validation (best epoch): {val}",
              *([f"- checkpoint: {checkpoint_note}"] if checkpoint_note else []),
+             *([f"- mode probabilities: softmax(logit / T), T = {temperature:.3f} fitted on the validation data "
+                f"by the '{mode_rule}' rule (model.mode_calibration)"] if temperature else []),
              f"- test ({report['data']}, {row['agents']} agents): {test}",
              "- constant velocity on the same test agents: "
              + " / ".join(f"{k} {v:.3f}" for k, v in (report.get("constant_velocity") or {}).items()),

@@ -29,6 +29,7 @@ from model.features import Batch, FeatureConfig, SceneFeatures, collate
 from model.hivt import HiVT, ModelConfig
 from model.losses import LossConfig, TrajectoryLoss
 from model.metrics import agent_metrics
+from model.mode_calibration import RULES as MODE_CALIBRATION_RULES
 from model.mode_calibration import fit_model_temperature
 from model.novelty import fit_model_novelty
 from storage.errors import DataError
@@ -63,6 +64,9 @@ class TrainConfig:
     eval_batch_size: int = 64
     novelty: bool = True  # fit the latent density (model.novelty) on the training set into model.pt
     calibrate_modes: bool = True  # evidential: fit the mode-probability temperature on validation data
+    # its rule (model.mode_calibration.RULES): "nll", or "ece"; on held-out validation recordings the two tie
+    # (docs/results/u-quality.md), so the proper scoring rule stays the default
+    mode_calibration: str = "nll"
     device: str = "cpu"  # cpu, cuda, cuda:N or auto (model.device.resolve_device)
     mixed_precision: bool = False  # bf16 autocast of the forward on CUDA (losses stay float32)
 
@@ -359,7 +363,7 @@ class _TrainingRun:
             save_checkpoint(self.model_path, self.model, self.mcfg, self.fcfg,
                             {**self.meta_base, "history": self.history, "best": self.best})
         if self.writer and self.cfg.calibrate_modes and self.head == "evidential" and self.val_items:
-            calibrate_modes_into(self.model_path, self.val_items)
+            calibrate_modes_into(self.model_path, self.val_items, self.cfg.mode_calibration)
         if self.writer and self.cfg.novelty:  # after the temperature: the latent pools with pi
             fit_novelty_into(self.model_path, self.train_items, self.cfg.seed)
 
@@ -382,6 +386,9 @@ def train(
     cfg = config or TrainConfig()
     if head not in HEADS:
         raise DataError(None, f"unknown head {head!r}; choose one of {', '.join(HEADS)}", "head")
+    if cfg.mode_calibration not in MODE_CALIBRATION_RULES:
+        raise DataError(None, f"unknown mode-calibration rule {cfg.mode_calibration!r}; choose one of "
+                        f"{', '.join(MODE_CALIBRATION_RULES)}", "mode_calibration")
     device = resolve_device(cfg.device)  # before any data is read
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -425,12 +432,13 @@ def _epoch_line(row: dict, monitor: str, improved: bool) -> str:
             f"{row['seconds']:.0f}s (best {monitor} at epoch {row['best_epoch']})")
 
 
-def calibrate_modes_into(model_path: Path, val_items: list[SceneFeatures]) -> float | None:
-    """Fit the evidential checkpoint's mode-probability temperature on ``val_items`` and store it."""
+def calibrate_modes_into(model_path: Path, val_items: list[SceneFeatures], rule: str = "nll") -> float | None:
+    """Fit the evidential checkpoint's mode-probability temperature on ``val_items`` by ``rule`` and
+    store it."""
     lm = load_model(model_path)
     lm.model.decoder.mode_temperature = None  # fit on the raw evidence logits
-    temperature = fit_model_temperature(lm.model, val_items)
-    set_mode_temperature(model_path, temperature)
+    temperature = fit_model_temperature(lm.model, val_items, rule)
+    set_mode_temperature(model_path, temperature, rule)
     return temperature
 
 

@@ -128,11 +128,14 @@ def load_model(path: Path, dropout_at_inference: bool = False, device: str | tor
                        path=payload["_path"], novelty=novelty)
 
 
-def set_mode_temperature(path: Path, temperature: float | None) -> Path:
-    """Rewrite a checkpoint with ``model_config.mode_temperature`` set (weights unchanged)."""
+def set_mode_temperature(path: Path, temperature: float | None, rule: str | None = None) -> Path:
+    """Rewrite a checkpoint with ``model_config.mode_temperature`` set (weights unchanged) and the
+    rule that fitted it in ``meta["mode_calibration"]``."""
     payload = read_checkpoint(path)
     target = Path(payload.pop("_path"))
     payload["model_config"] = {**payload["model_config"], "mode_temperature": temperature}
+    if rule is not None:
+        payload["meta"] = {**payload.get("meta", {}), "mode_calibration": rule}
     return _atomic_save(payload, target)
 
 

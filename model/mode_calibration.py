@@ -7,6 +7,15 @@ under-confident (ECE 0.12 against the Laplace head's 0.05 on zara1 test). The ev
 rank the modes, so one temperature T, fitted on validation data by the negative log-likelihood of
 the best mode, turns them into calibrated probabilities softmax(logit / T). It is monotone: the
 top mode, and with it u_top, does not change.
+
+Two rules fit T (``RULES``). ``"nll"``: the best-mode negative log-likelihood, best mode as training
+picks it (summed L2); the proper scoring rule, but with K = 20 near-duplicate modes the best index is
+a noisy label and the fit flattens the top mode (zara1: ECE 0.081 on test, 0.070 on validation).
+``"ece"``: the T on a log grid that minimises the top-mode ECE of the validation agents, best mode by
+FDE as :func:`model.metrics.agent_metrics` scores it, i.e. the calibration the reports measure
+(zara1: 0.045 test). Left out one validation recording at a time, the two rules tie (held-out ECE
+0.080 vs 0.082; benchmarks/results/mode_calibration_pedestrian.json): the shift between recordings,
+not the rule, sets the ECE, so "nll" stays the default.
 """
 
 from __future__ import annotations
@@ -19,8 +28,12 @@ from scipy.special import log_softmax
 from model.device import encode_decode
 from model.features import SceneFeatures, collate
 from model.losses import best_mode
+from model.metrics import displacement_errors, expected_calibration_error
 
 _LOG_T_BOUNDS = (np.log(1e-3), np.log(1e3))
+# ECE is piecewise constant in T: a grid, 0.05..20, ~1.5 % apart
+_ECE_GRID = np.exp(np.linspace(np.log(0.05), np.log(20.0), 401))
+RULES = ("nll", "ece")
 
 
 def best_mode_nll(logits: np.ndarray, best: np.ndarray, temperature: float) -> float:
@@ -29,19 +42,38 @@ def best_mode_nll(logits: np.ndarray, best: np.ndarray, temperature: float) -> f
     return float(-lp[np.arange(len(best)), best].mean())
 
 
-def fit_temperature(logits: np.ndarray, best: np.ndarray) -> float:
-    """The T in [1e-3, 1e3] minimising ``best_mode_nll`` (the NLL is convex in 1 / T)."""
+def check_rule(rule: str) -> str:
+    if rule not in RULES:
+        raise ValueError(f"unknown mode-calibration rule {rule!r}; choose one of {', '.join(RULES)}")
+    return rule
+
+
+def top_mode_ece(logits: np.ndarray, best: np.ndarray, temperature: float, bins: int = 15) -> float:
+    """ECE of the top mode's probability under softmax(logits / T) against "top mode == best"."""
+    z = np.asarray(logits, np.float64) / temperature
+    z -= z.max(1, keepdims=True)
+    top = 1.0 / np.exp(z).sum(1)  # the top mode's exp(0) over the normaliser
+    return expected_calibration_error(top, (np.argmax(z, 1) == best).astype(np.float64), bins)
+
+
+def fit_temperature(logits: np.ndarray, best: np.ndarray, rule: str = "nll") -> float:
+    """The T minimising ``rule``'s loss: "nll" in [1e-3, 1e3] (convex in 1 / T), "ece" on a log grid
+    (the smallest T among equal minima)."""
+    check_rule(rule)
     if len(best) == 0:
         raise ValueError("no agents to fit a temperature on")
+    if rule == "ece":
+        return float(_ECE_GRID[int(np.argmin([top_mode_ece(logits, best, t) for t in _ECE_GRID]))])
     res = minimize_scalar(lambda lt: best_mode_nll(logits, best, float(np.exp(lt))), bounds=_LOG_T_BOUNDS,
                           method="bounded", options={"xatol": 1e-6})
     return float(np.exp(res.x))
 
 
 @torch.no_grad()
-def mode_logits_and_best(model: torch.nn.Module, items: list[SceneFeatures],
-                         batch_size: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """Mode logits ``[N, K]`` and best-mode indices ``[N]`` of the scored agents with a full future."""
+def mode_logits_and_best(model: torch.nn.Module, items: list[SceneFeatures], batch_size: int = 64,
+                         best_by: str = "l2") -> tuple[np.ndarray, np.ndarray]:
+    """Mode logits ``[N, K]`` and best-mode indices ``[N]`` of the scored agents with a full future;
+    ``best_by`` "l2" as training picks the best mode, "fde" as the metrics do."""
     was = model.training
     model.eval()
     logits, best = [], []
@@ -52,7 +84,10 @@ def mode_logits_and_best(model: torch.nn.Module, items: list[SceneFeatures],
             m = b.scored & b.y_valid.all(-1)
             if m.any():
                 logits.append(out.mode_logits[m].numpy())
-                best.append(best_mode(out.loc[m], b.y[m], b.y_valid[m]).numpy())
+                if best_by == "fde":
+                    best.append(np.argmin(displacement_errors(out.loc[m], b.y[m], b.y_valid[m])[1], axis=1))
+                else:
+                    best.append(best_mode(out.loc[m], b.y[m], b.y_valid[m]).numpy())
     finally:
         model.train(was)
     if not logits:
@@ -60,10 +95,13 @@ def mode_logits_and_best(model: torch.nn.Module, items: list[SceneFeatures],
     return np.concatenate(logits), np.concatenate(best)
 
 
-def fit_model_temperature(model: torch.nn.Module, val_items: list[SceneFeatures]) -> float | None:
+def fit_model_temperature(model: torch.nn.Module, val_items: list[SceneFeatures],
+                          rule: str = "nll") -> float | None:
     """T for an evidential model from its validation scenes; None when there is nothing to fit on."""
-    logits, best = mode_logits_and_best(model, val_items)
-    return fit_temperature(logits, best) if len(best) else None
+    check_rule(rule)
+    logits, best = mode_logits_and_best(model, val_items, best_by="fde" if rule == "ece" else "l2")
+    return fit_temperature(logits, best, rule) if len(best) else None
 
 
-__all__ = ["best_mode_nll", "fit_temperature", "fit_model_temperature", "mode_logits_and_best"]
+__all__ = ["RULES", "best_mode_nll", "check_rule", "fit_model_temperature", "fit_temperature", "mode_logits_and_best",
+           "top_mode_ece"]

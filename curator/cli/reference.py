@@ -45,6 +45,8 @@ def reference_ship(
     shared: Path = typer.Option(Path("../shared/data"), "--shared", help="The real data (new-source sets)."),
     refit_novelty: bool = typer.Option(False, "--refit-novelty",
                                        help="Fit the novelty density again (after its estimator changed)."),
+    recalibrate: bool = typer.Option(False, "--recalibrate", help="Fit the mode temperature again by the recipe's "
+                                     "rule (after the rule changed), then the novelty density."),
 ) -> None:
     """Evaluate the finished run (test + new-source data) and copy it with its card into the package."""
     from curator.reference import ship_reference
@@ -55,4 +57,4 @@ def reference_ship(
     except OSError:
         commit = ""
     print_json({"shipped": str(ship_reference(name, out, shared=shared if shared.exists() else None, commit=commit,
-                                                      refit_novelty=refit_novelty))})
+                                                      refit_novelty=refit_novelty, recalibrate=recalibrate))})

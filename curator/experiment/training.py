@@ -44,7 +44,8 @@ def _train_config(cfg: ExperimentConfig, seed: int, finetune: bool, novelty: boo
                        lr=(cfg.finetune_lr or cfg.lr) if finetune else cfg.lr, patience=cfg.patience, seed=seed,
                        threads=cfg.threads, eval_batch_size=cfg.eval_batch_size, schedule=cfg.schedule,
                        plateau_patience=cfg.plateau_patience, min_delta=cfg.min_delta,
-                       novelty=novelty)  # the density fit costs time: only the Base whose scores rank by it
+                       novelty=novelty,  # the density fit costs time: only the Base whose scores rank by it
+                       mode_calibration="nll")  # fixed by docs/protocol-v2.md before its runs (wADE/wFDE use pi)
 
 
 def run_training(task: dict, train_items, val_items, on_epoch: Callable[[dict], None] | None = None):

@@ -378,7 +378,9 @@ def test_v2_every_strategy_adds_the_same_budget_and_is_paired_with_random(v2_fin
     # the Novelty rows ranked by the Base's latent density, fitted into the Base checkpoint
     from model.checkpoint import load_model
 
-    assert load_model(out / "seed-0" / "models" / "base" / "model.pt").novelty is not None
+    base = load_model(out / "seed-0" / "models" / "base" / "model.pt")
+    assert base.novelty is not None
+    assert base.meta["mode_calibration"] == "nll"  # the rule docs/protocol-v2.md fixed, not train's default
     man = json.loads((out / "seed-0" / "selections" / "novelty+10.json").read_text())
     assert "novelty" in json.dumps(man["inputs"])
     # paired 95 % intervals against Random at the same budget (Base / Full: at +25 %), checked

@@ -46,6 +46,15 @@ def test_ship_a_finished_run_with_card(tmp_path, monkeypatch):
     assert lm.model_config.mode_temperature > 0  # fitted at the end of training on its validation split
     metrics = json.loads((target / "metrics.json").read_text())
     assert metrics["epochs_run"] == 2 and metrics["test"]["agents"] > 0
+    # --recalibrate: the temperature fitted again on the validation data by the recipe's rule
+    (work / "recipe.json").write_text(json.dumps({"recipe": {}, "data": {
+        "train": [str(tmp_path / "data")], "val": [str(tmp_path / "data")], "test": [str(tmp_path / "data")]}}))
+    ckpt.set_mode_temperature(work / "run" / "model.pt", 50.0, "stale")
+    ref.ship_reference("driving", work, commit="abc1234", recalibrate=True)
+    lm = load_model("reference:driving")
+    assert lm.meta["mode_calibration"] == TrainConfig(**ref.RECIPES["driving"].train).mode_calibration
+    assert lm.model_config.mode_temperature != 50.0
+    assert f"T = {lm.model_config.mode_temperature:.3f} fitted" in (target / "card.md").read_text()
 
 
 def _test_corpus(name: str, tmp_path: Path, shared: Path) -> Path:

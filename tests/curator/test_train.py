@@ -246,3 +246,28 @@ def test_a_few_minutes_of_training_beats_constant_velocity(tmp_path):
     cv_ade, cv_fde = np.concatenate(cv).mean(0)
     assert model["minADE"] < 0.9 * cv_ade, (model, cv_ade)
     assert model["minFDE"] < 0.9 * cv_fde, (model, cv_fde)
+
+
+def test_mode_temperature_is_fitted_by_the_configured_rule(tmp_path, small_corpus):
+    from model.mode_calibration import fit_temperature, mode_logits_and_best, top_mode_ece
+    from storage.errors import DataError
+
+    temps, fitted_on = {}, {}
+    for rule in ("ece", "nll"):  # the same seed and data: the same weights, only T differs
+        res = train(small_corpus, tmp_path / rule, head="evidential", model_overrides={"embed_dim": 32},
+                    config=TrainConfig(epochs=2, val_fraction=0.5, mode_calibration=rule, **FAST), progress=False)
+        lm = load_model(res.model_path)
+        assert lm.meta["mode_calibration"] == rule
+        temps[rule] = lm.model_config.mode_temperature
+        lm.model.decoder.mode_temperature = None  # the raw evidence logits, fitted again here
+        val = [it for it in load_scene_features(small_corpus, lm.feature_config) if it.scenario_id in
+               set(lm.meta["val_ids"])]
+        logits, best = mode_logits_and_best(lm.model, val, best_by="fde" if rule == "ece" else "l2")
+        assert temps[rule] == pytest.approx(fit_temperature(logits, best, rule), rel=1e-6)
+        fitted_on[rule] = (logits, best)
+    logits, best = fitted_on["ece"]  # the FDE-best convention the reported ECE uses
+    assert top_mode_ece(logits, best, temps["ece"]) <= top_mode_ece(logits, best, temps["nll"]) + 1e-12
+    with pytest.raises(DataError, match="mode_calibration.*brier|brier.*mode_calibration"):
+        train(small_corpus, tmp_path / "bad", head="evidential", config=TrainConfig(epochs=1, mode_calibration="brier",
+                                                                                   **FAST), progress=False)
+    assert not (tmp_path / "bad" / "model.pt").exists()

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from model.decoder import MultiModalDecoder
-from model.mode_calibration import best_mode_nll, fit_temperature
+from model.mode_calibration import best_mode_nll, fit_temperature, top_mode_ece
 from model.metrics import expected_calibration_error
 
 
@@ -55,3 +55,39 @@ def test_decoder_uses_the_temperature_and_keeps_the_top_mode():
     torch.testing.assert_close(cal.pi, torch.softmax(raw.mode_logits / 0.3, -1))
     torch.testing.assert_close(cal.dirichlet_alpha, raw.dirichlet_alpha)  # U_cls = K / S unchanged
     assert torch.equal(cal.pi.argmax(-1), raw.pi.argmax(-1))
+
+
+def _hand_top_ece(logits, best, t, bins=15):
+    """Top-mode ECE written out independently: scipy softmax, per-bin loops over (lo, hi]."""
+    from scipy.special import softmax
+    p = softmax(np.asarray(logits) / t, axis=1)
+    conf, correct = p.max(1), (p.argmax(1) == best)
+    total = 0.0
+    for i in range(bins):
+        lo, hi = i / bins, (i + 1) / bins
+        m = (conf > lo) & (conf <= hi) if i else (conf <= hi)
+        if m.any():
+            total += m.sum() / len(conf) * abs(correct[m].mean() - conf[m].mean())
+    return total
+
+
+def test_top_mode_ece_matches_an_independent_computation():
+    logits, best = _sample(n=1500, seed=3)
+    for t in (0.2, 0.4, 1.0, 3.0):
+        assert top_mode_ece(logits, best, t) == pytest.approx(_hand_top_ece(logits, best, t), abs=1e-12)
+
+
+def test_ece_rule_recovers_the_drawn_temperature_and_beats_a_miscalibrated_one():
+    logits, best = _sample(n=20000, k=20, true_t=0.6, seed=4)  # K = 20 modes as the pedestrian model
+    t = fit_temperature(logits, best, rule="ece")
+    assert t == pytest.approx(0.6, rel=0.15)
+    # ECE of perfectly calibrated draws is ~0.01 at this size (binning noise); T = 1.5 is 20x that
+    assert top_mode_ece(logits, best, t) <= top_mode_ece(logits, best, 0.6) < 0.02 < 0.1 < top_mode_ece(logits, best, 1.5)
+    held_out, best_out = _sample(n=20000, k=20, true_t=0.6, seed=5)  # and it holds on new draws
+    assert top_mode_ece(held_out, best_out, t) < 0.02
+
+
+def test_unknown_rule_is_refused_by_name():
+    logits, best = _sample(n=50)
+    with pytest.raises(ValueError, match="mode-calibration rule 'brier'"):
+        fit_temperature(logits, best, rule="brier")
