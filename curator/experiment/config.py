@@ -84,7 +84,7 @@ class ExperimentConfig:
     eval_plots: bool = False  # curator.evaluate's galleries / t-SNE per seed (slow)
     shard_size: int = 500  # scenarios per pool shard
     threads: int = 1  # torch intra-op threads per process
-    workers: int = 1  # processes for the independent trainings after the Base
+    workers: int = 1  # processes for the independent trainings (Full-scratch beside the Base) and the evaluation
     progress: bool = False  # tqdm bars on stderr
 
     def to_dict(self) -> dict:

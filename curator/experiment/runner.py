@@ -18,13 +18,12 @@ from typing import Any
 
 import torch
 
-from curator.evaluate import evaluate
-from curator.experiment.config import METRICS, ExperimentConfig
+from curator.experiment.config import ExperimentConfig
+from curator.experiment.evaluation import evaluate_models, merge_shares, shares
 from curator.experiment.investigation import investigate
 from curator.experiment.progress import Progress
 from curator.experiment.report import write_report
 from curator.experiment.results import build_results
-from curator.experiment.groups import group_metrics
 from curator.experiment.seed_records import read_record, record_name, write_record
 from curator.experiment.splits import budget_key, plan_splits, seed_split, write_subset_corpus
 from curator.experiment.training import (TrainingPool, history_len, run_training, task_epochs, training_result,
@@ -154,6 +153,10 @@ class _Runner:
     def _task(self, s: _Seed, name: str, train_ids: list[str], init: Path | None, parent: str | None) -> dict:
         return training_task(self.cfg, s.dir / "models" / name, s.seed, name, train_ids, init, parent)
 
+    def _full_task(self, s: _Seed, mode: str, base_model: Path | None) -> dict:
+        """Full on the whole training pool, continued from the Base ("base") or from scratch."""
+        return self._task(s, f"full-{mode}", s.seed_ids + s.unlabelled, base_model if mode == "base" else None, None)
+
     def _finish_training(self, step: str, task: dict) -> dict:
         return self.state.finish(step, training_result(task))
 
@@ -196,7 +199,13 @@ class _Runner:
                 raise DataError(self.cfg.data[0], f"the seed split of seed {s.seed} ({len(s.seed_ids)} scenarios) "
                                                   f"has no scored agent with a full future: nothing to train the "
                                                   f"Base on", "seed_split")
-            self.train_inprocess(step, self._task(s, "base", s.seed_ids, None, None), sp)
+            base = self._task(s, "base", s.seed_ids, None, None)
+            scratch = s.step("train/full-scratch")
+            if self.cfg.workers > 1 and "scratch" in self.cfg.full and not self.state.done(scratch):
+                # Full from scratch does not need the Base: train the two side by side
+                self.train_parallel([(step, base), (scratch, self._full_task(s, "scratch", None))], sp)
+            else:
+                self.train_inprocess(step, base, sp)
         else:
             self.progress.advance(self.cfg.epochs, f"seed {s.seed}: base (done)")
         self.progress.check_cancel(f"after the Base of seed {s.seed}")
@@ -277,9 +286,7 @@ class _Runner:
             jobs.append((s.step(f"train/{name}"), self._task(s, name, s.seed_ids + man.scenario_ids, base_model,
                                                              f"selection {man.content_sha256[:12]}")))
         for mode in cfg.full:
-            jobs.append((s.step(f"train/full-{mode}"),
-                         self._task(s, f"full-{mode}", s.seed_ids + s.unlabelled,
-                                    base_model if mode == "base" else None, None)))
+            jobs.append((s.step(f"train/full-{mode}"), self._full_task(s, mode, base_model)))
         todo = []
         for step, task in jobs:
             if self.state.done(step):
@@ -294,20 +301,22 @@ class _Runner:
                 self.progress.check_cancel(f"after {step}")
 
     def _evaluate(self, s: _Seed, sp: dict, names: list[str]) -> dict:
-        """Every model of the seed on the held-out test set; the metrics by model name."""
+        """Every model of the seed on the held-out test set (shared out to the worker processes)."""
         cfg = self.cfg
         step = s.step("eval")
         if not self.state.done(step):
-            models = [Path(self.state.result(s.step(f"train/{n}"))["model"]) for n in names]
+            models = {n: self.state.result(s.step(f"train/{n}"))["model"] for n in names}
             test = sp["test_paths"]
             if len(test) != 1:
                 raise DataError(test[0], "evaluation needs a single test corpus directory", "test_data")
-            rep = evaluate(Path(test[0]), models, None, None, s.dir / "eval", batch_size=cfg.eval_batch_size,
-                           threads=cfg.threads, plots=cfg.eval_plots and s.seed == cfg.first_seed, seed=s.seed)
-            metrics = {n: {k: row.get(k) for k in METRICS + ("agents",)} for n, row in zip(names, rep["rows"])}
-            groups = group_metrics(dict(zip(names, models)), test, batch_size=cfg.eval_batch_size)
-            self.state.finish(step, {"metrics": json_safe(metrics), "groups": json_safe(groups),
-                                     "agents": rep["num_agents"], "scenarios": rep["num_scenarios"]})
+            plots = cfg.eval_plots and s.seed == cfg.first_seed  # plots compare every model: one process
+            parts = [names] if plots or cfg.workers < 2 else shares(names, cfg.workers)
+            outs = [s.dir / "eval" / f"share-{i}" for i in range(len(parts))] if len(parts) > 1 else [s.dir / "eval"]
+            args = [(test[0], {n: models[n] for n in part}, str(o), cfg.eval_batch_size, cfg.threads, plots, s.seed)
+                    for part, o in zip(parts, outs)]
+            results = (self._pool.call(evaluate_models, args, self.progress) if len(parts) > 1
+                       else [evaluate_models(*args[0])])
+            self.state.finish(step, merge_shares(results, names))
         self.progress.advance(2, f"seed {s.seed}: evaluated")
         return self.state.result(step)
 

@@ -171,14 +171,30 @@ class TrainingPool:
             raise
 
     def _submit(self, task: dict, features_from: dict):
-        if self._pool is None:
-            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_worker_init,
-                                                      initargs=(self.threads,))
         out = Path(task["out"])
         out.mkdir(parents=True, exist_ok=True)
         for f in ("done.json", "error.txt"):
             (out / f).unlink(missing_ok=True)
-        return self._pool.apply_async(_worker_main, (task, features_from))
+        return self._ensure().apply_async(_worker_main, (task, features_from))
+
+    def _ensure(self):
+        if self._pool is None:
+            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_worker_init,
+                                                      initargs=(self.threads,))
+        return self._pool
+
+    def call(self, fn: Callable, arglist: list[tuple], progress: Progress) -> list:
+        """``fn(*args)`` for every ``args`` of ``arglist`` in the pool's processes (``fn`` importable at
+        module level); the results in order. Cancelled or failed: the pool is stopped."""
+        pending = [self._ensure().apply_async(fn, args) for args in arglist]
+        try:
+            while not all(r.ready() for r in pending):
+                time.sleep(0.5)
+                progress.check_cancel("while evaluating")
+            return [r.get() for r in pending]
+        except BaseException:
+            self.close(terminate=True)
+            raise
 
     @staticmethod
     def _report_epochs(step: str, task: dict, seen: dict[str, int], progress: Progress) -> None:

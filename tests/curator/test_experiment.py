@@ -268,11 +268,24 @@ def test_cancel_mid_training_then_resume_reproduces_the_uninterrupted_run(corpus
 
 @pytest.mark.slow
 def test_two_training_processes_give_the_same_numbers(corpus, finished, tmp_path):
-    _, ref = finished
-    res = run_importance_sampling(_cfg(corpus, workers=2), tmp_path / "par")
+    """Two workers: the Base beside Full from scratch, the evaluation shared out; the same figures."""
+    ref_out, ref = finished
+    out = tmp_path / "par"
+    res = run_importance_sampling(_cfg(corpus, workers=2), out)
     for label in ref["row_order"]:
-        assert res["rows"][label]["metrics"]["minADE"]["values"] == pytest.approx(
-            ref["rows"][label]["metrics"]["minADE"]["values"], rel=1e-6)
+        for metric in ("minADE", "minFDE", "ECE", "minADE_RAUC"):
+            assert res["rows"][label]["metrics"][metric]["values"] == pytest.approx(
+                ref["rows"][label]["metrics"][metric]["values"], rel=1e-6), (label, metric)
+    def leaves(groups: dict) -> dict:  # {(model, kind, group, metric): value}
+        return {(m, k, g, q): v for m, kinds in groups.items() for k, gs in kinds.items()
+                for g, vals in gs.items() for q, v in vals.items()}
+
+    for seed in ("0", "1"):
+        a, b = leaves(res["per_seed"][seed]["groups"]), leaves(ref["per_seed"][seed]["groups"])
+        assert a and a.keys() == b.keys() and a == pytest.approx(b, rel=1e-6)
+    assert sorted(p.name for p in (out / "seed-0" / "eval").iterdir() if p.is_dir()) == ["share-0", "share-1"]
+    steps = json.loads((out / "state.json").read_text())["steps"]
+    assert steps["seed0/train/full-scratch"]["finished_at"] <= steps["seed0/select/random"]["finished_at"]
 
 
 @pytest.mark.slow
