@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +86,7 @@ class _Seed:
     dir: Path
     seed_ids: list[str]
     unlabelled: list[str]
+    started: list = field(default_factory=list)  # trainings running in the pool that nobody waits for yet
 
     def step(self, name: str) -> str:
         return f"seed{self.seed}/{name}"
@@ -177,11 +178,13 @@ class _Runner:
         progress.advance(max(epochs - len(res.history), 0), f"seed {task['seed']}: {task['name']} stopped early")
         return self._finish_training(step, task)
 
-    def train_parallel(self, jobs: list[tuple[str, dict]], sp: dict) -> None:
-        """Run independent trainings in the worker pool."""
+    def _features_from(self, sp: dict) -> dict:
         paths = list(dict.fromkeys(list(self.cfg.data) + list(sp["val_paths"])))
-        features_from = {"paths": paths, "pool_ids": sp["pool"], "val_ids": sp["val"]}
-        self._pool.run(jobs, features_from, self.cfg, self.progress, self._finish_training)
+        return {"paths": paths, "pool_ids": sp["pool"], "val_ids": sp["val"]}
+
+    def train_parallel(self, jobs: list[tuple[str, dict]], sp: dict, started: list | None = None) -> None:
+        """Run independent trainings in the worker pool (and wait for the ``started`` ones too)."""
+        self._pool.run(jobs, self._features_from(sp), self.cfg, self.progress, self._finish_training, started)
 
     # -- the steps of one seed ------------------------------------------------------------------------
     def _write_seed_split(self, s: _Seed) -> None:
@@ -202,8 +205,10 @@ class _Runner:
             base = self._task(s, "base", s.seed_ids, None, None)
             scratch = s.step("train/full-scratch")
             if self.cfg.workers > 1 and "scratch" in self.cfg.full and not self.state.done(scratch):
-                # Full from scratch does not need the Base: train the two side by side
-                self.train_parallel([(step, base), (scratch, self._full_task(s, "scratch", None))], sp)
+                # Full from scratch does not need the Base: it starts beside it and runs on while the
+                # Base's scores select the pool; _train_rows waits for it with the other rows
+                s.started = self._pool.start([(scratch, self._full_task(s, "scratch", None))], self._features_from(sp))
+                self.train_parallel([(step, base)], sp)
             else:
                 self.train_inprocess(step, base, sp)
         else:
@@ -287,14 +292,18 @@ class _Runner:
                                                              f"selection {man.content_sha256[:12]}")))
         for mode in cfg.full:
             jobs.append((s.step(f"train/full-{mode}"), self._full_task(s, mode, base_model)))
+        started, s.started = s.started, []
+        running = {step for _, step, _ in started}
         todo = []
         for step, task in jobs:
+            if step in running:
+                continue
             if self.state.done(step):
                 self.progress.advance(task_epochs(cfg, task), f"{step} (done)")
             else:
                 todo.append((step, task))
-        if cfg.workers > 1 and len(todo) > 1:
-            self.train_parallel(todo, sp)
+        if started or (cfg.workers > 1 and len(todo) > 1):
+            self.train_parallel(todo, sp, started)
         else:
             for step, task in todo:
                 self.train_inprocess(step, task, sp)
@@ -402,6 +411,9 @@ class _Runner:
                 per_seed.append(self.seed_record(sp, seed))
             self.progress.check_cancel("before the report")
             return self._report(sp, per_seed)
+        except BaseException:  # a training started in the background (Full-scratch) must not outlive it
+            self._pool.close(terminate=True)
+            raise
         finally:
             torch.set_num_threads(prev)
             self.close()

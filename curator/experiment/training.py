@@ -140,12 +140,16 @@ class TrainingPool:
         self.workers, self.threads = workers, threads
         self._pool = None
 
+    def start(self, jobs: list[tuple[str, dict]], features_from: dict) -> list:
+        """Submit ``jobs`` without waiting; pass the result to a later :meth:`run` as ``started``."""
+        return [(self._submit(task, features_from), step, task) for step, task in jobs]
+
     def run(self, jobs: list[tuple[str, dict]], features_from: dict, cfg: ExperimentConfig, progress: Progress,
-            finished: Callable[[str, dict], None]) -> None:
-        """Train every ``(step, task)`` of ``jobs``; progress is polled from their history files and
-        ``finished(step, task)`` is called as each ends. Cancelled or failed: the others are stopped
-        (their ``last.pt`` lets them resume)."""
-        running = [(self._submit(task, features_from), step, task) for step, task in jobs]
+            finished: Callable[[str, dict], None], started: list | None = None) -> None:
+        """Train every ``(step, task)`` of ``jobs`` and wait for them and the ``started`` ones; progress is
+        polled from their history files and ``finished(step, task)`` is called as each ends. Cancelled
+        or failed: the others are stopped (their ``last.pt`` lets them resume)."""
+        running = list(started or []) + self.start(jobs, features_from)
         seen: dict[str, int] = {}
         try:
             while running:

@@ -284,8 +284,8 @@ def test_two_training_processes_give_the_same_numbers(corpus, finished, tmp_path
         a, b = leaves(res["per_seed"][seed]["groups"]), leaves(ref["per_seed"][seed]["groups"])
         assert a and a.keys() == b.keys() and a == pytest.approx(b, rel=1e-6)
     assert sorted(p.name for p in (out / "seed-0" / "eval").iterdir() if p.is_dir()) == ["share-0", "share-1"]
-    steps = json.loads((out / "state.json").read_text())["steps"]
-    assert steps["seed0/train/full-scratch"]["finished_at"] <= steps["seed0/select/random"]["finished_at"]
+    models = out / "seed-0" / "models"  # Full from scratch started (config.json) before the Base ended
+    assert (models / "full-scratch" / "config.json").stat().st_mtime_ns < (models / "base" / "history.json").stat().st_mtime_ns
 
 
 @pytest.mark.slow
@@ -461,3 +461,25 @@ def test_experiment_run_refuses_an_unknown_data_set_in_one_line(tmp_path):
                         "boats", "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2, p.stderr
     assert p.stderr.strip().count("\n") == 0 and "dataset" in p.stderr and not (tmp_path / "o").exists()
+
+
+def test_cancel_while_full_scratch_runs_beside_the_base_then_resume(corpus, finished, tmp_path):
+    """Two workers: a cancel during (or right after) the Base terminates the pool with the background
+    Full-scratch training in it; the rerun resumes and gives the one-process figures."""
+    _, ref = finished
+    out = tmp_path / "par"
+    flag = {"hit": False}
+
+    def on_progress(frac, msg):
+        if "seed 0: base" in msg:  # an epoch or its end: the poll may see both epochs at once
+            flag["hit"] = True
+
+    with pytest.raises(Cancelled):
+        run_importance_sampling(_cfg(corpus, workers=2), out, on_progress=on_progress,
+                                should_cancel=lambda: flag["hit"])
+    steps = json.loads((out / "state.json").read_text())["steps"]
+    assert "seed0/select/random" not in steps
+    res = run_importance_sampling(_cfg(corpus, workers=2), out)
+    for label in ref["row_order"]:
+        assert res["rows"][label]["metrics"]["minADE"]["values"] == pytest.approx(
+            ref["rows"][label]["metrics"]["minADE"]["values"], rel=1e-6), label
