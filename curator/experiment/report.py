@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from curator.experiment.config import METRIC_LABELS, STRATEGY_NAMES, TABLE_METRICS
-from curator.experiment.report_sections import (efficiency_lines, group_lines, location_mix_lines,
-                                                 summary_markdown)
+from curator.experiment.report_sections import (efficiency_lines, fmt_ci, group_lines, group_paired_lines,
+                                                location_mix_lines, summary_markdown)
 from curator.experiment.statistics import paired_ci
 from curator.plots import pyplot
 from storage.uri import atomic_write_bytes, atomic_write_json
@@ -24,14 +24,6 @@ def _fmt(ms: dict, digits: int = 3) -> str:
     if ms.get("mean") is None:
         return "n/a"
     return f"{ms['mean']:.{digits}f} ± {ms['std']:.{digits}f}"
-
-
-def _fmt_ci(c: dict, digits: int = 3) -> str:
-    if c.get("mean") is None:
-        return "n/a"
-    if c.get("ci_low") is None:
-        return f"{c['mean']:+.{digits}f}"
-    return f"{c['mean']:+.{digits}f} [{c['ci_low']:+.{digits}f}, {c['ci_high']:+.{digits}f}]"
 
 
 def _table_head(first: str) -> list[str]:
@@ -56,7 +48,7 @@ def paired_markdown(results: dict, ref: str = "vs Random") -> str:
     lines = _table_head(f"row − {ref[3:]}")
     for label in results["row_order"]:
         if label in block:
-            lines.append(f"| {label} | " + " | ".join(_fmt_ci(block[label][c]) for c in TABLE_METRICS) + " |")
+            lines.append(f"| {label} | " + " | ".join(fmt_ci(block[label][c]) for c in TABLE_METRICS) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -79,8 +71,8 @@ def _vs_random(results: dict) -> list[str]:
     for label in results["row_order"]:
         if label in vr and not label.startswith("Base"):
             c = vr[label]["minADE"]
-            out.append(f"{label} vs Random, minADE: {_fmt_ci(c)} m — {_verdict(c)}; minFDE: "
-                       f"{_fmt_ci(vr[label]['minFDE'])} m — {_verdict(vr[label]['minFDE'])}.")
+            out.append(f"{label} vs Random, minADE: {fmt_ci(c)} m — {_verdict(c)}; minFDE: "
+                       f"{fmt_ci(vr[label]['minFDE'])} m — {_verdict(vr[label]['minFDE'])}.")
     return out
 
 
@@ -93,7 +85,7 @@ def _vs_full(results: dict) -> list[str]:
         for fl in full_labels:
             c = paired_ci(results["rows"][unc]["metrics"]["minADE"]["values"],
                           results["rows"][fl]["metrics"]["minADE"]["values"])
-            out.append(f"{unc} vs {fl}, minADE: {_fmt_ci(c)} m — {_verdict(c)}.")
+            out.append(f"{unc} vs {fl}, minADE: {fmt_ci(c)} m — {_verdict(c)}.")
     vb = results["paired"].get("vs Base", {})
     for fl in full_labels:
         if fl in vb:
@@ -106,7 +98,7 @@ def _vs_full(results: dict) -> list[str]:
                 tail = (" With these seeds even the whole pool's gain over the Base is not resolved, so a difference "
                         "between two choices of a smaller added budget (a smaller effect) cannot be resolved either.")
             times = 1.0 / results["config"]["seed_fraction"]
-            out.append(f"Value of data: {fl} vs Base ({times:.2g}x the labelled data), minADE {_fmt_ci(c)} m — "
+            out.append(f"Value of data: {fl} vs Base ({times:.2g}x the labelled data), minADE {fmt_ci(c)} m — "
                        f"{_verdict(c)}." + tail)
     return out
 
@@ -356,7 +348,7 @@ def write_report(out: Path, results: dict) -> dict:
     table = table_markdown(results)
     atomic_write_bytes(out / "table.md", table.encode())
     lines = (_header_lines(results, table) + efficiency_lines(results) + group_lines(results)
-             + location_mix_lines(results) + _behaviour_lines(results) + _investigation_lines(results))
+             + group_paired_lines(results) + location_mix_lines(results) + _behaviour_lines(results) + _investigation_lines(results))
     atomic_write_bytes(out / "report.md", "\n".join(lines).encode())
     return results
 

@@ -13,6 +13,15 @@ def _ms(ms: dict | None, digits: int = 3) -> str:
     return f"{ms['mean']:.{digits}f} ± {ms['std']:.{digits}f}"
 
 
+def fmt_ci(c: dict, digits: int = 3) -> str:
+    """A paired difference as ``mean [low, high]`` (``mean`` alone with one seed, n/a without)."""
+    if c.get("mean") is None:
+        return "n/a"
+    if c.get("ci_low") is None:
+        return f"{c['mean']:+.{digits}f}"
+    return f"{c['mean']:+.{digits}f} [{c['ci_low']:+.{digits}f}, {c['ci_high']:+.{digits}f}]"
+
+
 def differs(c: dict | None) -> str:
     """The verdict of a paired interval of (row - Random): better / worse / no / one seed."""
     if not c or c.get("ci_low") is None:
@@ -43,8 +52,7 @@ def summary_markdown(results: dict) -> str:
         if c is None:
             ci, verdict = "(reference)", "—"
         else:
-            ci = "n/a" if c.get("mean") is None else (f"{c['mean']:+.3f}" if c.get("ci_low") is None else
-                                                      f"{c['mean']:+.3f} [{c['ci_low']:+.3f}, {c['ci_high']:+.3f}]")
+            ci = fmt_ci(c)
             verdict = differs(c)
             if vr[label].get("against") and r.get("strategy") is None:
                 ci += f" (vs {vr[label]['against']})"
@@ -96,6 +104,35 @@ def group_lines(results: dict) -> list[str]:
     return lines
 
 
+def group_paired_lines(results: dict) -> list[str]:
+    """Per-location / per-behaviour test minADE of each row minus its Random partner's, paired over seeds."""
+    lines: list[str] = []
+    seed_mix = (results.get("location_mix") or {}).get("seed_split") or {}
+    for kind, block in (results.get("paired_groups") or {}).items():
+        groups = sorted({g for v in block.values() for g in v})
+        if not groups or not block:
+            continue
+        def head(g: str) -> str:  # locations the seed split never saw: the shift the pool brings
+            return f"{g} (new)" if kind == "location" and seed_mix and not seed_mix.get(g) else g
+        lines += [f"## Paired minADE difference against Random per {kind} (exploratory)", "",
+                  "Mean over seeds [95 % t interval], negative = better than Random at the same budget. Not "
+                  "among the protocol's comparisons and many at once: read it as a map of where a strategy's "
+                  "picks moved the error, not as findings.", "",
+                  "| row | " + " | ".join(head(g) for g in groups) + " |", "|" + "---|" * (len(groups) + 1)]
+        for label, by_group in block.items():
+            lines.append(f"| {label} | " + " | ".join(_diff(by_group.get(g)) for g in groups) + " |")
+        lines.append("")
+    return lines
+
+
+def _diff(c: dict | None) -> str:
+    """``fmt_ci``, bold where the interval excludes 0."""
+    if not c or c.get("mean") is None:
+        return "—"
+    mark = "**" if differs(c).startswith("yes") else ""
+    return f"{mark}{fmt_ci(c)}{mark}"
+
+
 def location_mix_lines(results: dict) -> list[str]:
     lm = results.get("location_mix")
     if not lm or len(lm["pool"]) < 2:
@@ -110,4 +147,5 @@ def location_mix_lines(results: dict) -> list[str]:
     return lines + [""]
 
 
-__all__ = ["differs", "efficiency_lines", "group_lines", "location_mix_lines", "summary_markdown"]
+__all__ = ["differs", "efficiency_lines", "fmt_ci", "group_lines", "group_paired_lines", "location_mix_lines",
+           "summary_markdown"]

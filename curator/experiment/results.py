@@ -76,6 +76,34 @@ def _paired(cfg: ExperimentConfig, specs: list[dict], per_seed: list[dict]) -> d
     return paired
 
 
+def _group_paired(cfg: ExperimentConfig, specs: list[dict], per_seed: list[dict]) -> dict[str, dict]:
+    """Per group kind, row and group: test minADE paired against the row's Random partner (exploratory:
+    the protocol's comparisons are the whole-test-set ones in :func:`_paired`)."""
+    if "random" not in cfg.strategies:
+        return {}
+
+    def minade(r: dict, model: str, kind: str, g: str):
+        return r.get("groups", {}).get(model, {}).get(kind, {}).get(g, {}).get("minADE")
+
+    out: dict[str, dict] = {}
+    for kind in GROUP_KINDS:
+        block = {}
+        for spec in specs:
+            partner = _random_partner(cfg, spec)
+            if spec["model"] == partner or spec["strategy"] == "random" or not spec["strategy"] and \
+                    not spec["model"].startswith("full"):
+                continue
+            groups = sorted({g for r in per_seed for g in r.get("groups", {}).get(spec["model"], {}).get(kind, {})})
+            pairs = {g: [(minade(r, spec["model"], kind, g), minade(r, partner, kind, g)) for r in per_seed]
+                     for g in groups}
+            block[spec["label"]] = {g: paired_ci([a for a, b in v if a is not None and b is not None],
+                                                 [b for a, b in v if a is not None and b is not None])
+                                    for g, v in pairs.items()}
+        if any(block.values()):
+            out[kind] = block
+    return out
+
+
 def _training_summary(name: str, per_seed: list[dict]) -> dict:
     """Epochs run and what stopped the row's training in every seed (capped rows are counted)."""
     ts = [r.get("trainings", {}).get(name, {}) for r in per_seed]
@@ -207,6 +235,7 @@ def build_results(cfg: ExperimentConfig, sp: dict, per_seed: list[dict], inv: li
         "row_order": [s["label"] for s in specs],
         "rows": rows,
         "paired": _paired(cfg, specs, per_seed),
+        "paired_groups": _group_paired(cfg, specs, per_seed),
         **_efficiency(cfg, specs, rows, per_seed),
         "per_seed": _per_seed(per_seed, inv),
         "investigation": _investigation_summary(cfg, inv),

@@ -425,9 +425,20 @@ def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus
     epb = res["error_per_byte"]
     assert epb["Random 55%"]["labelled_MB"] > epb["Random 40%"]["labelled_MB"] > epb["Base (30%)"]["labelled_MB"]
     assert res["location_mix"]["seed_split"]["four_way"] == 0.0 and res["location_mix"]["seed_split"]["curve"] == 0.0
+    # per-group differences against Random (exploratory), checked against scipy's paired t test
+    from scipy import stats
+
+    loc = sorted(locs)[0]
+    c = res["paired_groups"]["location"]["Uncertainty 40%"][loc]
+    x = [res["per_seed"][sd]["groups"]["uncertainty+10"]["location"][loc]["minADE"] for sd in ("0", "1")]
+    y = [res["per_seed"][sd]["groups"]["random+10"]["location"][loc]["minADE"] for sd in ("0", "1")]
+    ci = stats.ttest_rel(x, y).confidence_interval(0.95)
+    assert (c["ci_low"], c["ci_high"]) == pytest.approx((ci.low, ci.high), rel=1e-9, abs=1e-12)
+    assert "Random 40%" not in res["paired_groups"]["location"] and "Base (30%)" not in res["paired_groups"]["location"]
     report = (out / "report.md").read_text()
     for head in ("differs from Random?", "Label efficiency", "Error per stored byte", "Test minADE per location",
-                 "Test minADE per behaviour", "Location mix"):
+                 "Test minADE per behaviour", "Location mix", "against Random per location (exploratory)",
+                 "four_way (new)"):
         assert head in report, head
     assert (out / "learning_curves.png").stat().st_size > 0 and (out / "training_curves.png").stat().st_size > 0
 
