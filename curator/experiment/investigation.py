@@ -1,7 +1,8 @@
 """Why uncertainty does (not) help, per seed, from the pool scored by that seed's Base: the rank
 correlation of U with the error, what each selection picked (the pool error of its picks, overlap
 with the error oracle's picks), near-duplicates among the picks (latent nearest-neighbour distances)
-and the behaviour mix of each selection against the pool."""
+the behaviour mix of each selection against the pool and, in the shift scenario, how well each signal
+tells the locations the seed split never saw from the others."""
 
 from __future__ import annotations
 
@@ -14,16 +15,20 @@ import pyarrow.parquet as pq
 
 from curator.experiment.config import ExperimentConfig
 from curator.experiment.statistics import nn_dist
+from model.signal_quality import auroc
 from storage.errors import DataError
 from storage.scores import ScoreStore
+
+
+SIGNALS = ("u_top", "u_agent", "novelty")  # the per-agent signals a strategy can rank by
 
 
 def _score_table(store: ScoreStore, run_id: int):
     """(snapshot, table of the run's score rows with the columns the investigation reads)."""
     snap = store.snapshot(run_id)
-    cols = ["scenario_id", "scored", "behaviour", "u_agent", "minADE"]
+    cols = ["scenario_id", "scored", "behaviour", "u_agent", "minADE", "rarity", *SIGNALS]
     t = pq.read_table(list(snap.files))
-    t = t.select([c for c in cols + ["rarity"] if c in t.column_names])
+    t = t.select([c for c in dict.fromkeys(cols) if c in t.column_names])
     return snap, t
 
 
@@ -142,7 +147,41 @@ def investigate(cfg: ExperimentConfig, scores_root: Path, sp: dict, seed_res: di
         out["picks"] = _picks(sel, scen_err, latent)
         out["random_overlap_expectation"] = sp["n_add"] / max(len(seed_res["unlabelled"]), 1)
         out["behaviour_mix"] = behaviour_mix(t, sel)
+        out["new_location"] = new_location_detection(store, snap, t, sp.get("locations", {}), seed_res["seed_ids"],
+                                                     cfg.agg)
     out["location_mix"] = location_mix(sp.get("locations", {}), seed_res["unlabelled"], seed_res["seed_ids"], sel)
+    return out
+
+
+def new_location_detection(store: ScoreStore, snap, t: pa.Table, locations: dict[str, str], seed_ids: list[str],
+                           agg: str) -> dict | None:
+    """How well each signal tells the pool's scenarios from locations the seed split never saw (the shift
+    scenario's new data) from the rest: AUROC per scored agent and per scenario under the selection's
+    aggregation ``agg``, and the scored agents per scenario on both sides (a max over more agents is
+    larger, so a per-scenario max favours crowded scenes whatever the signal). None without new locations."""
+    seen = {locations[i] for i in seed_ids if i in locations}
+
+    def new(ids) -> np.ndarray:
+        return np.asarray([i in locations and locations[i] not in seen for i in ids], bool)
+
+    scored = _column(t, "scored", bool)
+    sid = _objects(t, "scenario_id")[scored]
+    is_new = new(sid)
+    if not is_new.any() or is_new.all():
+        return None
+    per_scenario = store.scenario_scores(snap, agg=agg, field="u_agent")
+    new_sc = new(per_scenario.column("scenario_id").to_pylist())
+    agents = _column(per_scenario, "agents", np.float64)
+    out: dict[str, Any] = {"locations": sorted({locations[i] for i in sid[is_new]}),
+                           "agent_share": float(is_new.mean()),
+                           "agents_per_scenario": {"new": float(agents[new_sc].mean()),
+                                                   "seen": float(agents[~new_sc].mean())},
+                           "auroc": {}}
+    for fld in (f for f in SIGNALS if f in t.column_names):
+        a = _column(t, fld, np.float64)[scored]
+        sc = store.scenario_scores(snap, agg=agg, field=fld)
+        s_new, score = new(sc.column("scenario_id").to_pylist()), _column(sc, "score", np.float64)
+        out["auroc"][fld] = {"agent": auroc(a[~is_new], a[is_new]), "scenario": auroc(score[~s_new], score[s_new])}
     return out
 
 
@@ -161,4 +200,4 @@ def location_mix(locations: dict[str, str], unlabelled: list[str], seed_ids: lis
             "selections": {s: share(ids) for s, ids in selections.items()}}
 
 
-__all__ = ["behaviour_mix", "investigate", "location_mix"]
+__all__ = ["SIGNALS", "behaviour_mix", "investigate", "location_mix", "new_location_detection"]

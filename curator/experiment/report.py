@@ -117,6 +117,14 @@ def _investigation_findings(results: dict) -> list[str]:
         v = (inv.get(key) or {}).get("mean")
         if v is not None:
             out.append(f"{name} vs error on the pool: Spearman {v:.2f} per agent.")
+    nl = inv.get("new_location")
+    if nl:
+        parts = [f"{f} {_fmt(a['agent'], 2)} per agent, {_fmt(a['scenario'], 2)} per scenario"
+                 for f, a in nl["auroc"].items()]
+        out.append(f"Telling the pool's scenes from locations the seed split never saw ({', '.join(nl['locations'])}) "
+                   f"from the rest, AUROC: " + "; ".join(parts) + f" (scenario score: {cfg['agg']} over its scored "
+                   f"agents; {_fmt(nl['agents_per_scenario']['new'], 1)} of them per new-location scene, "
+                   f"{_fmt(nl['agents_per_scenario']['seen'], 1)} per other scene).")
     for s in cfg["strategies"]:
         p = inv["picks"].get(s, {})
         bits = []
@@ -325,12 +333,27 @@ def _investigation_lines(results: dict) -> list[str]:
             f"agent: {_fmt(inv.get('spearman_novelty_minADE_agent') or {}, 2)}. Random overlap expectation with the "
             f"error picks: "
             f"{_fmt(inv['random_overlap_expectation'], 2)}.",
-        "", "![learning curves](learning_curves.png)", "", "![training curves](training_curves.png)", "",
+        "", *_new_location_lines(inv.get("new_location"), results["config"]["agg"]),
+        "![learning curves](learning_curves.png)", "", "![training curves](training_curves.png)", "",
         "## Files", "",
         "- `results.json`: every number above, per seed (metrics, scoring run, selection hashes, epochs run).",
         "- `seed-<s>/selections/<strategy>.json`: the selection manifests (also in the catalogue).",
         "- `seed-<s>/models/<row>/`: checkpoints and histories; `seed-<s>/eval/`: the evaluation suite's report.",
         f"- catalogue `{results['catalogue']}`, score store `{results['scores']}`.", ""]
+
+
+def _new_location_lines(nl: dict | None, agg: str) -> list[str]:
+    """Shift scenario: how well the Base's signals tell the pool's new-location scenes from the rest."""
+    if not nl:
+        return []
+    lines = [f"New locations in the pool ({', '.join(nl['locations'])}; "
+             f"{100 * (nl['agent_share']['mean'] or 0):.0f} % of its scored agents): AUROC of each signal for "
+             f"telling them from the rest (0.5 = no better than chance).", "",
+             f"| signal | per agent | per scenario ({agg}) |", "|---|---|---|"]
+    lines += [f"| {f} | {_fmt(a['agent'], 2)} | {_fmt(a['scenario'], 2)} |" for f, a in nl["auroc"].items()]
+    aps = nl["agents_per_scenario"]
+    return lines + ["", f"Scored agents per scenario: {_fmt(aps['new'], 1)} in new-location scenes, "
+                        f"{_fmt(aps['seen'], 1)} in the others (a per-scenario max over more agents is larger).", ""]
 
 
 def write_report(out: Path, results: dict) -> dict:

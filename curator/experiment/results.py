@@ -13,6 +13,7 @@ from typing import Any
 from curator.experiment.config import METRICS, STRATEGY_NAMES, ExperimentConfig
 from curator.experiment.efficiency import error_per_byte, label_efficiency, labelled_bytes
 from curator.experiment.groups import GROUP_KINDS
+from curator.experiment.investigation import SIGNALS
 from curator.experiment.locations import scenario_index
 from curator.experiment.seed_records import train_ids
 from curator.experiment.statistics import mean_std, paired_ci
@@ -161,7 +162,20 @@ def _investigation_summary(cfg: ExperimentConfig, inv: list[dict]) -> dict[str, 
         "spearman_novelty_minADE_agent": avg(lambda i: i["spearman_novelty_agent"]["minADE"]),
         "picks": {s: {k: avg(lambda i, s=s, k=k: i["picks"][s][k]) for k in _PICK_KEYS} for s in cfg.strategies},
         "random_overlap_expectation": avg(lambda i: i["random_overlap_expectation"]),
+        "new_location": _new_location_summary([i["new_location"] for i in inv if i.get("new_location")]),
     }
+
+
+def _new_location_summary(per_seed: list[dict]) -> dict | None:
+    """Mean over the seeds of :func:`~curator.experiment.investigation.new_location_detection`."""
+    if not per_seed:
+        return None
+    fields = [f for f in SIGNALS if any(f in n["auroc"] for n in per_seed)]
+    return {"locations": per_seed[0]["locations"],
+            "agent_share": mean_std(n["agent_share"] for n in per_seed),
+            "agents_per_scenario": {k: mean_std(n["agents_per_scenario"][k] for n in per_seed) for k in ("new", "seen")},
+            "auroc": {f: {lvl: mean_std(n["auroc"][f][lvl] for n in per_seed if f in n["auroc"])
+                          for lvl in ("agent", "scenario")} for f in fields}}
 
 
 def _behaviour_summary(cfg: ExperimentConfig, inv: list[dict]) -> dict | None:

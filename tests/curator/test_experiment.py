@@ -443,6 +443,31 @@ def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus
     assert (out / "learning_curves.png").stat().st_size > 0 and (out / "training_curves.png").stat().st_size > 0
 
 
+def test_v2_shift_reports_how_well_each_signal_tells_the_new_locations_apart(v2_finished, corpus):
+    import pandas as pd
+    from sklearn.metrics import roc_auc_score
+
+    out, res, _ = v2_finished
+    kinds = _map_kinds(corpus)
+    nl = res["investigation"]["new_location"]
+    assert nl["locations"] == ["curve", "four_way"]  # the layouts the seed split was not drawn from
+    for sd, r in res["per_seed"].items():
+        got = r["investigation"]["new_location"]
+        rows = pd.read_parquet(out / "scores" / f"run={r['scoring_run']}")
+        rows = rows[rows.scored]
+        new = rows.scenario_id.map(kinds).isin(["curve", "four_way"])
+        scen = rows.groupby("scenario_id").agg(n=("u_agent", "size"), **{f: (f, "max") for f in ("u_top", "novelty")})
+        scen_new = scen.index.map(kinds).isin(["curve", "four_way"])
+        assert got["agents_per_scenario"]["new"] == pytest.approx(scen.n[scen_new].mean())
+        for f in ("u_top", "u_agent", "novelty"):  # independent: scikit-learn on the score files
+            assert got["auroc"][f]["agent"] == pytest.approx(roc_auc_score(new, rows[f]))
+        for f in ("u_top", "novelty"):
+            assert got["auroc"][f]["scenario"] == pytest.approx(roc_auc_score(scen_new, scen[f]))
+    assert nl["auroc"]["novelty"]["agent"]["n"] == len(res["per_seed"])
+    assert "locations the seed split never saw (curve, four_way)" in " ".join(res["findings"])
+    assert "New locations in the pool (curve, four_way" in (out / "report.md").read_text()
+
+
 def test_locations_of_the_pedestrian_recordings_and_the_held_out_stanford_videos():
     from curator.experiment.locations import location_of
     from curator.experiment.protocol_v2 import SHIFT_LOCATIONS, stanford_test_videos
