@@ -11,7 +11,7 @@ import numpy as np
 
 from curator.experiment.config import METRIC_LABELS, STRATEGY_NAMES, TABLE_METRICS
 from curator.experiment.report_sections import (efficiency_lines, fmt_ci, group_lines, group_paired_lines,
-                                                location_mix_lines, summary_markdown)
+                                                location_mix_lines, summary_markdown, temperature_lines)
 from curator.experiment.statistics import paired_ci
 from curator.plots import pyplot
 from storage.uri import atomic_write_bytes, atomic_write_json
@@ -370,8 +370,9 @@ def write_report(out: Path, results: dict) -> dict:
     atomic_write_json(out / "results.json", results)
     table = table_markdown(results)
     atomic_write_bytes(out / "table.md", table.encode())
-    lines = (_header_lines(results, table) + efficiency_lines(results) + group_lines(results)
-             + group_paired_lines(results) + location_mix_lines(results) + _behaviour_lines(results) + _investigation_lines(results))
+    lines = (_header_lines(results, table) + efficiency_lines(results) + temperature_lines(results)
+             + group_lines(results) + group_paired_lines(results) + location_mix_lines(results)
+             + _behaviour_lines(results) + _investigation_lines(results))
     atomic_write_bytes(out / "report.md", "\n".join(lines).encode())
     return results
 

@@ -1,6 +1,7 @@
 """The protocol-v2 sections of the report, as Markdown: the summary table (every row with its paired
 95 % interval against Random and whether it differs), how each training stopped, label efficiency,
-error per stored byte, per-location / per-behaviour test error and the location mix of the selections."""
+error per stored byte, each row's mode temperature beside its wADE, per-location / per-behaviour test error
+and the location mix of the selections."""
 
 from __future__ import annotations
 
@@ -133,6 +134,19 @@ def _diff(c: dict | None) -> str:
     return f"{mark}{fmt_ci(c)}{mark}"
 
 
+def temperature_lines(results: dict) -> list[str]:
+    """Each row's mode temperature (fitted on validation after its training) beside its test wADE: a
+    larger T flattens the mode probabilities that wADE / wFDE weight (minADE / minFDE ignore them)."""
+    rows = [(label, results["rows"][label]) for label in results["row_order"]]
+    if not any((r.get("training", {}).get("mode_temperature") or {}).get("mean") is not None for _, r in rows):
+        return []
+    lines = ["## Mode temperature (fitted on validation) and the probability-weighted error", "",
+             "| row | T | wADE | wFDE |", "|---|---|---|---|"]
+    lines += [f"| {label} | {_ms(r['training'].get('mode_temperature'), 2)} | {_ms(r['metrics'].get('wADE'))} | "
+              f"{_ms(r['metrics'].get('wFDE'))} |" for label, r in rows]
+    return lines + [""]
+
+
 def location_mix_lines(results: dict) -> list[str]:
     lm = results.get("location_mix")
     if not lm or len(lm["pool"]) < 2:
@@ -148,4 +162,4 @@ def location_mix_lines(results: dict) -> list[str]:
 
 
 __all__ = ["differs", "efficiency_lines", "fmt_ci", "group_lines", "group_paired_lines", "location_mix_lines",
-           "summary_markdown"]
+           "summary_markdown", "temperature_lines"]

@@ -110,7 +110,8 @@ def _training_summary(name: str, per_seed: list[dict]) -> dict:
     ts = [r.get("trainings", {}).get(name, {}) for r in per_seed]
     stops = [t.get("stopped_by") for t in ts]
     return {"epochs_run": [t.get("epochs_run") for t in ts], "stopped_by": stops,
-            "capped": sum(1 for x in stops if x == "epoch cap")}
+            "capped": sum(1 for x in stops if x == "epoch cap"),
+            "mode_temperature": mean_std(t.get("mode_temperature") for t in ts)}
 
 
 def _group_summary(name: str, per_seed: list[dict]) -> dict:

@@ -345,7 +345,7 @@ class _Runner:
                 "manifests": {n: {"content_sha256": m.content_sha256, "selection_id": m.selection_id,
                                   "scenario_ids": list(m.scenario_ids)} for n, m in manifests.items()},
                 "seed_ids": s.seed_ids, "unlabelled": s.unlabelled,
-                "trainings": {n: {k: t.get(k) for k in ("epochs_run", "stopped_by", "num_train")}
+                "trainings": {n: {k: t.get(k) for k in ("epochs_run", "stopped_by", "num_train", "mode_temperature")}
                               for n, t in trainings.items()},
                 "histories": {n: json.loads((s.dir / "models" / n / "history.json").read_text())["history"]
                               for n in names}}

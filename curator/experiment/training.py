@@ -23,6 +23,7 @@ from curator.experiment.config import ExperimentConfig
 from curator.experiment.progress import Progress
 from curator.steps import utc_now
 from curator.train import TrainConfig, load_scene_features, train
+from model.checkpoint import read_checkpoint
 from model.device import flush_denormals
 from storage.errors import DataError
 from storage.uri import atomic_write_bytes, atomic_write_json
@@ -65,7 +66,9 @@ def training_result(task: dict) -> dict:
     cfg = ExperimentConfig.from_dict(task["config"])
     return {"model": str(run / "model.pt"), "epochs_run": len(hist["history"]), "best": hist["best"],
             "num_train": len(task["train_ids"]),
-            "stopped_by": stopped_by(hist["history"], task_epochs(cfg, task), cfg.patience)}
+            "stopped_by": stopped_by(hist["history"], task_epochs(cfg, task), cfg.patience),
+            # fitted on validation after training; wADE / wFDE weight the modes by softmax(logit / T)
+            "mode_temperature": read_checkpoint(run / "model.pt")["model_config"].get("mode_temperature")}
 
 
 def stopped_by(history: list[dict], cap: int, patience: int) -> str:

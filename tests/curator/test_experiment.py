@@ -464,6 +464,17 @@ def test_v2_shift_reports_how_well_each_signal_tells_the_new_locations_apart(v2_
         for f in ("u_top", "novelty"):
             assert got["auroc"][f]["scenario"] == pytest.approx(roc_auc_score(scen_new, scen[f]))
     assert nl["auroc"]["novelty"]["agent"]["n"] == len(res["per_seed"])
+    # each training's mode temperature, as its checkpoint holds it, beside the row's wADE
+    from model.checkpoint import read_checkpoint
+
+    temps = {}
+    for sd, r in res["per_seed"].items():
+        for name, t in r["trainings"].items():
+            ck = read_checkpoint(out / f"seed-{sd}" / "models" / name / "model.pt")
+            assert t["mode_temperature"] == ck["model_config"]["mode_temperature"] > 0
+            temps.setdefault(name, []).append(t["mode_temperature"])
+    assert res["rows"]["Random 40%"]["training"]["mode_temperature"]["values"] == temps["random+10"]
+    assert "## Mode temperature (fitted on validation)" in (out / "report.md").read_text()
     assert "locations the seed split never saw (curve, four_way)" in " ".join(res["findings"])
     assert "New locations in the pool (curve, four_way" in (out / "report.md").read_text()
 
