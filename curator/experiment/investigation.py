@@ -169,20 +169,17 @@ def new_location_detection(store: ScoreStore, snap, t: pa.Table, locations: dict
     is_new = new(sid)
     if not is_new.any() or is_new.all():
         return None
-    per_scenario = store.scenario_scores(snap, agg=agg, field="u_agent")
-    new_sc = new(per_scenario.column("scenario_id").to_pylist())
-    agents = _column(per_scenario, "agents", np.float64)
-    out: dict[str, Any] = {"locations": sorted({locations[i] for i in sid[is_new]}),
-                           "agent_share": float(is_new.mean()),
-                           "agents_per_scenario": {"new": float(agents[new_sc].mean()),
-                                                   "seen": float(agents[~new_sc].mean())},
-                           "auroc": {}}
+    auc: dict[str, dict] = {}
     for fld in (f for f in SIGNALS if f in t.column_names):
         a = _column(t, fld, np.float64)[scored]
         sc = store.scenario_scores(snap, agg=agg, field=fld)
         s_new, score = new(sc.column("scenario_id").to_pylist()), _column(sc, "score", np.float64)
-        out["auroc"][fld] = {"agent": auroc(a[~is_new], a[is_new]), "scenario": auroc(score[~s_new], score[s_new])}
-    return out
+        auc[fld] = {"agent": auroc(a[~is_new], a[is_new]), "scenario": auroc(score[~s_new], score[s_new])}
+        if fld == "u_agent":  # never null, so its per-scenario rows count every scored agent
+            agents = _column(sc, "agents", np.float64)
+            per_scenario = {"new": float(agents[s_new].mean()), "seen": float(agents[~s_new].mean())}
+    return {"locations": sorted({locations[i] for i in sid[is_new]}), "agent_share": float(is_new.mean()),
+            "agents_per_scenario": per_scenario, "auroc": auc}
 
 
 def location_mix(locations: dict[str, str], unlabelled: list[str], seed_ids: list[str],
