@@ -142,9 +142,21 @@ def temperature_lines(results: dict) -> list[str]:
         return []
     lines = ["## Mode temperature (fitted on validation) and the probability-weighted error", "",
              "| row | T | wADE | wFDE |", "|---|---|---|---|"]
-    lines += [f"| {label} | {_ms(r['training'].get('mode_temperature'), 2)} | {_ms(r['metrics'].get('wADE'))} | "
-              f"{_ms(r['metrics'].get('wFDE'))} |" for label, r in rows]
+    n_seeds = len(results["seeds"])
+    lines += [f"| {label} | {_temperature(r['training'].get('mode_temperature'), n_seeds)} | "
+              f"{_ms(r['metrics'].get('wADE'))} | {_ms(r['metrics'].get('wFDE'))} |" for label, r in rows]
     return lines + [""]
+
+
+def _temperature(ms: dict | None, n_seeds: int) -> str:
+    """``mean ± sd`` of the row's fitted T; says over how many seeds when records older than the
+    temperature's recording leave some out (a single value has no spread to show)."""
+    n = (ms or {}).get("n") or 0
+    if n == 0:
+        return "n/a"
+    if n == 1:
+        return f"{ms['mean']:.2f} (1 of {n_seeds} seeds)"
+    return _ms(ms, 2) + ("" if n == n_seeds else f" ({n} of {n_seeds} seeds)")
 
 
 def location_mix_lines(results: dict) -> list[str]:
