@@ -3,7 +3,7 @@
 For a POST carrying ``Idempotency-Key`` from an authenticated caller (keys are scoped per API key):
 
 * first use: a row is claimed (``status_code`` NULL = in progress), the request runs, and its response
-  (status, body, ``Content-Type`` / ``Location``) is stored — unless it was a 5xx or crashed, in which
+  (status, body, ``Content-Type`` / ``Location``) is stored before it is sent — unless it was a 5xx or crashed, in which
   case the claim is dropped so that a retry runs again;
 * the same key with the same request (method, path, query and JSON body, key order irrelevant):
   the stored response is replayed byte for byte, with ``Idempotent-Replayed: true``;
@@ -18,8 +18,10 @@ response holds a plaintext secret, which must never be stored.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import logging
 from datetime import datetime, timedelta, timezone
 
 import sqlalchemy as sa
@@ -30,6 +32,7 @@ from api.problems import PROBLEM_JSON, problem_body
 from storage.catalogue import Catalogue, IdempotencyORM
 from storage.keys import verify_key
 
+log = logging.getLogger(__name__)
 REPLAY_HEADERS = ("content-type", "location")
 MAX_KEY = 255
 
@@ -149,19 +152,19 @@ class IdempotencyMiddleware:
                 return {"type": "http.request", "body": body, "more_body": False}
             return await receive()
 
-        status, resp_headers, out = 500, {}, []
+        # The response is held back until it is stored: a client that retries the moment it has read
+        # the first answer must get the replay, not "still in progress" (a race seen under load).
+        status, resp_headers, held = 500, {}, []
 
         async def capture(msg):
-            nonlocal status, resp_headers
+            nonlocal status
             if msg["type"] == "http.response.start":
                 status = msg["status"]
                 for k, v in msg.get("headers", []):
                     name = k.decode("latin-1").lower()
                     if name in REPLAY_HEADERS:
                         resp_headers[name] = v.decode("latin-1")
-            elif msg["type"] == "http.response.body":
-                out.append(msg.get("body", b""))
-            await send(msg)
+            held.append(msg)
 
         try:
             await self.app(scope, replay_receive, capture)
@@ -171,7 +174,15 @@ class IdempotencyMiddleware:
         if status >= 500:
             await run_in_threadpool(release, cat, principal, key)
         else:
-            await run_in_threadpool(complete, cat, principal, key, status, b"".join(out), resp_headers)
+            out = b"".join(m.get("body", b"") for m in held if m["type"] == "http.response.body")
+            try:
+                await run_in_threadpool(complete, cat, principal, key, status, out, resp_headers)
+            except Exception:  # the request did run: answer it; a retry then runs it again, not "busy"
+                log.exception("could not store the response for Idempotency-Key %r", key)
+                with contextlib.suppress(Exception):
+                    await run_in_threadpool(release, cat, principal, key)
+        for msg in held:
+            await send(msg)
 
 
 async def _send_problem(send, status: int, detail: str, slug: str, path: str, extra_headers=()) -> None:
