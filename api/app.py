@@ -118,7 +118,7 @@ def create_app(settings: Settings | None = None, *, workers: int = 1, scheduler:
 
     for r in curation_views.ROUTERS:
         app.include_router(r)
-    app.add_middleware(IdempotencyMiddleware)
+    app.add_middleware(IdempotencyMiddleware, stale_s=s.idempotency_stale_s)
     # before the idempotency layer buffers a body
     app.add_middleware(BodyLimitMiddleware, max_bytes=s.max_body_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics)  # outermost: times everything, replays included

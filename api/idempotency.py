@@ -9,7 +9,7 @@ For a POST carrying ``Idempotency-Key`` from an authenticated caller (keys are s
   the stored response is replayed byte for byte, with ``Idempotent-Replayed: true``;
 * the same key with a different request: 422 problem;
 * the same key while the first request is still running: 409 problem (retry later). A claim older
-  than ``stale_s`` (its server died mid-request) is taken over.
+  than ``stale_s`` (its server died mid-request; ``CURATOR_IDEMPOTENCY_STALE_S``) is taken over.
 
 Job-creating endpoints additionally pass the key to :meth:`jobs.queue.JobQueue.submit`, so even a
 request re-run after such a takeover never queues a second job. ``POST /v1/keys`` is exempt: its

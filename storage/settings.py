@@ -28,6 +28,7 @@ from storage.errors import ValueRangeError
 
 DEFAULT_CATALOGUE_URL = "sqlite:///./curator.db"
 DEFAULT_LEASE_S = 30.0
+DEFAULT_IDEMPOTENCY_STALE_S = 300.0
 DEFAULT_MAX_BODY_BYTES = 1 << 20
 
 
@@ -86,6 +87,11 @@ class Settings:
         "lease/4 s, and a job whose heartbeat is older than the lease is re-queued.", parse=float,
         type_name="float (seconds)",
         default=DEFAULT_LEASE_S)
+    idempotency_stale_s: float = _setting(
+        "CURATOR_IDEMPOTENCY_STALE_S", "A POST with an `Idempotency-Key` still unanswered after this many "
+        "seconds (its server died mid-request) is run again by the next retry with that key; until then a "
+        "retry gets 409 and `Retry-After`.", parse=float, type_name="float (seconds)",
+        default=DEFAULT_IDEMPOTENCY_STALE_S)
     archive_dir: Path | None = _setting(
         "CURATOR_ARCHIVE", "Where the server moves shards when a retention plan is applied through the API "
         "(never the caller's choice; see [SECURITY.md](../SECURITY.md)).", parse=Path, type_name="path",

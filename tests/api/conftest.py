@@ -1,6 +1,7 @@
 """A real ``curator serve`` (uvicorn, subprocess) on 127.0.0.1 with a temp SQLite catalogue, score store,
 data root and runs dir, and a short job lease (CURATOR_JOB_LEASE_S=3) so a killed server's jobs are
-re-queued within seconds of the restart."""
+re-queued within seconds of the restart; likewise a killed request's Idempotency-Key claim is taken over
+after 20 s (CURATOR_IDEMPOTENCY_STALE_S) instead of 5 minutes."""
 
 from __future__ import annotations
 
@@ -42,7 +43,7 @@ class Server:
         self.base = f"http://127.0.0.1:{self.port}"
         self.env = {**os.environ, "CURATOR_CATALOGUE": self.url_db, "CURATOR_SCORES": str(root / "scores"),
                     "CURATOR_DATA_ROOTS": str(self.data), "CURATOR_RUNS": str(root / "runs"),
-                    "CURATOR_JOB_LEASE_S": str(lease_s), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                    "CURATOR_JOB_LEASE_S": str(lease_s), "CURATOR_IDEMPOTENCY_STALE_S": "20", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                     "PYTHONUNBUFFERED": "1"}
         self.proc: subprocess.Popen | None = None
         self.starts = 0

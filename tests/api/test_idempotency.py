@@ -5,6 +5,7 @@ import asyncio
 from types import SimpleNamespace
 
 import pytest
+import sqlalchemy as sa
 
 import api.idempotency as idem
 from storage.catalogue import Catalogue
@@ -74,3 +75,24 @@ def test_when_the_answer_cannot_be_stored_the_client_still_gets_it_and_a_retry_r
     digest = idem.request_digest("POST", "/v1/selections", b"", BODY)
     # the claim was released: the same key is new again, not "still in progress" for five minutes
     assert idem.claim(cat, principal, "k-2", "POST", "/v1/selections", digest, 300.0)[0] == "new"
+
+
+def test_a_claim_is_busy_until_stale_s_then_taken_over(cat_and_token):
+    from datetime import datetime, timedelta, timezone
+
+    from storage.catalogue import IdempotencyORM
+
+    cat, token = cat_and_token
+    principal = str(verify_key(cat, token).id)
+    digest = idem.request_digest("POST", "/v1/selections", b"", BODY)
+    assert idem.claim(cat, principal, "k-3", "POST", "/v1/selections", digest, 20.0)[0] == "new"
+    assert idem.claim(cat, principal, "k-3", "POST", "/v1/selections", digest, 20.0)[0] == "busy"
+
+    def age(s):  # the first request's server died 21 s ago, mid-request
+        row = s.scalar(sa.select(IdempotencyORM).where(IdempotencyORM.principal == principal,
+                                                        IdempotencyORM.key == "k-3"))
+        row.created_at = datetime.now(timezone.utc) - timedelta(seconds=21)
+
+    cat.transaction(age)
+    assert idem.claim(cat, principal, "k-3", "POST", "/v1/selections", digest, 300.0)[0] == "busy"
+    assert idem.claim(cat, principal, "k-3", "POST", "/v1/selections", digest, 20.0)[0] == "new"
