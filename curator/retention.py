@@ -249,6 +249,13 @@ def revert_plan(cat: Catalogue, plan_id: int) -> PlanRecord:
     if plan.status != "applied":
         raise StateError(f"retention plan {plan_id}", f"plan is {plan.status}; only an applied plan can be reverted",
                          "status")
-    _undo(cat, plan.moves or [])
+    moves = plan.moves or []
+    # checked before anything moves: undoing a shard deletes its rewritten files first, so an
+    # archived file that is gone (deleted by hand, another disk) would lose that shard for good
+    missing = [a["to"] for m in moves for a in m["archived"] if not Path(a["to"]).exists()]
+    if missing:
+        raise StateError(f"retention plan {plan_id}", f"cannot be reverted: {len(missing)} archived file(s) are "
+                         f"missing (first: {missing[0]}); nothing was changed", "archive")
+    _undo(cat, moves)
     return set_plan_state(cat, plan_id, "reverted", expect="applied")
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import hashlib
+import shutil
 from pathlib import Path
 
 import pytest
@@ -99,3 +100,27 @@ def test_bad_plans_are_refused(scored, tmp_path):
     a = plan_retention(cat, tmp_path / "s", RetentionSpec(budget_bytes=50_000, strategy="random", seed=3))
     b = plan_retention(cat, tmp_path / "s", RetentionSpec(budget_bytes=50_000, strategy="random", seed=3))
     assert get_plan(cat, a["plan_id"]).keep == get_plan(cat, b["plan_id"]).keep  # seeded
+
+
+def test_revert_with_an_archived_file_gone_refuses_and_changes_nothing(scored, tmp_path):
+    d, model = scored
+    corpus = tmp_path / "corpus"
+    shutil.copytree(d / "corpus", corpus)
+    cat = Catalogue(f"sqlite:///{tmp_path / 'cat.db'}")
+    cat.register_corpus(corpus)
+    run = score(cat, model, scores_root=tmp_path / "scores", progress=False)
+    total = sum(s.bytes for s in cat.list_shards())
+    summary = plan_retention(cat, tmp_path / "scores", RetentionSpec(budget_bytes=total // 2, run_id=run.id),
+                             out_dir=tmp_path / "plans")
+    plan = get_plan(cat, summary["plan_id"])
+    apply_plan(cat, plan.id, tmp_path / "archive")
+    after_apply = _digests(corpus)
+    rows = [(s.checksum, s.state) for s in cat.list_shards()]
+    archived = sorted((tmp_path / "archive").rglob("*.parquet"))
+    archived[0].unlink()  # an operator cleaned the archive by hand
+    with pytest.raises(StateError, match="cannot be reverted: 1 archived file") as err:
+        revert_plan(cat, plan.id)
+    assert archived[0].name in str(err.value) and "nothing was changed" in str(err.value)
+    assert _digests(corpus) == after_apply  # no shard was deleted or half-restored
+    assert [(s.checksum, s.state) for s in cat.list_shards()] == rows
+    assert get_plan(cat, plan.id).status == "applied"
