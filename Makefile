@@ -3,8 +3,6 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-# the suite in this many processes (pytest-xdist; each test file stays in one process)
-TEST_WORKERS ?= 2
 
 .PHONY: demo test install bench clean
 
@@ -20,7 +18,7 @@ demo: $(STAMP)
 	$(BIN)/curator demo --out demo_out --fresh
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_storage.py
