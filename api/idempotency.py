@@ -3,8 +3,8 @@
 For a POST carrying ``Idempotency-Key`` from an authenticated caller (keys are scoped per API key):
 
 * first use: a row is claimed (``status_code`` NULL = in progress), the request runs, and its response
-  (status, body, ``Content-Type`` / ``Location``) is stored before it is sent — unless it was a 5xx or crashed, in which
-  case the claim is dropped so that a retry runs again;
+  (status, body, ``Content-Type`` / ``Location``) is stored before it is sent — unless it was a 5xx or
+  crashed, in which case the claim is dropped so that a retry runs again;
 * the same key with the same request (method, path, query and JSON body, key order irrelevant):
   the stored response is replayed byte for byte, with ``Idempotent-Replayed: true``;
 * the same key with a different request: 422 problem;

@@ -254,8 +254,8 @@ def revert_plan(cat: Catalogue, plan_id: int) -> PlanRecord:
     # archived file that is gone (deleted by hand, another disk) would lose that shard for good
     missing = [a["to"] for m in moves for a in m["archived"] if not Path(a["to"]).exists()]
     if missing:
-        raise StateError(f"retention plan {plan_id}", f"cannot be reverted: {len(missing)} archived file(s) are "
-                         f"missing (first: {missing[0]}); nothing was changed", "archive")
+        raise StateError(f"retention plan {plan_id}", f"cannot be reverted: {len(missing)} archived file(s) "
+                         f"are missing (first: {missing[0]}); nothing was changed", "archive")
     _undo(cat, moves)
     return set_plan_state(cat, plan_id, "reverted", expect="applied")
 

@@ -43,8 +43,8 @@ class Server:
         self.base = f"http://127.0.0.1:{self.port}"
         self.env = {**os.environ, "CURATOR_CATALOGUE": self.url_db, "CURATOR_SCORES": str(root / "scores"),
                     "CURATOR_DATA_ROOTS": str(self.data), "CURATOR_RUNS": str(root / "runs"),
-                    "CURATOR_JOB_LEASE_S": str(lease_s), "CURATOR_IDEMPOTENCY_STALE_S": "20", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-                    "PYTHONUNBUFFERED": "1"}
+                    "CURATOR_JOB_LEASE_S": str(lease_s), "CURATOR_IDEMPOTENCY_STALE_S": "20",
+                    "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
         self.proc: subprocess.Popen | None = None
         self.starts = 0
 

@@ -12,9 +12,11 @@ RECORDS = Path(__file__).resolve().parents[2] / "docs/results/importance-samplin
 
 
 def _results(records: list[dict], rows: dict[str, str]) -> dict:
+    def metrics(name: str) -> dict:
+        return {m: mean_std(r["metrics"][name][m] for r in records) for m in ("wADE", "wFDE")}
+
     return {"seeds": [r["seed"] for r in records], "row_order": list(rows),
-            "rows": {label: {"training": _training_summary(name, records),
-                             "metrics": {m: mean_std(r["metrics"][name][m] for r in records) for m in ("wADE", "wFDE")}}
+            "rows": {label: {"training": _training_summary(name, records), "metrics": metrics(name)}
                      for label, name in rows.items()}}
 
 

@@ -30,8 +30,6 @@ def _digests(corpus: Path) -> dict[str, str]:
 
 
 def test_plan_respects_budget_and_protection_then_apply_and_revert(scored, tmp_path):
-    import shutil
-
     d, model = scored
     corpus = tmp_path / "corpus"
     shutil.copytree(d / "corpus", corpus)
