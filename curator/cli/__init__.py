@@ -22,7 +22,7 @@ start without loading torch, SQLAlchemy or FastAPI.
 
 from __future__ import annotations
 
-from curator.cli.app import app
+from curator.cli.app import OWNS_PROCESS, app
 
 # the command modules register their commands on `app` when imported: this order is the --help order
 # isort: off
@@ -33,10 +33,7 @@ from curator.cli.errors import run_app  # noqa: E402
 
 def main() -> None:
     """The console script ``curator``."""
-    from model.device import flush_denormals
-
-    flush_denormals()  # before any parallel op, so that every intra-op thread inherits it
-    run_app(app)
+    run_app(app, obj=OWNS_PROCESS)
 
 
 __all__ = ["app", "main"]

@@ -24,6 +24,14 @@ app = typer.Typer(
 
 _ENV = {f.name: f.metadata["env"] for f in setting_fields()}
 
+# The console script passes this as the root context's `obj`: the process is curator's own, so it may
+# set process-wide state (library callers such as tests' CliRunner pass nothing and keep IEEE floats).
+OWNS_PROCESS = object()
+# Commands that run a model here: their process flushes subnormal floats before any intra-op thread
+# exists (model.device.flush_denormals); the others start without importing torch.
+RUNS_MODELS = frozenset({"train", "predict", "evaluate", "score", "demo", "serve", "worker", "scheduler",
+                         "reference", "experiment", "policy"})
+
 
 def _help(text: str, setting: str) -> str:
     """``text`` and the setting's variable, as Typer prints an ``envvar`` (the variable is read by
@@ -45,6 +53,10 @@ def _global(
         "API key for --server (default $CURATOR_API_KEY).", "api_key")),
 ) -> None:
     """The settings of this invocation: the environment, overridden by the flags given."""
+    if ctx.obj is OWNS_PROCESS and ctx.invoked_subcommand in RUNS_MODELS:
+        from model.device import flush_denormals
+
+        flush_denormals()
     ctx.obj = Settings.from_env().replace(catalogue_url=catalogue or None, scores_root=scores or None,
                                           server_url=server or None, api_key=api_key or None)
 

@@ -25,10 +25,11 @@ def fail(message: object, code: int) -> NoReturn:
     raise typer.Exit(code)
 
 
-def run_app(app: typer.Typer) -> None:
-    """Run ``app``; curator's own errors end as one line on stderr and their exit code."""
+def run_app(app: typer.Typer, **context: object) -> None:
+    """Run ``app`` (``context``: the root click context's settings, e.g. ``obj``); curator's own
+    errors end as one line on stderr and their exit code."""
     try:
-        app()
+        app(**context)
     except CuratorError as exc:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(exc.exit_code)
