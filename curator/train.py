@@ -25,6 +25,7 @@ from torch import nn
 from model.checkpoint import attach_novelty, load_model, read_checkpoint, save_checkpoint, set_mode_temperature
 from model.decoder import HEADS
 from model.device import autocast, encode_decode, float32, flushed_denormals, model_device, resolve_device
+from model.augment import mirror_draw, mirror_scenes
 from model.features import Batch, FeatureConfig, SceneFeatures, collate
 from model.hivt import HiVT, ModelConfig
 from model.losses import LossConfig, TrajectoryLoss
@@ -69,6 +70,7 @@ class TrainConfig:
     mode_calibration: str = "nll"
     device: str = "cpu"  # cpu, cuda, cuda:N or auto (model.device.resolve_device)
     mixed_precision: bool = False  # bf16 autocast of the forward on CUDA (losses stay float32)
+    mirror: float = 0.0  # probability that a training scene is seen as its mirror image (model.augment)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -255,11 +257,16 @@ class _TrainingRun:
         sums: dict[str, float] = {}
         n_batches = 0
         for chunk in batches(self.train_items, cfg.batch_size, self.gen):
+            # drawn for the whole chunk before the ranks slice it, so that every rank's generator stays in step
+            mirror = mirror_draw(len(chunk), cfg.mirror, self.gen)
             if world > 1:
                 if len(chunk) < world:  # every rank sees the same chunk, so all skip it together
                     continue
                 chunk = chunk[rank::world]
+                mirror = None if mirror is None else mirror[rank::world]
             b: Batch = collate(chunk)
+            if mirror is not None:
+                b = mirror_scenes(b, mirror)
             if self.device.type != "cpu":
                 b = b.to(self.device)
             with autocast(self.device, cfg.mixed_precision):

@@ -3,6 +3,7 @@ model), and the tiny synthetic corpus + 1-epoch model that the pipeline, job and
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -11,6 +12,7 @@ import numpy as np
 import pyarrow as pa
 
 from curator.train import TrainConfig, train
+from model.feature_geometry import _wrap
 from storage.scenario import AGENT_TYPE_CODE, Scenario, TrackCategory, VectorMap
 from storage.shards import write_corpus
 from storage.synthetic import SyntheticConfig, generate_scenarios
@@ -131,3 +133,35 @@ def tiny_corpus_and_model(root: Path, scenarios: int, seed: int, shard_size: int
     res = train(corpus, root / "run", head="evidential", progress=False,
                 config=TrainConfig(epochs=1, batch_size=8, threads=1), model_overrides={"embed_dim": 16})
     return corpus, res.model_path
+
+
+# mirror images (model.augment): the world reflected across its x axis, built from the raw arrays
+FLIP = np.array([1.0, -1.0])
+
+
+def mirrored_scenario(scn):
+    """The scenario reflected across the world x axis, from its raw arrays."""
+    m = scn.map
+    vmap = None if m is None else dataclasses.replace(m, lane_points=m.lane_points * FLIP,
+                                                      crossing_points=m.crossing_points * FLIP)
+    return dataclasses.replace(
+        scn, positions=scn.positions * FLIP, map=vmap,
+        headings=None if scn.headings is None else -scn.headings,
+        velocities=None if scn.velocities is None else scn.velocities * FLIP)
+
+
+def without_u_turns(scn):
+    """The scenario without its U-turn lanes: their first and last segments are exactly opposite
+    (+-pi), so the feature builder's left/right label there is decided by rounding, not geometry."""
+    m = scn.map
+    if m is None:
+        return scn
+
+    def turn(q):
+        v0, v1 = q[1] - q[0], q[-1] - q[-2]
+        return abs(abs(_wrap(np.arctan2(v1[1], v1[0]) - np.arctan2(v0[1], v0[0]))) - np.pi)
+
+    keep = [i for i in range(m.num_lanes) if len(m.lane(i)) < 3 or turn(m.lane(i)) > 1e-3]
+    vmap = VectorMap.from_polylines([m.lane(i) for i in keep], lane_ids=m.lane_ids[keep],
+                                    is_intersection=m.is_intersection[keep], lane_type=m.lane_type[keep])
+    return dataclasses.replace(scn, map=vmap)

@@ -45,6 +45,8 @@ def train(
     mode_calibration: str = typer.Option("nll", "--mode-calibration", help="Evidential head: fit the mode-"
                                          "probability temperature on validation data by 'nll' (best-mode "
                                          "likelihood) or 'ece' (top-mode calibration, as evaluate reports it)."),
+    mirror: float = typer.Option(0.0, "--mirror", min=0.0, max=1.0, help="Probability that a training scene is "
+                                 "seen as its mirror image (augmentation; 0 = off)."),
     register: Optional[bool] = typer.Option(None, "--register/--no-register", help="Add the model to the catalogue's "
                                             "registry with its lineage (default: when --catalogue or "
                                             "CURATOR_CATALOGUE names a catalogue)."),
@@ -69,7 +71,7 @@ def train(
     loss_kw = {k: v for k, v in (("lambda1", lambda1), ("lambda3", lambda3)) if v is not None}
     epochs = _epoch_cap(epochs, init)
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, patience=patience, device=device,
-                      mixed_precision=mixed_precision, mode_calibration=mode_calibration)
+                      mixed_precision=mixed_precision, mode_calibration=mode_calibration, mirror=mirror)
     kw = dict(head=head, config=cfg, model_overrides=model, loss_config=LossConfig(**loss_kw), init=init,
               subset=read_subset_ids(subset) if subset else None, val=val or None)
     res = _train_locally(data[0] if len(data) == 1 else data, out, ensemble, nproc, resume, kw)

@@ -13,7 +13,7 @@ from curator.train import TrainConfig, evaluate_features, load_scene_features, t
 from model.checkpoint import load_model
 from model.features import FeatureConfig, build_features, collate
 from storage.shards import write_corpus
-from tests.helpers import make_scenario
+from tests.helpers import make_scenario, mirrored_scenario, without_u_turns
 
 
 def smooth_scenario(i: int, n_agents: int = 5, observed: int = 20, future: int = 30):
@@ -129,6 +129,22 @@ def test_same_seed_gives_identical_training(tmp_path, small_corpus):
         assert torch.equal(sa[k], sb[k]), k
     c = train(small_corpus, tmp_path / "c", **{**kw, "config": TrainConfig(epochs=2, seed=8, **FAST)})
     assert [r["train_loss"] for r in c.history] != [r["train_loss"] for r in a.history]
+
+
+def test_mirror_augmentation_trains_on_the_mirror_images(tmp_path):
+    # every scene mirrored (p = 1) trains like the mirrored corpus itself with the same batch order
+    # (p = 1e-12 draws the same random numbers and mirrors nothing): the augmentation reaches each
+    # trained scene, and equals its independent construction from the raw scenarios
+    scenes = [without_u_turns(smooth_scenario(i)) for i in range(16)]
+    write_corpus(tmp_path / "c", scenes, source="test")
+    write_corpus(tmp_path / "m", [mirrored_scenario(s) for s in scenes], source="test")
+    kw = dict(head="evidential", model_overrides={"embed_dim": 16}, progress=False)
+    runs = {name: train(tmp_path / corpus, tmp_path / name, **kw,
+                        config=TrainConfig(epochs=2, seed=3, mirror=p, novelty=False, **FAST))
+            for name, corpus, p in (("aug", "c", 1.0), ("mirrored", "m", 1e-12), ("plain", "c", 1e-12))}
+    loss = {name: np.array([r["train_loss"] for r in res.history]) for name, res in runs.items()}
+    np.testing.assert_allclose(loss["aug"], loss["mirrored"], rtol=1e-4)
+    assert np.abs(loss["aug"] - loss["plain"]).max() > 1e-3  # the check above can fail
 
 
 def test_resume_continues_where_it_stopped(tmp_path, small_corpus):
