@@ -118,7 +118,8 @@ def evaluate_variant(name: str, run_dir: Path, val: Path, seed: int = 0, checkpo
     pick = {k: u["variants"][k] for k in (U_TOP, U_PAPER, "total mean_t top mode", "aleatoric mean_t top mode",
                                           "epistemic mean_t top mode", "total mean_t mean over modes", "1 - max p")}
     return {"variant": name, "seed": seed, "checkpoint": checkpoint, "checkpoint_epoch": epoch,
-            **dict(zip(("loss", "model", "train"), overrides(name))), **json.loads((run_dir / "done.json").read_text()),
+            **dict(zip(("loss", "model", "train"), overrides(name))),
+            **json.loads((run_dir / "done.json").read_text()),
             "val_minADE": best.get("val_minADE"), "val_minFDE": best.get("val_minFDE"),
             "signals": pick, **mode_statistics(run_dir / checkpoint, val),
             "evidence_quantiles_1_50_99": u["evidence_quantiles_1_50_99"]}

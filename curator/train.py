@@ -257,7 +257,7 @@ class _TrainingRun:
         sums: dict[str, float] = {}
         n_batches = 0
         for chunk in batches(self.train_items, cfg.batch_size, self.gen):
-            # drawn for the whole chunk before the ranks slice it, so that every rank's generator stays in step
+            # drawn for the whole chunk before the ranks slice it: every rank's generator stays in step
             mirror = mirror_draw(len(chunk), cfg.mirror, self.gen)
             if world > 1:
                 if len(chunk) < world:  # every rank sees the same chunk, so all skip it together

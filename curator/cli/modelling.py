@@ -45,8 +45,8 @@ def train(
     mode_calibration: str = typer.Option("nll", "--mode-calibration", help="Evidential head: fit the mode-"
                                          "probability temperature on validation data by 'nll' (best-mode "
                                          "likelihood) or 'ece' (top-mode calibration, as evaluate reports it)."),
-    mirror: float = typer.Option(0.0, "--mirror", min=0.0, max=1.0, help="Probability that a training scene is "
-                                 "seen as its mirror image (augmentation; 0 = off)."),
+    mirror: float = typer.Option(0.0, "--mirror", min=0.0, max=1.0,
+                                 help="Probability that a training scene is seen mirrored (0 = off)."),
     register: Optional[bool] = typer.Option(None, "--register/--no-register", help="Add the model to the catalogue's "
                                             "registry with its lineage (default: when --catalogue or "
                                             "CURATOR_CATALOGUE names a catalogue)."),

@@ -34,8 +34,8 @@ def test_mirrored_features_equal_the_features_of_the_mirrored_scenario(scenes):
     assert (got.lane_turn != original.lane_turn).sum() > 100  # left and right turns were swapped
     for name in ("theta", "rotation"):  # angles: equal on the circle
         a, e = getattr(got, name).double(), getattr(expected, name).double()
-        torch.testing.assert_close(torch.stack([a.cos(), a.sin()]), torch.stack([e.cos(), e.sin()]), atol=1e-5,
-                                   rtol=0, msg=name)
+        torch.testing.assert_close(torch.stack([a.cos(), a.sin()]), torch.stack([e.cos(), e.sin()]),
+                                   atol=1e-5, rtol=0, msg=name)
     # the unmirrored scene is untouched, and back in the world the mirror is the reflection
     assert torch.equal(got.y[original.batch == 1], original.y[original.batch == 1])
     world = to_world(got.y.numpy(), got)
@@ -51,6 +51,7 @@ def test_mirroring_twice_is_the_identity_and_the_draw_is_seeded(scenes):
     draws = [mirror_draw(1000, 0.5, torch.Generator().manual_seed(7)) for _ in range(2)]
     assert torch.equal(draws[0], draws[1]) and 400 < int(draws[0].sum()) < 600
     gen = torch.Generator().manual_seed(7)
-    assert mirror_draw(4, 0.0, gen) is None and gen.get_state().equal(torch.Generator().manual_seed(7).get_state())
+    assert mirror_draw(4, 0.0, gen) is None
+    assert gen.get_state().equal(torch.Generator().manual_seed(7).get_state())  # nothing drawn
     with pytest.raises(ValueError, match="shape"):
         mirror_scenes(b, torch.ones(3, dtype=torch.bool))
