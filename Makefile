@@ -3,6 +3,8 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# test processes (pytest-xdist): one per core; each test file stays in one process (tests/conftest.py)
+TEST_WORKERS ?= logical
 
 .PHONY: demo test install bench clean
 
@@ -18,7 +20,7 @@ demo: $(STAMP)
 	$(BIN)/curator demo --out demo_out --fresh
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_storage.py

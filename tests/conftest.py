@@ -1,5 +1,7 @@
 """Shared fixtures. Tests that need ../shared/data skip without it, or fail under CI's
-CURATOR_REQUIRE_SHARED_DATA=1."""
+CURATOR_REQUIRE_SHARED_DATA=1. Under pytest-xdist (``make test``: ``--dist loadgroup``) each test
+file runs in one process, and the API and dashboard files together in one, in their serial order:
+they share session servers, and some assert on what earlier files left there."""
 
 from __future__ import annotations
 
@@ -19,6 +21,17 @@ def _require(path: Path) -> Path:
             pytest.fail(f"shared data required (CURATOR_REQUIRE_SHARED_DATA=1) but {path} is missing")
         pytest.skip(f"shared data not available at {path}")
     return path
+
+
+SERVER_DIRS = ("api", "ui")  # the test directories whose files share one server per process
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """xdist groups: the API and dashboard tests as one unit, every other test file as one."""
+    for item in items:
+        rel = Path(item.path).resolve().relative_to(REPO_ROOT / "tests")
+        group = "servers" if rel.parts[0] in SERVER_DIRS else rel.as_posix()
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 @pytest.fixture(scope="session")
