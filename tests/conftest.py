@@ -29,6 +29,11 @@ SERVER_DIRS = ("api", "ui")  # the test directories whose files share one server
 def pytest_collection_modifyitems(config, items) -> None:
     """xdist groups: the API and dashboard tests as one unit, every other test file as one."""
     for item in items:
+        # schemathesis (4.32 on pytest 9.2) names each operation's test "fn[GET /path]" but gives them
+        # all the node id "file::fn"; xdist schedules by node id, so all but one would silently not run
+        base, bracket, label = item.name.partition("[")
+        if bracket and not item.nodeid.endswith("]"):
+            item._id = item.parent.id.child(base).with_params(label.removesuffix("]"))
         rel = Path(item.path).resolve().relative_to(REPO_ROOT / "tests")
         group = "servers" if rel.parts[0] in SERVER_DIRS else rel.as_posix()
         item.add_marker(pytest.mark.xdist_group(group))

@@ -108,5 +108,6 @@ def test_the_selections_page_browses_a_selection_and_exports_it(page, ui_server,
     assert len(new_ids) == len(ids) - dropped and set(new_ids) <= set(ids)
     # a scene link opens the scene page of the selection's run
     page.get_by_role("button", name="Previous scenes").click()
+    expect(links).to_have_text(ids[:20])  # page 1 is back (else the click can land on page 2's first link)
     links.first.click()
     expect(page.get_by_role("heading", name=f"Scenario {ids[0]}")).to_be_visible()
