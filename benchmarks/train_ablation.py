@@ -27,24 +27,18 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-# (loss overrides, model overrides[, training overrides]) per variant; "base" is the reference recipe
-VARIANTS: dict[str, tuple[dict, ...]] = {
-    "base": ({}, {}),
-    "dirichlet-kl-0.1": ({"lambda3": 0.1}, {}),
-    "dirichlet-kl-0": ({"lambda3": 0.0}, {}),
-    "dirichlet-soft-target": ({"dirichlet_target": "soft"}, {}),
-    "evidence-reg-0": ({"lambda1": 0.0}, {}),
-    "evidence-reg-0.1": ({"lambda1": 0.1}, {}),
-    "nig-kl-0.01": ({"lambda2": 0.01}, {}),
-    "absolute-decoding": ({}, {"cumulative": False}),
+# (loss overrides, model overrides, training overrides) per variant; "base" is the reference recipe
+VARIANTS: dict[str, tuple[dict, dict, dict]] = {
+    "base": ({}, {}, {}),
+    "dirichlet-kl-0.1": ({"lambda3": 0.1}, {}, {}),
+    "dirichlet-kl-0": ({"lambda3": 0.0}, {}, {}),
+    "dirichlet-soft-target": ({"dirichlet_target": "soft"}, {}, {}),
+    "evidence-reg-0": ({"lambda1": 0.0}, {}, {}),
+    "evidence-reg-0.1": ({"lambda1": 0.1}, {}, {}),
+    "nig-kl-0.01": ({"lambda2": 0.01}, {}, {}),
+    "absolute-decoding": ({}, {"cumulative": False}, {}),
     "mirror-0.5": ({}, {}, {"mirror": 0.5}),  # each training scene seen as its mirror image half the time
 }
-
-
-def overrides(variant: str) -> tuple[dict, dict, dict]:
-    """(loss, model, training) overrides of ``variant``."""
-    loss, model, *train = VARIANTS[variant]
-    return loss, model, (train[0] if train else {})
 U_TOP = "U_cls x top-mode total mean_t"
 U_PAPER = "u_agent (paper: U_cls-weighted mean)"
 
@@ -61,7 +55,7 @@ def train_variant(name: str, data: list[Path], val: Path, out: Path, embed_dim: 
     from model.losses import LossConfig
 
     recipe = RECIPES["pedestrian"]
-    loss, model, training = overrides(name)
+    loss, model, training = VARIANTS[name]
     run_dir = out / run_name(name, seed)
     if (run_dir / "done.json").exists():
         return run_dir
@@ -118,7 +112,7 @@ def evaluate_variant(name: str, run_dir: Path, val: Path, seed: int = 0, checkpo
     pick = {k: u["variants"][k] for k in (U_TOP, U_PAPER, "total mean_t top mode", "aleatoric mean_t top mode",
                                           "epistemic mean_t top mode", "total mean_t mean over modes", "1 - max p")}
     return {"variant": name, "seed": seed, "checkpoint": checkpoint, "checkpoint_epoch": epoch,
-            **dict(zip(("loss", "model", "train"), overrides(name))),
+            **dict(zip(("loss", "model", "train"), VARIANTS[name])),
             **json.loads((run_dir / "done.json").read_text()),
             "val_minADE": best.get("val_minADE"), "val_minFDE": best.get("val_minFDE"),
             "signals": pick, **mode_statistics(run_dir / checkpoint, val),

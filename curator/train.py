@@ -22,10 +22,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from model.augment import mirror_draw, mirror_scenes
 from model.checkpoint import attach_novelty, load_model, read_checkpoint, save_checkpoint, set_mode_temperature
 from model.decoder import HEADS
 from model.device import autocast, encode_decode, float32, flushed_denormals, model_device, resolve_device
-from model.augment import mirror_draw, mirror_scenes
 from model.features import Batch, FeatureConfig, SceneFeatures, collate
 from model.hivt import HiVT, ModelConfig
 from model.losses import LossConfig, TrajectoryLoss

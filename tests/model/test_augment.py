@@ -13,6 +13,7 @@ from model.features import FeatureConfig, build_features, collate, to_world
 from storage.synthetic import generate_scenarios
 from tests.helpers import FLIP, TINY_CORPUS_CONFIG, mirrored_scenario, without_u_turns
 
+
 @pytest.fixture(scope="module")
 def scenes():
     # scenes 6, 7, 9, 10 of this seed have turning lanes (0-3, 5 and 8 have none)
