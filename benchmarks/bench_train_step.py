@@ -5,8 +5,9 @@
     .venv/bin/python benchmarks/bench_train_step.py --before OLD --quick   # fewer rounds
 
 Configurations (issue 18): Av1-sized (20+30 steps, 30 agents, 300 lanes, K=6) batch 16, ETH/UCY-sized
-(8+12, 8 agents, no map, K=20) batch 32, Av2-sized (50+60, 50 agents, 600 lanes, K=6) batch 8; the
-evidential and laplace heads; one torch thread unless ``--threads``.
+(8+12, 8 agents, no map, K=20) batch 32, Av2-sized (50+60, 50 agents, 600 lanes, K=6) batch 8, the
+protocol-v2 driving trainings' HiVT-32 (50+60, 9 agents, 256 lanes) batch 16; the evidential and
+laplace heads; one torch thread unless ``--threads``.
 
 On a shared box the trees are measured in alternating subprocesses (``rounds`` each, every
 subprocess builds the same seeded batches and model), and both the wall clock and the process CPU
@@ -28,6 +29,9 @@ CONFIGS = {
     "av1_b16": dict(batch=16, agents=30, obs=20, fut=30, lanes=300, K=6),
     "eth_b32": dict(batch=32, agents=8, obs=8, fut=12, lanes=0, K=20, hz=2.5, agent_radius=6.0),
     "av2_b8": dict(batch=8, agents=50, obs=50, fut=60, lanes=600, K=6),
+    # the protocol-v2 driving trainings: HiVT-32 on the synthetic corpus (~9 agents, 256 lane vectors)
+    "drive32_b16": dict(batch=16, agents=9, obs=50, fut=60, lanes=256, K=6,
+                        model=dict(embed_dim=32, num_temporal_layers=2, num_global_layers=1)),
 }
 
 
@@ -47,7 +51,8 @@ def training_setup(tree: str, config: str, head: str, threads: int, n_batches: i
     batches = make_batches(n_batches, spec["batch"], spec["agents"], spec["obs"], spec["fut"], spec["lanes"], seed=2,
                            hz=spec.get("hz", 10.0), agent_radius=spec.get("agent_radius", 24.0))
     torch.manual_seed(0)
-    model = HiVT(ModelConfig(num_observed=spec["obs"], num_future=spec["fut"], num_modes=spec["K"], head=head))
+    model = HiVT(ModelConfig(num_observed=spec["obs"], num_future=spec["fut"], num_modes=spec["K"], head=head,
+                             **spec.get("model", {})))
     model.train()
     return model, batches, TrajectoryLoss(head), _optimizer(tree, model)
 

@@ -170,9 +170,19 @@ def _build_model(head: str, horizon: tuple[int, int], init: Path | None, init_pa
     return mcfg, model
 
 
+def make_optimizer(params, lr: float, weight_decay: float = 0.0) -> torch.optim.AdamW:
+    """AdamW, fused into one kernel per parameter where the parameters' device has one. The
+    per-parameter loop of the default CPU implementation (~10 small ops per tensor, 199 tensors in
+    HiVT-32) cost ~14 ms per step, ~4 % of a driving-sized step; fused: ~1 ms. Same update rule."""
+    params = list(params)
+    tensors = [p for g in params for p in (g["params"] if isinstance(g, dict) else [g])]
+    fused = bool(tensors) and all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in tensors)
+    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=fused or None)
+
+
 def _make_optimizer(model: nn.Module, cfg: TrainConfig):
     """AdamW over HiVT's weight-decay groups and the schedule ``cfg.schedule`` names."""
-    opt = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr)
+    opt = make_optimizer(param_groups(model, cfg.weight_decay), lr=cfg.lr)
     if cfg.schedule == "cosine":
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(cfg.epochs, 1), eta_min=0.0)
     elif cfg.schedule == "constant":

@@ -99,12 +99,16 @@ class Dropout(nn.Dropout):
             return x
         if p >= 1.0:
             return x * 0.0
-        n = x.numel()
-        thr = round(p * 32768)
-        bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=x.device).random_()
-        r = bits.view(torch.int16)[:n].view(x.shape).bitwise_and_(0x7FFF)
-        keep = r >= thr
-        return torch.where(keep, x * (32768.0 / (32768 - thr)), 0.0)
+        keep, scale = self.keep_mask(x.shape, x.device)
+        return torch.where(keep, x * scale, 0.0)
+
+    def keep_mask(self, shape: torch.Size, device: torch.device) -> tuple[Tensor, float]:
+        """The bool mask of survivors for a tensor of ``shape`` (for ``0 < p < 1``) and their scale."""
+        n = shape.numel()
+        thr = round(self.p * 32768)
+        bits = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_()
+        r = bits.view(torch.int16)[:n].view(shape).bitwise_and_(0x7FFF)
+        return r >= thr, 32768.0 / (32768 - thr)
 
 
 class SingleInputEmbedding(nn.Module):

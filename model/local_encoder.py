@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.attention import DEFAULT_CHUNK_EDGES, GatedEdgeAttention, ell_from_mask, scene_groups
+from model.dropout_attention import dropout_attention
 from model.embedding import Dropout, MultipleInputEmbedding, SingleInputEmbedding, init_weights, linear
 from model.features import NUM_TURN_DIRECTIONS, Batch
 from storage.scenario import LaneType
@@ -211,11 +212,13 @@ class TemporalEncoderLayer(nn.Module):
         return self.dropout2(linear(h, self.linear2.weight, self.linear2.bias)).view(shape)
 
     def _attention(self, q: Tensor, k: Tensor, v: Tensor, causal: bool) -> Tensor:
-        """``q [A, H, Sq, d]``, ``k, v [A, H, S, d]`` -> ``[A, H, Sq, d]``. PyTorch's fused kernel
-        for long sequences without dropout; otherwise batched matmuls (faster for short sequences
-        and with dropout, where the fused CPU path falls back to a slow reference)."""
+        """``q [A, H, Sq, d]``, ``k, v [A, H, S, d]`` -> ``[A, H, Sq, d]``. With dropout (training)
+        one autograd node (``model.dropout_attention``; PyTorch's fused CPU kernel has no dropout);
+        without, PyTorch's fused kernel for long sequences, batched matmuls for short ones."""
         S = k.shape[2]
         dropping = self.attn_drop.training and self.attn_drop.p > 0
+        if dropping and self.attn_drop.p < 1:
+            return dropout_attention(q, k, v, causal, self.attn_drop)
         if S > 32 and not dropping:
             return F.scaled_dot_product_attention(q, k, v, is_causal=causal)
         Sq, d = q.shape[2], q.shape[3]
