@@ -13,31 +13,17 @@ Modules: :mod:`~storage.scores.schema` (columns and validation), :mod:`~storage.
 the queries) and :mod:`~storage.scores.pool` (per-scenario pools for selection).
 """
 
-from storage.scores.files import (
-    ROW_GROUP_ROWS,
-    SCORES_KEY,
-    SCORES_SCHEMA_VERSION,
-    score_file_rows,
-    score_path,
-    write_score_file,
-)
-from storage.scores.filters import ScoreFilters
-from storage.scores.pool import ScenarioPool
-from storage.scores.schema import (
-    AGENT_COLUMNS,
-    AGGREGATIONS,
-    ERROR_FIELDS,
-    OPTIONAL_COLUMNS,
-    SCORE_FIELDS,
-    SCORE_SCHEMA,
-    UNCERTAINTY_FIELDS,
-    validate_score_table,
-)
-from storage.scores.snapshots import Snapshot
-from storage.scores.store import ScoreStore
+import lazy_loader
 
-__all__ = [
-    "AGENT_COLUMNS", "AGGREGATIONS", "ERROR_FIELDS", "OPTIONAL_COLUMNS", "ROW_GROUP_ROWS", "SCORES_KEY",
-    "SCORES_SCHEMA_VERSION", "SCORE_FIELDS", "SCORE_SCHEMA", "UNCERTAINTY_FIELDS", "ScenarioPool", "ScoreFilters",
-    "ScoreStore", "Snapshot", "score_file_rows", "score_path", "validate_score_table", "write_score_file",
-]
+# Lazily: a command that only reads the catalogue imports ScoreFilters without DuckDB, pandas and
+# pyarrow.dataset (~0.5 s of every catalogue command's start before).
+__getattr__, __dir__, __all__ = lazy_loader.attach(__name__, submod_attrs={
+    "files": ["ROW_GROUP_ROWS", "SCORES_KEY", "SCORES_SCHEMA_VERSION", "score_file_rows", "score_path",
+              "write_score_file"],
+    "filters": ["ScoreFilters"],
+    "pool": ["ScenarioPool"],
+    "schema": ["AGENT_COLUMNS", "AGGREGATIONS", "ERROR_FIELDS", "OPTIONAL_COLUMNS", "SCORE_FIELDS", "SCORE_SCHEMA",
+               "UNCERTAINTY_FIELDS", "validate_score_table"],
+    "snapshots": ["Snapshot"],
+    "store": ["ScoreStore"],
+})

@@ -176,11 +176,11 @@ def test_server_that_is_not_up_is_one_line_not_a_traceback():
     assert proc.stderr.startswith("error: cannot reach the server") and "Traceback" not in proc.stderr
 
 
-def _process_state_after(args, cwd):
-    """Run the console script's ``main`` with ``args`` in a fresh interpreter; at exit, whether torch
-    was imported and whether subnormal floats were flushed."""
+def _process_state_after(args, cwd, modules=("torch",)):
+    """Run the console script's ``main`` with ``args`` in a fresh interpreter; at exit, whether each
+    of ``modules`` was imported and whether subnormal floats were flushed."""
     code = ("import atexit, sys; from curator.cli import main; "
-            "atexit.register(lambda: print('torch' in sys.modules, 'torch' in sys.modules "
+            f"atexit.register(lambda: print(*(m in sys.modules for m in {list(modules)!r}), 'torch' in sys.modules "
             "and __import__('model.device').device.denormals_flushed())); "
             f"sys.argv = ['curator', *{list(args)!r}]; main()")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, cwd=cwd)
@@ -191,6 +191,8 @@ def _process_state_after(args, cwd):
 def test_light_commands_start_without_torch_and_model_commands_flush_subnormals(tmp_path):
     # catalogue and job commands never load the model's libraries (half of their start-up time)
     assert _process_state_after(["shards", "list"], tmp_path) == "False False"
+    # nor the score store's query engine (storage.scores exports lazily)
+    assert _process_state_after(["shards", "list"], tmp_path, ("duckdb", "pandas")) == "False False False"
     assert _process_state_after(["--catalogue", f"sqlite:///{tmp_path}/c.db", "jobs", "list"], tmp_path) \
         == "False False"
     # a command that runs a model flushes before any intra-op thread exists (model.device.flush_denormals)
