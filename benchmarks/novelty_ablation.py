@@ -4,7 +4,8 @@ sources, so that the reported new-source AUROC (a third source) is not a selecti
 For one model: pooled latent features (``model.novelty.latent_of_scenes``) of the training agents,
 of an in-distribution set and of a new-source set; for each feature subset x estimator (class-free
 Gaussian mixtures of several sizes / PCA widths as in ``model.novelty.fit_density``, and k-NN
-distance in the same standardised PCA space), the AUROC of "new source vs in-distribution".
+distance in the same standardised PCA space, and k-NN distance on L2-normalised features), the AUROC
+of "new source vs in-distribution".
 
     .venv/bin/python benchmarks/novelty_ablation.py --model runs/train-ablation/base/model.pt \
         --train /work/ref/pedestrian/data/zara1-train --known /work/ref/pedestrian/data/zara1-val \
@@ -50,7 +51,28 @@ def knn_scores(train: np.ndarray, query: np.ndarray, k: int, dims: int) -> np.nd
     return nn.kneighbors(pca.transform((query - c) / s))[0][:, -1]
 
 
-def estimators(train: np.ndarray, components=(1, 4, 8, 16), dims_grid=(8, 16, 32), knn=True):
+def unit_rows(x: np.ndarray, part: int | None) -> np.ndarray:
+    """Rows scaled to unit L2 norm (each ``part``-wide block on its own when ``part`` is given)."""
+    if part:
+        return np.concatenate([unit_rows(x[:, i:i + part], None) for i in range(0, x.shape[1], part)], axis=1)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def knn_normalised_scores(train: np.ndarray, query: np.ndarray, k: int, part: int | None) -> np.ndarray:
+    """Distance to the k-th nearest training agent after L2-normalising the features (Sun et al.,
+    ICML 2022, "Out-of-distribution detection with deep nearest neighbors"); brute force in chunks."""
+    t = unit_rows(np.asarray(train, np.float32), part)
+    t_sq = (t * t).sum(1)
+    out = []
+    for i in range(0, len(query), 2048):
+        q = unit_rows(np.asarray(query[i:i + 2048], np.float32), part)
+        d2 = (q * q).sum(1)[:, None] + t_sq[None, :] - 2.0 * (q @ t.T)
+        out.append(np.sqrt(np.maximum(np.partition(d2, k - 1, axis=1)[:, k - 1], 0.0)))
+    return np.concatenate(out)
+
+
+def estimators(train: np.ndarray, components=(1, 4, 8, 16), dims_grid=(8, 16, 32), knn=True,
+               normalised_knn: tuple[int, ...] = (), part: int | None = None):
     for comps in components:
         for dims in dims_grid:
             yield f"gmm C={comps} d={dims}", (lambda q, c=comps, d=dims, t=train:
@@ -58,22 +80,34 @@ def estimators(train: np.ndarray, components=(1, 4, 8, 16), dims_grid=(8, 16, 32
     for k in ((1, 10) if knn else ()):
         for dims in (16, 32):
             yield f"knn k={k} d={dims}", (lambda q, k=k, d=dims, t=train: knn_scores(t, q, k, d))
+    for k in normalised_knn:
+        yield f"knn-l2 k={k}", (lambda q, k=k, t=train: knn_normalised_scores(t, q, k, None))
+        if part and train.shape[1] > part:
+            yield f"knn-l2 per part k={k}", (lambda q, k=k, t=train: knn_normalised_scores(t, q, k, part))
 
 
 def run(args) -> dict:
     torch.set_num_threads(1)
     lm = load_model(args.model)
     D = lm.model_config.embed_dim
-    tr = features(lm, args.train, args.max_scenes)
-    kn = features(lm, args.known, None)
-    nw = features(lm, args.new, None)
+    if args.cache and args.cache.exists():  # the latent features of an earlier run of the same sets
+        with np.load(args.cache) as z:
+            tr, kn, nw = z["train"], z["known"], z["new"]
+    else:
+        tr = features(lm, args.train, args.max_scenes)
+        kn = features(lm, args.known, None)
+        nw = features(lm, args.new, None)
+        if args.cache:
+            np.savez(args.cache, train=tr, known=kn, new=nw)
     subsets = {"all (local, mean global, p-weighted global)": slice(None), "local only": slice(0, D),
                "global only": slice(D, 3 * D)}
     table = {}
     for sname, sl in subsets.items():
         if args.features and not sname.startswith(args.features):
             continue
-        for ename, score in estimators(tr[:, sl], args.components, args.dims, not args.no_knn):
+        gmm_components = () if args.no_gmm else args.components
+        knn = not (args.no_knn or args.no_gmm)
+        for ename, score in estimators(tr[:, sl], gmm_components, args.dims, knn, tuple(args.knn_l2), D):
             s = score(np.concatenate([kn[:, sl], nw[:, sl]]))
             table[f"{sname} | {ename}"] = auroc(s[:len(kn)], s[len(kn):])
     return {"model": str(args.model), "train_agents": len(tr), "known": str(args.known), "known_agents": len(kn),
@@ -101,6 +135,10 @@ def main() -> None:
     ap.add_argument("--components", type=int, nargs="+", default=[1, 4, 8, 16])
     ap.add_argument("--dims", type=int, nargs="+", default=[8, 16, 32])
     ap.add_argument("--no-knn", action="store_true")
+    ap.add_argument("--no-gmm", action="store_true", help="only the L2-normalised k-NN estimators")
+    ap.add_argument("--knn-l2", type=int, nargs="*", default=[1, 10, 50],
+                    help="k of the k-NN distance on L2-normalised features (Sun et al. 2022)")
+    ap.add_argument("--cache", type=Path, help="an .npz to keep / reuse the latent features in")
     ap.add_argument("--features", choices=["all", "local", "global"], help="one feature subset only")
     ap.add_argument("--md", type=Path)
     args = ap.parse_args()
