@@ -173,7 +173,7 @@ def _build_model(head: str, horizon: tuple[int, int], init: Path | None, init_pa
 def make_optimizer(params, lr: float, weight_decay: float = 0.0) -> torch.optim.AdamW:
     """AdamW, fused into one kernel per parameter where the parameters' device has one. The
     per-parameter loop of the default CPU implementation (~10 small ops per tensor, 199 tensors in
-    HiVT-32) cost ~14 ms per step, ~4 % of a driving-sized step; fused: ~1 ms. Same update rule."""
+    HiVT-32) cost 12-13 ms per step, ~4 % of a driving-sized step; fused: ~3 ms. Same update rule."""
     params = list(params)
     tensors = [p for g in params for p in (g["params"] if isinstance(g, dict) else [g])]
     fused = bool(tensors) and all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in tensors)
