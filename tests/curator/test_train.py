@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from curator.select import read_subset_ids
-from curator.train import TrainConfig, evaluate_features, load_scene_features, train
+from curator.train import TrainConfig, evaluate_features, load_scene_features, make_optimizer, param_groups, train
 from model.checkpoint import load_model
 from model.features import FeatureConfig, build_features, collate
 from storage.shards import write_corpus
@@ -287,3 +287,22 @@ def test_mode_temperature_is_fitted_by_the_configured_rule(tmp_path, small_corpu
         train(small_corpus, tmp_path / "bad", head="evidential", config=TrainConfig(epochs=1, mode_calibration="brier",
                                                                                    **FAST), progress=False)
     assert not (tmp_path / "bad" / "model.pt").exists()
+
+
+def test_the_fused_optimizer_takes_the_same_steps_as_adamw() -> None:
+    torch.manual_seed(0)
+    nets = [torch.nn.Sequential(torch.nn.Linear(5, 7), torch.nn.LayerNorm(7), torch.nn.Linear(7, 2)) for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    start = nets[0][0].weight.detach().clone()
+    fused = make_optimizer(param_groups(nets[0], 1e-2), lr=1e-2)
+    plain = torch.optim.AdamW(param_groups(nets[1], 1e-2), lr=1e-2)
+    assert fused.param_groups[0]["fused"] is True
+    x = torch.randn(16, 5)
+    for _ in range(20):
+        for net, opt in zip(nets, (fused, plain)):
+            opt.zero_grad()
+            net(x).square().mean().backward()
+            opt.step()
+    for a, b in zip(nets[0].parameters(), nets[1].parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert (nets[0][0].weight - start).abs().max() > 0.05  # it did train
