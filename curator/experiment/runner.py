@@ -26,8 +26,8 @@ from curator.experiment.report import write_report
 from curator.experiment.results import build_results
 from curator.experiment.seed_records import read_record, record_name, write_record
 from curator.experiment.splits import budget_key, plan_splits, seed_split, write_subset_corpus
-from curator.experiment.training import (TrainingPool, history_len, run_training, task_epochs, training_result,
-                                         training_task)
+from curator.experiment.training import (TrainingPool, history_len, longest_first, run_training, task_epochs,
+                                         training_result, training_task)
 from curator.score import Cancelled, register_model, score
 from curator.select import Manifest, select
 from curator.steps import StepLog
@@ -303,7 +303,7 @@ class _Runner:
             else:
                 todo.append((step, task))
         if started or (cfg.workers > 1 and len(todo) > 1):
-            self.train_parallel(todo, sp, started)
+            self.train_parallel(longest_first(todo), sp, started)
         else:
             for step, task in todo:
                 self.train_inprocess(step, task, sp)

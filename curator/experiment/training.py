@@ -40,6 +40,14 @@ def task_epochs(cfg: ExperimentConfig, task: dict) -> int:
     return cfg.ft_epochs if task["init"] else cfg.epochs
 
 
+def longest_first(jobs: list[tuple[str, dict]]) -> list[tuple[str, dict]]:
+    """``(step, task)`` jobs by decreasing training-set size (stable). The pool hands jobs out in
+    order, so the largest (Full, +50 %) start first and the seed ends on a small one instead of
+    leaving a core idle while one large training finishes alone. The order changes no training:
+    each is seeded on its own."""
+    return sorted(jobs, key=lambda job: -len(job[1]["train_ids"]))
+
+
 def _train_config(cfg: ExperimentConfig, seed: int, finetune: bool, novelty: bool) -> TrainConfig:
     return TrainConfig(epochs=cfg.ft_epochs if finetune else cfg.epochs, batch_size=cfg.batch_size,
                        lr=(cfg.finetune_lr or cfg.lr) if finetune else cfg.lr, patience=cfg.patience, seed=seed,

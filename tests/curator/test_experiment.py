@@ -530,3 +530,12 @@ def test_cancel_while_full_scratch_runs_beside_the_base_then_resume(corpus, fini
     for label in ref["row_order"]:
         assert res["rows"][label]["metrics"]["minADE"]["values"] == pytest.approx(
             ref["rows"][label]["metrics"]["minADE"]["values"], rel=1e-6), label
+
+
+def test_the_largest_trainings_are_handed_out_first() -> None:
+    from curator.experiment.training import longest_first
+
+    jobs = [(f"seed0/train/{name}", {"train_ids": list(range(n))})
+            for name, n in [("random+10", 3), ("random+50", 10), ("error+25", 5), ("error+50", 10), ("full-base", 20)]]
+    order = [step.rsplit("/", 1)[1] for step, _ in longest_first(jobs)]
+    assert order == ["full-base", "random+50", "error+50", "error+25", "random+10"]  # ties keep their order
