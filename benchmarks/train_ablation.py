@@ -48,13 +48,13 @@ def run_name(variant: str, seed: int) -> str:
 
 
 def train_variant(name: str, data: list[Path], val: Path, out: Path, embed_dim: int, max_epochs: int,
-                  seed: int = 0) -> Path:
+                  seed: int = 0, recipe_name: str = "pedestrian") -> Path:
     from curator.reference import RECIPES
     from curator.train import TrainConfig, train
     from model.features import FeatureConfig
     from model.losses import LossConfig
 
-    recipe = RECIPES["pedestrian"]
+    recipe = RECIPES[recipe_name]
     loss, model, training = VARIANTS[name]
     run_dir = out / run_name(name, seed)
     if (run_dir / "done.json").exists():
@@ -158,6 +158,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--variants", nargs="*", default=list(VARIANTS))
     ap.add_argument("--embed-dim", type=int, default=32)
+    ap.add_argument("--recipe", default="pedestrian", choices=["pedestrian", "pedestrian-laplace"],
+                    help="the reference recipe the variants change (pedestrian-laplace: HiVT's Laplace head)")
     ap.add_argument("--max-epochs", type=int, default=60)
     ap.add_argument("--seeds", type=int, nargs="*", default=[0])
     ap.add_argument("--checkpoints", nargs="+", default=["model.pt"], choices=["model.pt", "last.pt"])
@@ -170,7 +172,7 @@ def main() -> None:
         runs = [(v, s) for s in args.seeds for v in args.variants
                 if not args.evaluate_only or (args.out / run_name(v, s) / "done.json").exists()]
         futs = {(v, s): pool.submit(train_variant, v, args.data, args.val, args.out, args.embed_dim,
-                                    args.max_epochs, s) for v, s in runs}
+                                    args.max_epochs, s, args.recipe) for v, s in runs}
         results = []
         for (v, s), f in futs.items():
             for ck in args.checkpoints:
