@@ -7,9 +7,10 @@ in one process, alternating rounds; prints JSON.
 Variants: ``fused`` (the trainer as it is), ``attention off`` (the temporal transformer's dropout
 attention as separate autograd ops, ``model.dropout_attention`` not used), ``adamw off`` (AdamW's
 per-parameter loop instead of its fused kernel). The step is the trainer's: forward, loss, backward,
-gradient clipping, optimiser step. In one process the toggles see the same load, so the ratios are
-much steadier than comparisons across processes on a shared box (``bench_train_step.py --before``).
-Process CPU time per step, median and best over rounds; configurations from ``bench_train_step.CONFIGS``.
+gradient clipping, optimiser step. Each round runs one step of every variant (rotating order) in one
+process, and the per-round ratios are summarised (median, quartiles): the variants see the same
+moments of a shared box's load, which comparisons across processes (``bench_train_step.py --before``)
+do not. Process CPU time; configurations from ``bench_train_step.CONFIGS``.
 """
 
 from __future__ import annotations
@@ -53,21 +54,25 @@ def measure(config: str, head: str, rounds: int, steps: int) -> dict:
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
         opt.step()
 
-    times: dict[str, list[float]] = {name: [] for name in variants}
-    for _ in range(rounds):
-        for name, (attention, opt_name) in variants.items():
-            local_encoder.dropout_attention = attention
-            step(opts[opt_name], batches[0])  # warm-up of this variant's path
+    names = list(variants)
+    for name in names:  # warm-up of each variant's path
+        local_encoder.dropout_attention, opt_name = variants[name]
+        step(opts[opt_name], batches[0])
+    times: dict[str, list[float]] = {name: [] for name in names}
+    for r in range(rounds * steps):
+        # one step of every variant per round, in rotating order: the variants see the same moments of
+        # the box's load, and the per-round ratios cancel most of it
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            local_encoder.dropout_attention, opt_name = variants[name]
             t0 = time.process_time()
-            for i in range(steps):
-                step(opts[opt_name], batches[i % 2])
-            times[name].append((time.process_time() - t0) / steps)
+            step(opts[opt_name], batches[r % 2])
+            times[name].append(time.process_time() - t0)
     local_encoder.dropout_attention = fused_attention
-    med = {name: statistics.median(v) for name, v in times.items()}
-    low = {name: min(v) for name, v in times.items()}  # the least disturbed round: steadier under load
-    return {"cpu_s_per_step": {k: round(v, 4) for k, v in med.items()},
-            "speedup_of_fused_over": {k: round(v / med["fused"], 3) for k, v in med.items() if k != "fused"},
-            "speedup_of_fused_over_best_rounds": {k: round(v / low["fused"], 3) for k, v in low.items() if k != "fused"}}
+    ratios = {name: sorted(a / f for a, f in zip(times[name], times["fused"])) for name in names if name != "fused"}
+    return {"cpu_s_per_step": {k: round(statistics.median(v), 4) for k, v in times.items()},
+            "speedup_of_fused_over": {k: round(statistics.median(v), 3) for k, v in ratios.items()},
+            "speedup_quartiles": {k: [round(v[len(v) // 4], 3), round(v[(3 * len(v)) // 4], 3)]
+                                  for k, v in ratios.items()}}
 
 
 def main() -> None:
@@ -75,7 +80,7 @@ def main() -> None:
     ap.add_argument("--configs", default=",".join(CONFIGS))
     ap.add_argument("--head", default="evidential")
     ap.add_argument("--rounds", type=int, default=5)
-    ap.add_argument("--steps", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=4, help="rounds x steps paired steps per variant")
     args = ap.parse_args()
     out = {"head": args.head, "rounds": args.rounds, "steps": args.steps, "threads": 1, "results": {}}
     for config in args.configs.split(","):
