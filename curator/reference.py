@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from model.checkpoint import REFERENCE_DIR, shipped_references
+from model.checkpoint import REFERENCE_DIR, load_model, shipped_references
 from storage.errors import DataError, NotFoundError
 from storage.shards import MANIFEST_NAME
 from storage.uri import atomic_write_bytes, atomic_write_json, json_safe
@@ -132,9 +132,16 @@ def prepare_data(name: str, out: Path, shared: Path | None) -> dict[str, list[Pa
     return prepare_driving_data(Path(out) / "data", Path(shared) if shared else None)
 
 
+def run_dir(out: Path, seed: int | None = None) -> Path:
+    """Where one seed of a recipe trains: ``run`` for the recipe's own seed, ``run-seed<N>`` otherwise."""
+    return Path(out) / ("run" if seed is None or seed == _TRAIN["seed"] else f"run-seed{seed}")
+
+
 def train_reference(name: str, out: Path, shared: Path | None = None,
-                    on_epoch: Callable[[dict], None] | None = None, epochs: int | None = None):
-    """Prepare the recipe's data under ``out/data`` and train (resuming) into ``out/run``."""
+                    on_epoch: Callable[[dict], None] | None = None, epochs: int | None = None,
+                    seed: int | None = None):
+    """Prepare the recipe's data under ``out/data`` and train (resuming) seed ``seed`` (default: the
+    recipe's) into :func:`run_dir`."""
     from curator.train import TrainConfig, train
     from model.features import FeatureConfig
     from model.losses import LossConfig
@@ -144,11 +151,60 @@ def train_reference(name: str, out: Path, shared: Path | None = None,
     recipe = RECIPES[name]
     out = Path(out)
     data = prepare_data(name, out, shared)
-    train_cfg = TrainConfig(**{**recipe.train, **({"epochs": epochs} if epochs else {})})
+    train_cfg = TrainConfig(**{**recipe.train, **({"epochs": epochs} if epochs else {}),
+                               **({"seed": seed} if seed is not None else {})})
     atomic_write_json(out / "recipe.json", json_safe({"recipe": recipe.__dict__, "data": data}))
-    return train(data["train"], out / "run", head=recipe.head, config=train_cfg, model_overrides=recipe.model,
+    return train(data["train"], run_dir(out, seed), head=recipe.head, config=train_cfg, model_overrides=recipe.model,
                  loss_config=LossConfig(**recipe.loss), feature_config=FeatureConfig(**recipe.features),
                  val=data["val"], resume=True, progress=True, on_epoch=on_epoch)
+
+
+@dataclass(frozen=True)
+class SeedRun:
+    """One finished training of a recipe in a work directory."""
+
+    seed: int
+    path: Path
+    history: dict  # history.json: {"history": [...], "best": {...}}
+
+    @property
+    def val_minFDE(self) -> float:
+        return float(self.history["best"].get("val_minFDE", float("inf")))
+
+
+def _finished(history: list[dict], train_cfg: dict) -> bool:
+    """Early stopping or the epoch cap ended the run (an interrupted one resumes instead)."""
+    return bool(history) and (history[-1].get("epochs_since_gain", 0) >= train_cfg["patience"]
+                              or len(history) >= train_cfg["epochs"])
+
+
+def seed_runs(out: Path) -> list[SeedRun]:
+    """The finished runs (``run``, ``run-seed<N>``) under work directory ``out``, by seed; each is
+    judged finished by its own training config (config.json)."""
+    runs = []
+    for path in sorted(Path(out).glob("run*")):
+        if not ((path / "model.pt").exists() and (path / "history.json").exists()
+                and (path / "config.json").exists()):
+            continue
+        history = json.loads((path / "history.json").read_text())
+        train_cfg = json.loads((path / "config.json").read_text())["train_config"]
+        if _finished(history["history"], train_cfg):
+            runs.append(SeedRun(int(train_cfg["seed"]), path, history))
+    return sorted(runs, key=lambda r: r.seed)
+
+
+def pick_seed_run(runs: list[SeedRun], seed: int | None = None) -> SeedRun:
+    """The run to ship: seed ``seed`` when given, else the lowest validation minFDE (ties: lower seed)."""
+    if not runs:
+        raise NotFoundError(None, "no finished training run (run/ or run-seed<N>/ whose early stopping or "
+                                  "epoch cap ended it): train the recipe first")
+    if seed is not None:
+        chosen = [r for r in runs if r.seed == seed]
+        if not chosen:
+            raise NotFoundError(None, f"seed {seed} has no finished run (finished: "
+                                      f"{', '.join(str(r.seed) for r in runs)})")
+        return chosen[0]
+    return min(runs, key=lambda r: (r.val_minFDE, r.seed))
 
 
 def _stopped_by(history: list[dict], train_cfg: dict) -> str:
@@ -162,19 +218,43 @@ def _stopped_by(history: list[dict], train_cfg: dict) -> str:
 
 
 def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str = "",
-                   refit_novelty: bool = False, recalibrate: bool = False) -> Path:
-    """Evaluate a finished recipe run on its test (and new-source) data and ship it: the checkpoint
+                   refit_novelty: bool = False, recalibrate: bool = False, seed: int | None = None) -> Path:
+    """Evaluate a recipe's finished runs on its test (and new-source) data and ship one: the checkpoint
     into ``model/reference_models/<name>/`` with ``card.md``, ``metrics.json`` and the curve PNG.
-    ``recalibrate`` fits the mode temperature again by the recipe's rule (then the novelty density)."""
-    from curator.evaluate import evaluate
-    from curator.train import TrainConfig, calibrate_modes_into, fit_novelty_into, load_scene_features
-    from model.checkpoint import load_model
 
+    With several seeds (``run``, ``run-seed<N>``) the lowest validation minFDE ships (``seed``: that
+    one); every finished seed is evaluated and reported. ``recalibrate`` fits the mode temperature
+    again by the recipe's rule (then the novelty density)."""
     recipe_info = json.loads((Path(out) / "recipe.json").read_text())
     if shared is not None:  # the new-source sets may postdate the training run
         recipe_info["data"] = {k: [str(p) for p in v] for k, v in prepare_data(name, out, shared).items()}
     data = {k: [Path(p) for p in v] for k, v in recipe_info["data"].items()}
-    run = Path(out) / "run"
+    runs = seed_runs(out)
+    chosen = pick_seed_run(runs, seed)
+    reports = {r.seed: _evaluate_run(name, r.path, data, Path(out), recalibrate, refit_novelty) for r in runs}
+    report = reports[chosen.seed]
+    target = REFERENCE_DIR / name
+    target.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(chosen.path / "model.pt", target / "model.pt")
+    _plot_curve(chosen.history["history"], target / "curve.png", name)
+    report["constant_velocity"] = constant_velocity_metrics(data["test"][0])
+    seeds = seed_summary(runs, reports, chosen.seed, picked_by="given" if seed is not None else "val_minFDE")
+    lm = load_model(chosen.path / "model.pt")
+    card = model_card(name, recipe_info, chosen.history, report, commit,
+                      lm.meta.get("train_config") or RECIPES[name].train,
+                      lm.meta.get("checkpoint_note", ""), lm.meta.get("loss_config") or {},
+                      lm.model_config.mode_temperature, lm.meta.get("mode_calibration", "nll"), seeds)
+    atomic_write_bytes(target / "card.md", card.encode())
+    atomic_write_json(target / "metrics.json", json_safe({**_card_metrics(chosen.history, report), "seeds": seeds}))
+    return target
+
+
+def _evaluate_run(name: str, run: Path, data: dict[str, list[Path]], out: Path, recalibrate: bool,
+                  refit_novelty: bool) -> dict:
+    """Calibrate / fit the novelty density where the run lacks them, then evaluate it on the test set."""
+    from curator.evaluate import evaluate
+    from curator.train import TrainConfig, calibrate_modes_into, fit_novelty_into, load_scene_features
+
     lm = load_model(run / "model.pt")
     uncalibrated = (lm.head == "evidential" and (recalibrate or lm.model_config.mode_temperature is None)
                     and bool(data.get("val")))
@@ -183,21 +263,73 @@ def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str
         calibrate_modes_into(run / "model.pt", load_scene_features(data["val"], lm.feature_config), rule)
     if lm.novelty is None or uncalibrated or refit_novelty:  # (re)fit on the same data: the latent pools with pi
         fit_novelty_into(run / "model.pt", load_scene_features(data["train"], lm.feature_config), seed=0)
-    lm = load_model(run / "model.pt")
-    report = evaluate(data["test"][0], [run / "model.pt"], None, None, Path(out) / "eval", batch_size=32,
-                      ood_data=data["ood"][0] if data.get("ood") else None, plots=False, progress=True)
-    target = REFERENCE_DIR / name
-    target.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(run / "model.pt", target / "model.pt")
-    history = json.loads((run / "history.json").read_text())
-    _plot_curve(history["history"], target / "curve.png", name)
-    report["constant_velocity"] = constant_velocity_metrics(data["test"][0])
-    card = model_card(name, recipe_info, history, report, commit, lm.meta.get("train_config") or RECIPES[name].train,
-                      lm.meta.get("checkpoint_note", ""), lm.meta.get("loss_config") or {},
-                      lm.model_config.mode_temperature, lm.meta.get("mode_calibration", "nll"))
-    atomic_write_bytes(target / "card.md", card.encode())
-    atomic_write_json(target / "metrics.json", json_safe(_card_metrics(history, report)))
-    return target
+    return evaluate(data["test"][0], [run / "model.pt"], None, None, out / run.name.replace("run", "eval", 1),
+                    batch_size=32, ood_data=data["ood"][0] if data.get("ood") else None, plots=False,
+                    progress=True)
+
+
+# the per-seed figures of the card's seed table: (label, where in an evaluation row)
+SEED_FIGURES = (("minADE", ("minADE",)), ("minFDE", ("minFDE",)), ("ECE", ("ECE",)),
+                ("u_top Spearman", ("u_quality", "u_top", "spearman_minADE")),
+                ("u_top gap", ("u_quality", "u_top", "gap_closure_minADE")),
+                ("u_agent_prob Spearman", ("u_quality", "u_agent_prob", "spearman_minADE")),
+                ("u_agent_prob gap", ("u_quality", "u_agent_prob", "gap_closure_minADE")),
+                ("new-source AUROC u_agent", ("new_source", "auroc", "u_agent")),
+                ("new-source AUROC novelty", ("new_source", "auroc", "novelty")))
+
+
+def _lookup(row: dict, keys: tuple[str, ...]) -> float | None:
+    for k in keys:
+        row = row.get(k) if isinstance(row, dict) else None
+    return float(row) if isinstance(row, (int, float)) else None
+
+
+def seed_summary(runs: list[SeedRun], reports: dict[int, dict], chosen: int, picked_by: str) -> dict:
+    """Every seed's validation and test figures, their mean and sample sd, and which seed ships."""
+    import numpy as np
+
+    per_seed = []
+    for r in runs:
+        row = reports[r.seed]["rows"][0]
+        per_seed.append({"seed": r.seed, "epochs": len(r.history["history"]), "best_epoch": r.history["best"]["epoch"],
+                         "val_minFDE": r.val_minFDE,
+                         "test": {label: _lookup(row, keys) for label, keys in SEED_FIGURES}})
+    spread = {}
+    for label, _ in SEED_FIGURES:
+        vals = np.array([s["test"][label] for s in per_seed if s["test"][label] is not None], float)
+        if len(vals):
+            spread[label] = {"mean": float(vals.mean()), "sd": float(vals.std(ddof=1)) if len(vals) > 1 else None,
+                             "min": float(vals.min()), "max": float(vals.max()), "n": int(len(vals))}
+    return {"shipped_seed": chosen, "picked_by": picked_by, "runs": per_seed, "test_spread": spread}
+
+
+def seeds_markdown(seeds: dict) -> list[str]:
+    """The card's ``## Seeds`` section (empty for a single seed)."""
+    if len(seeds["runs"]) < 2:
+        return []
+    rule = ("the lowest validation minFDE at the kept epoch (test figures take no part)"
+            if seeds["picked_by"] == "val_minFDE" else "given (--seed)")
+    labels = [label for label, _ in SEED_FIGURES]
+    lines = ["", "## Seeds", "", f"{len(seeds['runs'])} finished seeds of the recipe; seed "
+             f"{seeds['shipped_seed']} ships, chosen by {rule}. Test figures of every seed, then their mean "
+             "+- sample sd [min, max]:", "",
+             "| seed | epochs (kept) | val minFDE | " + " | ".join(labels) + " |",
+             "|---" * (3 + len(labels)) + "|"]
+    for s in seeds["runs"]:
+        mark = " (shipped)" if s["seed"] == seeds["shipped_seed"] else ""
+        cells = [_f3(s["test"][label]) for label in labels]
+        lines.append(f"| {s['seed']}{mark} | {s['epochs']} ({s['best_epoch']}) | {s['val_minFDE']:.3f} | "
+                     + " | ".join(cells) + " |")
+    agg = []
+    for label in labels:
+        d = seeds["test_spread"].get(label)
+        agg.append("-" if d is None else f"{d['mean']:.3f} +- {_f3(d['sd'])} [{d['min']:.3f}, {d['max']:.3f}]")
+    lines.append("| mean +- sd | | | " + " | ".join(agg) + " |")
+    return lines
+
+
+def _f3(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}"
 
 
 def constant_velocity_metrics(corpus: Path) -> dict[str, float]:
@@ -234,7 +366,7 @@ def _card_metrics(history: dict, report: dict) -> dict:
 
 def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit: str, train_cfg: dict,
                checkpoint_note: str = "", loss_config: dict | None = None, temperature: float | None = None,
-               mode_rule: str = "nll") -> str:
+               mode_rule: str = "nll", seeds: dict | None = None) -> str:
     from curator.signal_report import quality_markdown
 
     recipe = RECIPES[name]
@@ -263,6 +395,7 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
              f"oracle {row['minADE_RAUC_oracle']:.3f})",
              "", "![validation curve](curve.png)"]
     lines += quality_markdown([row])
+    lines += seeds_markdown(seeds) if seeds else []
     return "\n".join(lines) + "\n"
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -30,11 +31,13 @@ def reference_train(
     out: Path = typer.Option(..., "--out", help="Work directory (data/, run/); running again resumes."),
     shared: Path = typer.Option(Path("../shared/data"), "--shared", help="The real data (pedestrian recipe)."),
     epochs: int = typer.Option(0, "--epochs", help="Override the epoch cap (0: the recipe's; for smoke runs)."),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Train this seed into run-seed<N>/ "
+                                       "(default: the recipe's seed, into run/); `ship` picks among them."),
 ) -> None:
     """Prepare the recipe's data and train it until early stopping ends it (resumable: hours on a CPU)."""
     from curator.reference import train_reference
 
-    res = train_reference(name, out, shared=shared, epochs=epochs or None)
+    res = train_reference(name, out, shared=shared, epochs=epochs or None, seed=seed)
     print_json({"model": str(res.model_path), "best": res.best, "epochs": len(res.history)})
 
 
@@ -47,8 +50,11 @@ def reference_ship(
                                        help="Fit the novelty density again (after its estimator changed)."),
     recalibrate: bool = typer.Option(False, "--recalibrate", help="Fit the mode temperature again by the recipe's "
                                      "rule (after the rule changed), then the novelty density."),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Ship this seed (default: the finished seed "
+                                       "with the lowest validation minFDE)."),
 ) -> None:
-    """Evaluate the finished run (test + new-source data) and copy it with its card into the package."""
+    """Evaluate the finished runs (test + new-source data; every seed) and copy the chosen one with its card
+    into the package."""
     from curator.reference import ship_reference
 
     try:
@@ -57,4 +63,5 @@ def reference_ship(
     except OSError:
         commit = ""
     print_json({"shipped": str(ship_reference(name, out, shared=shared if shared.exists() else None, commit=commit,
-                                                      refit_novelty=refit_novelty, recalibrate=recalibrate))})
+                                                      refit_novelty=refit_novelty, recalibrate=recalibrate,
+                                                      seed=seed))})

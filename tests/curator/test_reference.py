@@ -83,3 +83,48 @@ def test_shipped_reference_reproduces_its_card(name, shared_data, tmp_path):
         assert row[k] == pytest.approx(card["test"][k], abs=1e-4), k
     assert row["agents"] == card["test"]["agents"]
     assert card["epochs_run"] < ref.RECIPES[name].train["epochs"]  # early stopping ended it, not the cap
+
+
+def test_ship_picks_the_seed_with_the_lowest_validation_minfde_and_reports_every_seed(tmp_path, monkeypatch):
+    torch.set_num_threads(1)
+    cfg = SyntheticConfig(num_observed=20, num_future=30, max_agents=10)
+    generate_corpus(tmp_path / "data", 12, 1, seed=4, config=cfg, workers=1)
+    work = tmp_path / "work"
+    for seed in (0, 1):
+        train(tmp_path / "data", ref.run_dir(work, seed), head="evidential", model_overrides=TINY, progress=False,
+              config=TrainConfig(epochs=2, batch_size=8, threads=1, novelty=False, seed=seed))
+    assert (work / "run").is_dir() and (work / "run-seed1").is_dir()
+    # an interrupted seed (1 of its 2 epochs, no early stop) is not a candidate
+    shutil.copytree(work / "run-seed1", work / "run-seed2")
+    hist = json.loads((work / "run-seed2" / "history.json").read_text())
+    hist["history"] = hist["history"][:1]
+    (work / "run-seed2" / "history.json").write_text(json.dumps(hist))
+    conf = json.loads((work / "run-seed2" / "config.json").read_text())
+    conf["train_config"]["seed"] = 2
+    (work / "run-seed2" / "config.json").write_text(json.dumps(conf))
+    runs = ref.seed_runs(work)
+    assert [r.seed for r in runs] == [0, 1]
+    best = min(runs, key=lambda r: r.val_minFDE)
+    (work / "recipe.json").write_text(json.dumps({"recipe": {}, "data": {
+        "train": [str(tmp_path / "data")], "test": [str(tmp_path / "data")]}}))
+    monkeypatch.setattr(ref, "REFERENCE_DIR", tmp_path / "shipped")
+    target = ref.ship_reference("driving", work, commit="abc1234")
+    metrics = json.loads((target / "metrics.json").read_text())
+    seeds = metrics["seeds"]
+    assert seeds["shipped_seed"] == best.seed and seeds["picked_by"] == "val_minFDE"
+    assert [s["seed"] for s in seeds["runs"]] == [0, 1]
+    shipped_ade = [s["test"]["minADE"] for s in seeds["runs"] if s["seed"] == best.seed][0]
+    assert shipped_ade == pytest.approx(metrics["test"]["minADE"])  # the card's test row is the shipped seed's
+    ades = [s["test"]["minADE"] for s in seeds["runs"]]
+    spread = seeds["test_spread"]["minADE"]
+    assert spread["mean"] == pytest.approx(sum(ades) / 2) and spread["n"] == 2
+    assert spread["sd"] == pytest.approx(abs(ades[0] - ades[1]) / 2 ** 0.5)  # sample sd of two values
+    card = (target / "card.md").read_text()
+    assert "## Seeds" in card and f"| {best.seed} (shipped) |" in card
+    assert (target / "model.pt").read_bytes() == (best.path / "model.pt").read_bytes()
+    other = 1 - best.seed
+    ref.ship_reference("driving", work, commit="abc1234", seed=other)
+    assert json.loads((target / "metrics.json").read_text())["seeds"]["picked_by"] == "given"
+    assert (target / "model.pt").read_bytes() == (ref.run_dir(work, other) / "model.pt").read_bytes()
+    with pytest.raises(NotFoundError, match="seed 2 has no finished run"):
+        ref.ship_reference("driving", work, seed=2)
