@@ -172,10 +172,15 @@ class SeedRun:
         return float(self.history["best"].get("val_minFDE", float("inf")))
 
 
-def _finished(history: list[dict], train_cfg: dict) -> bool:
-    """Early stopping or the epoch cap ended the run (an interrupted one resumes instead)."""
-    return bool(history) and (history[-1].get("epochs_since_gain", 0) >= train_cfg["patience"]
-                              or len(history) >= train_cfg["epochs"])
+def _finished(path: Path, history: list[dict], train_cfg: dict) -> bool:
+    """Early stopping or the epoch cap ended the run (an interrupted one resumes instead). A directory
+    without ``last.pt`` holds a kept checkpoint only (nothing to resume): it counts as finished."""
+    if not history:
+        return False
+    if not (path / "last.pt").exists():
+        return True
+    return (history[-1].get("epochs_since_gain", 0) >= train_cfg["patience"]
+            or len(history) >= train_cfg["epochs"])
 
 
 def seed_runs(out: Path) -> list[SeedRun]:
@@ -188,7 +193,7 @@ def seed_runs(out: Path) -> list[SeedRun]:
             continue
         history = json.loads((path / "history.json").read_text())
         train_cfg = json.loads((path / "config.json").read_text())["train_config"]
-        if _finished(history["history"], train_cfg):
+        if _finished(path, history["history"], train_cfg):
             runs.append(SeedRun(int(train_cfg["seed"]), path, history))
     return sorted(runs, key=lambda r: r.seed)
 

@@ -102,8 +102,11 @@ def test_ship_picks_the_seed_with_the_lowest_validation_minfde_and_reports_every
     conf = json.loads((work / "run-seed2" / "config.json").read_text())
     conf["train_config"]["seed"] = 2
     (work / "run-seed2" / "config.json").write_text(json.dumps(conf))
+    assert [r.seed for r in ref.seed_runs(work)] == [0, 1]
+    (work / "run-seed2" / "last.pt").rename(tmp_path / "last.pt")  # a kept checkpoint only: nothing to resume
+    assert [r.seed for r in ref.seed_runs(work)] == [0, 1, 2]
+    shutil.rmtree(work / "run-seed2")
     runs = ref.seed_runs(work)
-    assert [r.seed for r in runs] == [0, 1]
     best = min(runs, key=lambda r: r.val_minFDE)
     (work / "recipe.json").write_text(json.dumps({"recipe": {}, "data": {
         "train": [str(tmp_path / "data")], "test": [str(tmp_path / "data")]}}))
