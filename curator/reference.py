@@ -381,11 +381,11 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
     val = " / ".join(f"{k} {best.get('val_' + k, float('nan')):.3f}" for k in ("minADE", "minFDE", "MR"))
     lines = [f"# Reference model `{name}` (`reference:{name}`)", "", recipe.description, "",
              f"- head: {recipe.head}; model: `{json.dumps(recipe.model)}`; features: `{json.dumps(recipe.features)}`",
-             f"- training: `{json.dumps(recipe.train)}`",
+             f"- training: `{json.dumps({**recipe.train, 'seed': train_cfg.get('seed', recipe.train['seed'])})}`",
              *([f"- loss (as trained): `{json.dumps(loss_config)}`"] if loss_config else []),
              f"- data: " + "; ".join(f"{k}: {', '.join(Path(p).name for p in v)}"
                                      for k, v in recipe_info["data"].items()),
-             f"- command: `curator reference train {name} --out runs/reference-{name}` then "
+             f"- command: `curator reference train {name} --out runs/reference-{name}{_seed_flag(train_cfg)}` then "
              f"`curator reference ship {name} --out runs/reference-{name}`",
              f"- commit: {commit or 'n/a'}",
              f"- stopped by: {_stopped_by(hist, train_cfg)}; {len(hist)} epochs, best epoch {best['epoch']}",
@@ -402,6 +402,11 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
     lines += quality_markdown([row])
     lines += seeds_markdown(seeds) if seeds else []
     return "\n".join(lines) + "\n"
+
+
+def _seed_flag(train_cfg: dict) -> str:
+    seed = train_cfg.get("seed", _TRAIN["seed"])
+    return "" if seed == _TRAIN["seed"] else f" --seed {seed}"
 
 
 def _plot_curve(history: list[dict], path: Path, name: str) -> None:

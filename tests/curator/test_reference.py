@@ -124,6 +124,7 @@ def test_ship_picks_the_seed_with_the_lowest_validation_minfde_and_reports_every
     assert spread["sd"] == pytest.approx(abs(ades[0] - ades[1]) / 2 ** 0.5)  # sample sd of two values
     card = (target / "card.md").read_text()
     assert "## Seeds" in card and f"| {best.seed} (shipped) |" in card
+    assert f'"seed": {best.seed}' in card and ("--seed 1" in card) == (best.seed == 1)
     assert (target / "model.pt").read_bytes() == (best.path / "model.pt").read_bytes()
     other = 1 - best.seed
     ref.ship_reference("driving", work, commit="abc1234", seed=other)
