@@ -431,5 +431,15 @@ def _plot_curve(history: list[dict], path: Path, name: str) -> None:
     plt.close(fig)
 
 
+def shipped_seed(name: str) -> dict:
+    """Which seed of its recipe the shipped model is, and how many finished seeds it was chosen from
+    (its card's metrics.json; empty for a model shipped before seeds were recorded)."""
+    path = REFERENCE_DIR / name / "metrics.json"
+    seeds = json.loads(path.read_text()).get("seeds") if path.exists() else None
+    if not seeds:
+        return {}
+    return {"seed": seeds["shipped_seed"], "seeds_trained": len(seeds["runs"]), "picked_by": seeds["picked_by"]}
+
+
 def shipped() -> list[str]:
     return shipped_references()

@@ -18,11 +18,12 @@ reference_app = command_group("reference", "Reference models: recipes trained to
 @reference_app.command("list")
 def reference_list() -> None:
     """The recipes and which of them are shipped in this checkout."""
-    from curator.reference import RECIPES, shipped
+    from curator.reference import RECIPES, shipped, shipped_seed
 
     have = set(shipped())
     print_json([{"name": n, "model": f"reference:{n}", "shipped": n in have, "head": r.head,
-                 "description": r.description} for n, r in RECIPES.items()])
+                 "description": r.description, **(shipped_seed(n) if n in have else {})}
+                for n, r in RECIPES.items()])
 
 
 @reference_app.command("train")

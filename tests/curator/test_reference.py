@@ -126,6 +126,7 @@ def test_ship_picks_the_seed_with_the_lowest_validation_minfde_and_reports_every
     assert "## Seeds" in card and f"| {best.seed} (shipped) |" in card
     assert f'"seed": {best.seed}' in card and ("--seed 1" in card) == (best.seed == 1)
     assert (target / "model.pt").read_bytes() == (best.path / "model.pt").read_bytes()
+    assert ref.shipped_seed("driving") == {"seed": best.seed, "seeds_trained": 2, "picked_by": "val_minFDE"}
     other = 1 - best.seed
     ref.ship_reference("driving", work, commit="abc1234", seed=other)
     assert json.loads((target / "metrics.json").read_text())["seeds"]["picked_by"] == "given"
