@@ -18,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from curator.signal_report import fmt3
 from model.checkpoint import REFERENCE_DIR, load_model, shipped_references
 from storage.errors import DataError, NotFoundError
 from storage.shards import MANIFEST_NAME
@@ -175,12 +176,11 @@ class SeedRun:
 def _finished(path: Path, history: list[dict], train_cfg: dict) -> bool:
     """Early stopping or the epoch cap ended the run (an interrupted one resumes instead). A directory
     without ``last.pt`` holds a kept checkpoint only (nothing to resume): it counts as finished."""
+    from curator.train import stopped_by
+
     if not history:
         return False
-    if not (path / "last.pt").exists():
-        return True
-    return (history[-1].get("epochs_since_gain", 0) >= train_cfg["patience"]
-            or len(history) >= train_cfg["epochs"])
+    return not (path / "last.pt").exists() or stopped_by(history, train_cfg["epochs"], train_cfg["patience"]) is not None
 
 
 def seed_runs(out: Path) -> list[SeedRun]:
@@ -213,13 +213,16 @@ def pick_seed_run(runs: list[SeedRun], seed: int | None = None) -> SeedRun:
 
 
 def _stopped_by(history: list[dict], train_cfg: dict) -> str:
-    if not history:
-        return "no epoch ran"
-    last, best = history[-1]["epoch"], history[-1]["best_epoch"]
-    if last + 1 >= train_cfg["epochs"]:
+    """The card's line on what ended the training."""
+    from curator.train import stopped_by
+
+    reason = stopped_by(history, train_cfg["epochs"], train_cfg["patience"]) if history else None
+    if reason == "early stopping":
+        return (f"early stopping ({train_cfg['patience']} epochs without a {train_cfg['min_delta']} gain; "
+                f"best epoch {history[-1]['best_epoch']})")
+    if reason == "epoch cap":
         return f"the epoch cap ({train_cfg['epochs']})"
-    return (f"early stopping ({train_cfg['patience']} epochs without a {train_cfg['min_delta']} gain; "
-            f"best epoch {best})")
+    return "no epoch ran" if not history else "nothing yet (interrupted; it resumes)"
 
 
 def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str = "",
@@ -322,19 +325,15 @@ def seeds_markdown(seeds: dict) -> list[str]:
              "|---" * (3 + len(labels)) + "|"]
     for s in seeds["runs"]:
         mark = " (shipped)" if s["seed"] == seeds["shipped_seed"] else ""
-        cells = [_f3(s["test"][label]) for label in labels]
+        cells = [fmt3(s["test"][label]) for label in labels]
         lines.append(f"| {s['seed']}{mark} | {s['epochs']} ({s['best_epoch']}) | {s['val_minFDE']:.3f} | "
                      + " | ".join(cells) + " |")
     agg = []
     for label in labels:
         d = seeds["test_spread"].get(label)
-        agg.append("-" if d is None else f"{d['mean']:.3f} +- {_f3(d['sd'])} [{d['min']:.3f}, {d['max']:.3f}]")
+        agg.append("-" if d is None else f"{d['mean']:.3f} +- {fmt3(d['sd'])} [{d['min']:.3f}, {d['max']:.3f}]")
     lines.append("| mean +- sd | | | " + " | ".join(agg) + " |")
     return lines
-
-
-def _f3(v: float | None) -> str:
-    return "-" if v is None else f"{v:.3f}"
 
 
 def constant_velocity_metrics(corpus: Path) -> dict[str, float]:

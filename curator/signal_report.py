@@ -118,9 +118,9 @@ def quality_markdown(rows: list[dict]) -> list[str]:
              "gap closure (scenario) |", "|---|---|---:|---:|---:|---:|---:|"]
     for r in rows:
         for name, q in (r.get("u_quality") or {}).items():
-            lines.append(f"| {r['name']} | {name} | {_f(q.get('spearman_minADE'))} | {_f(q.get('spearman_minFDE'))} | "
-                         f"{_f(q.get('gap_closure_minADE'))} | {_f(q.get('spearman_minADE_scenario'))} | "
-                         f"{_f(q.get('gap_closure_minADE_scenario'))} |")
+            lines.append(f"| {r['name']} | {name} | {fmt3(q.get('spearman_minADE'))} | {fmt3(q.get('spearman_minFDE'))} | "
+                         f"{fmt3(q.get('gap_closure_minADE'))} | {fmt3(q.get('spearman_minADE_scenario'))} | "
+                         f"{fmt3(q.get('gap_closure_minADE_scenario'))} |")
     lines += [f"\n**Warning** ({r['name']}): {r['u_warning']}." for r in rows if r.get("u_warning")]
     ood = [r for r in rows if r.get("new_source")]
     if ood:
@@ -129,7 +129,7 @@ def quality_markdown(rows: list[dict]) -> list[str]:
                   "|---|" + "---:|" * len(SIGNALS) + "---:|"]
         for r in ood:
             ns = r["new_source"]
-            cells = [_f(ns["auroc"].get(s)) + _ci(ns.get("auroc_ci95", {}).get(s)) for s in SIGNALS]
+            cells = [fmt3(ns["auroc"].get(s)) + _ci(ns.get("auroc_ci95", {}).get(s)) for s in SIGNALS]
             lines.append(f"| {r['name']} | " + " | ".join(cells) + f" | {ns['agents_known']} / {ns['agents_new']} |")
         lines += ["", "[95 % DeLong interval; it treats agents as independent, so it is too narrow when the new "
                       "source is a few scenes.]"]
@@ -140,8 +140,9 @@ def _ci(c) -> str:
     return "" if not c or any(v is None or not np.isfinite(v) for v in c) else f" [{c[0]:.2f}, {c[1]:.2f}]"
 
 
-def _f(v) -> str:
+def fmt3(v) -> str:
+    """A figure at 3 decimals; "n/a" for a missing or non-finite one."""
     return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.3f}"
 
 
-__all__ = ["SIGNALS", "new_source_detection", "quality_markdown", "quality_warning", "row_quality", "run_u_quality"]
+__all__ = ["SIGNALS", "fmt3", "new_source_detection", "quality_markdown", "quality_warning", "row_quality", "run_u_quality"]

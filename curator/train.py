@@ -5,7 +5,7 @@ validation split, batches): :mod:`curator.training_data`.
 
 A run directory holds ``model.pt`` (best weights + full config + history; what everything else
 loads), ``last.pt`` (weights + optimizer/scheduler/RNG state, for ``--resume``), ``config.json``
-and ``history.json`` (human-readable).
+and ``history.json`` (human-readable; with what ended the training, :func:`stopped_by`).
 """
 
 from __future__ import annotations
@@ -86,6 +86,19 @@ class TrainResult:
     num_val: int
     parameters: int
     members: list[Path] = field(default_factory=list)
+    stopped_by: str | None = None  # see stopped_by()
+
+
+def stopped_by(history: list[dict], epochs: int, patience: int) -> str | None:
+    """What ended a training whose epochs are ``history`` (history.json's rows) under cap ``epochs``:
+    ``"early stopping"`` (``patience`` epochs without a gain; it wins when both hold), ``"epoch cap"``,
+    or None (neither: still running or interrupted; it resumes)."""
+    if not history:
+        return None
+    last = history[-1]
+    if last.get("epochs_since_gain", last["epoch"] - last.get("best_epoch", last["epoch"])) >= patience:
+        return "early stopping"
+    return "epoch cap" if len(history) >= epochs else None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -344,7 +357,12 @@ class _TrainingRun:
             "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict(),
             "generator": self.gen.get_state(), "rng": _rng_state(), "history": self.history,
             "best": self.best, "bad_epochs": self.bad_epochs, "patience_ref": self.patience_ref, "epoch": epoch, "data_hash": self.meta_base["data_hash"]})
-        atomic_write_json(self.out / "history.json", {"history": self.history, "best": self.best})
+        atomic_write_json(self.out / "history.json", {"history": self.history, "best": self.best,
+                                                      "stopped_by": self.stop_reason})
+
+    @property
+    def stop_reason(self) -> str | None:
+        return stopped_by(self.history, self.cfg.epochs, self.cfg.patience)
 
     @property
     def batches_total(self) -> int:
@@ -439,7 +457,8 @@ def train(
         run.run(progress, on_epoch)
     run.finish()
     return TrainResult(run_dir=out, model_path=run.model_path, history=run.history, best=run.best,
-                       num_train=len(train_items), num_val=len(val_items), parameters=n_params)
+                       num_train=len(train_items), num_val=len(val_items), parameters=n_params,
+                       stopped_by=run.stop_reason)
 
 
 def _epoch_line(row: dict, monitor: str, improved: bool) -> str:

@@ -22,7 +22,7 @@ import torch
 from curator.experiment.config import ExperimentConfig
 from curator.experiment.progress import Progress
 from curator.steps import utc_now
-from curator.train import TrainConfig, load_scene_features, train
+from curator.train import TrainConfig, load_scene_features, stopped_by, train
 from model.checkpoint import read_checkpoint
 from model.device import flush_denormals
 from storage.errors import DataError
@@ -74,18 +74,10 @@ def training_result(task: dict) -> dict:
     cfg = ExperimentConfig.from_dict(task["config"])
     return {"model": str(run / "model.pt"), "epochs_run": len(hist["history"]), "best": hist["best"],
             "num_train": len(task["train_ids"]),
-            "stopped_by": stopped_by(hist["history"], task_epochs(cfg, task), cfg.patience),
+            # a finished training: when neither rule says so (an old history), patience ended it
+            "stopped_by": stopped_by(hist["history"], task_epochs(cfg, task), cfg.patience) or "early stopping",
             # fitted on validation after training; wADE / wFDE weight the modes by softmax(logit / T)
             "mode_temperature": read_checkpoint(run / "model.pt")["model_config"].get("mode_temperature")}
-
-
-def stopped_by(history: list[dict], cap: int, patience: int) -> str:
-    """``"early stopping"`` when ``patience`` epochs passed without improvement, else ``"epoch cap"``
-    (a row the cap ended is reported as capped: it had not converged by the protocol's rule)."""
-    if history and history[-1].get("epochs_since_gain", history[-1]["epoch"] - history[-1].get(
-            "best_epoch", history[-1]["epoch"])) >= patience:
-        return "early stopping"
-    return "epoch cap" if len(history) >= cap else "early stopping"
 
 
 def history_len(run_dir: Path) -> int:

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from curator.select import read_subset_ids
-from curator.train import TrainConfig, evaluate_features, load_scene_features, make_optimizer, param_groups, train
+from curator.train import TrainConfig, evaluate_features, load_scene_features, make_optimizer, param_groups, stopped_by, train
 from model.checkpoint import load_model
 from model.features import FeatureConfig, build_features, collate
 from storage.shards import write_corpus
@@ -95,6 +95,7 @@ def test_checkpoint_round_trip_gives_identical_predictions(tmp_path, small_corpu
     assert (tmp_path / "run" / "config.json").exists()
     hist = json.loads((tmp_path / "run" / "history.json").read_text())
     assert len(hist["history"]) == 2
+    assert hist["stopped_by"] == res.stopped_by == "epoch cap"  # patience 1000 never ends it
 
 
 def test_model_pt_is_the_best_epoch_while_patience_counts_min_delta_gains(tmp_path, small_corpus):
@@ -108,6 +109,7 @@ def test_model_pt_is_the_best_epoch_while_patience_counts_min_delta_gains(tmp_pa
     fde = [r["val_minFDE"] for r in res.history]
     assert len(fde) == 4  # epoch 0, then three epochs without a 100 m gain
     assert [r["epochs_since_gain"] for r in res.history] == [0, 1, 2, 3]
+    assert res.stopped_by == json.loads((tmp_path / "run" / "history.json").read_text())["stopped_by"] == "early stopping"
     best = int(np.argmin(fde))
     assert best > 0, fde  # a later epoch improved a little (otherwise the test shows nothing)
     lm = load_model(res.model_path)
@@ -116,6 +118,20 @@ def test_model_pt_is_the_best_epoch_while_patience_counts_min_delta_gains(tmp_pa
     val_ids = set(lm.meta["val_ids"])
     again = evaluate_features(lm.model, [it for it in items if it.scenario_id in val_ids], cfg.eval_batch_size)
     assert again["minFDE"] == pytest.approx(fde[best], rel=1e-6)
+
+
+def test_what_ended_a_training_is_read_from_its_history_rows():
+    """Early stopping wins over the cap when both hold; neither (an interrupted run) is None; rows
+    written before ``epochs_since_gain`` existed count from ``best_epoch``."""
+    rows = [{"epoch": i, "best_epoch": 1, "epochs_since_gain": max(0, i - 1)} for i in range(5)]
+    assert stopped_by(rows, epochs=10, patience=3) == "early stopping"  # 3 epochs after epoch 1
+    assert stopped_by(rows, epochs=5, patience=3) == "early stopping"
+    assert stopped_by(rows, epochs=5, patience=4) == "epoch cap"
+    assert stopped_by(rows, epochs=10, patience=4) is None
+    assert stopped_by([], epochs=10, patience=4) is None
+    old = [{"epoch": i, "best_epoch": 0} for i in range(4)]
+    assert stopped_by(old, epochs=10, patience=3) == "early stopping"
+    assert stopped_by(old, epochs=10, patience=4) is None
 
 
 def test_same_seed_gives_identical_training(tmp_path, small_corpus):
