@@ -7,6 +7,9 @@
   set (seed split + selection, the scenarios' on-disk bytes in the pool's shards), and the error
   reduction per added megabyte against the Base — the "value" the retention planner trades
   against storage.
+- **labelled agents**: budgets are counted in scenarios, and a ranked strategy scores a scenario
+  by the max over its scored agents, which favours crowded scenes; so each row also reports its
+  labelled scored agents and the scored agents per added scenario (Random's is the pool's mean).
 """
 
 from __future__ import annotations
@@ -46,13 +49,16 @@ def label_efficiency(base_mean: float, curves: dict[str, list[tuple[float, float
 
 
 def labelled_bytes(train_ids: list[str], sizes: dict[str, int]) -> int:
+    """The summed per-scenario figure ``sizes`` (bytes, or scored agents) of ``train_ids``."""
     return int(sum(sizes.get(i, 0) for i in train_ids))
 
 
 def error_per_byte(rows: dict[str, dict], base_label: str) -> dict[str, dict]:
-    """Per row: mean labelled MB, mean test minADE and the minADE reduction per added MB vs the Base.
+    """Per row: mean labelled MB, mean test minADE and the minADE reduction per added MB vs the Base;
+    with ``agents`` and ``scenarios`` also the mean labelled scored agents and the scored agents per
+    added scenario (over the seeds pooled: added agents / added scenarios).
 
-    ``rows[label]`` holds ``bytes`` (per seed) and ``minADE`` (per seed)."""
+    ``rows[label]`` holds ``bytes`` and ``minADE`` per seed, optionally ``agents`` and ``scenarios``."""
     base = rows[base_label]
     b_mb, b_err = float(np.mean(base["bytes"])) / MB, float(np.mean(base["minADE"]))
     out = {}
@@ -61,6 +67,11 @@ def error_per_byte(rows: dict[str, dict], base_label: str) -> dict[str, dict]:
         added = mb - b_mb
         out[label] = {"labelled_MB": mb, "minADE": err, "added_MB": added,
                       "minADE_gain_per_added_MB": (b_err - err) / added if added > 0 else None}
+        if "agents" in r and "agents" in base:
+            add_scn = float(np.sum(r["scenarios"]) - np.sum(base["scenarios"]))
+            add_agents = float(np.sum(r["agents"]) - np.sum(base["agents"]))
+            out[label].update(labelled_agents=float(np.mean(r["agents"])),
+                              agents_per_added_scenario=add_agents / add_scn if add_scn > 0 else None)
     return out
 
 

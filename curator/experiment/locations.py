@@ -41,13 +41,15 @@ def location_of(source: str, city: str) -> str:
 
 
 def scenario_index(paths: list[str]) -> dict[str, dict]:
-    """``{scenario_id: {"location", "size_bytes"}}`` for every scenario of the corpora ``paths``."""
+    """``{scenario_id: {"location", "size_bytes", "num_scored"}}`` for every scenario of the corpora
+    ``paths`` (``num_scored``: its scored agents, what a scenario's score is the max over)."""
     out: dict[str, dict] = {}
     for p in paths:
         for sp in shard_paths(Path(p)):
             for m in ShardReader(sp).index:
                 out[m["scenario_id"]] = {"location": location_of(m.get("source", ""), m.get("city", "")),
-                                         "size_bytes": int(m.get("size_bytes", 0))}
+                                         "size_bytes": int(m.get("size_bytes", 0)),
+                                         "num_scored": int(m.get("num_scored", 0))}
     return out
 
 

@@ -9,11 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-from curator.experiment.config import METRIC_LABELS, STRATEGY_NAMES, TABLE_METRICS
+from curator.experiment.config import METRIC_LABELS, STRATEGY_NAMES, TABLE_METRICS, ExperimentConfig
 from curator.experiment.report_sections import (efficiency_lines, fmt_ci, group_lines, group_paired_lines,
                                                 location_mix_lines, summary_markdown, temperature_lines)
+from curator.experiment.results import row_specs
 from curator.experiment.statistics import paired_ci
 from curator.plots import pyplot
+from curator.select import CANDIDATE_FACTOR
 from storage.uri import atomic_write_bytes, atomic_write_json
 
 
@@ -76,11 +78,19 @@ def _vs_random(results: dict) -> list[str]:
     return out
 
 
+def _headline_row(results: dict, strategy: str) -> str | None:
+    """The label of ``strategy``'s row at the headline budget (what Base and Full are paired at)."""
+    cfg = ExperimentConfig.from_dict(results["config"])
+    if strategy not in cfg.strategies:
+        return None
+    return next(s["label"] for s in row_specs(cfg) if s["strategy"] == strategy and s["budget"] == cfg.headline_budget)
+
+
 def _vs_full(results: dict) -> list[str]:
     """Uncertainty against each Full row, and the value of data: each Full row against the Base."""
     out = []
     full_labels = [lb for lb in results["row_order"] if lb.startswith("Full")]
-    unc = next((lb for lb in results["row_order"] if lb.startswith("Uncertainty ")), None)
+    unc = _headline_row(results, "uncertainty")
     if unc and full_labels:
         for fl in full_labels:
             c = paired_ci(results["rows"][unc]["metrics"]["minADE"]["values"],
@@ -249,6 +259,23 @@ def _plot_behaviour_mix(results: dict, path: Path) -> Path | None:
 # ---------------------------------------------------------------------------------------------
 # report.md
 # ---------------------------------------------------------------------------------------------
+def _diverse_lines(results: dict) -> list[str]:
+    """What Uncertainty-diverse chose from at each budget: the top CANDIDATE_FACTOR x budget by U, or,
+    where that exceeds the unlabelled pool, the whole pool (diversity sampling, not top-U)."""
+    cfg, sp = results["config"], results["splits"]
+    if "uncertainty-diverse" not in cfg["strategies"] or not sp.get("n_adds"):
+        return []
+    unlabelled = sp["n_pool"] - sp["n_seed"]
+    parts = []
+    for key, n in sp["n_adds"].items():
+        cand = min(unlabelled, CANDIDATE_FACTOR * n)
+        what = "the whole unlabelled pool" if cand == unlabelled else f"the top {cand} by U"
+        parts.append(f"+{100 * float(key):g}%: {what} ({cand} of {unlabelled})")
+    return [f"Uncertainty-diverse orders k-center cells of the latent space round-robin among its candidates, "
+            f"the top {CANDIDATE_FACTOR}x the budget by U: {'; '.join(parts)}. Where the candidates are the whole "
+            "pool it is diversity sampling rather than top-U."]
+
+
 def _header_lines(results: dict, table: str) -> list[str]:
     """Provenance, the setup, Table II, the paired differences and the findings."""
     cfg, sp = results["config"], results["splits"]
@@ -273,6 +300,7 @@ def _header_lines(results: dict, table: str) -> list[str]:
         f"{cfg.get('plateau_patience')}), early stopping patience {cfg['patience']} (min delta "
         f"{cfg.get('min_delta')}), batch {cfg['batch_size']}, lr {cfg['lr']:g}; features "
         f"{json.dumps(cfg['features'])}; selection by per-scenario {cfg['agg']} U.",
+        *_diverse_lines(results),
         "",
         "## Every row against Random (paired over seeds; Base and Full against Random at the headline budget)",
         "",

@@ -76,13 +76,26 @@ def efficiency_lines(results: dict) -> list[str]:
                          f"{e['best_minADE']:.3f} ({100 * e['best_at_added_fraction']:g}%) |")
         target = next(iter(eff.values()))["target_minADE"]
         lines += ["", f"Target: Full-from-Base's mean test minADE {target:.3f} m (linear interpolation between "
-                      "Base at 0 and each budget).", ""]
+                      "Base at 0 and each budget). Descriptive: it reads the means over seeds and carries no "
+                      "interval; whether a row differs from Random is the paired table's question.", ""]
     if epb:
+        agents = all("labelled_agents" in e for e in epb.values())
         lines += ["## Error per stored byte (labelled set on disk)", "",
-                  "| row | labelled MB | test minADE | minADE gain vs Base per added MB |", "|---|---|---|---|"]
+                  "| row | labelled MB | test minADE | minADE gain vs Base per added MB |"
+                  + (" labelled scored agents | scored agents per added scenario |" if agents else ""),
+                  "|---|---|---|---|" + ("---|---|" if agents else "")]
         for label, e in epb.items():
             g = "—" if e["minADE_gain_per_added_MB"] is None else f"{e['minADE_gain_per_added_MB']:+.4f}"
-            lines.append(f"| {label} | {e['labelled_MB']:.2f} | {e['minADE']:.3f} | {g} |")
+            extra = ""
+            if agents:
+                per = e["agents_per_added_scenario"]
+                extra = f" {e['labelled_agents']:.0f} | {'—' if per is None else f'{per:.2f}'} |"
+            lines.append(f"| {label} | {e['labelled_MB']:.2f} | {e['minADE']:.3f} | {g} |" + extra)
+        if agents:
+            lines += ["", "Budgets are equal in scenarios, not in labelled agents: a ranked strategy scores a "
+                          "scenario by the max over its scored agents, which favours crowded scenes, so its added "
+                          "scenarios can carry more labelled agents than Random's (last column). Part of any gain "
+                          "of such a row is more labels, not better-chosen ones."]
         lines.append("")
     return lines
 

@@ -126,11 +126,15 @@ def _group_summary(name: str, per_seed: list[dict]) -> dict:
 
 def _efficiency(cfg: ExperimentConfig, specs: list[dict], rows: dict, per_seed: list[dict]) -> dict:
     """Label efficiency per strategy and error per stored byte per row (:mod:`.efficiency`)."""
-    sizes = {sid: v["size_bytes"] for sid, v in scenario_index(cfg.data).items()}
+    index = scenario_index(cfg.data)
+    sizes = {sid: v["size_bytes"] for sid, v in index.items()}
+    scored = {sid: v["num_scored"] for sid, v in index.items()}
     by_label = {}
     for spec in specs:
-        n = spec["model"]
-        by_label[spec["label"]] = {"bytes": [labelled_bytes(train_ids(r, n), sizes) for r in per_seed],
+        ids = [train_ids(r, spec["model"]) for r in per_seed]
+        by_label[spec["label"]] = {"bytes": [labelled_bytes(i, sizes) for i in ids],
+                                   "agents": [labelled_bytes(i, scored) for i in ids],
+                                   "scenarios": [len(i) for i in ids],
                                    "minADE": rows[spec["label"]]["metrics"]["minADE"]["values"]}
     base_label = specs[0]["label"]
     full = next((s for s in specs if s["model"] == "full-base"), None)

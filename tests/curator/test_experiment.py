@@ -425,6 +425,18 @@ def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus
     epb = res["error_per_byte"]
     assert epb["Random 55%"]["labelled_MB"] > epb["Random 40%"]["labelled_MB"] > epb["Base (30%)"]["labelled_MB"]
     assert res["location_mix"]["seed_split"]["four_way"] == 0.0 and res["location_mix"]["seed_split"]["curve"] == 0.0
+    # labelled scored agents, counted again from the scenarios themselves
+    from storage.shards import iter_corpus
+
+    scored = {s.scenario_id: int(s.scored_mask.sum()) for s in iter_corpus(corpus)}
+    recs = [json.loads(p.read_text()) for p in sorted(out.glob("seed-*/record.json"))]
+    assert len(recs) == len(res["per_seed"])
+    for label, name in (("Uncertainty 55%", "uncertainty+25"), ("Random 40%", "random+10")):
+        picks = [i for r in recs for i in r["manifests"][name]["scenario_ids"]]
+        assert epb[label]["agents_per_added_scenario"] == pytest.approx(sum(scored[i] for i in picks) / len(picks))
+        assert epb[label]["labelled_agents"] == pytest.approx(
+            np.mean([sum(scored[i] for i in r["seed_ids"] + r["manifests"][name]["scenario_ids"]) for r in recs]))
+    assert epb["Base (30%)"]["agents_per_added_scenario"] is None
     # per-group differences against Random (exploratory), checked against scipy's paired t test
     from scipy import stats
 
@@ -436,7 +448,8 @@ def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus
     assert (c["ci_low"], c["ci_high"]) == pytest.approx((ci.low, ci.high), rel=1e-9, abs=1e-12)
     assert "Random 40%" not in res["paired_groups"]["location"] and "Base (30%)" not in res["paired_groups"]["location"]
     report = (out / "report.md").read_text()
-    for head in ("differs from Random?", "Label efficiency", "Error per stored byte", "Test minADE per location",
+    for head in ("differs from Random?", "Label efficiency", "Error per stored byte", "scored agents per added scenario",
+                 "Test minADE per location",
                  "Test minADE per behaviour", "Location mix", "against Random per location (exploratory)",
                  "four_way (new)"):
         assert head in report, head
