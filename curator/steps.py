@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import json
+import subprocess
 from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
@@ -24,6 +25,19 @@ from storage.errors import DataError
 from storage.uri import atomic_write_json
 
 Result = dict[str, Any]
+
+
+_REPO = Path(__file__).resolve().parents[1]
+
+
+def git_commit() -> str | None:
+    """The short commit of the checkout this code runs from (None outside a git checkout)."""
+    try:
+        r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=_REPO, capture_output=True, text=True,
+                           timeout=10)
+        return r.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def utc_now() -> str:

@@ -89,6 +89,17 @@ class TrainResult:
     stopped_by: str | None = None  # see stopped_by()
 
 
+# settings a resumed run may change: the cap and the stopping rule, runtime, the steps after training
+RESUMABLE_CHANGES = frozenset({"epochs", "patience", "min_delta", "plateau_patience", "threads", "eval_batch_size",
+                               "novelty", "calibrate_modes", "mode_calibration", "device", "mixed_precision"})
+
+
+def _changed(saved: dict, now: dict, allowed: frozenset | set = frozenset()) -> list[str]:
+    """``"key: saved -> now"`` for the keys both hold that differ (keys one side lacks predate it)."""
+    return [f"{k}: {saved[k]!r} -> {now[k]!r}" for k in sorted(saved.keys() & now.keys())
+            if k not in allowed and saved[k] != now[k]]
+
+
 def stopped_by(history: list[dict], epochs: int, patience: int) -> str | None:
     """What ended a training whose epochs are ``history`` (history.json's rows) under cap ``epochs``:
     ``"early stopping"`` (``patience`` epochs without a gain; it wins when both hold), ``"epoch cap"``,
@@ -255,6 +266,13 @@ class _TrainingRun:
         if ts.get("data_hash") != self.meta_base["data_hash"]:
             raise DataError(self.last_path,
                             "cannot resume: the training data differ from the interrupted run")
+        meta = st.get("meta") or {}
+        diffs = (_changed(meta.get("train_config", {}), self.cfg.to_dict(), RESUMABLE_CHANGES)
+                 + _changed(meta.get("loss_config", {}), self.meta_base["loss_config"])
+                 + _changed(st.get("model_config", {}), self.mcfg.to_dict(), {"mode_temperature", "chunk_edges"}))
+        if diffs:
+            raise DataError(self.last_path, "cannot resume: the interrupted run was trained with other settings ("
+                            + "; ".join(diffs) + "); restore them, or train into a new directory")
         self.model.load_state_dict(st["state_dict"])
         self.opt.load_state_dict(ts["optimizer"])
         self.sched.load_state_dict(ts["scheduler"])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
 from pathlib import Path
 from typing import Optional
 
@@ -10,6 +9,7 @@ import typer
 
 from curator.cli.app import command_group
 from curator.cli.output import print_json
+from curator.steps import git_commit
 
 reference_app = command_group("reference", "Reference models: recipes trained to early stopping, shipped as "
                                            "reference:<name>.")
@@ -58,11 +58,7 @@ def reference_ship(
     into the package."""
     from curator.reference import ship_reference
 
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                check=False).stdout.strip()
-    except OSError:
-        commit = ""
+    commit = git_commit() or ""
     print_json({"shipped": str(ship_reference(name, out, shared=shared if shared.exists() else None, commit=commit,
                                                       refit_novelty=refit_novelty, recalibrate=recalibrate,
                                                       seed=seed))})

@@ -4,7 +4,6 @@ the per-seed numbers."""
 
 from __future__ import annotations
 
-import subprocess
 from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
@@ -17,19 +16,10 @@ from curator.experiment.investigation import SIGNALS
 from curator.experiment.locations import scenario_index
 from curator.experiment.seed_records import train_ids
 from curator.experiment.statistics import mean_std, paired_ci
+from curator.steps import git_commit
 from storage.uri import json_safe
 
 _PICK_KEYS = ("pool_minADE_ratio", "overlap_with_error_picks", "latent_nn_dist_vs_random", "near_duplicate_share")
-_REPO = Path(__file__).resolve().parents[2]
-
-
-def _git_commit() -> str | None:
-    try:
-        r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=_REPO, capture_output=True, text=True,
-                           timeout=10)
-        return r.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 def _pct(f: float) -> str:
@@ -244,7 +234,7 @@ def build_results(cfg: ExperimentConfig, sp: dict, per_seed: list[dict], inv: li
     res = {
         "experiment": "importance-sampling",
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d"),
-        "git_commit": _git_commit(),
+        "git_commit": git_commit(),
         "config": cfg.to_dict(),
         "splits": {k: sp[k] for k in ("n_pool", "n_seed", "n_add", "n_adds")} | {"n_val": len(sp["val"]),
                                                                         "n_test": len(sp["test"]) or None,

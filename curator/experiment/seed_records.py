@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 from curator.experiment.config import ExperimentConfig
+from curator.steps import git_commit
 from storage.errors import DataError
 from storage.uri import atomic_write_json, json_safe
 
@@ -40,8 +41,9 @@ def splits_digest(sp: dict) -> str:
 
 def write_record(paths: list[Path], cfg: ExperimentConfig, sp: dict, record: dict) -> dict:
     """Stamp ``record`` with its version, configuration and splits digest; write it to every path."""
+    # the commit the record was written at (a seed's trainings may have resumed across several)
     full = json_safe({**record, "record_version": RECORD_VERSION, "fingerprint": portable_fingerprint(cfg),
-                      "splits_sha256": splits_digest(sp)})
+                      "splits_sha256": splits_digest(sp), "written_at_commit": git_commit()})
     for p in paths:
         p.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(p, full)

@@ -431,6 +431,9 @@ def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus
     scored = {s.scenario_id: int(s.scored_mask.sum()) for s in iter_corpus(corpus)}
     recs = [json.loads(p.read_text()) for p in sorted(out.glob("seed-*/record.json"))]
     assert len(recs) == len(res["per_seed"])
+    from curator.steps import git_commit
+
+    assert all(r["written_at_commit"] == git_commit() for r in recs)
     for label, name in (("Uncertainty 55%", "uncertainty+25"), ("Random 40%", "random+10")):
         picks = [i for r in recs for i in r["manifests"][name]["scenario_ids"]]
         assert epb[label]["agents_per_added_scenario"] == pytest.approx(sum(scored[i] for i in picks) / len(picks))

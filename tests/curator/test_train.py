@@ -1,6 +1,7 @@
 """Training: learning, checkpoints, determinism, resume, warm start, subsets, CLI."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -12,6 +13,8 @@ from curator.select import read_subset_ids
 from curator.train import TrainConfig, evaluate_features, load_scene_features, make_optimizer, param_groups, stopped_by, train
 from model.checkpoint import load_model
 from model.features import FeatureConfig, build_features, collate
+from model.losses import LossConfig
+from storage.errors import DataError
 from storage.shards import write_corpus
 from tests.helpers import make_scenario, mirrored_scenario, without_u_turns
 
@@ -177,7 +180,18 @@ def test_resume_continues_where_it_stopped(tmp_path, small_corpus):
     with pytest.raises(Crash):  # the process "dies" after epoch 1 was checkpointed
         train(small_corpus, tmp_path / "part", config=TrainConfig(epochs=4, **FAST), on_epoch=crash_after_epoch_1,
               **kw)
-    resumed = train(small_corpus, tmp_path / "part", config=TrainConfig(epochs=4, **FAST), resume=True, **kw)
+    # settings that change the optimisation are refused, naming what differs; nothing is overwritten
+    before = (tmp_path / "part" / "last.pt").read_bytes()
+    for cfg, kw2, what in ((TrainConfig(epochs=4, **{**FAST, "batch_size": 4}), {}, "batch_size: 8 -> 4"),
+                           (TrainConfig(epochs=4, **FAST), {"loss_config": LossConfig(lambda3=0.5)}, "lambda3"),
+                           (TrainConfig(epochs=4, **FAST), {"model_overrides": {"embed_dim": 32, "cv_prior": False}},
+                            "cv_prior: True -> False")):
+        with pytest.raises(DataError, match="cannot resume.*" + re.escape(what)):
+            train(small_corpus, tmp_path / "part", config=cfg, resume=True, **{**kw, **kw2})
+    assert (tmp_path / "part" / "last.pt").read_bytes() == before
+    # the cap, the stopping rule and runtime settings may change
+    resumed = train(small_corpus, tmp_path / "part", config=TrainConfig(epochs=4, **{**FAST, "patience": 999}),
+                    resume=True, **kw)
     assert [r["epoch"] for r in resumed.history] == [0, 1, 2, 3]
     np.testing.assert_allclose([r["train_loss"] for r in resumed.history],
                                [r["train_loss"] for r in full.history], rtol=1e-5)
