@@ -42,3 +42,39 @@ def test_temperature_table_shows_the_spread_when_every_seed_has_it():
     records[0]["trainings"]["base"]["mode_temperature"] = None
     lines = temperature_lines(_results(records, {"Base (30%)": "base"}))
     assert "| Base (30%) | 2.50 ± 0.71 (2 of 3 seeds) |" in lines[-2]
+
+
+def test_group_metrics_partition_the_evaluations_agents_when_futures_are_partial(tmp_path):
+    """A scored agent whose future is cut short is left out of the per-location / per-behaviour error,
+    as it is out of the headline evaluation: the groups hold the headline's agents and error."""
+    import numpy as np
+    import torch
+
+    from curator.evaluate import evaluate
+    from curator.experiment.groups import group_metrics
+    from curator.train import TrainConfig, train
+    from storage.shards import write_corpus
+    from tests.helpers import make_scenario
+
+    scenarios = []
+    for i in range(6):
+        s = make_scenario(i)
+        if i % 2:  # the scored agent 2 leaves 20 steps before the end of the future
+            s.valid[2, 90:] = False
+            s.positions[2, 90:] = 0.0
+        scenarios.append(s)
+    write_corpus(tmp_path / "data", scenarios, source="test", shard_size=6)
+    torch.manual_seed(0)
+    res = train(tmp_path / "data", tmp_path / "run", head="evidential", progress=False,
+                config=TrainConfig(epochs=0, threads=1, novelty=False, calibrate_modes=False),
+                model_overrides={"embed_dim": 16, "num_modes": 2})
+    rep = evaluate(tmp_path / "data", [res.model_path], None, None, tmp_path / "eval", plots=False, progress=False)
+    head = rep["rows"][0]
+    groups = group_metrics({"m": res.model_path}, [str(tmp_path / "data")])["m"]
+    for kind in ("location", "behaviour"):
+        g = groups[kind]
+        agents = sum(v["agents"] for v in g.values())
+        assert agents == head["agents"] == 6 * 2 - 3  # focal + scored agent, minus the three cut short
+        mean = sum(v["agents"] * v["minADE"] for v in g.values()) / agents
+        assert mean == pytest.approx(head["minADE"], rel=1e-5)
+    assert np.isfinite([v["minFDE"] for v in groups["behaviour"].values()]).all()
