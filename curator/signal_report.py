@@ -24,6 +24,7 @@ from storage.scores import ScoreStore
 
 # signals that every single model produces per agent (predict_tables columns); novelty when fitted
 SIGNALS = ("u_agent", "u_top", "u_agent_prob", "aleatoric", "epistemic", "u_cls", "novelty")
+CLUSTERED_SIGNALS = ("cluster variance", "slot_variance")  # MC Dropout / Deep Ensemble rows
 
 
 def row_quality(signals: dict[str, np.ndarray], min_ade: np.ndarray, min_fde: np.ndarray,
@@ -100,10 +101,15 @@ def _signal_columns(lm: LoadedModel, scenarios: Iterable[Scenario], batch_size: 
 def new_source_detection(lm: LoadedModel, known: list[Scenario], new: list[Scenario],
                          batch_size: int = 32) -> dict:
     """AUROC of each signal for telling ``new``'s agents from ``known``'s (all present agents)."""
-    a = _signal_columns(lm, known, batch_size)
-    b = _signal_columns(lm, new, batch_size)
-    out = {"agents_known": int(len(next(iter(a.values()), []))), "agents_new": int(len(next(iter(b.values()), [])))}
-    ci = {name: auroc_interval(a[name], b[name]) for name in SIGNALS if name in a and name in b}
+    return new_source_auroc(_signal_columns(lm, known, batch_size), _signal_columns(lm, new, batch_size))
+
+
+def new_source_auroc(known: dict[str, np.ndarray], new: dict[str, np.ndarray]) -> dict:
+    """Agent counts and the AUROC (with its 95 % DeLong interval) of every signal both sides have, for
+    telling ``new``'s agents from ``known``'s (high signal = new)."""
+    out = {"agents_known": int(len(next(iter(known.values()), []))),
+           "agents_new": int(len(next(iter(new.values()), [])))}
+    ci = {name: auroc_interval(known[name], new[name]) for name in known if name in new}
     out["auroc"] = {name: c["auroc"] for name, c in ci.items()}
     out["auroc_ci95"] = {name: [c["ci_low"], c["ci_high"]] for name, c in ci.items()}
     return out
@@ -124,12 +130,14 @@ def quality_markdown(rows: list[dict]) -> list[str]:
     lines += [f"\n**Warning** ({r['name']}): {r['u_warning']}." for r in rows if r.get("u_warning")]
     ood = [r for r in rows if r.get("new_source")]
     if ood:
+        extra = [s for s in CLUSTERED_SIGNALS if any(s in r["new_source"]["auroc"] for r in ood)]
+        cols = list(SIGNALS) + extra
         lines += ["", "## New-source detection (AUROC, --ood-data agents vs evaluation agents)", "",
-                  "| method | " + " | ".join(SIGNALS) + " | agents (eval / new) |",
-                  "|---|" + "---:|" * len(SIGNALS) + "---:|"]
+                  "| method | " + " | ".join(cols) + " | agents (eval / new) |",
+                  "|---|" + "---:|" * len(cols) + "---:|"]
         for r in ood:
             ns = r["new_source"]
-            cells = [fmt3(ns["auroc"].get(s)) + _ci(ns.get("auroc_ci95", {}).get(s)) for s in SIGNALS]
+            cells = [fmt3(ns["auroc"].get(s)) + _ci(ns.get("auroc_ci95", {}).get(s)) for s in cols]
             lines.append(f"| {r['name']} | " + " | ".join(cells) + f" | {ns['agents_known']} / {ns['agents_new']} |")
         lines += ["", "[95 % DeLong interval; it treats agents as independent, so it is too narrow when the new "
                       "source is a few scenes.]"]
@@ -145,4 +153,4 @@ def fmt3(v) -> str:
     return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.3f}"
 
 
-__all__ = ["SIGNALS", "fmt3", "new_source_detection", "quality_markdown", "quality_warning", "row_quality", "run_u_quality"]
+__all__ = ["CLUSTERED_SIGNALS", "SIGNALS", "fmt3", "new_source_auroc", "new_source_detection", "quality_markdown", "quality_warning", "row_quality", "run_u_quality"]

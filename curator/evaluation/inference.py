@@ -112,6 +112,25 @@ def run_clustered(
     }
 
 
+@torch.no_grad()
+def clustered_present_signals(
+    batches: Sequence[Batch], k: int, mc_model=None, passes: int = 5, seed: int = 0, members: Sequence | None = None
+) -> dict[str, np.ndarray]:
+    """Cluster variance and slot variance of every agent present at the last observed step (the
+    agents the single models' new-source detection uses), MC Dropout or Deep Ensemble as in
+    :func:`run_clustered` (the same seeds per batch index)."""
+    for mm in members or []:
+        mm.eval()
+    u, pv = [], []
+    for i, b in enumerate(batches):
+        res = cluster_from_outputs(_sampled_outputs(b, i, mc_model, passes, seed, members), k=k)
+        m = b.obs_valid[:, -1]
+        u.append(res.u_agent[m].numpy())
+        pv.append(res.pass_var[m].numpy())
+    cat = (lambda v: np.concatenate(v).astype(np.float64) if v else np.zeros(0))
+    return {"cluster variance": cat(u), "slot_variance": cat(pv)}
+
+
 def _errors(loc, fs: FeatureSet, pi, target: str) -> np.ndarray:
     return agent_metrics(loc, fs.y, fs.y_valid, pi)[target]
 

@@ -11,10 +11,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from curator.evaluation.features import FeatureSet
+from curator.evaluation.features import FeatureSet, feature_set
+from curator.evaluation.inference import clustered_present_signals
 from curator.evaluation.request import EvaluationPlan
 from curator.evaluation.rows import RowData, RowSet
-from curator.signal_report import new_source_detection, quality_markdown, quality_warning, row_quality
+from curator.signal_report import new_source_auroc, new_source_detection, quality_markdown, quality_warning, row_quality
 from model.metrics import agent_metrics, aggregate, r_auc
 from storage.shards import atomic_write_bytes, atomic_write_json
 from storage.uri import json_safe
@@ -54,6 +55,16 @@ CSV_KEYS = (
 )
 
 
+def _clustered_new_source(r: RowData, known: FeatureSet, plan: EvaluationPlan) -> dict:
+    """The disagreement of an MC Dropout or Deep Ensemble row as a new-source detector, on the same
+    agents as the single models' (every agent present at the last observed step)."""
+    req, spec = plan.request, r.spec
+    kw = (dict(members=[m.model for m in spec.members]) if r.method == "ensemble"
+          else dict(mc_model=spec.first.model, passes=req.mc_passes, seed=req.seed))
+    new = feature_set(plan.ood_scenarios, spec.feature_config, req.batch_size).batches
+    return new_source_auroc(*(clustered_present_signals(b, spec.num_modes, **kw) for b in (known.batches, new)))
+
+
 def row_metrics(r: RowData, fs: FeatureSet, plan: EvaluationPlan, log: Callable[[str], None]) -> dict:
     """One row of metrics.json: accuracy and calibration, R-AUC of U and its alternatives, U quality,
     and (single models, with ``ood_data``) new-source detection."""
@@ -72,6 +83,9 @@ def row_metrics(r: RowData, fs: FeatureSet, plan: EvaluationPlan, log: Callable[
         signal_extra["new_source"] = new_source_detection(
             r.spec.first, plan.scenarios, plan.ood_scenarios, plan.request.batch_size
         )
+    elif plan.ood_scenarios is not None and r.method in ("ensemble", "mc-dropout"):
+        log(f"{r.name}: new-source detection on {plan.request.ood_data}")
+        signal_extra["new_source"] = _clustered_new_source(r, fs, plan)
     return {
         "name": r.name,
         "method": r.method,

@@ -270,3 +270,50 @@ def test_u_quality_and_new_source_detection(setup, tmp_path):
     assert json.loads((tmp_path / "q" / "metrics.json").read_text())["ood_data"] == str(ood)
     with pytest.raises(NotFoundError):
         evaluate(data, [runs["evidential"]], None, None, tmp_path / "x", ood_data=root / "nope")
+
+
+def test_ensemble_and_mc_dropout_disagreement_as_new_source_detectors(setup, tmp_path):
+    """The Deep Ensemble and MC Dropout rows get an AUROC of their cluster / slot variance on the same
+    agents as the single model's (every agent present at the last observed step); the ensemble's
+    equals an independent computation (members' outputs clustered by hand, sklearn's AUROC)."""
+    from sklearn.metrics import roc_auc_score
+
+    from model.checkpoint import load_model
+    from model.device import encode_decode
+    from model.features import build_features, collate
+    from model.sampling import cluster_from_outputs
+    from storage.shards import iter_corpus
+
+    root, data, runs = setup
+    ood = root / "ood"
+    if not ood.exists():
+        generate_corpus(ood, 6, 1, seed=9, config=SyntheticConfig(num_observed=OBS, num_future=FUT, max_agents=12,
+                                                                  pos_noise_std=1.0), workers=1)
+    rep = evaluate(data, [runs["evidential"], runs["ens"]], "mc-dropout,ensemble", None, tmp_path / "o",
+                   batch_size=8, plots=False, ood_data=ood)
+    by_method = {r["method"]: r for r in rep["rows"]}
+    single = by_method["model"]["new_source"]
+    for method in ("ensemble", "mc-dropout"):
+        ns = by_method[method]["new_source"]
+        assert (ns["agents_known"], ns["agents_new"]) == (single["agents_known"], single["agents_new"])
+        assert set(ns["auroc"]) == {"cluster variance", "slot_variance"}
+        for name, (lo, hi) in ns["auroc_ci95"].items():
+            assert 0.0 <= lo <= ns["auroc"][name] <= hi <= 1.0, name
+
+    members = [load_model(p) for p in sorted((Path(runs["ens"])).glob("member-*/model.pt"))]
+
+    def cluster_variance(corpus: Path) -> np.ndarray:
+        scen = list(iter_corpus(corpus))
+        out = []
+        for i in range(0, len(scen), 8):
+            b = collate([build_features(s, members[0].feature_config) for s in scen[i:i + 8]])
+            with torch.no_grad():
+                res = cluster_from_outputs([encode_decode(m.model.eval(), b)[2] for m in members], k=members[0].model_config.num_modes)
+            out.append(res.u_agent[b.obs_valid[:, -1]].numpy())
+        return np.concatenate(out)
+
+    known, new = cluster_variance(data), cluster_variance(ood)
+    expected = roc_auc_score(np.r_[np.zeros(len(known)), np.ones(len(new))], np.r_[known, new])
+    assert by_method["ensemble"]["new_source"]["auroc"]["cluster variance"] == pytest.approx(expected, abs=1e-9)
+    md = (tmp_path / "o" / "table.md").read_text()
+    assert "| cluster variance | slot_variance | agents (eval / new) |" in md
