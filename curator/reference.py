@@ -216,7 +216,7 @@ def _stopped_by(history: list[dict], train_cfg: dict) -> str:
     """The card's line on what ended the training."""
     from curator.train import stopped_by
 
-    reason = stopped_by(history, train_cfg["epochs"], train_cfg["patience"]) if history else None
+    reason = stopped_by(history, train_cfg["epochs"], train_cfg["patience"])
     if reason == "early stopping":
         return (f"early stopping ({train_cfg['patience']} epochs without a {train_cfg['min_delta']} gain; "
                 f"best epoch {history[-1]['best_epoch']})")

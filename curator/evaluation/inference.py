@@ -85,11 +85,12 @@ def run_clustered(
 ) -> dict:
     """MC Dropout (``mc_model``, ``passes``; masks seeded by ``seed`` + batch index) or Deep
     Ensemble (``members``) outputs + k-means clustering per batch (timed). For ensembles the
-    latent features of member 0 are kept too (untimed), for the t-SNE."""
+    latent features of member 0 are kept too (untimed), for the t-SNE. ``present`` holds the
+    signals of every agent present at the last observed step (see :func:`clustered_present_signals`)."""
     for mm in members or []:
         mm.eval()
     cluster_from_outputs(_sampled_outputs(fs.batches[0], 0, mc_model, passes, seed, members), k=k)  # warm-up
-    loc, pi, u, pv, lat = [], [], [], [], []
+    loc, pi, u, pv, lat, present = [], [], [], [], [], []
     sec = 0.0
     for i, (b, m) in enumerate(zip(fs.batches, fs.masks)):
         t0 = time.perf_counter()
@@ -99,6 +100,7 @@ def run_clustered(
         pi.append(res.pi[m].numpy())
         u.append(res.u_agent[m].numpy())
         pv.append(res.pass_var[m].numpy())
+        present.append(_present_agents(res, b))
         if members:
             local, glob, out0 = encode_decode(members[0], b)
             lat.append(pool_latent(local, glob, out0.pi)[m].numpy())
@@ -109,7 +111,19 @@ def run_clustered(
         "pass_var": np.concatenate(pv).astype(np.float64),
         "seconds": sec,
         "latent": np.concatenate(lat) if lat else None,
+        "present": _stack_present(present),
     }
+
+
+def _present_agents(res, b: Batch) -> tuple[np.ndarray, np.ndarray]:
+    """Cluster and slot variance of the agents present at the last observed step."""
+    m = b.obs_valid[:, -1]
+    return res.u_agent[m].numpy(), res.pass_var[m].numpy()
+
+
+def _stack_present(parts: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+    cat = (lambda v: np.concatenate(v).astype(np.float64) if v else np.zeros(0))
+    return {"cluster variance": cat([p[0] for p in parts]), "slot_variance": cat([p[1] for p in parts])}
 
 
 @torch.no_grad()
@@ -121,14 +135,9 @@ def clustered_present_signals(
     :func:`run_clustered` (the same seeds per batch index)."""
     for mm in members or []:
         mm.eval()
-    u, pv = [], []
-    for i, b in enumerate(batches):
-        res = cluster_from_outputs(_sampled_outputs(b, i, mc_model, passes, seed, members), k=k)
-        m = b.obs_valid[:, -1]
-        u.append(res.u_agent[m].numpy())
-        pv.append(res.pass_var[m].numpy())
-    cat = (lambda v: np.concatenate(v).astype(np.float64) if v else np.zeros(0))
-    return {"cluster variance": cat(u), "slot_variance": cat(pv)}
+    return _stack_present([
+        _present_agents(cluster_from_outputs(_sampled_outputs(b, i, mc_model, passes, seed, members), k=k), b)
+        for i, b in enumerate(batches)])
 
 
 def _errors(loc, fs: FeatureSet, pi, target: str) -> np.ndarray:

@@ -55,14 +55,15 @@ CSV_KEYS = (
 )
 
 
-def _clustered_new_source(r: RowData, known: FeatureSet, plan: EvaluationPlan) -> dict:
+def _clustered_new_source(r: RowData, plan: EvaluationPlan) -> dict:
     """The disagreement of an MC Dropout or Deep Ensemble row as a new-source detector, on the same
-    agents as the single models' (every agent present at the last observed step)."""
+    agents as the single models' (every agent present at the last observed step); the known side
+    was kept by the row's own run, so only the new source is sampled here."""
     req, spec = plan.request, r.spec
     kw = (dict(members=[m.model for m in spec.members]) if r.method == "ensemble"
           else dict(mc_model=spec.first.model, passes=req.mc_passes, seed=req.seed))
     new = feature_set(plan.ood_scenarios, spec.feature_config, req.batch_size).batches
-    return new_source_auroc(*(clustered_present_signals(b, spec.num_modes, **kw) for b in (known.batches, new)))
+    return new_source_auroc(r.present_signals, clustered_present_signals(new, spec.num_modes, **kw))
 
 
 def row_metrics(r: RowData, fs: FeatureSet, plan: EvaluationPlan, log: Callable[[str], None]) -> dict:
@@ -85,7 +86,7 @@ def row_metrics(r: RowData, fs: FeatureSet, plan: EvaluationPlan, log: Callable[
         )
     elif plan.ood_scenarios is not None and r.method in ("ensemble", "mc-dropout"):
         log(f"{r.name}: new-source detection on {plan.request.ood_data}")
-        signal_extra["new_source"] = _clustered_new_source(r, fs, plan)
+        signal_extra["new_source"] = _clustered_new_source(r, plan)
     return {
         "name": r.name,
         "method": r.method,

@@ -28,6 +28,8 @@ class RowData:
     alt_u: dict[str, np.ndarray] = field(default_factory=dict)
     latent: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    # clustered rows: their signals on every agent present at the last observed step (new-source AUROC)
+    present_signals: dict[str, np.ndarray] | None = None
 
 
 @dataclass
@@ -72,6 +74,7 @@ def clustered_row(
         alt_u={"slot_variance": res["pass_var"]},
         latent=latent,
         extra=extra,
+        present_signals=res["present"],
     )
 
 

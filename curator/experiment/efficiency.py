@@ -48,7 +48,7 @@ def label_efficiency(base_mean: float, curves: dict[str, list[tuple[float, float
     return out
 
 
-def labelled_bytes(train_ids: list[str], sizes: dict[str, int]) -> int:
+def labelled_total(train_ids: list[str], sizes: dict[str, int]) -> int:
     """The summed per-scenario figure ``sizes`` (bytes, or scored agents) of ``train_ids``."""
     return int(sum(sizes.get(i, 0) for i in train_ids))
 
@@ -75,4 +75,4 @@ def error_per_byte(rows: dict[str, dict], base_label: str) -> dict[str, dict]:
     return out
 
 
-__all__ = ["error_per_byte", "label_efficiency", "labelled_bytes", "reach_fraction"]
+__all__ = ["error_per_byte", "label_efficiency", "labelled_total", "reach_fraction"]

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from curator.experiment.config import METRICS, STRATEGY_NAMES, ExperimentConfig
-from curator.experiment.efficiency import error_per_byte, label_efficiency, labelled_bytes
+from curator.experiment.efficiency import error_per_byte, label_efficiency, labelled_total
 from curator.experiment.groups import GROUP_KINDS
 from curator.experiment.investigation import SIGNALS
 from curator.experiment.locations import scenario_index
@@ -122,8 +122,8 @@ def _efficiency(cfg: ExperimentConfig, specs: list[dict], rows: dict, per_seed: 
     by_label = {}
     for spec in specs:
         ids = [train_ids(r, spec["model"]) for r in per_seed]
-        by_label[spec["label"]] = {"bytes": [labelled_bytes(i, sizes) for i in ids],
-                                   "agents": [labelled_bytes(i, scored) for i in ids],
+        by_label[spec["label"]] = {"bytes": [labelled_total(i, sizes) for i in ids],
+                                   "agents": [labelled_total(i, scored) for i in ids],
                                    "scenarios": [len(i) for i in ids],
                                    "minADE": rows[spec["label"]]["metrics"]["minADE"]["values"]}
     base_label = specs[0]["label"]

@@ -317,3 +317,25 @@ def test_ensemble_and_mc_dropout_disagreement_as_new_source_detectors(setup, tmp
     assert by_method["ensemble"]["new_source"]["auroc"]["cluster variance"] == pytest.approx(expected, abs=1e-9)
     md = (tmp_path / "o" / "table.md").read_text()
     assert "| cluster variance | slot_variance | agents (eval / new) |" in md
+
+
+def test_clustered_run_keeps_the_present_agents_signals_it_would_be_asked_for_again(setup):
+    """The MC Dropout run keeps its present-agent signals (the new-source AUROC's known side) equal to
+    sampling those batches again with the same seeds, so the report need not run it twice."""
+    from curator.evaluation.features import feature_set
+    from curator.evaluation.inference import clustered_present_signals, run_clustered
+    from model.checkpoint import load_model
+    from storage.shards import iter_corpus
+
+    root, data, runs = setup
+    lm = load_model(runs["evidential"])
+    fs = feature_set(list(iter_corpus(data)), lm.feature_config, 8)
+    k = lm.model_config.num_modes
+    kept = run_clustered(fs, k, mc_model=lm.model, passes=3, seed=5)["present"]
+    again = clustered_present_signals(fs.batches, k, mc_model=lm.model, passes=3, seed=5)
+    present = sum(int(b.obs_valid[:, -1].sum()) for b in fs.batches)
+    assert kept["cluster variance"].shape == (present,)
+    for name in ("cluster variance", "slot_variance"):
+        np.testing.assert_array_equal(kept[name], again[name])
+    other = clustered_present_signals(fs.batches, k, mc_model=lm.model, passes=3, seed=6)
+    assert not np.array_equal(kept["slot_variance"], other["slot_variance"])
