@@ -243,6 +243,7 @@ class SelectionCreate(BaseModel):
         {"run_id": 3, "strategy": "uncertainty", "budget": "25%", "seed": 0},
         {"run_id": 3, "strategy": "uncertainty-diverse", "budget": 500, "filters": {"behaviour": ["u_turn"]}},
         {"run_id": 3, "strategy": "random", "budget": "200MB", "seed": 7},
+        {"run_id": 3, "strategy": "uncertainty", "budget": "1500 agents"},
         {"run_id": 3, "strategy": "uncertainty", "budget": 0.1},
         {"run_id": 3, "strategy": "uncertainty", "budget": {"kind": "fraction", "value": 1}}]})
     run_id: Id = Field(description="Scoring run to select from.")

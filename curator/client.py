@@ -185,8 +185,9 @@ class CuratorClient:
     def create_selection(self, run_id: int, strategy: Strategy, budget: str | int | float | dict, seed: int = 0,
                          filters: dict | None = None, agg: str = "max", include_ids: bool = False,
                          idempotency_key: str | None = None) -> dict:
-        """``budget``: 500 scenarios, 0.25 / "25%" of the pool, "200MB", or {"kind", "value"} (the rule of
-        :func:`curator.selection_manifest.parse_budget`, which the server applies)."""
+        """``budget``: 500 scenarios, 0.25 / "25%" of the pool, "200MB", "1500 agents" (scored agents to
+        label), or {"kind", "value"} (the rule of :func:`curator.selection_manifest.parse_budget`, which the
+        server applies)."""
         body = {"run_id": int(run_id), "strategy": strategy, "budget": budget, "seed": int(seed), "agg": agg,
                 "include_ids": bool(include_ids)}
         if filters:

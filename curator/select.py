@@ -23,10 +23,10 @@ Strategies
     ``uncertainty-novelty``  U and novelty combined: each scenario's mean of its two percentile ranks
                      (average ranks for ties, in (0, 1]) in the pool; highest first, ties by id.
     ``uncertainty-diverse``  top-U with a diversity constraint, so near-duplicates are not all picked:
-        1. candidates: the 3 x budget most uncertain scenarios (for a byte budget: the top-U prefix
-           holding 3 x the bytes), each represented by the ``latent`` vector of its highest-U agent
+        1. candidates: the 3 x budget most uncertain scenarios (for a byte or agent budget: the top-U
+           prefix holding 3 x the bytes or agents), each represented by the ``latent`` vector of its highest-U agent
            (ties: the larger track id);
-        2. C = min(budget, 64) centres (byte budgets: min(candidates / 3, 64)) by k-center greedy (farthest-first traversal, Euclidean) in latent
+        2. C = min(budget, 64) centres (byte and agent budgets: min(candidates / 3, 64)) by k-center greedy (farthest-first traversal, Euclidean) in latent
            space, starting from the most uncertain candidate; for more than 20,000 candidates the
            centres are searched in a seeded random subsample of 20,000 (the top candidate included);
         3. every candidate joins its nearest centre's cell; the selection takes cells round-robin,
@@ -37,8 +37,11 @@ Strategies
         lower candidate index (= higher U, then lower id).
 
 Budgets (:func:`parse_budget`): a count (``500``), a fraction of the pool (``0.25`` or ``"25%"``,
-rounded half up; a decimal of 1 or more is refused as ambiguous), or bytes (``"200MB"``, ``"1.5GiB"``: scenarios are taken in strategy order while
-their ``size_bytes`` add up to at most the budget; the prefix stops at the first that does not fit).
+rounded half up; a decimal of 1 or more is refused as ambiguous), bytes (``"200MB"``, ``"1.5GiB"``: scenarios are taken in strategy order while
+their ``size_bytes`` add up to at most the budget; the prefix stops at the first that does not fit), or
+scored agents (``"1500 agents"``: the same prefix rule over each scenario's scored agents, counted in the
+score files whatever the filters: the labelling cost, since ranked strategies otherwise favour crowded
+scenes; the manifest's counts then carry ``agents_selected`` and ``agents_pool``).
 """
 
 from __future__ import annotations
@@ -132,10 +135,17 @@ def diverse_order(latent: np.ndarray, n_centers: int, seed: int = 0,
 # --------------------------------------------------------------------------------------------
 # selection
 # --------------------------------------------------------------------------------------------
-def _prefix_by_bytes(sizes: np.ndarray, budget: int) -> int:
-    """How many leading items fit into ``budget`` bytes."""
-    cum = np.cumsum(sizes.astype(np.int64))
+def _prefix_within(costs: np.ndarray, budget: int) -> int:
+    """How many leading items fit into ``budget`` (bytes or agents)."""
+    cum = np.cumsum(costs.astype(np.int64))
     return int(np.searchsorted(cum, budget, side="right"))
+
+
+def _take_prefix(t: pa.Table, order: np.ndarray, n: int | None, b: Budget) -> pa.Table:
+    """Rows ``order`` of ``t`` (which has the budget's cost column), cut to ``n`` or to the budget's prefix."""
+    if n is None:
+        n = _prefix_within(t.column(b.cost_column).to_numpy(zero_copy_only=False)[order], int(b.value))
+    return t.take(pa.array(order[:n], pa.int64()))
 
 
 def uncertainty_field(store: ScoreStore, snap) -> str:
@@ -144,10 +154,12 @@ def uncertainty_field(store: ScoreStore, snap) -> str:
     return "u_top" if "u_top" in store.columns(snap) else "u_agent"
 
 
-def _combined_pick(store: ScoreStore, snap, agg: str, filters, meta, n: int | None, budget: Budget,
-                   has_bytes: bool, u_field: str) -> tuple[list[str], np.ndarray | None]:
-    """``uncertainty-novelty``: order the pool by the mean percentile rank of U (``u_field``) and novelty."""
+def _combined_pick(store: ScoreStore, snap, pool, agg: str, filters, meta, n: int | None,
+                   budget: Budget) -> pa.Table:
+    """``uncertainty-novelty``: order the pool by the mean percentile rank of U (the pool's field) and novelty."""
     from scipy.stats import rankdata
+
+    u_field = pool.field
 
     tables = [store.scenario_scores(snap, agg=agg, filters=filters, meta=meta, field=fld)
               for fld in (u_field, "novelty")]
@@ -157,13 +169,9 @@ def _combined_pick(store: ScoreStore, snap, agg: str, filters, meta, n: int | No
     ranks = [rankdata([d[i] for i in ids]) / max(len(ids), 1) for d in by_id]
     combined = (ranks[0] + ranks[1]) / 2.0
     order = sorted(range(len(ids)), key=lambda i: (-combined[i], ids[i]))
-    sizes_of = dict(zip(tables[0].column("scenario_id").to_pylist(),
-                        tables[0].column("size_bytes").to_numpy(zero_copy_only=False))) if has_bytes else None
-    ordered = [ids[i] for i in order]
-    sizes_all = np.array([sizes_of[i] for i in ordered], np.int64) if sizes_of is not None else None
-    if n is None:
-        n = _prefix_by_bytes(sizes_all, int(budget.value))
-    return ordered[:n], (sizes_all[:n] if sizes_all is not None else None)
+    t = pool.sorted_ids()  # the pool's ids and costs; ``ids`` is sorted and a subset of them
+    row_of = {sid: r for r, sid in enumerate(t.column("scenario_id").to_pylist())}
+    return _take_prefix(t, np.array([row_of[ids[i]] for i in order], np.int64), n, budget)
 
 
 def _check_request(strategy: str, budget, seed, filters, diversity_centers) -> tuple[Budget, int, ScoreFilters]:
@@ -184,7 +192,7 @@ def _check_request(strategy: str, budget, seed, filters, diversity_centers) -> t
 
 def _budget_count(store: ScoreStore, snap, pool, run_id: int, strategy: str, b: Budget, f: ScoreFilters,
                   meta) -> int | None:
-    """Check the pool is non-empty and the budget fits it; the scenario count (None for a byte budget)."""
+    """Check the pool is non-empty and the budget fits it; the scenario count (None for a byte or agent budget)."""
     if pool.size == 0:
         if strategy == "error" and store.count(snap, f, meta) > 0:
             raise SchemaError(store.root / f"run={run_id}", f"scoring run {run_id} has no ground truth "
@@ -201,6 +209,10 @@ def _budget_count(store: ScoreStore, snap, pool, run_id: int, strategy: str, b: 
                                                              "scenario in the score files", "size_bytes")
         if b.value > pool.total_bytes:
             raise _budget_error(b.text, f"{b.value} bytes is larger than {pool_desc}")
+    elif b.kind == "agents":
+        if b.value > pool.total_agents:
+            raise _budget_error(b.text, f"{b.value} scored agents is more than the pool's {pool.total_agents} "
+                                        f"({pool.size} scenarios)")
     else:
         n = b.count_for(pool.size)
         if n > pool.size:
@@ -210,28 +222,21 @@ def _budget_count(store: ScoreStore, snap, pool, run_id: int, strategy: str, b: 
     return n
 
 
-def _pick_random(pool, seed: int, n: int | None, b: Budget, inputs: dict) -> tuple[list[str], np.ndarray | None]:
+def _pick_random(pool, seed: int, n: int | None, b: Budget, inputs: dict) -> pa.Table:
     """``random``: a seeded permutation of the pool sorted by scenario id."""
     t = pool.sorted_ids()
     perm = np.random.default_rng(seed).permutation(t.num_rows)
     inputs["method"] = {"rng": "numpy.PCG64", "order": "permutation of scenario ids sorted ascending"}
-    sizes_all = t.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
-    if n is None:
-        n = _prefix_by_bytes(sizes_all[perm], int(b.value))
-    take = perm[:n]
-    ids = t.column("scenario_id").take(pa.array(take)).to_pylist()
-    sizes = sizes_all[take] if sizes_all is not None else None
-    return ids, sizes
+    return _take_prefix(t, perm, n, b)
 
 
-def _pick_diverse(pool, seed: int, n: int | None, b: Budget, diversity_centers: int,
-                  inputs: dict) -> tuple[list[str], np.ndarray | None]:
+def _pick_diverse(pool, seed: int, n: int | None, b: Budget, diversity_centers: int, inputs: dict) -> pa.Table:
     """``uncertainty-diverse``: top-U candidates ordered by k-center cells round-robin."""
     if n is not None:
         cand, lat = pool.candidates(n=min(pool.size, CANDIDATE_FACTOR * n))
     else:
-        cand, lat = pool.candidates(max_bytes=min(CANDIDATE_FACTOR * int(b.value), pool.total_bytes))
-    cids = cand.column("scenario_id")
+        total = pool.total_bytes if b.kind == "bytes" else pool.total_agents
+        cand, lat = pool.candidates(max_total=min(CANDIDATE_FACTOR * int(b.value), total), column=b.cost_column)
     expected = n if n is not None else math.ceil(len(cand) / CANDIDATE_FACTOR)
     centers = max(1, min(diversity_centers, expected))
     perm, info = diverse_order(lat, centers, seed)
@@ -239,31 +244,25 @@ def _pick_diverse(pool, seed: int, n: int | None, b: Budget, diversity_centers: 
                         "candidate_count": len(cand), "centers": centers, "latent_dim": int(lat.shape[1]),
                         "cells": "k-center greedy (farthest-first, euclidean) + round-robin by U",
                         "center_subsample": CENTER_SUBSAMPLE}
-    csizes = cand.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
-    if n is None:
-        n = _prefix_by_bytes(csizes[perm], int(b.value))
-    take = perm[:n]
-    ids = cids.take(pa.array(take)).to_pylist()
-    sizes = csizes[take] if csizes is not None else None
-    return ids, sizes
+    return _take_prefix(cand, np.asarray(perm, np.int64), n, b)
 
 
 def _pick(store: ScoreStore, snap, pool, strategy: str, agg: str, f: ScoreFilters, meta, n: int | None,
-          b: Budget, seed: int, diversity_centers: int, inputs: dict) -> tuple[list[str], np.ndarray | None]:
-    """The selected ids (in order) and their sizes (None without size_bytes), by ``strategy``."""
+          b: Budget, seed: int, diversity_centers: int, inputs: dict) -> pa.Table:
+    """The selected scenarios in order (scenario_id and the pool's cost columns), by ``strategy``."""
     if strategy in ("uncertainty", "error", "novelty"):
-        t = pool.top(n) if n is not None else pool.top_bytes(int(b.value))
-        ids = t.column("scenario_id").to_pylist()
-        sizes = t.column("size_bytes").to_numpy(zero_copy_only=False) if pool.has_bytes else None
-        return ids, sizes
+        return pool.top(n) if n is not None else pool.top_within(int(b.value), b.cost_column)
     if strategy == "uncertainty-novelty":
-        ids, sizes = _combined_pick(store, snap, agg, f, meta, n, b, pool.has_bytes, pool.field)
         inputs["method"] = {"combined": f"mean of percentile ranks of {pool.field} and novelty per scenario",
                             "order": "descending, ties by scenario id"}
-        return ids, sizes
+        return _combined_pick(store, snap, pool, agg, f, meta, n, b)
     if strategy == "random":
         return _pick_random(pool, seed, n, b, inputs)
     return _pick_diverse(pool, seed, n, b, diversity_centers, inputs)
+
+
+def _total(t: pa.Table, column: str) -> int:
+    return int(t.column(column).to_numpy(zero_copy_only=False).astype(np.int64).sum())
 
 
 def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strategy: str,
@@ -293,14 +292,17 @@ def select(store: ScoreStore, catalogue: "Catalogue | None", run_id: int, strate
         "score_snapshot": {"files": len(snap.files), "digest": snap.digest},
     }
     with store.scenario_pool(snap, agg=agg, field=field_, filters=f, meta=meta,
-                             latent=strategy == "uncertainty-diverse") as pool:
+                             latent=strategy == "uncertainty-diverse", scored_agents=b.kind == "agents") as pool:
         n = _budget_count(store, snap, pool, run_id, strategy, b, f, meta)
-        ids, sizes = _pick(store, snap, pool, strategy, agg, f, meta, n, b, seed, diversity_centers, inputs)
+        picked = _pick(store, snap, pool, strategy, agg, f, meta, n, b, seed, diversity_centers, inputs)
+        ids = picked.column("scenario_id").to_pylist()
         if not ids:
             raise _budget_error(b.text, "is smaller than the first scenario it would select")
         counts = {"selected": len(ids), "pool": pool.size}
-        known = sizes is not None and pool.missing_bytes == 0
-        nbytes = {"selected": int(np.asarray(sizes, dtype=np.int64).sum()) if known else None,
+        if pool.has_agents:
+            counts.update(agents_selected=_total(picked, "scored_agents"), agents_pool=pool.total_agents)
+        known = pool.has_bytes and pool.missing_bytes == 0
+        nbytes = {"selected": _total(picked, "size_bytes") if known else None,
                   "pool": pool.total_bytes if pool.missing_bytes == 0 else None}
     man = Manifest(inputs, ids, counts, nbytes, content_hash(inputs, ids))
     if catalogue is not None and record:

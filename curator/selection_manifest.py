@@ -2,7 +2,7 @@
 
 :func:`parse_budget` reads a count (``500``, ``"500"``), a fraction of the pool (``0.25``, ``"0.25"`` or
 ``"25%"``, rounded half up; a decimal of 1 or more is refused as ambiguous) or bytes (``"200MB"``,
-``"1.5GiB"``), or an explicit ``{"kind", "value"}``: the same rule for API JSON and CLI text; :class:`Manifest` is a selection's request,
+``"1.5GiB"``), scored agents to label (``"1500 agents"``), or an explicit ``{"kind", "value"}``: the same rule for API JSON and CLI text; :class:`Manifest` is a selection's request,
 ordered ids, counts, bytes and content hash; :func:`read_subset_ids` reads the ids ``train --subset``
 takes.
 """
@@ -36,6 +36,7 @@ _BYTES_RE = re.compile(r"^([0-9]+(?:\.[0-9]+)?|\.[0-9]+)\s*([kmgtp]?i?b)$", re.I
 _PCT_RE = re.compile(r"^([0-9]+(?:\.[0-9]+)?)\s*%$")
 _FRACTION_RE = re.compile(r"^(?:[0-9]+\.[0-9]*|\.[0-9]+)$")
 _COUNT_RE = re.compile(r"^[0-9]+$")
+_AGENTS_RE = re.compile(r"^([0-9]+)\s*agents?$", re.IGNORECASE)
 
 
 # --------------------------------------------------------------------------------------------
@@ -43,8 +44,8 @@ _COUNT_RE = re.compile(r"^[0-9]+$")
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Budget:
-    kind: str  # "count" | "fraction" | "bytes"
-    value: int | Decimal  # scenarios, fraction in (0, 1], or bytes
+    kind: str  # "count" | "fraction" | "bytes" | "agents"
+    value: int | Decimal  # scenarios, fraction in (0, 1], bytes, or scored agents
     text: str
 
     def canonical(self) -> dict:
@@ -57,7 +58,12 @@ class Budget:
             return int(self.value)
         if self.kind == "fraction":
             return int((Decimal(pool) * self.value).to_integral_value(ROUND_HALF_UP))
-        raise ValueError("a byte budget has no scenario count")
+        raise ValueError(f"a budget in {self.kind} has no scenario count")
+
+    @property
+    def cost_column(self) -> str | None:
+        """The per-scenario score-file column a prefix budget adds up (None for count and fraction)."""
+        return {"bytes": "size_bytes", "agents": "scored_agents"}.get(self.kind)
 
     def __str__(self) -> str:
         return self.text
@@ -68,16 +74,16 @@ def _budget_error(text: str, problem: str) -> ValueRangeError:
 
 
 BUDGET_RULE = ("a whole number (500) is a count of scenarios; a decimal below 1 (0.25) or a percentage "
-               "(25%) is a fraction of the pool; a size (200MB, 1.5GiB) is bytes; or {\"kind\": "
-               "\"count\"|\"fraction\"|\"bytes\", \"value\": ...}")
+               "(25%) is a fraction of the pool; a size (200MB, 1.5GiB) is bytes; '1500 agents' is scored "
+               "agents to label; or {\"kind\": \"count\"|\"fraction\"|\"bytes\"|\"agents\", \"value\": ...}")
 _WHOLE_POOL_HINT = "write 1 for one scenario, 100% for the whole pool"
 
 
 class ExplicitBudget(TypedDict):
-    """``{"kind": "count"|"fraction"|"bytes", "value": ...}``: the value read as that kind only."""
+    """``{"kind": "count"|"fraction"|"bytes"|"agents", "value": ...}``: the value read as that kind only."""
 
     __pydantic_config__ = ConfigDict(extra="forbid")  # type: ignore[misc]
-    kind: Literal["count", "fraction", "bytes"]
+    kind: Literal["count", "fraction", "bytes", "agents"]
     value: StrictInt | StrictFloat | Annotated[str, Field(min_length=1, max_length=64)]
 
 
@@ -98,7 +104,8 @@ def parse_budget(text: str | int | float | Mapping | Budget) -> Budget:
       (rounded half up). A decimal of 1 or more (``"1.0"``, ``2.5``) is refused as ambiguous;
       the whole pool is ``"100%"``;
     * a size, ``"200MB"``, ``"1.5GiB"``: bytes (KB/MB/GB/TB are powers of 1000, KiB/MiB/GiB/TiB of 1024);
-    * explicitly, ``{"kind": "count"|"fraction"|"bytes", "value": ...}`` (a fraction value in (0, 1]).
+    * ``"1500 agents"``: scored agents to label (the labelling cost: a scenario costs its scored agents);
+    * explicitly, ``{"kind": "count"|"fraction"|"bytes"|"agents", "value": ...}`` (a fraction value in (0, 1]).
     """
     if isinstance(text, Budget):
         return text
@@ -128,6 +135,9 @@ def parse_budget(text: str | int | float | Mapping | Budget) -> Budget:
             raise _budget_error(text, f"a decimal budget is a fraction of the pool and must be below 1 "
                                       f"({_WHOLE_POOL_HINT})")
         return _fraction(text, f, s)
+    m = _AGENTS_RE.match(s)
+    if m:
+        return _agents(text, int(m.group(1)))
     m = _BYTES_RE.match(s)
     if m:
         unit = m.group(2).lower()
@@ -155,6 +165,12 @@ def _bytes(text: str, b: int, shown: str) -> Budget:
     if b <= 0:
         raise _budget_error(text, "budget must be > 0")
     return Budget("bytes", b, shown)
+
+
+def _agents(text: str, n: int) -> Budget:
+    if n <= 0:
+        raise _budget_error(text, "budget must be > 0")
+    return Budget("agents", n, f"{n} agents")
 
 
 def _parse_explicit(spec: Mapping) -> Budget:
@@ -189,7 +205,13 @@ def _parse_explicit(spec: Mapping) -> Budget:
         if b is None:
             raise _budget_error(shown, "bytes are a whole number or a size such as 200MB")
         return b
-    raise _budget_error(shown, "kind must be count, fraction or bytes")
+    if kind == "agents":
+        if isinstance(text, float) and text.is_integer():
+            text = int(text)
+        if not (isinstance(text, int) or (isinstance(text, str) and _COUNT_RE.match(text))):
+            raise _budget_error(shown, "agents are a whole number of scored agents")
+        return _agents(shown, int(text))
+    raise _budget_error(shown, "kind must be count, fraction, bytes or agents")
 
 
 # --------------------------------------------------------------------------------------------

@@ -630,7 +630,8 @@ async function showRankPage(n) {
 // selections
 // ---------------------------------------------------------------------------------------------------
 const BUDGET_LABELS = { count: ["Number of scenarios", "e.g. 500"], fraction: ["Percent of the pool", "e.g. 25 (%)"],
-                        bytes: ["Bytes", "e.g. 200MB, 1.5GB or 1000000"] };
+                        bytes: ["Bytes", "e.g. 200MB, 1.5GB or 1000000"],
+                        agents: ["Scored agents to label", "e.g. 1500: a scenario costs its scored agents"] };
 
 function budgetKind() { return document.querySelector("input[name=budget-kind]:checked").value; }
 
@@ -651,6 +652,10 @@ function budgetValue() {
     const v = Number(raw.replace(/%$/, ""));
     if (!(v > 0 && v <= 100)) throw new Error("The budget must be a percentage in (0, 100].");
     return v + "%";
+  }
+  if (kind === "agents") {
+    if (!/^\d+$/.test(raw) || Number(raw) < 1) throw new Error("The budget must be a whole number of agents ≥ 1.");
+    return `${raw} agents`;
   }
   if (!/^\d+(\.\d+)?\s*([kKmMgGtT]i?[bB]?|[bB])?$/.test(raw)) throw new Error("The budget must be a size like 200MB.");
   return raw.replace(/\s+/g, "");
@@ -687,6 +692,7 @@ function budgetText(b) {
   if (!b) return "–";
   if (b.kind === "fraction") return fmtPct(Number(b.value), 2);
   if (b.kind === "bytes") return fmtBytes(Number(b.value));
+  if (b.kind === "agents") return `${b.value} agents`;
   return `${b.value} scenarios`;
 }
 

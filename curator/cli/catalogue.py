@@ -105,7 +105,7 @@ def select(
     run: int = typer.Option(..., "--run", help="Scoring run id."),
     strategy: str = typer.Option(..., "--strategy", help="uncertainty, random, error, uncertainty-diverse, "
                                                          "novelty or uncertainty-novelty."),
-    budget: str = typer.Option(..., "--budget", help="Count (500), fraction of the pool (0.25) or bytes (200MB)."),
+    budget: str = typer.Option(..., "--budget", help="Count (500), fraction of the pool (0.25), bytes (200MB) or scored agents to label ('1500 agents')."),
     seed: int = typer.Option(0, "--seed"),
     agg: str = typer.Option("max", "--agg", help="Per-scenario aggregation: max, mean or focal."),
     source: Optional[str] = typer.Option(None, "--source", help="Only scenarios from this source."),

@@ -277,9 +277,11 @@ class ScoreStore(ScoreScanner):
 
     @contextmanager
     def scenario_pool(self, run: int | Snapshot, agg: str = "max", field: str = "u_agent", filters=None,
-                      meta=None, latent: bool = False) -> Iterator["ScenarioPool"]:
+                      meta=None, latent: bool = False, scored_agents: bool = False) -> Iterator["ScenarioPool"]:
         """The per-scenario scores of ``run`` materialised once in a DuckDB temp table (for selection):
-        scenario_id, score[, size_bytes][, latent of the representative agent when ``latent``]."""
+        scenario_id, score[, size_bytes][, latent of the representative agent when ``latent``][, the
+        scenario's scored agents when ``scored_agents``: every row with ``scored`` in its score files,
+        whatever the filters, since labelling a scenario labels all of them]."""
         agg, field = check_agg(agg), check_field(field)
         snap = run if isinstance(run, Snapshot) else self.snapshot(run)
         q = self._query(snap, filters, meta)
@@ -290,13 +292,17 @@ class ScoreStore(ScoreScanner):
                               "latent")
         name = f"pool_{uuid.uuid4().hex[:12]}"
         with self._cursor(q.register) as cur:
-            sql = (f"CREATE TEMP TABLE {name} AS "
-                   f"{self._scenario_sql(q, agg, field, has_bytes, details=False, latent=latent)}")
+            sql = self._scenario_sql(q, agg, field, has_bytes, details=False, latent=latent)
+            if scored_agents:
+                sql = (f"SELECT p.*, coalesce(a.scored_agents, 0) AS scored_agents FROM ({sql}) p LEFT JOIN "
+                       f"(SELECT s.scenario_id AS scenario_id, count(*) AS scored_agents FROM "
+                       f"{q.sql_from} WHERE s.scored GROUP BY s.scenario_id) a USING (scenario_id)")
+            sql = f"CREATE TEMP TABLE {name} AS {sql}"
             try:
                 cur.execute(sql, used_params(q.params, sql)).fetchall()
             except (duckdb.IOException, pa.ArrowException, OSError) as e:
                 raise CorruptFileError(self.root, f"cannot read score files ({e})") from None
             try:
-                yield ScenarioPool(self, cur, name, q, snap, agg, field, has_bytes, latent)
+                yield ScenarioPool(self, cur, name, q, snap, agg, field, has_bytes, latent, scored_agents)
             finally:
                 cur.execute(f"DROP TABLE IF EXISTS {name}").fetchall()

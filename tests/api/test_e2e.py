@@ -119,6 +119,26 @@ def test_select_each_strategy(http, scored, selections, server):
     assert r.status_code == 200 and r.json()["id"] == selections["random"]["id"] and r.json()["created"] is False
 
 
+def test_select_under_a_budget_of_scored_agents(http, scored, server):
+    """"N agents" over HTTP: the top-U prefix whose scored agents (counted here from the score files) fit."""
+    run_dir = server.root / "scores" / f"run={scored['run_id']}"
+    rows = pq.ParquetDataset(sorted(str(f) for f in run_dir.glob("*.parquet"))).read().to_pylist()
+    agents: dict[str, int] = {}
+    for row in rows:
+        agents[row["scenario_id"]] = agents.get(row["scenario_id"], 0) + bool(row["scored"])
+    r = http.post("/v1/selections", json={"run_id": scored["run_id"], "strategy": "uncertainty",
+                                          "budget": "25 agents", "include_ids": True})
+    assert r.status_code == 201, r.text
+    man = r.json()
+    ids = http.get(man["ids_url"]).json()["items"]
+    assert man["budget"] == {"kind": "agents", "value": 25}
+    assert man["counts"]["agents_selected"] == sum(agents[i] for i in ids) <= 25
+    assert man["counts"]["agents_pool"] == sum(agents.values())
+    r = http.post("/v1/selections", json={"run_id": scored["run_id"], "strategy": "uncertainty",
+                                          "budget": {"kind": "agents", "value": sum(agents.values()) + 1}})
+    assert r.status_code == 422 and "more than the pool" in r.json()["detail"]
+
+
 def test_retrain_from_selection(http, scored, selections):
     sel = selections["uncertainty-diverse"]
     r = http.post("/v1/training-jobs", json={"init_model": scored["model_id"], "selection": sel["id"], "epochs": 1,

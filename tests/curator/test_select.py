@@ -63,7 +63,9 @@ def scenario_table(st: ScoreStore, run: int = RUN, field: str = "u_agent") -> di
                                                                    Decimal("0.5")),
     ({"kind": "bytes", "value": "2MB"}, "bytes", 2_000_000), ({"kind": "bytes", "value": 64}, "bytes", 64),
     ("200MB", "bytes", 200_000_000), ("1.5GiB", "bytes", 1_610_612_736), ("64kib", "bytes", 65_536),
-    ("10 B", "bytes", 10), ("2tb", "bytes", 2 * 10**12),
+    ("10 B", "bytes", 10), ("2tb", "bytes", 2 * 10**12), ("1500 agents", "agents", 1500), ("1 agent", "agents", 1),
+    ("40Agents", "agents", 40), ({"kind": "agents", "value": 40}, "agents", 40),
+    ({"kind": "agents", "value": "7"}, "agents", 7),
 ])
 def test_parse_budget(text, kind, value):
     b = parse_budget(text)
@@ -78,6 +80,7 @@ def test_parse_budget(text, kind, value):
     ({"kind": "count"}, "kind and value"), ({"kind": "items", "value": 1}, "kind must be"),
     ("150%", "at most 1"), ("abc", "not a budget"), ("10XB", "not a budget"), ("", "not a budget"),
     ("nan", "not a budget"), (float("inf"), "finite"), (True, "not a budget"), ("5 scenarios", "not a budget"),
+    ("0 agents", "> 0"), ("1.5 agents", "not a budget"), ({"kind": "agents", "value": 1.5}, "whole number"),
 ])
 def test_parse_budget_refuses(text, match):
     with pytest.raises(ValueRangeError, match=match) as e:
@@ -122,6 +125,42 @@ def test_byte_budgets_take_the_prefix_that_fits(store):
         select(store, None, RUN, "uncertainty", "1GB")
     with pytest.raises(ValueRangeError, match="smaller than the first scenario"):
         select(store, None, RUN, "uncertainty", "10B")
+
+
+def scored_agents(st: ScoreStore, run: int = RUN) -> dict[str, int]:
+    """Each scenario's scored agents, counted from the score files' rows by hand."""
+    n: dict[str, int] = defaultdict(int)
+    for f in st.snapshot(run).files:
+        for r in pq.read_table(f, columns=["scenario_id", "scored"]).to_pylist():
+            n[r["scenario_id"]] += bool(r["scored"])
+    return dict(n)
+
+
+def test_agent_budgets_take_the_prefix_of_scored_agents_that_fits(store):
+    """A budget in scored agents (the labelling cost) takes each strategy's order while the scenarios'
+    scored agents fit; they are counted whatever the filters (labelling a scenario labels all)."""
+    sc, agents = scenario_table(store), scored_agents(store)
+    assert len(set(agents.values())) > 1  # scenarios differ in cost, or the test could not fail
+    want = sorted(sc, key=lambda s: (-sc[s]["score"], s))
+    m = select(store, None, RUN, "uncertainty", "100 agents")
+    k = len(m.scenario_ids)
+    assert m.scenario_ids == want[:k]
+    assert sum(agents[s] for s in want[:k]) <= 100 < sum(agents[s] for s in want[:k + 1])
+    assert (m.counts["agents_selected"], m.counts["agents_pool"]) == (sum(agents[s] for s in want[:k]),
+                                                                       sum(agents.values()))
+    assert m.inputs["budget"] == {"kind": "agents", "value": 100}
+    whole = select(store, None, RUN, "random", str(len(sc)), seed=4).scenario_ids
+    rand = select(store, None, RUN, "random", "100 agents", seed=4).scenario_ids
+    assert rand == whole[:len(rand)]
+    assert sum(agents[s] for s in rand) <= 100 < sum(agents[s] for s in whole[:len(rand) + 1])
+    for strategy in ("uncertainty-diverse", "error"):
+        r = select(store, None, RUN, strategy, "100 agents", seed=5)
+        assert r.counts["agents_selected"] == sum(agents[s] for s in r.scenario_ids) <= 100
+    turns = select(store, None, RUN, "uncertainty", "30 agents", filters={"behaviour": ["turn"]})
+    assert turns.counts["agents_selected"] == sum(agents[s] for s in turns.scenario_ids) <= 30
+    assert "agents_selected" not in select(store, None, RUN, "uncertainty", "20").counts
+    with pytest.raises(ValueRangeError, match="more than the pool"):
+        select(store, None, RUN, "uncertainty", f"{sum(agents.values()) + 1} agents")
 
 
 def test_byte_budget_needs_sizes(tmp_path):
@@ -399,6 +438,9 @@ def test_uncertainty_novelty_ranks_by_mean_percentile_rank(novelty_store):
     assert m.scenario_ids == want[:20]
     by_bytes = select(novelty_store, None, RUN, "uncertainty-novelty", f"{sum(u[i]['size'] for i in want[:7])}B")
     assert by_bytes.scenario_ids == want[:7]
+    agents = scored_agents(novelty_store)
+    by_agents = select(novelty_store, None, RUN, "uncertainty-novelty", f"{sum(agents[i] for i in want[:9])} agents")
+    assert by_agents.scenario_ids == want[:9]
 
 
 def test_novelty_needs_a_run_scored_with_a_density(store):

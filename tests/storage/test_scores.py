@@ -334,7 +334,7 @@ def test_scenario_pool_latent_comes_from_the_representative_agent(tmp_path):
         lat = pool.latent(ids)
         assert lat.shape == (7, 3)
         np.testing.assert_allclose(lat, np.array([best[s]["latent"] for s in ids], np.float32))
-        top = pool.top_bytes(300_000)
+        top = pool.top_within(300_000, "size_bytes")
         sizes = top.column("size_bytes").to_pylist()
         assert sum(sizes) <= 300_000
         order = pool.top(pool.size).column("size_bytes").to_pylist()

@@ -173,6 +173,14 @@ def test_selection_manifest_hash_matches_the_api_and_launches_retraining(page, u
     sp.get_by_label("Number of scenarios").fill("5")
     page.get_by_role("button", name="Create selection").click()
     expect(page.locator("#manifest-count")).to_have_text("5")
+    # a budget in scored agents to label
+    sp.get_by_label("Agents to label").check()
+    sp.get_by_label("Scored agents to label").fill("12")
+    page.get_by_role("button", name="Create selection").click()
+    expect(page.locator("#manifest-strategy")).to_contain_text("budget 12 agents")
+    by_agents = api.post("/v1/selections", json={"run_id": run, "strategy": "uncertainty", "budget": "12 agents",
+                                                 "seed": 3})
+    assert by_agents.status_code == 200 and by_agents.json()["counts"]["agents_selected"] <= 12
     # retrain from the first selection
     page.get_by_role("button", name=f"Open selection {sel_id}").click()
     expect(hash_el).to_have_text(ui_hash)
