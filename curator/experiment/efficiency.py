@@ -10,11 +10,18 @@
 - **labelled agents**: budgets are counted in scenarios, and a ranked strategy scores a scenario
   by the max over its scored agents, which favours crowded scenes; so each row also reports its
   labelled scored agents and the scored agents per added scenario (Random's is the pool's mean).
+- **at equal labelled agents**: each ranked row against Random's learning curve in labelled scored
+  agents (Base, Random's rows, Full-from-Base), linearly interpolated per seed at the row's labelled
+  agents and paired over the seeds (a seed whose row lies beyond Random's curve is not matched). It
+  answers "better-chosen labels, or just more of them?"; the interpolation between measured points is
+  an assumption, so it is exploratory beside the protocol's equal-scenario comparison.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from curator.experiment.statistics import paired_ci
 
 MB = 1e6
 
@@ -75,4 +82,26 @@ def error_per_byte(rows: dict[str, dict], base_label: str) -> dict[str, dict]:
     return out
 
 
-__all__ = ["error_per_byte", "label_efficiency", "labelled_total", "reach_fraction"]
+def random_at_equal_agents(rows: dict[str, dict], curve_labels: list[str], compare: list[str]) -> dict[str, dict]:
+    """Per row of ``compare``: its test minADE minus Random's at the same labelled scored agents, paired
+    over the seeds. ``rows[label]`` holds ``agents`` and ``minADE`` per seed (the same seed order in every
+    row); ``curve_labels`` are the rows of Random's curve (Base, Random's budgets, Full-from-Base), read
+    per seed as (agents, minADE) points and interpolated linearly. A seed whose row has fewer agents than
+    the curve's first point or more than its last is left out (no extrapolation)."""
+    seeds = len(rows[curve_labels[0]]["minADE"])
+    out = {}
+    for label in compare:
+        got, ref = [], []
+        for k in range(seeds):
+            pts = sorted((rows[c]["agents"][k], rows[c]["minADE"][k]) for c in curve_labels)
+            xs, ys = [p[0] for p in pts], [p[1] for p in pts]
+            a = rows[label]["agents"][k]
+            if xs[0] <= a <= xs[-1]:
+                got.append(rows[label]["minADE"][k])
+                ref.append(float(np.interp(a, xs, ys)))
+        out[label] = {**paired_ci(got, ref), "seeds_matched": len(got), "seeds": seeds,
+                      "labelled_agents": float(np.mean(rows[label]["agents"]))}
+    return out
+
+
+__all__ = ["error_per_byte", "label_efficiency", "labelled_total", "random_at_equal_agents", "reach_fraction"]

@@ -97,6 +97,25 @@ def efficiency_lines(results: dict) -> list[str]:
                           "scenarios can carry more labelled agents than Random's (last column). Part of any gain "
                           "of such a row is more labels, not better-chosen ones."]
         lines.append("")
+    return lines + equal_agents_lines(results)
+
+
+def equal_agents_lines(results: dict) -> list[str]:
+    """The ranked rows against Random's curve at the same labelled scored agents (exploratory)."""
+    eq = results.get("at_equal_agents")
+    if not eq:
+        return []
+    lines = ["## At equal labelled agents (exploratory)", "",
+             "| row | labelled scored agents | minADE − Random's at the same agents [95 % CI] | differs? | "
+             "seeds matched |", "|---|---|---|---|---|"]
+    for label, c in eq.items():
+        lines.append(f"| {label} | {c['labelled_agents']:.0f} | {fmt_ci(c) if c['n'] else '—'} | "
+                     f"{differs(c) if c['n'] > 1 else '—'} | {c['seeds_matched']} of {c['seeds']} |")
+    lines += ["", "Random's learning curve in labelled scored agents (Base, Random's rows, Full-from-Base), "
+                  "interpolated linearly per seed at the row's labelled agents and paired over the seeds; a "
+                  "seed whose row lies beyond Random's curve is not matched. Negative: the row's labels were "
+                  "better chosen than Random's, not only more. Exploratory (the curve between measured points "
+                  "is assumed linear); the protocol's comparison is the equal-scenario table.", ""]
     return lines
 
 

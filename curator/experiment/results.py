@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from curator.experiment.config import METRICS, STRATEGY_NAMES, ExperimentConfig
-from curator.experiment.efficiency import error_per_byte, label_efficiency, labelled_total
+from curator.experiment.efficiency import error_per_byte, label_efficiency, labelled_total, random_at_equal_agents
 from curator.experiment.groups import GROUP_KINDS
 from curator.experiment.investigation import SIGNALS
 from curator.experiment.locations import scenario_index
@@ -134,7 +134,14 @@ def _efficiency(cfg: ExperimentConfig, specs: list[dict], rows: dict, per_seed: 
                       if sp["strategy"] == s] for s in cfg.strategies}
         eff = label_efficiency(rows[base_label]["metrics"]["minADE"]["mean"], curves,
                                rows[full["label"]]["metrics"]["minADE"]["mean"], cfg.seed_fraction)
-    return {"label_efficiency": eff, "error_per_byte": error_per_byte(by_label, base_label)}
+    equal = None
+    if "random" in cfg.strategies:
+        curve = [base_label] + [sp["label"] for sp in specs if sp["strategy"] == "random"] + (
+            [full["label"]] if full is not None else [])
+        ranked = [sp["label"] for sp in specs if sp["strategy"] not in (None, "random")]
+        equal = random_at_equal_agents(by_label, curve, ranked)
+    return {"label_efficiency": eff, "error_per_byte": error_per_byte(by_label, base_label),
+            "at_equal_agents": equal}
 
 
 def _investigation_summary(cfg: ExperimentConfig, inv: list[dict]) -> dict[str, Any]:

@@ -365,6 +365,32 @@ def test_reach_fraction_interpolates_the_learning_curve():
     assert eff["uncertainty"]["labelled_fraction"] == pytest.approx(0.475)
 
 
+def test_random_at_equal_agents_interpolates_randoms_curve_per_seed():
+    """Hand example: Random's per-seed curve in labelled agents, read at the row's agents; a row beyond
+    the curve is not matched; the pairs' interval is scipy's paired t interval."""
+    from scipy import stats
+
+    from curator.experiment.efficiency import random_at_equal_agents
+
+    rows = {"Base": {"agents": [100, 100, 100], "minADE": [2.0, 2.1, 1.9]},
+            "Random +10": {"agents": [140, 150, 130], "minADE": [1.8, 1.8, 1.7]},
+            "Random +25": {"agents": [200, 210, 190], "minADE": [1.5, 1.6, 1.4]},
+            "U +10": {"agents": [170, 180, 160], "minADE": [1.6, 1.7, 1.5]},
+            "U +25": {"agents": [260, 205, 185], "minADE": [1.3, 1.5, 1.35]}}
+    eq = random_at_equal_agents(rows, ["Base", "Random +10", "Random +25"], ["U +10", "U +25"])
+    # U +10, seed 0: 170 agents lies halfway between Random's 140 (1.8) and 200 (1.5): 1.65
+    want = [1.65, 1.8 - 0.2 * 30 / 60, 1.7 - 0.3 * 30 / 60]
+    got = [1.6, 1.7, 1.5]
+    ci = stats.ttest_rel(got, want).confidence_interval(0.95)
+    assert eq["U +10"]["mean"] == pytest.approx(np.mean(np.subtract(got, want)))
+    assert (eq["U +10"]["ci_low"], eq["U +10"]["ci_high"]) == pytest.approx((ci.low, ci.high))
+    assert eq["U +10"]["seeds_matched"] == 3 and eq["U +10"]["labelled_agents"] == pytest.approx(170)
+    # U +25, seed 0 has 260 agents, beyond Random's 200: only seeds 1 and 2 are matched
+    assert eq["U +25"]["seeds_matched"] == 2 and eq["U +25"]["n"] == 2
+    # seed 1: 205 agents, 55/60 of the way from 150 (1.8) to 210 (1.6); seed 2: 185, from 130 (1.7) to 190 (1.4)
+    assert eq["U +25"]["mean"] == pytest.approx(np.mean([1.5 - (1.8 - 0.2 * 55 / 60), 1.35 - (1.7 - 0.3 * 55 / 60)]))
+
+
 @pytest.fixture(scope="module")
 def v2_finished(corpus, tmp_path_factory) -> tuple[Path, dict, ExperimentConfig]:
     cfg = _cfg(corpus, **V2)
@@ -440,6 +466,10 @@ def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus
         assert epb[label]["labelled_agents"] == pytest.approx(
             np.mean([sum(scored[i] for i in r["seed_ids"] + r["manifests"][name]["scenario_ids"]) for r in recs]))
     assert epb["Base (30%)"]["agents_per_added_scenario"] is None
+    eq = res["at_equal_agents"]
+    assert set(eq) == {"Uncertainty 40%", "Novelty 40%", "Uncertainty 55%", "Novelty 55%"}
+    assert eq["Uncertainty 55%"]["labelled_agents"] == pytest.approx(epb["Uncertainty 55%"]["labelled_agents"])
+    assert 0 <= eq["Uncertainty 55%"]["seeds_matched"] <= eq["Uncertainty 55%"]["seeds"] == len(recs)
     # per-group differences against Random (exploratory), checked against scipy's paired t test
     from scipy import stats
 
@@ -452,6 +482,7 @@ def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus
     assert "Random 40%" not in res["paired_groups"]["location"] and "Base (30%)" not in res["paired_groups"]["location"]
     report = (out / "report.md").read_text()
     for head in ("differs from Random?", "Label efficiency", "Error per stored byte", "scored agents per added scenario",
+                 "At equal labelled agents (exploratory)",
                  "Test minADE per location",
                  "Test minADE per behaviour", "Location mix", "against Random per location (exploratory)",
                  "four_way (new)"):
