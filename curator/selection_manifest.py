@@ -183,11 +183,7 @@ def _parse_explicit(spec: Mapping) -> Budget:
         raise _budget_error(shown, "value must be a number or a string")
     text = value.strip() if isinstance(value, str) else value
     if kind == "count":
-        if isinstance(text, float) and text.is_integer():
-            text = int(text)
-        if not (isinstance(text, int) or (isinstance(text, str) and _COUNT_RE.match(text))):
-            raise _budget_error(shown, "a count is a whole number of scenarios")
-        return _count(shown, int(text))
+        return _count(shown, _whole(text, shown, "a count is a whole number of scenarios"))
     if kind == "fraction":
         if isinstance(text, float) and not math.isfinite(text):
             raise _budget_error(shown, "must be finite")
@@ -206,12 +202,17 @@ def _parse_explicit(spec: Mapping) -> Budget:
             raise _budget_error(shown, "bytes are a whole number or a size such as 200MB")
         return b
     if kind == "agents":
-        if isinstance(text, float) and text.is_integer():
-            text = int(text)
-        if not (isinstance(text, int) or (isinstance(text, str) and _COUNT_RE.match(text))):
-            raise _budget_error(shown, "agents are a whole number of scored agents")
-        return _agents(shown, int(text))
+        return _agents(shown, _whole(text, shown, "agents are a whole number of scored agents"))
     raise _budget_error(shown, "kind must be count, fraction, bytes or agents")
+
+
+def _whole(value: int | float | str, shown: str, problem: str) -> int:
+    """An explicit budget's whole-number value (an integral float counts), else ``problem``."""
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if not (isinstance(value, int) or (isinstance(value, str) and _COUNT_RE.match(value))):
+        raise _budget_error(shown, problem)
+    return int(value)
 
 
 # --------------------------------------------------------------------------------------------
