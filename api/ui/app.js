@@ -753,7 +753,8 @@ function showManifest(m) {
   $("#manifest-id").textContent = `#${m.id}` + (m.created === false ? " (an identical selection already existed)" : "") +
     ` · run ${m.scoring_run_id} · model ${m.model_id}`;
   $("#manifest-strategy").textContent = `${m.strategy} · budget ${budgetText(m.budget)} · seed ${m.seed}`;
-  $("#manifest-count").textContent = fmtNum(m.count);
+  const agents = m.counts && m.counts.agents_selected != null ? ` (${fmtNum(m.counts.agents_selected)} scored agents)` : "";
+  $("#manifest-count").textContent = fmtNum(m.count) + agents;
   $("#manifest-bytes").textContent = m.bytes === null ? "unknown" : fmtBytes(m.bytes);
   $("#manifest-hash").textContent = m.content_sha256;
   $("#manifest-json").textContent = JSON.stringify(m, null, 2);

@@ -181,6 +181,8 @@ def test_selection_manifest_hash_matches_the_api_and_launches_retraining(page, u
     by_agents = api.post("/v1/selections", json={"run_id": run, "strategy": "uncertainty", "budget": "12 agents",
                                                  "seed": 3})
     assert by_agents.status_code == 200 and by_agents.json()["counts"]["agents_selected"] <= 12
+    expect(page.locator("#manifest-count")).to_have_text(
+        f"{by_agents.json()['count']} ({by_agents.json()['counts']['agents_selected']} scored agents)")
     # retrain from the first selection
     page.get_by_role("button", name=f"Open selection {sel_id}").click()
     expect(hash_el).to_have_text(ui_hash)
