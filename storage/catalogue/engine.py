@@ -131,24 +131,35 @@ def upgrade(engine: Engine, url: str) -> str | None:
 
     head = head_revision(url)
     try:
-        current = current_revision(engine)
+        current = _retrying(lambda: current_revision(engine))
     except exc.OperationalError as e:
         raise DataError(safe_url(url), f"cannot open the catalogue ({e.orig})", "url") from None
     if current == head:
         return head
-    for attempt in range(10):
+
+    def migrate() -> None:
+        with engine.begin() as conn:  # SQLite: BEGIN IMMEDIATE = the write lock
+            if engine.dialect.name == "postgresql":
+                conn.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": PG_MIGRATION_LOCK})
+            command.upgrade(alembic_config(url, conn), "head")
+
+    try:
+        _retrying(migrate)
+    except CommandError as e:
+        raise SchemaError(safe_url(url), f"catalogue schema revision {current!r} cannot be upgraded "
+                                         f"by this curator (written by a newer version?): {e}",
+                          "alembic_version") from None
+    return _retrying(lambda: current_revision(engine))
+
+
+def _retrying(fn, attempts: int = 12):
+    """``fn()``, again after a transient lock failure (backing off 0.05 s doubling to 2 s, ~12 s in all).
+    SQLite can answer "database is locked" at once, without its busy timeout, while another process
+    creates the database or switches it to WAL: the first processes opening a new catalogue race."""
+    for attempt in range(attempts):
         try:
-            with engine.begin() as conn:  # SQLite: BEGIN IMMEDIATE = the write lock
-                if engine.dialect.name == "postgresql":
-                    conn.execute(sa.text("SELECT pg_advisory_xact_lock(:k)"), {"k": PG_MIGRATION_LOCK})
-                command.upgrade(alembic_config(url, conn), "head")
-            break
-        except CommandError as e:
-            raise SchemaError(safe_url(url), f"catalogue schema revision {current!r} cannot be upgraded "
-                                             f"by this curator (written by a newer version?): {e}",
-                              "alembic_version") from None
+            return fn()
         except exc.OperationalError as e:
-            if not is_transient(e) or attempt == 9:
+            if not is_transient(e) or attempt == attempts - 1:
                 raise
-            time.sleep(0.1 * (attempt + 1))
-    return current_revision(engine)
+            time.sleep(min(0.05 * 2 ** attempt, 2.0))
