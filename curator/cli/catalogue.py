@@ -139,7 +139,8 @@ def select(
                                               {"format": export_fmt}, raw=True))
         if out is not None:
             Path(out).write_text(json.dumps(man, indent=2, sort_keys=True) + "\n")
-        typer.echo(f"selection {man['id']}: {man['count']} scenarios, sha256 {man['content_sha256']}", err=True)
+        typer.echo(f"selection {man['id']}: {_picked(man['count'], man.get('counts') or {})}, "
+                   f"sha256 {man['content_sha256']}", err=True)
         print_json(man)
         return
     from curator.select import run_select
@@ -152,9 +153,15 @@ def select(
         man.write_ids(ids_out)
     if export is not None:
         _export_local(s, man.selection_id, export, export_fmt)
-    typer.echo(f"selection {res['selection_id']}: {len(man.scenario_ids)} scenarios, sha256 {man.content_sha256}",
-               err=True)
+    typer.echo(f"selection {res['selection_id']}: {_picked(len(man.scenario_ids), man.counts)}, "
+               f"sha256 {man.content_sha256}", err=True)
     typer.echo(man.to_json(), nl=False)
+
+
+def _picked(scenarios: int, counts: dict) -> str:
+    """``N scenarios`` (and their scored agents under an agent budget), for the stderr summary line."""
+    agents = counts.get("agents_selected")
+    return f"{scenarios} scenarios" + (f" ({agents} scored agents)" if agents is not None else "")
 
 
 def _write_bytes(path: Path, data: bytes) -> None:

@@ -119,6 +119,11 @@ def test_cli_shards_score_select_report(setup, tmp_path):
     assert bad.returncode == 2 and "nope" in bad.stderr
     bad = run("select", "--run", run_id, "--strategy", "random", "--budget", "5000", check=False)
     assert bad.returncode == 2
+    by_agents = run("select", "--run", run_id, "--strategy", "uncertainty", "--budget", "20 agents")
+    counts = json.loads(by_agents.stdout)["counts"]
+    assert counts["agents_selected"] <= 20 and f"({counts['agents_selected']} scored agents)" in by_agents.stderr
+    bad = run("select", "--run", run_id, "--strategy", "random", "--budget", "100000 agents", check=False)
+    assert bad.returncode == 2 and "more than the pool" in bad.stderr
     # the selection trains through --subset
     p = run("train", "--data", d / "corpus", "--head", "evidential", "--out", tmp_path / "r2", "--epochs", 1,
             "--embed-dim", 16, "--subset", tmp_path / "uncertainty.parquet")
