@@ -37,6 +37,8 @@ class Recipe:
     features: dict = field(default_factory=dict)
     loss: dict = field(default_factory=dict)
     description: str = ""
+    # real-data recipes: the stride of the training windows (evaluation sets keep the protocol's 1)
+    train_stride: int = 1
 
 
 # Early stopping ends these runs: the rate halves after 2 epochs without a 5 mm gain in validation
@@ -44,12 +46,18 @@ class Recipe:
 _TRAIN = {"epochs": 300, "batch_size": 32, "lr": 1e-3, "schedule": "plateau", "plateau_patience": 2,
           "patience": 6, "min_delta": 5e-3, "monitor": "minFDE", "seed": 0, "threads": 1}
 
+# Training windows at stride 4: neighbours at stride 1 share 19 of 20 frames, so a quarter of the cost
+# per epoch. Stride 1 won on validation (docs/results/u-ablation-training.md, 2026-12-24) and becomes
+# the recipe with the model shipped from it; until then this reproduces the shipped card.
+PEDESTRIAN_TRAIN_STRIDE = 4
+
 RECIPES: dict[str, Recipe] = {
     "pedestrian": Recipe(
         name="pedestrian", head="evidential",
         model={"embed_dim": 64, "num_modes": 20, "cv_prior": True, "cumulative": True},
         train=dict(_TRAIN),
         description="ETH/UCY zara1 leave-one-out train + TrajNet Stanford Drone (8 scenes), val = zara1/val",
+        train_stride=PEDESTRIAN_TRAIN_STRIDE,
     ),
     # the same recipe with HiVT's Laplace head: the baseline the evidential calibration (ECE) and
     # U quality are compared with on the same data
@@ -58,6 +66,7 @@ RECIPES: dict[str, Recipe] = {
         model={"embed_dim": 64, "num_modes": 20, "cv_prior": True, "cumulative": True},
         train=dict(_TRAIN),
         description="the pedestrian recipe with the Laplace head (calibration and U-quality baseline)",
+        train_stride=PEDESTRIAN_TRAIN_STRIDE,
     ),
     "driving": Recipe(
         name="driving", head="evidential",
@@ -77,24 +86,21 @@ DRIVING_CORPUS = {"train": {"scenarios": 1500, "seed": 11}, "val": {"scenarios":
                   "synthetic": {"min_agents": 6, "max_agents": 12}}
 
 
-TRAIN_STRIDE = 4
-
-
 def _corpus_ready(path: Path) -> bool:
     return (path / MANIFEST_NAME).exists()
 
 
-def prepare_pedestrian_data(shared: Path, work: Path) -> dict[str, list[Path]]:
-    """Ingest zara1 train/val/test, Stanford Drone and PETS (an unseen scene type, for novelty)."""
+def prepare_pedestrian_data(shared: Path, work: Path, train_stride: int = PEDESTRIAN_TRAIN_STRIDE
+                            ) -> dict[str, list[Path]]:
+    """Ingest zara1 train/val/test, Stanford Drone and PETS (an unseen scene type, for novelty); the
+    training recordings' windows at ``train_stride``, the evaluation sets' at 1."""
     from curator.corpus import ingest_corpus
 
     sources = {"zara1-train": shared / "eth_ucy/zara1/train", "zara1-val": shared / "eth_ucy/zara1/val",
                "zara1-test": shared / "eth_ucy/zara1/test", "stanford": shared / "trajnet/train/stanford",
                "pets": shared / "trajnet/train/mot"}
     for key, src in sources.items():
-        # training windows at stride 4 (neighbours at stride 1 share 19 of 20 frames: a quarter of
-        # the cost per epoch for little information); evaluation sets keep the protocol's stride 1
-        stride = TRAIN_STRIDE if key in ("zara1-train", "stanford") else 1
+        stride = train_stride if key in ("zara1-train", "stanford") else 1
         if not _corpus_ready(work / key):
             ingest_corpus("eth-ucy", src, work / key, shard_size=2000, force=True, stride=stride)
     return {"train": [work / "zara1-train", work / "stanford"], "val": [work / "zara1-val"],
@@ -129,7 +135,7 @@ def prepare_data(name: str, out: Path, shared: Path | None) -> dict[str, list[Pa
     if name.startswith("pedestrian"):
         if shared is None or not Path(shared).exists():
             raise NotFoundError(shared, "the pedestrian recipe needs ../shared/data (ETH/UCY, TrajNet)")
-        return prepare_pedestrian_data(Path(shared), Path(out) / "data")
+        return prepare_pedestrian_data(Path(shared), Path(out) / "data", RECIPES[name].train_stride)
     return prepare_driving_data(Path(out) / "data", Path(shared) if shared else None)
 
 
