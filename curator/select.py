@@ -159,17 +159,14 @@ def _combined_pick(store: ScoreStore, snap, pool, agg: str, filters, meta, n: in
     """``uncertainty-novelty``: order the pool by the mean percentile rank of U (the pool's field) and novelty."""
     from scipy.stats import rankdata
 
-    u_field = pool.field
-
-    tables = [store.scenario_scores(snap, agg=agg, filters=filters, meta=meta, field=fld)
-              for fld in (u_field, "novelty")]
-    by_id = [dict(zip(t.column("scenario_id").to_pylist(), t.column("score").to_numpy(zero_copy_only=False)))
-             for t in tables]
+    t = pool.top(pool.size)  # the pool's U scores and costs in one read (novelty needs its own query)
+    nov = store.scenario_scores(snap, agg=agg, filters=filters, meta=meta, field="novelty")
+    by_id = [dict(zip(x.column("scenario_id").to_pylist(), x.column("score").to_numpy(zero_copy_only=False)))
+             for x in (t, nov)]
     ids = sorted(set(by_id[0]) & set(by_id[1]))
     ranks = [rankdata([d[i] for i in ids]) / max(len(ids), 1) for d in by_id]
     combined = (ranks[0] + ranks[1]) / 2.0
     order = sorted(range(len(ids)), key=lambda i: (-combined[i], ids[i]))
-    t = pool.sorted_ids()  # the pool's ids and costs; ``ids`` is sorted and a subset of them
     row_of = {sid: r for r, sid in enumerate(t.column("scenario_id").to_pylist())}
     return _take_prefix(t, np.array([row_of[ids[i]] for i in order], np.int64), n, budget)
 
