@@ -21,7 +21,7 @@ from pathlib import Path
 from curator.signal_report import fmt3
 from model.checkpoint import REFERENCE_DIR, load_model, shipped_references
 from storage.errors import DataError, NotFoundError
-from storage.shards import MANIFEST_NAME
+from storage.shards import MANIFEST_NAME, CorpusManifest
 from storage.uri import atomic_write_bytes, atomic_write_json, json_safe
 
 
@@ -46,10 +46,11 @@ class Recipe:
 _TRAIN = {"epochs": 300, "batch_size": 32, "lr": 1e-3, "schedule": "plateau", "plateau_patience": 2,
           "patience": 6, "min_delta": 5e-3, "monitor": "minFDE", "seed": 0, "threads": 1}
 
-# Training windows at stride 4: neighbours at stride 1 share 19 of 20 frames, so a quarter of the cost
-# per epoch. Stride 1 won on validation (docs/results/u-ablation-training.md, 2026-12-24) and becomes
-# the recipe with the model shipped from it; until then this reproduces the shipped card.
-PEDESTRIAN_TRAIN_STRIDE = 4
+# Training windows at stride 1 (every window; 8,615 against 2,295 at stride 4): it won on validation
+# (docs/results/u-ablation-training.md, 2026-12-24) and the evidential model ships from it. The Laplace
+# recipe keeps stride 4, which reproduces its shipped card, until its stride-1 training ships.
+PEDESTRIAN_TRAIN_STRIDE = 1
+PEDESTRIAN_LAPLACE_TRAIN_STRIDE = 4
 
 RECIPES: dict[str, Recipe] = {
     "pedestrian": Recipe(
@@ -66,7 +67,7 @@ RECIPES: dict[str, Recipe] = {
         model={"embed_dim": 64, "num_modes": 20, "cv_prior": True, "cumulative": True},
         train=dict(_TRAIN),
         description="the pedestrian recipe with the Laplace head (calibration and U-quality baseline)",
-        train_stride=PEDESTRIAN_TRAIN_STRIDE,
+        train_stride=PEDESTRIAN_LAPLACE_TRAIN_STRIDE,
     ),
     "driving": Recipe(
         name="driving", head="evidential",
@@ -86,8 +87,14 @@ DRIVING_CORPUS = {"train": {"scenarios": 1500, "seed": 11}, "val": {"scenarios":
                   "synthetic": {"min_agents": 6, "max_agents": 12}}
 
 
-def _corpus_ready(path: Path) -> bool:
-    return (path / MANIFEST_NAME).exists()
+def _corpus_ready(path: Path, stride: int | None = None) -> bool:
+    """The corpus is there (and, with ``stride``, was ingested at that window stride: a work directory
+    made by an older recipe is ingested again rather than trained on at the wrong stride)."""
+    if not (path / MANIFEST_NAME).exists():
+        return False
+    if stride is None:
+        return True
+    return int(CorpusManifest.load(path).extra.get("ingest", {}).get("stride", 1)) == stride
 
 
 def prepare_pedestrian_data(shared: Path, work: Path, train_stride: int = PEDESTRIAN_TRAIN_STRIDE
@@ -101,7 +108,7 @@ def prepare_pedestrian_data(shared: Path, work: Path, train_stride: int = PEDEST
                "pets": shared / "trajnet/train/mot"}
     for key, src in sources.items():
         stride = train_stride if key in ("zara1-train", "stanford") else 1
-        if not _corpus_ready(work / key):
+        if not _corpus_ready(work / key, stride):
             ingest_corpus("eth-ucy", src, work / key, shard_size=2000, force=True, stride=stride)
     return {"train": [work / "zara1-train", work / "stanford"], "val": [work / "zara1-val"],
             "test": [work / "zara1-test"], "ood": [work / "pets"]}
@@ -389,7 +396,9 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
              f"- training: `{json.dumps({**recipe.train, 'seed': train_cfg.get('seed', recipe.train['seed'])})}`",
              *([f"- loss (as trained): `{json.dumps(loss_config)}`"] if loss_config else []),
              f"- data: " + "; ".join(f"{k}: {', '.join(Path(p).name for p in v)}"
-                                     for k, v in recipe_info["data"].items()),
+                                     for k, v in recipe_info["data"].items())
+             + (f" (training windows at stride {_trained_stride(recipe_info, recipe)}, evaluation sets at 1)"
+                if name.startswith("pedestrian") else ""),
              f"- command: `curator reference train {name} --out runs/reference-{name}{_seed_flag(train_cfg)}` then "
              f"`curator reference ship {name} --out runs/reference-{name}`",
              f"- commit: {commit or 'n/a'}",
@@ -407,6 +416,11 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
     lines += quality_markdown([row])
     lines += seeds_markdown(seeds) if seeds else []
     return "\n".join(lines) + "\n"
+
+
+def _trained_stride(recipe_info: dict, recipe: Recipe) -> int:
+    """The stride the work directory's recipe.json was trained with (older ones predate the field)."""
+    return int(recipe_info.get("recipe", {}).get("train_stride", recipe.train_stride))
 
 
 def _seed_flag(train_cfg: dict) -> str:

@@ -57,6 +57,36 @@ def test_ship_a_finished_run_with_card(tmp_path, monkeypatch):
     assert f"T = {lm.model_config.mode_temperature:.3f} fitted" in (target / "card.md").read_text()
 
 
+def _mini_pedestrian_sources(shared: Path, root: Path) -> Path:
+    """The pedestrian recipe's source folders, each holding one small real recording."""
+    one = shared / "eth_ucy" / "zara1" / "val" / "uni_examples_val.txt"
+    for sub in ("eth_ucy/zara1/train", "eth_ucy/zara1/val", "eth_ucy/zara1/test", "trajnet/train/stanford",
+                "trajnet/train/mot"):
+        (root / sub).mkdir(parents=True)
+        (root / sub / one.name).symlink_to(one)
+    return root
+
+
+def _ingest_stride(corpus: Path) -> int:
+    return json.loads((corpus / "manifest.json").read_text())["extra"]["ingest"]["stride"]
+
+
+def test_pedestrian_data_is_ingested_again_when_the_recipe_stride_changes(shared_data, tmp_path):
+    src = _mini_pedestrian_sources(shared_data, tmp_path / "shared")
+    work = tmp_path / "work" / "data"
+    data = ref.prepare_pedestrian_data(src, work, train_stride=4)
+    assert [_ingest_stride(p) for p in data["train"]] == [4, 4]
+    assert [_ingest_stride(p) for k in ("val", "test", "ood") for p in data[k]] == [1, 1, 1]
+    windows4 = json.loads((work / "zara1-train" / "manifest.json").read_text())["totals"]["scenarios"]
+    val_bytes = (work / "zara1-val" / "manifest.json").read_bytes()
+    ref.prepare_pedestrian_data(src, work, train_stride=1)  # the recipe moved to stride 1
+    assert [_ingest_stride(p) for p in data["train"]] == [1, 1]
+    windows1 = json.loads((work / "zara1-train" / "manifest.json").read_text())["totals"]["scenarios"]
+    assert windows1 > 3 * windows4  # every start instead of every fourth
+    assert (work / "zara1-val" / "manifest.json").read_bytes() == val_bytes  # evaluation sets kept as they were
+    assert ref.RECIPES["pedestrian"].train_stride == ref.PEDESTRIAN_TRAIN_STRIDE
+
+
 def _test_corpus(name: str, tmp_path: Path, shared: Path) -> Path:
     """The recipe's test set, made again from its source (ingest, or the seeded generator)."""
     test = tmp_path / f"{name}-test"
