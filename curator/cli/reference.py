@@ -28,7 +28,7 @@ def reference_list() -> None:
 
 @reference_app.command("train")
 def reference_train(
-    name: str = typer.Argument(..., help="pedestrian or driving."),
+    name: str = typer.Argument(..., help="A recipe: pedestrian, pedestrian-laplace or driving."),
     out: Path = typer.Option(..., "--out", help="Work directory (data/, run/); running again resumes."),
     shared: Path = typer.Option(Path("../shared/data"), "--shared", help="The real data (pedestrian recipe)."),
     epochs: int = typer.Option(0, "--epochs", help="Override the epoch cap (0: the recipe's; for smoke runs)."),
@@ -44,7 +44,7 @@ def reference_train(
 
 @reference_app.command("ship")
 def reference_ship(
-    name: str = typer.Argument(..., help="pedestrian or driving."),
+    name: str = typer.Argument(..., help="A recipe: pedestrian, pedestrian-laplace or driving."),
     out: Path = typer.Option(..., "--out", help="The work directory `reference train` used."),
     shared: Path = typer.Option(Path("../shared/data"), "--shared", help="The real data (new-source sets)."),
     refit_novelty: bool = typer.Option(False, "--refit-novelty",
