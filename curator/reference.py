@@ -407,7 +407,7 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
              *([f"- checkpoint: {checkpoint_note}"] if checkpoint_note else []),
              *([f"- mode probabilities: softmax(logit / T), T = {temperature:.3f} fitted on the validation data "
                 f"by the '{mode_rule}' rule (model.mode_calibration)"] if temperature else []),
-             f"- test ({report['data']}, {row['agents']} agents): {test}",
+             f"- test ({Path(report['data']).name}, {row['agents']} agents): {test}",
              "- constant velocity on the same test agents: "
              + " / ".join(f"{k} {v:.3f}" for k, v in (report.get("constant_velocity") or {}).items()),
              f"- R-AUC minADE {row['minADE_RAUC']:.3f} (random {row['minADE_RAUC_random']:.3f}, "

@@ -41,6 +41,7 @@ def test_ship_a_finished_run_with_card(tmp_path, monkeypatch):
     assert sorted(p.name for p in target.iterdir()) == ["card.md", "curve.png", "metrics.json", "model.pt"]
     card = (target / "card.md").read_text()
     assert "commit: abc1234" in card and "the epoch cap (2)" in card and "## U quality" in card
+    assert str(tmp_path) not in card and "- test (data, " in card  # corpus names, not this machine's paths
     lm = load_model("reference:driving")  # resolved through the (patched) shipped folder
     assert lm.novelty is not None  # fitted at ship time: the run was trained without it
     assert lm.model_config.mode_temperature > 0  # fitted at the end of training on its validation split
