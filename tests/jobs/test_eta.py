@@ -88,6 +88,12 @@ def test_scoring_runs_while_a_training_holds_the_long_lane(tmp_path):
         assert q.get(train.id).status == "running" and q.get(second.id).status == "queued"
         assert w.threads == 2 and set(w.lanes) == {"short", "long"}
         assert schedule(q).of(q.get(second.id)).queue_position == 1
+        release.set()
+        # the training returns at its next wait; stopping before that would (rightly) hand it back
+        # to the queue at its next cancel check, the shutdown's rule
+        deadline = time.monotonic() + 10
+        while q.get(train.id).status == "running" and time.monotonic() < deadline:
+            time.sleep(0.05)
     finally:
         release.set()
         w.stop()
