@@ -87,28 +87,34 @@ DRIVING_CORPUS = {"train": {"scenarios": 1500, "seed": 11}, "val": {"scenarios":
                   "synthetic": {"min_agents": 6, "max_agents": 12}}
 
 
+def ingest_stride(corpus: Path) -> int:
+    """The window stride a corpus was ingested at (its manifest; 1 for generated corpora)."""
+    return int(CorpusManifest.load(corpus).extra.get("ingest", {}).get("stride", 1))
+
+
 def _corpus_ready(path: Path, stride: int | None = None) -> bool:
     """The corpus is there (and, with ``stride``, was ingested at that window stride: a work directory
     made by an older recipe is ingested again rather than trained on at the wrong stride)."""
     if not (path / MANIFEST_NAME).exists():
         return False
-    if stride is None:
-        return True
-    return int(CorpusManifest.load(path).extra.get("ingest", {}).get("stride", 1)) == stride
+    return stride is None or ingest_stride(path) == stride
 
 
-def prepare_pedestrian_data(shared: Path, work: Path, train_stride: int = PEDESTRIAN_TRAIN_STRIDE
-                            ) -> dict[str, list[Path]]:
+def prepare_pedestrian_data(shared: Path, work: Path, train_stride: int = PEDESTRIAN_TRAIN_STRIDE,
+                            keep_training_sets: bool = False) -> dict[str, list[Path]]:
     """Ingest zara1 train/val/test, Stanford Drone and PETS (an unseen scene type, for novelty); the
-    training recordings' windows at ``train_stride``, the evaluation sets' at 1."""
+    training recordings' windows at ``train_stride``, the evaluation sets' at 1. Training sets of
+    another stride are ingested again, unless ``keep_training_sets`` (shipping a run: its windows
+    are the ones it was trained on, whatever the recipe says now)."""
     from curator.corpus import ingest_corpus
 
     sources = {"zara1-train": shared / "eth_ucy/zara1/train", "zara1-val": shared / "eth_ucy/zara1/val",
                "zara1-test": shared / "eth_ucy/zara1/test", "stanford": shared / "trajnet/train/stanford",
                "pets": shared / "trajnet/train/mot"}
     for key, src in sources.items():
-        stride = train_stride if key in ("zara1-train", "stanford") else 1
-        if not _corpus_ready(work / key, stride):
+        training = key in ("zara1-train", "stanford")
+        stride = train_stride if training else 1
+        if not _corpus_ready(work / key, None if training and keep_training_sets else stride):
             ingest_corpus("eth-ucy", src, work / key, shard_size=2000, force=True, stride=stride)
     return {"train": [work / "zara1-train", work / "stanford"], "val": [work / "zara1-val"],
             "test": [work / "zara1-test"], "ood": [work / "pets"]}
@@ -137,12 +143,14 @@ def prepare_driving_data(work: Path, shared: Path | None = None) -> dict[str, li
     return out
 
 
-def prepare_data(name: str, out: Path, shared: Path | None) -> dict[str, list[Path]]:
+def prepare_data(name: str, out: Path, shared: Path | None, keep_training_sets: bool = False
+                 ) -> dict[str, list[Path]]:
     """The recipe's corpora under ``out/data`` (made once; later calls only find them)."""
     if name.startswith("pedestrian"):
         if shared is None or not Path(shared).exists():
             raise NotFoundError(shared, "the pedestrian recipe needs ../shared/data (ETH/UCY, TrajNet)")
-        return prepare_pedestrian_data(Path(shared), Path(out) / "data", RECIPES[name].train_stride)
+        return prepare_pedestrian_data(Path(shared), Path(out) / "data", RECIPES[name].train_stride,
+                                       keep_training_sets)
     return prepare_driving_data(Path(out) / "data", Path(shared) if shared else None)
 
 
@@ -248,7 +256,7 @@ def ship_reference(name: str, out: Path, shared: Path | None = None, commit: str
     again by the recipe's rule (then the novelty density)."""
     recipe_info = json.loads((Path(out) / "recipe.json").read_text())
     if shared is not None:  # the new-source sets may postdate the training run
-        recipe_info["data"] = {k: [str(p) for p in v] for k, v in prepare_data(name, out, shared).items()}
+        recipe_info["data"] = {k: [str(p) for p in v] for k, v in prepare_data(name, out, shared, keep_training_sets=True).items()}
     data = {k: [Path(p) for p in v] for k, v in recipe_info["data"].items()}
     runs = seed_runs(out)
     chosen = pick_seed_run(runs, seed)
@@ -397,8 +405,8 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
              *([f"- loss (as trained): `{json.dumps(loss_config)}`"] if loss_config else []),
              f"- data: " + "; ".join(f"{k}: {', '.join(Path(p).name for p in v)}"
                                      for k, v in recipe_info["data"].items())
-             + (f" (training windows at stride {_trained_stride(recipe_info, recipe)}, evaluation sets at 1)"
-                if name.startswith("pedestrian") else ""),
+             + (f" (training windows at stride {ingest_stride(Path(recipe_info['data']['train'][0]))}, "
+                "evaluation sets at 1)" if name.startswith("pedestrian") else ""),
              f"- command: `curator reference train {name} --out runs/reference-{name}{_seed_flag(train_cfg)}` then "
              f"`curator reference ship {name} --out runs/reference-{name}`",
              f"- commit: {commit or 'n/a'}",
@@ -416,11 +424,6 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
     lines += quality_markdown([row])
     lines += seeds_markdown(seeds) if seeds else []
     return "\n".join(lines) + "\n"
-
-
-def _trained_stride(recipe_info: dict, recipe: Recipe) -> int:
-    """The stride the work directory's recipe.json was trained with (older ones predate the field)."""
-    return int(recipe_info.get("recipe", {}).get("train_stride", recipe.train_stride))
 
 
 def _seed_flag(train_cfg: dict) -> str:

@@ -68,7 +68,7 @@ def _mini_pedestrian_sources(shared: Path, root: Path) -> Path:
     return root
 
 
-def _ingest_stride(corpus: Path) -> int:
+def _ingest_stride(corpus: Path) -> int:  # read by hand, not by the code under test
     return json.loads((corpus / "manifest.json").read_text())["extra"]["ingest"]["stride"]
 
 
@@ -85,6 +85,10 @@ def test_pedestrian_data_is_ingested_again_when_the_recipe_stride_changes(shared
     windows1 = json.loads((work / "zara1-train" / "manifest.json").read_text())["totals"]["scenarios"]
     assert windows1 > 3 * windows4  # every start instead of every fourth
     assert (work / "zara1-val" / "manifest.json").read_bytes() == val_bytes  # evaluation sets kept as they were
+    train_bytes = (work / "zara1-train" / "manifest.json").read_bytes()
+    ref.prepare_pedestrian_data(src, work, train_stride=4, keep_training_sets=True)  # shipping: keep its windows
+    assert (work / "zara1-train" / "manifest.json").read_bytes() == train_bytes
+    assert ref.ingest_stride(work / "stanford") == 1
     assert ref.RECIPES["pedestrian"].train_stride == ref.PEDESTRIAN_TRAIN_STRIDE
 
 
