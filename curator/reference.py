@@ -463,5 +463,20 @@ def shipped_seed(name: str) -> dict:
     return {"seed": seeds["shipped_seed"], "seeds_trained": len(seeds["runs"]), "picked_by": seeds["picked_by"]}
 
 
+def shipped_test_figures(name: str) -> dict:
+    """The shipped model's headline test figures (its card's metrics.json), for ``reference list``."""
+    path = REFERENCE_DIR / name / "metrics.json"
+    if not path.exists():
+        return {}
+    m = json.loads(path.read_text())
+    test = m.get("test") or {}
+    out = {k: test[k] for k in ("minADE", "minFDE", "ECE") if isinstance(test.get(k), (int, float))}
+    if test.get("agents"):
+        out["agents"] = test["agents"]
+    if m.get("test_data"):
+        out["data"] = Path(m["test_data"]).name
+    return {"test": out} if out else {}
+
+
 def shipped() -> list[str]:
     return shipped_references()

@@ -17,12 +17,13 @@ reference_app = command_group("reference", "Reference models: recipes trained to
 
 @reference_app.command("list")
 def reference_list() -> None:
-    """The recipes and which of them are shipped in this checkout."""
-    from curator.reference import RECIPES, shipped, shipped_seed
+    """The recipes, which of them are shipped in this checkout, which seed, and its test figures."""
+    from curator.reference import RECIPES, shipped, shipped_seed, shipped_test_figures
 
     have = set(shipped())
     print_json([{"name": n, "model": f"reference:{n}", "shipped": n in have, "head": r.head,
-                 "description": r.description, **(shipped_seed(n) if n in have else {})}
+                 "description": r.description, **({"train_stride": r.train_stride} if n.startswith("pedestrian") else {}),
+                 **(shipped_seed(n) if n in have else {}), **(shipped_test_figures(n) if n in have else {})}
                 for n, r in RECIPES.items()])
 
 

@@ -168,3 +168,19 @@ def test_ship_picks_the_seed_with_the_lowest_validation_minfde_and_reports_every
     assert (target / "model.pt").read_bytes() == (ref.run_dir(work, other) / "model.pt").read_bytes()
     with pytest.raises(NotFoundError, match="seed 2 has no finished run"):
         ref.ship_reference("driving", work, seed=2)
+
+
+def test_reference_list_shows_each_shipped_models_seed_and_test_figures():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "curator.cli", "reference", "list"], capture_output=True,
+                         text=True, timeout=120, check=True).stdout
+    rows = {r["name"]: r for r in json.loads(out)}
+    assert set(rows) == set(ref.RECIPES)
+    for name in ref.shipped():
+        card = json.loads((ckpt.REFERENCE_DIR / name / "metrics.json").read_text())
+        assert rows[name]["shipped"] and rows[name]["test"]["minADE"] == card["test"]["minADE"]
+        assert rows[name]["test"]["agents"] == card["test"]["agents"]
+        assert rows[name]["test"]["data"] == Path(card["test_data"]).name
+    assert rows["pedestrian"]["train_stride"] == ref.RECIPES["pedestrian"].train_stride
