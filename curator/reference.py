@@ -57,7 +57,7 @@ RECIPES: dict[str, Recipe] = {
         name="pedestrian", head="evidential",
         model={"embed_dim": 64, "num_modes": 20, "cv_prior": True, "cumulative": True},
         train=dict(_TRAIN),
-        description="ETH/UCY zara1 leave-one-out train + TrajNet Stanford Drone (8 scenes), val = zara1/val",
+        description="ETH/UCY zara1 leave-one-out train + TrajNet Stanford Drone (6 scenes, 31 videos), val = zara1/val",
         train_stride=PEDESTRIAN_TRAIN_STRIDE,
     ),
     # the same recipe with HiVT's Laplace head: the baseline the evidential calibration (ECE) and
