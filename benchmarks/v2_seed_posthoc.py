@@ -4,8 +4,10 @@ have data behind them:
 
 - the seed's investigation recomputed with today's code (``investigate``: among others the
   new-location detection of the shift scenario, which postdates the pedestrian records);
-- each given row's test wADE / wFDE / ECE with its fitted mode temperature and with T = 1 (the mode
-  temperature changes the probabilities only, so minADE / minFDE must not move).
+- the new-location detection again under a per-scenario mean (the protocol selects by max);
+- every row's fitted mode temperature beside its recorded test wADE (and their Spearman), and each
+  given row's test wADE / wFDE / ECE with its fitted temperature and with T = 1 (the temperature
+  changes the probabilities only, so minADE / minFDE must not move).
 
     .venv/bin/python benchmarks/v2_seed_posthoc.py --out /work/v2/pedestrian-shift-r2 --seed 4 \
         --rows base random+25 full-scratch > posthoc-seed4.json
@@ -20,12 +22,14 @@ import tempfile
 from pathlib import Path
 
 import torch
+from scipy import stats
 
 from curator.evaluate import evaluate
 from curator.experiment.config import ExperimentConfig
-from curator.experiment.investigation import investigate
+from curator.experiment.investigation import _score_table, investigate, new_location_detection
 from curator.steps import git_commit
 from model.checkpoint import load_model, set_mode_temperature
+from storage.scores import ScoreStore
 from storage.uri import json_safe
 
 FIGURES = ("minADE", "minFDE", "wADE", "wFDE", "ECE")
@@ -56,6 +60,17 @@ def main() -> None:
     rec = json.loads((args.out / f"seed-{args.seed}" / "record.json").read_text())
     out = {"run": str(args.out), "seed": args.seed, "commit": git_commit(),
            "investigation": investigate(cfg, args.out / "scores", sp, rec)}
+    with ScoreStore(args.out / "scores") as store:
+        snap, t = _score_table(store, rec["run_id"])
+        out["new_location_mean"] = new_location_detection(store, snap, t, sp.get("locations", {}), rec["seed_ids"],
+                                                          "mean")
+    models = args.out / f"seed-{args.seed}" / "models"
+    temps = {row: load_model(models / row / "model.pt").model_config.mode_temperature
+             for row in rec["metrics"] if (models / row / "model.pt").exists()}
+    rows = [r for r in temps if temps[r] is not None]
+    out["fitted_T"] = {r: {"T": temps[r], "test_wADE": rec["metrics"][r]["wADE"]} for r in rows}
+    out["spearman_T_wADE"] = float(stats.spearmanr([temps[r] for r in rows],
+                                                   [rec["metrics"][r]["wADE"] for r in rows]).statistic)
     with tempfile.TemporaryDirectory() as tmp:
         test = Path(sp["test_paths"][0])
         out["mode_temperature"] = {
