@@ -80,6 +80,7 @@ def experiment_run(
     workers: int = typer.Option(1, "--workers", help="Processes for the trainings after the Base (1 thread each)."),
     records: Optional[Path] = typer.Option(None, "--records", help="Keep every finished seed's record here (seed-<s>.json) and use the ones found: commit it to carry a long run to another machine."),
     report_only: bool = typer.Option(False, "--report-only", help="Only write the report of the seeds that have a record (interim when some are missing); train nothing."),
+    share_scratch_from: Optional[Path] = typer.Option(None, "--share-scratch-from", help="Another run's --out (the other scenario of the same data set): its Full-from-scratch models are taken where they are the same training, instead of training them again."),
 ) -> None:
     """A full protocol-v2 run: the data set's pool / validation / test prepared once, then every row at
     +10 / +25 / +50 % with the reference recipe until early stopping, paired 95 % intervals vs Random."""
@@ -99,7 +100,7 @@ def experiment_run(
     t0 = time.perf_counter()
     res = run_importance_sampling(cfg, out, catalogue_url=s.given("catalogue_url"),
                                   scores_root=s.given("scores_root"), data_roots=list(s.data_roots) if s.data_roots else None,
-                                  records=records, report_only=report_only)
+                                  records=records, report_only=report_only, share_scratch_from=share_scratch_from)
     if res.get("interim"):
         typer.echo(f"interim: seeds {res['seeds']} have a record, {res['interim']['seeds_missing']} do not")
     typer.echo(summary_markdown(res))

@@ -37,8 +37,9 @@ def differs(c: dict | None) -> str:
 def _stops(tr: dict) -> str:
     ep = [e for e in tr.get("epochs_run", []) if e is not None]
     span = f"{min(ep)}-{max(ep)}" if ep and min(ep) != max(ep) else (str(ep[0]) if ep else "?")
-    capped = tr.get("capped", 0)
-    return f"{span} ({capped} capped)" if capped else f"{span} (early-stopped)"
+    capped, shared = tr.get("capped", 0), tr.get("shared", 0)
+    note = f"; {shared} shared with the other scenario's run" if shared else ""
+    return f"{span} ({capped} capped{note})" if capped else f"{span} (early-stopped{note})"
 
 
 def summary_markdown(results: dict) -> str:

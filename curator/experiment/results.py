@@ -101,6 +101,7 @@ def _training_summary(name: str, per_seed: list[dict]) -> dict:
     stops = [t.get("stopped_by") for t in ts]
     return {"epochs_run": [t.get("epochs_run") for t in ts], "stopped_by": stops,
             "capped": sum(1 for x in stops if x == "epoch cap"),
+            "shared": sum(1 for t in ts if t.get("shared_from")),  # taken from the other scenario's run
             "mode_temperature": mean_std(t.get("mode_temperature") for t in ts)}
 
 

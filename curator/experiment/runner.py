@@ -26,11 +26,11 @@ from curator.experiment.report import write_report
 from curator.experiment.results import build_results
 from curator.experiment.seed_records import read_record, record_name, write_record
 from curator.experiment.splits import budget_key, plan_splits, seed_split, write_subset_corpus
-from curator.experiment.training import (TrainingPool, history_len, longest_first, run_training, task_epochs,
-                                         training_result, training_task)
+from curator.experiment.training import (TrainingPool, copy_training, history_len, longest_first, run_training,
+                                         shared_scratch, task_epochs, training_result, training_task)
 from curator.score import Cancelled, register_model, score
 from curator.select import Manifest, select
-from curator.steps import StepLog
+from curator.steps import StepLog, utc_now
 from curator.train import load_scene_features
 from storage.catalogue import Catalogue
 from storage.errors import DataError, EmptyInputError
@@ -95,8 +95,9 @@ class _Seed:
 class _Runner:
     def __init__(self, cfg: ExperimentConfig, out: Path, catalogue_url: str | None, scores_root: Path | None,
                  on_progress, should_cancel, data_roots: list[str | Path] | None = None,
-                 records: Path | None = None):
+                 records: Path | None = None, share_scratch_from: Path | None = None):
         self.cfg, self.out, self.data_roots, self.records = cfg, out, data_roots, records
+        self.share_scratch_from = share_scratch_from
         self.catalogue_url = catalogue_url or f"sqlite:///{(out / 'catalogue.db').resolve()}"
         self.scores_root = Path(scores_root) if scores_root is not None else out / "scores"
         self.state = open_state(out, cfg)
@@ -161,6 +162,19 @@ class _Runner:
     def _finish_training(self, step: str, task: dict) -> dict:
         return self.state.finish(step, training_result(task))
 
+    def _take_shared_scratch(self, step: str, task: dict, sp: dict) -> bool:
+        """Full from scratch copied from ``share_scratch_from`` when that run trained the same model
+        (the step then finishes with ``shared_from``); False: train it here."""
+        if self.share_scratch_from is None or task["name"] != "full-scratch" or self.state.done(step):
+            return False
+        src = shared_scratch(self.share_scratch_from, task, sp["val"])
+        if src is None:
+            return False
+        copy_training(src, Path(task["out"]), {"shared_from": str(src), "at": utc_now()})
+        self.state.finish(step, {**training_result(task), "shared_from": str(src)})
+        self.progress.advance(self.cfg.epochs, f"seed {task['seed']}: full-scratch shared from {src}")
+        return True
+
     def train_inprocess(self, step: str, task: dict, sp: dict) -> dict:
         feats = self.features(sp)
         train_items = [feats["pool"][i] for i in task["train_ids"]]
@@ -204,6 +218,8 @@ class _Runner:
                                                   f"Base on", "seed_split")
             base = self._task(s, "base", s.seed_ids, None, None)
             scratch = s.step("train/full-scratch")
+            if "scratch" in self.cfg.full:
+                self._take_shared_scratch(scratch, self._full_task(s, "scratch", None), sp)
             if self.cfg.workers > 1 and "scratch" in self.cfg.full and not self.state.done(scratch):
                 # Full from scratch does not need the Base: it starts beside it and runs on while the
                 # Base's scores select the pool; _train_rows waits for it with the other rows
@@ -300,7 +316,7 @@ class _Runner:
                 continue
             if self.state.done(step):
                 self.progress.advance(task_epochs(cfg, task), f"{step} (done)")
-            else:
+            elif not self._take_shared_scratch(step, task, sp):
                 todo.append((step, task))
         if started or (cfg.workers > 1 and len(todo) > 1):
             self.train_parallel(longest_first(todo), sp, started)
@@ -345,7 +361,8 @@ class _Runner:
                 "manifests": {n: {"content_sha256": m.content_sha256, "selection_id": m.selection_id,
                                   "scenario_ids": list(m.scenario_ids)} for n, m in manifests.items()},
                 "seed_ids": s.seed_ids, "unlabelled": s.unlabelled,
-                "trainings": {n: {k: t.get(k) for k in ("epochs_run", "stopped_by", "num_train", "mode_temperature")}
+                "trainings": {n: {**{k: t.get(k) for k in ("epochs_run", "stopped_by", "num_train", "mode_temperature")},
+                                  **({"shared_from": t["shared_from"]} if t.get("shared_from") else {})}
                               for n, t in trainings.items()},
                 "histories": {n: json.loads((s.dir / "models" / n / "history.json").read_text())["history"]
                               for n in names}}
@@ -432,7 +449,8 @@ def run_importance_sampling(cfg: ExperimentConfig, out: Path, catalogue_url: str
                             scores_root: Path | None = None, data_roots: list[str | Path] | None = None,
                             on_progress: Callable[[float, str], None] | None = None,
                             should_cancel: Callable[[], bool] | None = None,
-                            records: Path | None = None, report_only: bool = False) -> dict:
+                            records: Path | None = None, report_only: bool = False,
+                            share_scratch_from: Path | None = None) -> dict:
     """Run (or resume) the experiment into ``out``; returns the results.json content.
 
     The catalogue defaults to ``sqlite:///<out>/catalogue.db`` and the score store to
@@ -444,6 +462,9 @@ def run_importance_sampling(cfg: ExperimentConfig, out: Path, catalogue_url: str
     on start, so a run carries over to a fresh ``out`` or machine (:mod:`.seed_records`).
     ``report_only``: build the report from the seeds that have a record and run nothing (an interim
     report when some are missing: ``results["interim"]`` lists them).
+    ``share_scratch_from``: another experiment's ``out`` whose Full-from-scratch models are taken
+    where they are the same training (same configuration apart from scenario and selection, seed,
+    pool and validation ids; :func:`.training.shared_scratch`) instead of training them again.
     """
     if isinstance(cfg, dict):
         cfg = ExperimentConfig.from_dict(cfg)
@@ -452,4 +473,5 @@ def run_importance_sampling(cfg: ExperimentConfig, out: Path, catalogue_url: str
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "config.json", cfg.to_dict())
     return _Runner(cfg, out, catalogue_url, scores_root, on_progress, should_cancel, data_roots,
-                   None if records is None else Path(records)).run(report_only)
+                   None if records is None else Path(records),
+                   None if share_scratch_from is None else Path(share_scratch_from)).run(report_only)

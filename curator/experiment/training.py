@@ -8,6 +8,7 @@ checkpoint a continuation starts from (None: from scratch). Every training resum
 
 from __future__ import annotations
 
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -78,6 +79,54 @@ def training_result(task: dict) -> dict:
             "stopped_by": stopped_by(hist["history"], task_epochs(cfg, task), cfg.patience) or "early stopping",
             # fitted on validation after training; wADE / wFDE weight the modes by softmax(logit / T)
             "mode_temperature": read_checkpoint(run / "model.pt")["model_config"].get("mode_temperature")}
+
+
+# Config fields a from-scratch training on the whole pool does not read (the scenario, the selection,
+# the budgets, the test set, the runtime): two runs equal in everything else, and in the training and
+# validation ids and the seed, train the same Full-from-scratch model.
+_NOT_READ_FROM_SCRATCH = frozenset({
+    "scenario", "seed_locations", "seed_fraction", "add_fraction", "budgets", "strategies", "full", "agg",
+    "score_batch_size", "eval_plots", "shard_size", "workers", "progress", "seeds", "first_seed",
+    "finetune_epochs", "finetune_lr", "test_data", "test_fraction"})
+
+
+def scratch_identity(config: dict, seed: int, train_ids: list[str], val_ids: list[str]) -> str:
+    """SHA-256 of everything a from-scratch training's result depends on."""
+    keep = {k: v for k, v in config.items() if k not in _NOT_READ_FROM_SCRATCH}
+    blob = json.dumps({"config": keep, "seed": seed, "train": sorted(train_ids), "val": sorted(val_ids)},
+                      sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def shared_scratch(donor: Path, task: dict, val_ids: list[str]) -> Path | None:
+    """The run directory of a finished Full-from-scratch training in another experiment ``donor`` (its
+    ``--out``) that trained exactly ``task``'s model (same identity), or None. The i.i.d. and shift
+    scenarios of one data set share it: Full from scratch depends on neither the seed split nor a Base."""
+    step = f"seed{task['seed']}/train/{task['name']}"
+    try:
+        state = json.loads((donor / "state.json").read_text())
+        result = state["steps"][step]
+        split = json.loads((donor / f"seed-{task['seed']}" / "split.json").read_text())
+        splits = json.loads((donor / "splits.json").read_text())
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    # both sides by the configuration fingerprint the step logs hold (runtime fields left out)
+    mine = scratch_identity(ExperimentConfig.from_dict(task["config"]).fingerprint(), task["seed"],
+                            task["train_ids"], val_ids)
+    theirs = scratch_identity(state.get("config") or {}, task["seed"], split["seed_split"] + split["unlabelled"],
+                              splits["val"])
+    run = Path(result["model"]).parent
+    return run if mine == theirs and (run / "model.pt").exists() and (run / "history.json").exists() else None
+
+
+def copy_training(src: Path, out: Path, note: dict) -> None:
+    """A finished training's kept model, history and config into ``out`` (``shared.json`` says whence)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("model.pt", "history.json", "config.json"):
+        if (src / name).exists():
+            atomic_write_bytes(out / name, (src / name).read_bytes())
+    (out / "last.pt").unlink(missing_ok=True)
+    atomic_write_json(out / "shared.json", note)
 
 
 def history_len(run_dir: Path) -> int:

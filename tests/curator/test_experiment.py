@@ -586,3 +586,57 @@ def test_the_largest_trainings_are_handed_out_first() -> None:
             for name, n in [("random+10", 3), ("random+50", 10), ("error+25", 5), ("error+50", 10), ("full-base", 20)]]
     order = [step.rsplit("/", 1)[1] for step, _ in longest_first(jobs)]
     assert order == ["full-base", "random+50", "error+50", "error+25", "random+10"]  # ties keep their order
+
+
+def _same_weights_and_curve(a: Path, b: Path) -> bool:
+    """Two checkpoints hold the same weights and validation curve (timings aside)."""
+    import torch
+
+    from model.checkpoint import read_checkpoint
+
+    ca, cb = read_checkpoint(a), read_checkpoint(b)
+    curve = lambda c: [{k: v for k, v in row.items() if k not in ("seconds", "train_scenes_per_s")}  # noqa: E731
+                       for row in c["meta"]["history"]]
+    return (ca["state_dict"].keys() == cb["state_dict"].keys()
+            and all(torch.equal(ca["state_dict"][k], cb["state_dict"][k]) for k in ca["state_dict"])
+            and ca["model_config"] == cb["model_config"] and curve(ca) == curve(cb))
+
+
+@pytest.mark.slow
+def test_full_from_scratch_is_shared_with_the_other_scenario_only_when_it_is_the_same_training(
+        corpus, finished, tmp_path):
+    """Full from scratch reads neither the seed split nor a Base: a shift run takes the i.i.d. run's
+    model (what it would have trained: bit for bit), and a run that differs in what the training
+    reads does not."""
+    from curator.experiment.training import shared_scratch, training_task
+
+    donor, ref = finished
+    shift = {"scenario": "shift", "seed_locations": ["straight", "three_way"], "seeds": 1}
+    own = run_importance_sampling(_cfg(corpus, **shift), tmp_path / "own")
+    shared = run_importance_sampling(_cfg(corpus, **shift), tmp_path / "shared", share_scratch_from=donor)
+    model = "seed-0/models/full-scratch/model.pt"
+    assert _same_weights_and_curve(tmp_path / "own" / model, donor / model)  # the same training, trained again
+    assert (tmp_path / "shared" / model).read_bytes() == (donor / model).read_bytes()  # taken, not trained
+    state = json.loads((tmp_path / "shared" / "state.json").read_text())["steps"]
+    assert state["seed0/train/full-scratch"]["shared_from"] == str(donor / "seed-0" / "models" / "full-scratch")
+    assert "shared_from" not in state["seed0/train/full-base"] and "shared_from" not in state["seed0/train/base"]
+    label = "Full 100% (scratch)"
+    assert shared["rows"][label]["metrics"]["minADE"]["values"][0] == pytest.approx(
+        ref["rows"][label]["metrics"]["minADE"]["values"][0], rel=1e-9)
+    assert shared["rows"][label]["metrics"]["minADE"]["values"] == own["rows"][label]["metrics"]["minADE"]["values"]
+    from curator.experiment import summary_markdown
+
+    row = [line for line in summary_markdown(shared).splitlines() if line.startswith(f"| {label} |")]
+    assert row and row[0].endswith("; 1 shared with the other scenario's run) |")
+    assert "shared with" not in summary_markdown(own) and "shared with" in (tmp_path / "shared" / "report.md").read_text()
+    # what the training reads differs (learning rate, seed, training ids): nothing is shared
+    sp = json.loads((donor / "splits.json").read_text())
+    ids = sp["pool"]
+    base = _cfg(corpus, **shift)
+    assert shared_scratch(donor, training_task(base, tmp_path / "x", 0, "full-scratch", ids, None, None), sp["val"])
+    for cfg, seed, train_ids in ((_cfg(corpus, **shift, lr=2e-3), 0, ids), (base, 1 + 100, ids),
+                                 (base, 0, ids[1:])):
+        task = training_task(cfg, tmp_path / "x", seed, "full-scratch", train_ids, None, None)
+        assert shared_scratch(donor, task, sp["val"]) is None
+    assert shared_scratch(donor, training_task(base, tmp_path / "x", 0, "full-scratch", ids, None, None),
+                          sp["val"][1:]) is None
