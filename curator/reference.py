@@ -383,8 +383,10 @@ def _card_metrics(history: dict, report: dict) -> dict:
     row = report["rows"][0]
     keep = ("minADE", "minFDE", "wADE", "wFDE", "MR", "ECE", "minADE_RAUC", "minADE_RAUC_random",
             "minADE_RAUC_oracle", "spearman_minADE", "gap_closure_minADE", "agents")
+    # minADE_RAUC* rank by the row's paper U; spearman / gap_closure by the signal curator ranks by
     return {"best": history["best"], "epochs_run": len(history["history"]),
-            "test": {k: row.get(k) for k in keep}, "u_quality": row.get("u_quality"),
+            "test": {k: row.get(k) for k in keep}, "rauc_signal": row.get("uncertainty"),
+            "ranking_signal": row.get("ranking_signal"), "u_quality": row.get("u_quality"),
             "new_source": row.get("new_source"), "test_data": report["data"], "ood_data": report.get("ood_data"),
             "constant_velocity_test": report.get("constant_velocity")}
 
@@ -401,7 +403,8 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
     val = " / ".join(f"{k} {best.get('val_' + k, float('nan')):.3f}" for k in ("minADE", "minFDE", "MR"))
     lines = [f"# Reference model `{name}` (`reference:{name}`)", "", recipe.description, "",
              f"- head: {recipe.head}; model: `{json.dumps(recipe.model)}`; features: `{json.dumps(recipe.features)}`",
-             f"- training: `{json.dumps({**recipe.train, 'seed': train_cfg.get('seed', recipe.train['seed'])})}`",
+             f"- training (as trained): `{json.dumps(_as_trained(recipe, train_cfg))}`"
+             + _recipe_difference(recipe, train_cfg),
              *([f"- loss (as trained): `{json.dumps(loss_config)}`"] if loss_config else []),
              f"- data: " + "; ".join(f"{k}: {', '.join(Path(p).name for p in v)}"
                                      for k, v in recipe_info["data"].items())
@@ -418,12 +421,25 @@ def model_card(name: str, recipe_info: dict, history: dict, report: dict, commit
              f"- test ({Path(report['data']).name}, {row['agents']} agents): {test}",
              "- constant velocity on the same test agents: "
              + " / ".join(f"{k} {v:.3f}" for k, v in (report.get("constant_velocity") or {}).items()),
-             f"- R-AUC minADE {row['minADE_RAUC']:.3f} (random {row['minADE_RAUC_random']:.3f}, "
-             f"oracle {row['minADE_RAUC_oracle']:.3f})",
+             f"- R-AUC minADE ranked by `{row.get('uncertainty', 'u_agent')}` {row['minADE_RAUC']:.3f} "
+             f"(random {row['minADE_RAUC_random']:.3f}, oracle {row['minADE_RAUC_oracle']:.3f}); curator ranks "
+             f"by `{row.get('ranking_signal', 'u_top')}` (its row in the table below)",
              "", "![validation curve](curve.png)"]
     lines += quality_markdown([row])
     lines += seeds_markdown(seeds) if seeds else []
     return "\n".join(lines) + "\n"
+
+
+def _as_trained(recipe: Recipe, train_cfg: dict) -> dict:
+    """The recipe's training fields with the values the checkpoint was trained with."""
+    return {k: train_cfg.get(k, v) for k, v in recipe.train.items()}
+
+
+def _recipe_difference(recipe: Recipe, train_cfg: dict) -> str:
+    """Where the run's training config differs from the recipe (e.g. a benchmark's lower epoch cap)."""
+    diff = [f"{k} {train_cfg[k]} (recipe {v})" for k, v in recipe.train.items()
+            if k != "seed" and k in train_cfg and train_cfg[k] != v]
+    return f"; differs from the recipe in {', '.join(diff)}" if diff else ""
 
 
 def _seed_flag(train_cfg: dict) -> str:

@@ -42,11 +42,19 @@ def test_ship_a_finished_run_with_card(tmp_path, monkeypatch):
     card = (target / "card.md").read_text()
     assert "commit: abc1234" in card and "the epoch cap (2)" in card and "## U quality" in card
     assert str(tmp_path) not in card and "- test (data, " in card  # corpus names, not this machine's paths
+    assert '- training (as trained): `{"epochs": 2, "batch_size": 8,' in card  # the run's values, not the recipe's
+    assert "differs from the recipe in epochs 2 (recipe 300), batch_size 8 (recipe 16)" in card
+    assert "- R-AUC minADE ranked by `u_agent`" in card and "curator ranks by `u_top`" in card
     lm = load_model("reference:driving")  # resolved through the (patched) shipped folder
     assert lm.novelty is not None  # fitted at ship time: the run was trained without it
     assert lm.model_config.mode_temperature > 0  # fitted at the end of training on its validation split
     metrics = json.loads((target / "metrics.json").read_text())
     assert metrics["epochs_run"] == 2 and metrics["test"]["agents"] > 0
+    assert metrics["rauc_signal"] == "u_agent" and metrics["ranking_signal"] == "u_top"
+    rauc = metrics["test"]
+    gap = (rauc["minADE_RAUC_random"] - rauc["minADE_RAUC"]) / (rauc["minADE_RAUC_random"] - rauc["minADE_RAUC_oracle"])
+    assert gap == pytest.approx(metrics["u_quality"]["u_agent"]["gap_closure_minADE"])  # the label is right
+    assert metrics["test"]["gap_closure_minADE"] == metrics["u_quality"]["u_top"]["gap_closure_minADE"]
     # --recalibrate: the temperature fitted again on the validation data by the recipe's rule
     (work / "recipe.json").write_text(json.dumps({"recipe": {}, "data": {
         "train": [str(tmp_path / "data")], "val": [str(tmp_path / "data")], "test": [str(tmp_path / "data")]}}))
