@@ -172,7 +172,8 @@ class _Runner:
             return False
         copy_training(src, Path(task["out"]), {"shared_from": str(src), "at": utc_now()})
         self.state.finish(step, {**training_result(task), "shared_from": str(src)})
-        self.progress.advance(self.cfg.epochs, f"seed {task['seed']}: full-scratch shared from {src}")
+        # its epochs are counted where finished steps are (_train_rows), once
+        self.progress.advance(0, f"seed {task['seed']}: full-scratch shared from {src}")
         return True
 
     def train_inprocess(self, step: str, task: dict, sp: dict) -> dict:
@@ -314,9 +315,9 @@ class _Runner:
         for step, task in jobs:
             if step in running:
                 continue
-            if self.state.done(step):
+            if self.state.done(step) or self._take_shared_scratch(step, task, sp):
                 self.progress.advance(task_epochs(cfg, task), f"{step} (done)")
-            elif not self._take_shared_scratch(step, task, sp):
+            else:
                 todo.append((step, task))
         if started or (cfg.workers > 1 and len(todo) > 1):
             self.train_parallel(longest_first(todo), sp, started)

@@ -613,7 +613,10 @@ def test_full_from_scratch_is_shared_with_the_other_scenario_only_when_it_is_the
     donor, ref = finished
     shift = {"scenario": "shift", "seed_locations": ["straight", "three_way"], "seeds": 1}
     own = run_importance_sampling(_cfg(corpus, **shift), tmp_path / "own")
-    shared = run_importance_sampling(_cfg(corpus, **shift), tmp_path / "shared", share_scratch_from=donor)
+    progress: list[float] = []
+    shared = run_importance_sampling(_cfg(corpus, **shift), tmp_path / "shared", share_scratch_from=donor,
+                                     on_progress=lambda f, m: progress.append(f))
+    assert progress == sorted(progress) and progress.index(1.0) == len(progress) - 1  # counted once, not twice
     model = "seed-0/models/full-scratch/model.pt"
     assert _same_weights_and_curve(tmp_path / "own" / model, donor / model)  # the same training, trained again
     assert (tmp_path / "shared" / model).read_bytes() == (donor / model).read_bytes()  # taken, not trained
