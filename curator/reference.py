@@ -469,11 +469,16 @@ def _plot_curve(history: list[dict], path: Path, name: str) -> None:
     plt.close(fig)
 
 
+def _shipped_metrics(name: str) -> dict:
+    """The shipped model's card figures (``metrics.json``; empty when it is not shipped)."""
+    path = REFERENCE_DIR / name / "metrics.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
 def shipped_seed(name: str) -> dict:
     """Which seed of its recipe the shipped model is, and how many finished seeds it was chosen from
     (its card's metrics.json; empty for a model shipped before seeds were recorded)."""
-    path = REFERENCE_DIR / name / "metrics.json"
-    seeds = json.loads(path.read_text()).get("seeds") if path.exists() else None
+    seeds = _shipped_metrics(name).get("seeds")
     if not seeds:
         return {}
     return {"seed": seeds["shipped_seed"], "seeds_trained": len(seeds["runs"]), "picked_by": seeds["picked_by"]}
@@ -481,10 +486,7 @@ def shipped_seed(name: str) -> dict:
 
 def shipped_test_figures(name: str) -> dict:
     """The shipped model's headline test figures (its card's metrics.json), for ``reference list``."""
-    path = REFERENCE_DIR / name / "metrics.json"
-    if not path.exists():
-        return {}
-    m = json.loads(path.read_text())
+    m = _shipped_metrics(name)
     test = m.get("test") or {}
     out = {k: test[k] for k in ("minADE", "minFDE", "ECE") if isinstance(test.get(k), (int, float))}
     if test.get("agents"):
