@@ -74,7 +74,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         test = Path(sp["test_paths"][0])
         out["mode_temperature"] = {
-            row: temperature_check(args.out / f"seed-{args.seed}" / "models" / row / "model.pt", test, Path(tmp))
+            row: temperature_check(models / row / "model.pt", test, Path(tmp))
             for row in args.rows}
     print(json.dumps(json_safe(out), indent=1))
 
