@@ -81,13 +81,13 @@ def training_result(task: dict) -> dict:
             "mode_temperature": read_checkpoint(run / "model.pt")["model_config"].get("mode_temperature")}
 
 
-# Config fields a from-scratch training on the whole pool does not read (the scenario, the selection,
-# the budgets, the test set, the runtime): two runs equal in everything else, and in the training and
-# validation ids and the seed, train the same Full-from-scratch model.
+# Fingerprint fields (the config minus its RUNTIME_FIELDS) a from-scratch training on the whole pool
+# does not read (the scenario, the selection, the budgets, the test set): two runs equal in everything
+# else, and in the training and validation ids and the seed, train the same Full-from-scratch model.
 _NOT_READ_FROM_SCRATCH = frozenset({
     "scenario", "seed_locations", "seed_fraction", "add_fraction", "budgets", "strategies", "full", "agg",
-    "score_batch_size", "eval_plots", "shard_size", "workers", "progress", "seeds", "first_seed",
-    "finetune_epochs", "finetune_lr", "test_data", "test_fraction"})
+    "score_batch_size", "eval_plots", "shard_size", "finetune_epochs", "finetune_lr", "test_data",
+    "test_fraction"})
 
 
 def scratch_identity(config: dict, seed: int, train_ids: list[str], val_ids: list[str]) -> str:
