@@ -9,6 +9,7 @@ from pathlib import Path
 from curator.evaluate import evaluate
 from curator.experiment.config import METRICS
 from curator.experiment.groups import group_metrics
+from storage.errors import DataError
 from storage.uri import json_safe
 
 
@@ -22,6 +23,14 @@ def evaluate_models(test: str, models: dict[str, str], out: str, batch_size: int
     groups = group_metrics({n: Path(models[n]) for n in names}, [test], batch_size=batch_size)
     return {"metrics": json_safe(metrics), "groups": json_safe(groups), "agents": rep["num_agents"],
             "scenarios": rep["num_scenarios"]}
+
+
+def single_test_corpus(sp: dict) -> str:
+    """The one test corpus directory of the splits ``sp`` (an evaluation reads one)."""
+    test = sp["test_paths"]
+    if len(test) != 1:
+        raise DataError(test[0], "evaluation needs a single test corpus directory", "test_data")
+    return test[0]
 
 
 def shares(names: list[str], parts: int) -> list[list[str]]:
@@ -40,4 +49,4 @@ def merge_shares(results: list[dict], names: list[str]) -> dict:
             "agents": results[0]["agents"], "scenarios": results[0]["scenarios"]}
 
 
-__all__ = ["evaluate_models", "merge_shares", "shares"]
+__all__ = ["evaluate_models", "merge_shares", "shares", "single_test_corpus"]

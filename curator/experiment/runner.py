@@ -5,7 +5,8 @@ Every finished step is recorded in ``out/state.json`` (a :class:`curator.steps.S
 ``splits``, ``seed<s>/split``, ``seed<s>/train/base``, ``seed<s>/pool``, ``seed<s>/score``,
 ``seed<s>/select/<strategy>``, ``seed<s>/train/<row>``, ``seed<s>/eval`` and ``report``. A finished
 seed also leaves ``out/seed-<s>/record.json`` (and a copy in the records directory, when one is given):
-the report is built from those records alone, so a seed with a record is never run again.
+the report is built from those records alone, so a seed with a record is never run again. A seed in
+progress keeps its finished trainings there too (:mod:`.carry`), so a fresh machine resumes it.
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ from typing import Any
 
 import torch
 
+from curator.experiment.carry import Carrier, drop_carried
 from curator.experiment.config import ExperimentConfig
-from curator.experiment.evaluation import evaluate_models, merge_shares, shares
+from curator.experiment.evaluation import evaluate_models, merge_shares, shares, single_test_corpus
 from curator.experiment.investigation import investigate
 from curator.experiment.progress import Progress
 from curator.experiment.report import write_report
@@ -105,6 +107,8 @@ class _Runner:
         self._features: dict[str, Any] | None = None
         self._cat: Catalogue | None = None
         self._pool = TrainingPool(cfg.workers, cfg.threads)
+        self._sp: dict | None = None  # the splits, once planned (the trainings' carry needs them)
+        self.carry = Carrier(self.records, cfg, self.state)
 
     # -- plumbing ---------------------------------------------------------------------------------
     def catalogue(self) -> Catalogue:
@@ -160,7 +164,9 @@ class _Runner:
         return self._task(s, f"full-{mode}", s.seed_ids + s.unlabelled, base_model if mode == "base" else None, None)
 
     def _finish_training(self, step: str, task: dict) -> dict:
-        return self.state.finish(step, training_result(task))
+        result = self.state.finish(step, training_result(task))
+        self.carry.keep(step, task, self._sp)
+        return result
 
     def _take_shared_scratch(self, step: str, task: dict, sp: dict) -> bool:
         """Full from scratch copied from ``share_scratch_from`` when that run trained the same model
@@ -172,6 +178,7 @@ class _Runner:
             return False
         copy_training(src, Path(task["out"]), {"shared_from": str(src), "at": utc_now()})
         self.state.finish(step, {**training_result(task), "shared_from": str(src)})
+        self.carry.keep(step, task, sp)
         # its epochs are counted where finished steps are (_train_rows), once
         self.progress.advance(0, f"seed {task['seed']}: full-scratch shared from {src}")
         return True
@@ -211,13 +218,14 @@ class _Runner:
 
     def _train_base(self, s: _Seed, sp: dict) -> Path:
         step = s.step("train/base")
-        if not self.state.done(step):
+        base = self._task(s, "base", s.seed_ids, None, None)
+        self.carry.backfill(step, base, sp)
+        if not self.state.done(step) and not self.carry.take(step, base, sp, self.progress):
             feats = self.features(sp)
             if _supervised([feats["pool"][i] for i in s.seed_ids]) == 0:
                 raise DataError(self.cfg.data[0], f"the seed split of seed {s.seed} ({len(s.seed_ids)} scenarios) "
                                                   f"has no scored agent with a full future: nothing to train the "
                                                   f"Base on", "seed_split")
-            base = self._task(s, "base", s.seed_ids, None, None)
             scratch = s.step("train/full-scratch")
             if "scratch" in self.cfg.full:
                 self._take_shared_scratch(scratch, self._full_task(s, "scratch", None), sp)
@@ -315,7 +323,9 @@ class _Runner:
         for step, task in jobs:
             if step in running:
                 continue
-            if self.state.done(step) or self._take_shared_scratch(step, task, sp):
+            self.carry.backfill(step, task, sp)
+            if self.state.done(step) or self.carry.take(step, task, sp, self.progress) \
+                    or self._take_shared_scratch(step, task, sp):
                 self.progress.advance(task_epochs(cfg, task), f"{step} (done)")
             else:
                 todo.append((step, task))
@@ -331,20 +341,25 @@ class _Runner:
         cfg = self.cfg
         step = s.step("eval")
         if not self.state.done(step):
-            models = {n: self.state.result(s.step(f"train/{n}"))["model"] for n in names}
-            test = sp["test_paths"]
-            if len(test) != 1:
-                raise DataError(test[0], "evaluation needs a single test corpus directory", "test_data")
-            plots = cfg.eval_plots and s.seed == cfg.first_seed  # plots compare every model: one process
-            parts = [names] if plots or cfg.workers < 2 else shares(names, cfg.workers)
-            outs = [s.dir / "eval" / f"share-{i}" for i in range(len(parts))] if len(parts) > 1 else [s.dir / "eval"]
-            args = [(test[0], {n: models[n] for n in part}, str(o), cfg.eval_batch_size, cfg.threads, plots, s.seed)
-                    for part, o in zip(parts, outs)]
-            results = (self._pool.call(evaluate_models, args, self.progress) if len(parts) > 1
-                       else [evaluate_models(*args[0])])
-            self.state.finish(step, merge_shares(results, names))
+            # rows evaluated when they finished (a carried seed) are not evaluated again
+            early = [self.state.result(f"seed{s.seed}/eval/{n}") for n in names if self.state.done(f"seed{s.seed}/eval/{n}")]
+            rest = [n for n in names if not self.state.done(f"seed{s.seed}/eval/{n}")]
+            self.state.finish(step, merge_shares(early + self._evaluate_now(s, sp, rest), names))
         self.progress.advance(2, f"seed {s.seed}: evaluated")
         return self.state.result(step)
+
+    def _evaluate_now(self, s: _Seed, sp: dict, names: list[str]) -> list[dict]:
+        if not names:
+            return []
+        cfg = self.cfg
+        models = {n: self.state.result(s.step(f"train/{n}"))["model"] for n in names}
+        test = single_test_corpus(sp)
+        plots = cfg.eval_plots and s.seed == cfg.first_seed  # plots compare every model: one process
+        parts = [names] if plots or cfg.workers < 2 else shares(names, cfg.workers)
+        outs = [s.dir / "eval" / f"share-{i}" for i in range(len(parts))] if len(parts) > 1 else [s.dir / "eval"]
+        args = [(test, {n: models[n] for n in part}, str(o), cfg.eval_batch_size, cfg.threads, plots, s.seed)
+                for part, o in zip(parts, outs)]
+        return self._pool.call(evaluate_models, args, self.progress) if len(parts) > 1 else [evaluate_models(*args[0])]
 
     def run_seed(self, sp: dict, s: _Seed) -> dict:
         """Every step of one seed; its JSON-ready result (what its record keeps)."""
@@ -396,8 +411,11 @@ class _Runner:
         if rec is not None:
             return rec
         res = self.run_seed(sp, s)
-        return write_record(self._record_paths(s), self.cfg, sp,
-                            {**res, "investigation": investigate(self.cfg, self.scores_root, sp, res)})
+        rec = write_record(self._record_paths(s), self.cfg, sp,
+                           {**res, "investigation": investigate(self.cfg, self.scores_root, sp, res)})
+        if self.records is not None:
+            drop_carried(self.records, seed)
+        return rec
 
     # -- the whole thing --------------------------------------------------------------------------------
     def _report(self, sp: dict, per_seed: list[dict], missing: list[int] | None = None) -> dict:
@@ -418,7 +436,7 @@ class _Runner:
         torch.set_num_threads(self.cfg.threads)
         try:
             self.progress.check_cancel("before it started")
-            sp = self.splits()
+            sp = self._sp = self.splits()
             self.progress.advance(2, f"splits: pool {sp['n_pool']}, seed split {sp['n_seed']}, add {sp['n_add']}, "
                                      f"val {len(sp['val'])}")
             if report_only:

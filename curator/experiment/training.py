@@ -115,6 +115,8 @@ def shared_scratch(donor: Path, task: dict, val_ids: list[str]) -> Path | None:
                             task["train_ids"], val_ids)
     theirs = scratch_identity(state.get("config") or {}, task["seed"], split["seed_split"] + split["unlabelled"],
                               splits["val"])
+    if not result.get("model"):  # carried from another machine without its weights (.carry)
+        return None
     run = Path(result["model"]).parent
     return run if mine == theirs and (run / "model.pt").exists() and (run / "history.json").exists() else None
 

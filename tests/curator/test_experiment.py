@@ -233,6 +233,75 @@ def test_a_run_carries_over_to_a_fresh_out_through_its_seed_records(corpus, fini
     assert "seed-1.json" in str(e.value)
 
 
+def test_a_seed_in_progress_carries_over_to_a_fresh_machine(corpus, finished, tmp_path):
+    """A run cancelled inside seed 1 leaves that seed's finished trainings in the records directory
+    (the Base with its weights, every other row as JSON with its test evaluation); a fresh ``out``
+    with only that directory takes them instead of training them and ends with the same figures."""
+    from curator.experiment.carry import carry_dir, training_identity
+    from curator.experiment.training import training_task
+
+    _, ref = finished
+    records = tmp_path / "records"
+    stop = {"hit": False}
+
+    def on_progress(frac, msg):
+        stop["hit"] = stop["hit"] or "seed 1: uncertainty epoch 1/2" in msg
+
+    with pytest.raises(Cancelled):
+        run_importance_sampling(_cfg(corpus), tmp_path / "machine-a", records=records, on_progress=on_progress,
+                                should_cancel=lambda: stop["hit"])
+    partial = carry_dir(records, 1)
+    assert (records / "seed-0.json").exists() and not carry_dir(records, 0).exists()  # seed 0 finished
+    assert sorted(p.name for p in partial.iterdir()) == ["base", "base.json", "error.json", "random.json"]
+    assert [p.name for p in partial.rglob("*.pt")] == ["model.pt"]  # only the Base's weights travel
+    assert json.loads((partial / "random.json").read_text())["evaluation"]["metrics"]["random"]["minADE"] > 0
+
+    fresh = tmp_path / "machine-b"
+    res = run_importance_sampling(_cfg(corpus), fresh, records=records)
+    steps = json.loads((fresh / "state.json").read_text())["steps"]
+    assert {n for n in ("base", "random", "error", "uncertainty", "full-base")
+            if steps[f"seed1/train/{n}"].get("carried_from")} == {"base", "random", "error"}
+    assert not (fresh / "seed-1/models/random/model.pt").exists()  # taken, not trained
+    assert not partial.exists() and (records / "seed-1.json").exists()  # the record replaces it
+    for label in ref["row_order"]:
+        for m, ms in ref["rows"][label]["metrics"].items():
+            assert res["rows"][label]["metrics"][m]["values"] == pytest.approx(ms["values"], rel=1e-6, abs=1e-9), \
+                (label, m)
+    assert res["per_seed"]["1"]["trainings"] == ref["per_seed"]["1"]["trainings"]
+
+    # the identity: other start weights, another learning rate or other training ids carry nothing
+    base = fresh / "seed-1/models/base/model.pt"
+    other = tmp_path / "machine-a/seed-0/models/base/model.pt"  # another Base
+    task = lambda cfg, init, ids: training_task(cfg, tmp_path / "x", 1, "random", ids, init, "sel")  # noqa: E731
+    ids, val = ["a", "b"], ["v"]
+    mine = training_identity(task(_cfg(corpus), base, ids), val)
+    assert mine == training_identity(task(_cfg(corpus), base, ids[::-1]), val)
+    for other_task in (task(_cfg(corpus), other, ids), task(_cfg(corpus, lr=2e-3), base, ids), task(_cfg(corpus), base, ids[:1])):
+        assert training_identity(other_task, val) != mine
+    assert training_identity(task(_cfg(corpus), base, ids), ["w"]) != mine
+
+
+def test_trainings_finished_before_carrying_was_on_are_carried_when_it_is(corpus, tmp_path):
+    """A run started without a records directory, resumed with one: the trainings it had finished are
+    carried then (with their evaluation), beside the ones that finish after."""
+    from curator.experiment.carry import carry_dir
+
+    out, records = tmp_path / "run", tmp_path / "records"
+    for marker, recs in (("seed 1: uncertainty epoch 1/2", None), ("seed 1: uncertainty-diverse epoch 1/2", records)):
+        stop = {"hit": False}
+
+        def on_progress(frac, msg, marker=marker, stop=stop):
+            stop["hit"] = stop["hit"] or marker in msg
+
+        with pytest.raises(Cancelled):
+            run_importance_sampling(_cfg(corpus), out, records=recs, on_progress=on_progress,
+                                    should_cancel=lambda stop=stop: stop["hit"])
+    assert sorted(p.name for p in carry_dir(records, 1).iterdir()) == [
+        "base", "base.json", "error.json", "random.json", "uncertainty.json"]
+    steps = json.loads((out / "state.json").read_text())["steps"]
+    assert {"seed1/eval/random", "seed1/eval/error", "seed1/eval/uncertainty"} <= set(steps)
+
+
 def test_cancel_mid_training_then_resume_reproduces_the_uninterrupted_run(corpus, finished, tmp_path):
     """Same seed -> the same manifests (content_sha256); a cancel after the first epoch of seed 0's
     Random training, then a rerun that finishes without redoing the finished steps."""

@@ -1,0 +1,151 @@
+"""A seed in progress, carried to another machine through the records directory.
+
+A driving seed takes hours; a machine may be replaced before it ends. Beside the finished seeds'
+records (:mod:`.seed_records`), a seed in progress keeps ``seed-<s>.partial/`` there: the Base's
+weights (the later steps score and start from them) and, for every other finished training, one
+small JSON file with its result, its history and its test evaluation (each model's figures do not
+depend on the others', :mod:`.evaluation`), so no other weights travel. A fresh ``--out`` with the same
+records directory takes each carried training whose identity matches the task it would run instead of
+training it again; the directory goes when the seed's record is written.
+
+The identity covers everything a training's result depends on: the portable configuration, the seed,
+the row, its training ids (the seed split and the selection) and validation ids and the digest of the
+weights it starts from, so a Base trained again to other weights carries nothing downstream. (Not the
+selection's content hash: it names catalogue ids, which differ between machines.)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+from curator.experiment.config import ExperimentConfig
+from curator.experiment.evaluation import evaluate_models, single_test_corpus
+from curator.experiment.progress import Progress
+from curator.experiment.seed_records import portable_fingerprint
+from curator.experiment.training import copy_training
+from curator.steps import StepLog
+from model.checkpoint import read_checkpoint
+from storage.uri import atomic_write_json
+
+PARTIAL_SUFFIX = ".partial"
+CARRY_VERSION = 1
+
+
+def carry_dir(records: Path, seed: int) -> Path:
+    return Path(records) / f"seed-{seed}{PARTIAL_SUFFIX}"
+
+
+def weights_digest(checkpoint: Path) -> str:
+    """SHA-256 of a checkpoint's parameters (names, shapes and bytes in key order), not of its file."""
+    h = hashlib.sha256()
+    for name, t in sorted(read_checkpoint(checkpoint)["state_dict"].items()):
+        h.update(f"{name}:{tuple(t.shape)}:{t.dtype}".encode())
+        h.update(t.detach().contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()
+
+
+def training_identity(task: dict, val_ids: list[str]) -> str:
+    """SHA-256 of what the training ``task`` reads (its paths left out, the start weights by digest)."""
+    init = weights_digest(Path(task["init"])) if task.get("init") else None
+    blob = {"config": portable_fingerprint(ExperimentConfig.from_dict(task["config"])), "seed": task["seed"],
+            "name": task["name"], "train": sorted(task["train_ids"]), "val": sorted(val_ids), "init": init}
+    return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()
+
+
+def keep(records: Path, task: dict, val_ids: list[str], result: dict, evaluation: dict | None) -> Path:
+    """Carry a finished training: the Base with its weights, any other row as one JSON file."""
+    d = carry_dir(records, task["seed"])
+    entry = {"version": CARRY_VERSION, "identity": training_identity(task, val_ids),
+             "result": {k: v for k, v in result.items() if k != "model"},
+             "history": json.loads((Path(task["out"]) / "history.json").read_text()), "evaluation": evaluation}
+    if task["name"] == "base":
+        copy_training(Path(task["out"]), d / "base", {"carried": True})
+        (d / "base" / "shared.json").unlink(missing_ok=True)
+    path = d / f"{task['name']}.json"
+    atomic_write_json(path, entry)
+    return path
+
+
+def take(records: Path, task: dict, val_ids: list[str]) -> dict | None:
+    """The carried entry of ``task`` when one with its identity is there (the Base's weights copied
+    into the task's ``out``; every row's history written there), else None."""
+    d = carry_dir(records, task["seed"])
+    path = d / f"{task['name']}.json"
+    try:
+        entry = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if entry.get("version") != CARRY_VERSION or entry.get("identity") != training_identity(task, val_ids):
+        return None
+    out = Path(task["out"])
+    if task["name"] == "base":
+        if not (d / "base" / "model.pt").exists():
+            return None
+        copy_training(d / "base", out, {"carried_from": str(d)})
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "history.json", entry["history"])
+    return {**entry, "path": str(path)}
+
+
+def drop_carried(records: Path, seed: int) -> None:
+    """The seed is finished (its record written): its carried trainings are no longer needed."""
+    shutil.rmtree(carry_dir(records, seed), ignore_errors=True)
+
+
+class Carrier:
+    """The runner's side: which seeds are carried, and the state steps a carried training finishes
+    (``seed<s>/train/<row>`` with ``carried_from``, ``seed<s>/eval/<row>`` with its evaluation)."""
+
+    def __init__(self, records: Path | None, cfg: ExperimentConfig, state: StepLog):
+        self.records, self.cfg, self.state = records, cfg, state
+
+    def on(self, seed: int) -> bool:
+        # the first seed's evaluation plots compare all its models in one call: it is not carried
+        return self.records is not None and not (self.cfg.eval_plots and seed == self.cfg.first_seed)
+
+    @staticmethod
+    def eval_step(task: dict) -> str:
+        return f"seed{task['seed']}/eval/{task['name']}"
+
+    def keep(self, step: str, task: dict, sp: dict | None) -> None:
+        """The finished training ``step`` into the partial seed; a row but the Base is evaluated on the
+        test set now (``eval_step``) instead of at the seed's end."""
+        if not self.on(task["seed"]) or sp is None:
+            return
+        result, evaluation = self.state.result(step), None
+        if task["name"] != "base":
+            estep = self.eval_step(task)
+            if not self.state.done(estep):
+                out = Path(task["out"]).parent.parent / "eval" / task["name"]
+                self.state.finish(estep, evaluate_models(single_test_corpus(sp), {task["name"]: result["model"]},
+                                                         str(out), self.cfg.eval_batch_size, self.cfg.threads,
+                                                         False, task["seed"]))
+            evaluation = self.state.result(estep)
+        keep(self.records, task, sp["val"], result, evaluation)
+
+    def take(self, step: str, task: dict, sp: dict, progress: Progress) -> bool:
+        """Finish ``step`` from the partial seed when it holds this very training; False: train it."""
+        if not self.on(task["seed"]) or self.state.done(step):
+            return False
+        entry = take(self.records, task, sp["val"])
+        if entry is None:
+            return False
+        model = str(Path(task["out"]) / "model.pt") if task["name"] == "base" else None
+        self.state.finish(step, {**entry["result"], "model": model, "carried_from": entry["path"]})
+        if entry["evaluation"] is not None:
+            self.state.finish(self.eval_step(task), entry["evaluation"])
+        progress.advance(0, f"seed {task['seed']}: {task['name']} carried from {entry['path']}")
+        return True
+
+    def backfill(self, step: str, task: dict, sp: dict) -> None:
+        """A training finished before carrying was on (a run resumed with a records directory) is
+        carried now."""
+        if self.on(task["seed"]) and self.state.done(step) and not self.state.result(step).get("carried_from") \
+                and not (carry_dir(self.records, task["seed"]) / f"{task['name']}.json").exists():
+            self.keep(step, task, sp)
+
+
+__all__ = ["Carrier", "carry_dir", "drop_carried", "keep", "take", "training_identity", "weights_digest"]
