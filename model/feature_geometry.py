@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from storage.exact_math import atan2
 from storage.scenario import VectorMap
 
 TURN_NONE, TURN_LEFT, TURN_RIGHT = 0, 1, 2
@@ -63,13 +64,13 @@ def _headings(
     k = _last_valid_index(far)
     good = ~ok & has_last & (k >= 0)
     vec = p_last - pos[rows, np.maximum(k, 0)]
-    theta = np.where(good, np.arctan2(vec[:, 1], vec[:, 0]), theta)
+    theta = np.where(good, atan2(vec[:, 1], vec[:, 0]), theta)
     ok |= good
 
     if velocities is not None:
         v = velocities[rows, lc]
         good = ~ok & has_last & np.isfinite(v).all(-1) & ((v * v).sum(-1) >= min_disp * min_disp)
-        theta = np.where(good, np.arctan2(v[:, 1], v[:, 0]), theta)
+        theta = np.where(good, atan2(v[:, 1], v[:, 0]), theta)
         ok |= good
     return theta, ok, last
 
@@ -105,7 +106,7 @@ def _lane_vectors(
         e = offsets[1:][has]
         v0 = pts[o + 1] - pts[o]
         v1 = pts[e - 1] - pts[e - 2]
-        ang = _wrap(np.arctan2(v1[:, 1], v1[:, 0]) - np.arctan2(v0[:, 1], v0[:, 0]))
+        ang = _wrap(atan2(v1[:, 1], v1[:, 0]) - atan2(v0[:, 1], v0[:, 0]))
         t = np.where(ang > turn_threshold, TURN_LEFT, np.where(ang < -turn_threshold, TURN_RIGHT, TURN_NONE))
         turn_lane[has] = t
     return (

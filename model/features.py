@@ -43,6 +43,7 @@ from model.feature_geometry import (  # noqa: F401  (re-exported: model.features
     _select_lanes,
     _wrap,
 )
+from storage.exact_math import atan2
 from storage.scenario import Scenario, TrackCategory
 
 
@@ -243,7 +244,7 @@ def _scene_frame(p_last_w: np.ndarray, theta_w: np.ndarray, hvalid: np.ndarray, 
     if not hs.any():
         hs = hvalid
     rotation = (
-        float(np.arctan2(np.sin(theta_w[hs]).sum(), np.cos(theta_w[hs]).sum())) if hs.any() else 0.0
+        float(atan2(np.sin(theta_w[hs]).sum(), np.cos(theta_w[hs]).sum())) if hs.any() else 0.0
     )
     return origin, rotation
 

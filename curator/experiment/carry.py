@@ -9,8 +9,8 @@ records directory takes each carried training whose identity matches the task it
 training it again; the directory goes when the seed's record is written.
 
 The identity covers everything a training's result depends on: the portable configuration, the seed,
-the row, its training ids (the seed split and the selection) and validation ids and the digest of the
-weights it starts from, so a Base trained again to other weights carries nothing downstream. (Not the
+the row, its training ids (the seed split and the selection) and validation ids, the data by content
+(the shards' SHA-256 from their manifests) and the digest of the weights it starts from, so a Base trained again to other weights carries nothing downstream. (Not the
 selection's content hash: it names catalogue ids, which differ between machines.)
 """
 
@@ -28,6 +28,7 @@ from curator.experiment.seed_records import portable_fingerprint
 from curator.experiment.training import copy_training
 from curator.steps import StepLog
 from model.checkpoint import read_checkpoint
+from storage.shards import MANIFEST_NAME
 from storage.uri import atomic_write_json
 
 PARTIAL_SUFFIX = ".partial"
@@ -47,11 +48,24 @@ def weights_digest(checkpoint: Path) -> str:
     return h.hexdigest()
 
 
+def data_digest(corpora: list[str | Path]) -> str:
+    """SHA-256 of the corpora's shards by content (the SHA-256 each manifest keeps of each shard)."""
+    h = hashlib.sha256()
+    for corpus in corpora:
+        manifest = json.loads((Path(corpus) / MANIFEST_NAME).read_text())
+        for shard in manifest["shards"]:
+            h.update(f"{shard['name']}:{shard['sha256']};".encode())
+    return h.hexdigest()
+
+
 def training_identity(task: dict, val_ids: list[str]) -> str:
-    """SHA-256 of what the training ``task`` reads (its paths left out, the start weights by digest)."""
+    """SHA-256 of what the training ``task`` reads and its carried evaluation depends on (its paths
+    left out; the data, the test set included, and the start weights by content)."""
+    cfg = ExperimentConfig.from_dict(task["config"])
     init = weights_digest(Path(task["init"])) if task.get("init") else None
-    blob = {"config": portable_fingerprint(ExperimentConfig.from_dict(task["config"])), "seed": task["seed"],
-            "name": task["name"], "train": sorted(task["train_ids"]), "val": sorted(val_ids), "init": init}
+    blob = {"config": portable_fingerprint(cfg), "seed": task["seed"], "name": task["name"],
+            "train": sorted(task["train_ids"]), "val": sorted(val_ids), "init": init,
+            "data": data_digest([*cfg.data, *(cfg.val_data or []), *(cfg.test_data or [])])}
     return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()
 
 
@@ -148,4 +162,4 @@ class Carrier:
             self.keep(step, task, sp)
 
 
-__all__ = ["Carrier", "carry_dir", "drop_carried", "keep", "take", "training_identity", "weights_digest"]
+__all__ = ["Carrier", "carry_dir", "data_digest", "drop_carried", "keep", "take", "training_identity", "weights_digest"]

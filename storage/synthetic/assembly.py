@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from storage.exact_math import atan2
 from storage.scenario import AGENT_TYPE_CODE, Scenario, TrackCategory
 from storage.synthetic.config import RARE_BEHAVIOURS, SyntheticConfig
 from storage.synthetic.draft import SceneDraft
@@ -77,7 +78,7 @@ def _all_agents(draft: SceneDraft, tracks: LabelledTracks, cfg: SyntheticConfig)
     for p in draft.pedestrians:
         vel = np.gradient(p.positions, dt, axis=0)
         speed = np.hypot(vel[:, 0], vel[:, 1])
-        hd = np.where(speed > 0.3, np.arctan2(vel[:, 1], vel[:, 0]), p.heading)
+        hd = np.where(speed > 0.3, atan2(vel[:, 1], vel[:, 0]), p.heading)
         pos_l.append(p.positions[None])
         valid_l.append(p.valid[None])
         hd_l.append(hd[None])

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from storage.exact_math import exp
 from storage.synthetic.draft import SceneDraft, SceneRejected
 from storage.synthetic.geometry import smoothstep
 from storage.synthetic.pedestrians import PEDESTRIAN_AHEAD, add_crossing_pedestrian
@@ -208,7 +209,7 @@ def _drive_erratically(draft: SceneDraft, veh: Vehicle) -> None:
     veh.set_desired_speed(veh.desired_speed * 1.1)
     t_ramp = draft.event_step(-1.5, 1.5)
     t = np.arange(draft.num_steps)
-    ramp = 0.35 + 0.65 / (1 + np.exp(-(t - t_ramp) / 5.0))
+    ramp = 0.35 + 0.65 / (1 + exp(-(t - t_ramp) / 5.0))
     tt = t * draft.dt
     amp = rng.uniform(0.4, 1.0)
     f1, f2 = rng.uniform(0.15, 0.4), rng.uniform(0.25, 0.5)

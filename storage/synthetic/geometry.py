@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from storage.exact_math import cube
+
 GEOMETRY_STEP = 0.5  # m between the points of every internal lane polyline
 
 
@@ -62,7 +64,7 @@ def bezier_connector(p0: np.ndarray, d0: np.ndarray, p3: np.ndarray, d3: np.ndar
                 h0, h3 = 0.5523 * a, 0.5523 * b
     p1, p2 = p0 + h0 * d0, p3 - h3 * d3
     t = np.linspace(0.0, 1.0, max(24, int(dist / 0.6)))[:, None]
-    c = ((1 - t) ** 3) * p0 + 3 * ((1 - t) ** 2) * t * p1 + 3 * (1 - t) * t * t * p2 + (t ** 3) * p3
+    c = cube(1 - t) * p0 + 3 * ((1 - t) ** 2) * t * p1 + 3 * (1 - t) * t * t * p2 + cube(t) * p3
     return resample_polyline(c, GEOMETRY_STEP)
 
 

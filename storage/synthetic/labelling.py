@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from storage.exact_math import atan2
 from storage.synthetic.config import SUDDEN_BRAKE_DECEL
 from storage.synthetic.draft import SceneDraft, SceneRejected
 from storage.synthetic.traffic import TrafficResult
@@ -67,7 +68,7 @@ def _world_tracks(draft: SceneDraft, traffic: TrafficResult) -> tuple[np.ndarray
     valid = (s >= 0.0) & (s <= path_length[:, None])
     vel = np.gradient(pos, draft.dt, axis=1) if T > 1 else np.zeros_like(pos)
     speed = np.hypot(vel[..., 0], vel[..., 1])
-    heading = np.where(speed > 1.0, np.arctan2(vel[..., 1], vel[..., 0]), np.arctan2(sn, c))
+    heading = np.where(speed > 1.0, atan2(vel[..., 1], vel[..., 0]), atan2(sn, c))
     return pos, valid, heading, vel
 
 

@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from storage.exact_math import atan2
 from storage.scenario import LaneType, VectorMap
 from storage.synthetic.config import SyntheticConfig
 from storage.synthetic.geometry import GEOMETRY_STEP, cumulative_length, rotate
@@ -39,7 +40,7 @@ class Lane:
         """(unwrapped heading, cos, sin) per point, computed once."""
         if self._headings is None:
             d = np.diff(self.points, axis=0)
-            hs = np.arctan2(d[:, 1], d[:, 0])
+            hs = atan2(d[:, 1], d[:, 0])
             dh = np.diff(hs)
             if len(dh) and np.abs(dh).max() > np.pi:
                 dh -= (2 * np.pi) * np.round(dh / (2 * np.pi))
