@@ -80,7 +80,7 @@ def experiment_run(
     workers: int = typer.Option(1, "--workers", help="Processes for the trainings after the Base (1 thread each)."),
     records: Optional[Path] = typer.Option(None, "--records", help="Keep every finished seed's record here (seed-<s>.json) and a seed in progress's finished trainings (seed-<s>.partial/), and use the ones found: commit it to carry a long run to another machine."),
     report_only: bool = typer.Option(False, "--report-only", help="Only write the report of the seeds that have a record (interim when some are missing); train nothing."),
-    share_scratch_from: Optional[Path] = typer.Option(None, "--share-scratch-from", help="Another run's --out (the other scenario of the same data set): its Full-from-scratch models are taken where they are the same training, instead of training them again."),
+    share_scratch_from: Optional[Path] = typer.Option(None, "--share-scratch-from", help="Another run's --out or its --records directory (the other scenario of the same data set): its Full-from-scratch models are taken where they are the same training, instead of training them again."),
 ) -> None:
     """A full protocol-v2 run: the data set's pool / validation / test prepared once, then every row at
     +10 / +25 / +50 % with the reference recipe until early stopping, paired 95 % intervals vs Random."""

@@ -8,6 +8,10 @@ depend on the others', :mod:`.evaluation`), so no other weights travel. A fresh 
 records directory takes each carried training whose identity matches the task it would run instead of
 training it again; the directory goes when the seed's record is written.
 
+A Full-from-scratch model also keeps its weights in ``seed-<s>.scratch/``, after the seed's record
+too: the i.i.d. and shift runs of a data set train the same one (:func:`.training.shared_scratch`), so
+the other run takes it from there (``--share-scratch-from`` the records directory) on any machine.
+
 The identity covers everything a training's result depends on: the portable configuration, the seed,
 the row, its training ids (the seed split and the selection) and validation ids, the data by content
 (the shards' SHA-256 from their manifests) and the digest of the weights it starts from, so a Base trained again to other weights carries nothing downstream. (Not the
@@ -25,13 +29,14 @@ from curator.experiment.config import ExperimentConfig
 from curator.experiment.evaluation import evaluate_models, single_test_corpus
 from curator.experiment.progress import Progress
 from curator.experiment.seed_records import portable_fingerprint
-from curator.experiment.training import copy_training
+from curator.experiment.training import copy_training, scratch_identity
 from curator.steps import StepLog
 from model.checkpoint import read_checkpoint
 from storage.shards import MANIFEST_NAME
 from storage.uri import atomic_write_json
 
 PARTIAL_SUFFIX = ".partial"
+SCRATCH_SUFFIX = ".scratch"  # a Full-from-scratch model kept for the other scenario's run
 CARRY_VERSION = 1
 
 
@@ -104,6 +109,36 @@ def take(records: Path, task: dict, val_ids: list[str]) -> dict | None:
     return {**entry, "path": str(path)}
 
 
+def scratch_dir(records: Path, seed: int) -> Path:
+    return Path(records) / f"seed-{seed}{SCRATCH_SUFFIX}"
+
+
+def _scratch_identity(task: dict, val_ids: list[str]) -> str:
+    cfg = ExperimentConfig.from_dict(task["config"])
+    own = scratch_identity(portable_fingerprint(cfg), task["seed"], task["train_ids"], val_ids)
+    return hashlib.sha256(f"{own}:{data_digest([*cfg.data, *(cfg.val_data or [])])}".encode()).hexdigest()
+
+
+def keep_scratch(records: Path, task: dict, val_ids: list[str]) -> None:
+    """Full from scratch with its weights, kept after the seed's record too: the other scenario's run
+    of the data set takes it (``--share-scratch-from`` this records directory) on any machine."""
+    d = scratch_dir(records, task["seed"])
+    copy_training(Path(task["out"]), d, {"kept": True})
+    (d / "shared.json").unlink(missing_ok=True)
+    atomic_write_json(d / "identity.json", {"version": CARRY_VERSION, "identity": _scratch_identity(task, val_ids)})
+
+
+def carried_scratch(records: Path, task: dict, val_ids: list[str]) -> Path | None:
+    """The Full-from-scratch kept in ``records`` that is exactly ``task``'s training, or None."""
+    d = scratch_dir(records, task["seed"])
+    try:
+        kept = json.loads((d / "identity.json").read_text())
+    except (OSError, ValueError):
+        return None
+    same = kept.get("version") == CARRY_VERSION and kept.get("identity") == _scratch_identity(task, val_ids)
+    return d if same and (d / "model.pt").exists() else None
+
+
 def drop_carried(records: Path, seed: int) -> None:
     """The seed is finished (its record written): its carried trainings are no longer needed."""
     shutil.rmtree(carry_dir(records, seed), ignore_errors=True)
@@ -139,6 +174,8 @@ class Carrier:
                                                          False, task["seed"]))
             evaluation = self.state.result(estep)
         keep(self.records, task, sp["val"], result, evaluation)
+        if task["name"] == "full-scratch" and not result.get("shared_from"):  # a taken one is kept where it was
+            keep_scratch(self.records, task, sp["val"])
 
     def take(self, step: str, task: dict, sp: dict, progress: Progress) -> bool:
         """Finish ``step`` from the partial seed when it holds this very training; False: train it."""
@@ -162,4 +199,5 @@ class Carrier:
             self.keep(step, task, sp)
 
 
-__all__ = ["Carrier", "carry_dir", "data_digest", "drop_carried", "keep", "take", "training_identity", "weights_digest"]
+__all__ = ["Carrier", "carried_scratch", "carry_dir", "data_digest", "drop_carried", "keep", "keep_scratch", "scratch_dir",
+           "take", "training_identity", "weights_digest"]

@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from curator.experiment.carry import Carrier, drop_carried
+from curator.experiment.carry import Carrier, carried_scratch, drop_carried
 from curator.experiment.config import ExperimentConfig
 from curator.experiment.evaluation import evaluate_models, merge_shares, shares, single_test_corpus
 from curator.experiment.investigation import investigate
@@ -173,7 +173,8 @@ class _Runner:
         (the step then finishes with ``shared_from``); False: train it here."""
         if self.share_scratch_from is None or task["name"] != "full-scratch" or self.state.done(step):
             return False
-        src = shared_scratch(self.share_scratch_from, task, sp["val"])
+        src = (carried_scratch(self.share_scratch_from, task, sp["val"])  # a records directory
+               or shared_scratch(self.share_scratch_from, task, sp["val"]))  # another run's out
         if src is None:
             return False
         copy_training(src, Path(task["out"]), {"shared_from": str(src), "at": utc_now()})
@@ -481,7 +482,8 @@ def run_importance_sampling(cfg: ExperimentConfig, out: Path, catalogue_url: str
     on start, so a run carries over to a fresh ``out`` or machine (:mod:`.seed_records`).
     ``report_only``: build the report from the seeds that have a record and run nothing (an interim
     report when some are missing: ``results["interim"]`` lists them).
-    ``share_scratch_from``: another experiment's ``out`` whose Full-from-scratch models are taken
+    ``share_scratch_from``: another experiment's ``out`` (or its records directory, which keeps them:
+    :mod:`.carry`) whose Full-from-scratch models are taken
     where they are the same training (same configuration apart from scenario and selection, seed,
     pool and validation ids; :func:`.training.shared_scratch`) instead of training them again.
     """

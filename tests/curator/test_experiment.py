@@ -309,6 +309,31 @@ def test_trainings_finished_before_carrying_was_on_are_carried_when_it_is(corpus
     assert {"seed1/eval/random", "seed1/eval/error", "seed1/eval/uncertainty"} <= set(steps)
 
 
+@pytest.mark.slow
+def test_full_from_scratch_kept_in_the_records_is_shared_on_a_fresh_machine(corpus, tmp_path):
+    """The i.i.d. run's records keep its Full-from-scratch weights (seed-<s>.scratch/); the shift
+    run takes the model from there, with no out directory of the other run in sight."""
+    from curator.experiment.carry import scratch_dir
+
+    records = tmp_path / "iid-records"
+    run_importance_sampling(_cfg(corpus, seeds=1), tmp_path / "iid", records=records)
+    kept = scratch_dir(records, 0)
+    assert (kept / "model.pt").read_bytes() == (tmp_path / "iid/seed-0/models/full-scratch/model.pt").read_bytes()
+    assert not (records / "seed-0.partial").exists() and (records / "seed-0.json").exists()
+    shutil.rmtree(tmp_path / "iid")  # the other machine is gone; its records remain
+    shift = {"scenario": "shift", "seed_locations": ["straight", "three_way"], "seeds": 1}
+    run_importance_sampling(_cfg(corpus, **shift), tmp_path / "shift", share_scratch_from=records,
+                            records=tmp_path / "shift-records")
+    state = json.loads((tmp_path / "shift" / "state.json").read_text())["steps"]
+    assert state["seed0/train/full-scratch"]["shared_from"] == str(kept)
+    assert (tmp_path / "shift/seed-0/models/full-scratch/model.pt").read_bytes() == (kept / "model.pt").read_bytes()
+    assert not scratch_dir(tmp_path / "shift-records", 0).exists()  # a taken model is not kept twice
+    # another learning rate: not the same training, trained here
+    run_importance_sampling(_cfg(corpus, **shift, lr=2e-3), tmp_path / "other", share_scratch_from=records)
+    other = json.loads((tmp_path / "other" / "state.json").read_text())["steps"]
+    assert "shared_from" not in other["seed0/train/full-scratch"]
+
+
 def test_cancel_mid_training_then_resume_reproduces_the_uninterrupted_run(corpus, finished, tmp_path):
     """Same seed -> the same manifests (content_sha256); a cancel after the first epoch of seed 0's
     Random training, then a rerun that finishes without redoing the finished steps."""
