@@ -47,10 +47,10 @@ _TRAIN = {"epochs": 300, "batch_size": 32, "lr": 1e-3, "schedule": "plateau", "p
           "patience": 6, "min_delta": 5e-3, "monitor": "minFDE", "seed": 0, "threads": 1}
 
 # Training windows at stride 1 (every window; 8,615 against 2,295 at stride 4): it won on validation
-# (docs/results/u-ablation-training.md, 2026-12-24) and the evidential model ships from it. The Laplace
-# recipe keeps stride 4, which reproduces its shipped card, until its stride-1 training ships.
+# (docs/results/u-ablation-training.md, 2026-12-24) and both pedestrian models ship from it (the
+# Laplace baseline since 2026-12-24 16:20, so that ECE and U quality compare on the same windows).
 PEDESTRIAN_TRAIN_STRIDE = 1
-PEDESTRIAN_LAPLACE_TRAIN_STRIDE = 4
+PEDESTRIAN_LAPLACE_TRAIN_STRIDE = 1
 
 RECIPES: dict[str, Recipe] = {
     "pedestrian": Recipe(
