@@ -48,7 +48,7 @@ _TRAIN = {"epochs": 300, "batch_size": 32, "lr": 1e-3, "schedule": "plateau", "p
 
 # Training windows at stride 1 (every window; 8,615 against 2,295 at stride 4): it won on validation
 # (docs/results/u-ablation-training.md, 2026-12-24) and both pedestrian models ship from it (the
-# Laplace baseline since 2026-12-24 16:20, so that ECE and U quality compare on the same windows).
+# Laplace baseline since 2026-12-24 16:15, so that ECE and U quality compare on the same windows).
 PEDESTRIAN_TRAIN_STRIDE = 1
 PEDESTRIAN_LAPLACE_TRAIN_STRIDE = 1
 
