@@ -14,8 +14,11 @@ the other run takes it from there (``--share-scratch-from`` the records director
 
 The identity covers everything a training's result depends on: the portable configuration, the seed,
 the row, its training ids (the seed split and the selection) and validation ids, the data by content
-(the shards' SHA-256 from their manifests) and the digest of the weights it starts from, so a Base trained again to other weights carries nothing downstream. (Not the
-selection's content hash: it names catalogue ids, which differ between machines.)
+(the shards' SHA-256 from their manifests) and the digest of the weights it starts from, so a Base
+trained again to other weights carries nothing downstream. (Not the selection's content hash: it
+names catalogue ids, which differ between machines.) The shard digests are of the Parquet files, so
+a machine whose writer encodes the same content otherwise carries nothing and trains again: the safe
+side of the mistake.
 """
 
 from __future__ import annotations
