@@ -10,7 +10,7 @@ so thousands of scenes per second can move through readers, shards and the featu
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass
 from enum import Enum, IntEnum
 
 import numpy as np
@@ -212,3 +212,27 @@ class Scenario:
         if len(set(self.track_ids.tolist())) != n:
             raise ValueRangeError(where, "duplicate track ids", "track_id")
         return self
+
+# where and how a scenario is stored, not what it is: left out of its content digest
+_STORAGE_FIELDS = frozenset({"shard", "size_bytes"})
+
+
+def update_content_digest(h, value) -> None:
+    """Feed a scenario (or any of its fields) into hash ``h`` by content: every field but where and
+    how it is stored, arrays by dtype, shape and bytes (object arrays by their strings). Two
+    scenarios with equal content give equal digests whatever Parquet writer stored them."""
+    if value is None:
+        h.update(b"\x00N")
+    elif is_dataclass(value):
+        for f in fields(value):
+            if f.name not in _STORAGE_FIELDS:
+                h.update(f"\x00{f.name}=".encode())
+                update_content_digest(h, getattr(value, f.name))
+    elif isinstance(value, np.ndarray):
+        h.update(f"\x00{value.dtype.str}{value.shape}".encode())
+        if value.dtype == object:
+            h.update("\x1f".join(map(str, value.ravel())).encode())
+        else:
+            h.update(np.ascontiguousarray(value).tobytes())
+    else:
+        h.update(f"\x00{type(value).__name__}:{value!r}".encode())

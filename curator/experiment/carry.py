@@ -14,15 +14,14 @@ the other run takes it from there (``--share-scratch-from`` the records director
 
 The identity covers everything a training's result depends on: the portable configuration, the seed,
 the row, its training ids (the seed split and the selection) and validation ids, the data by content
-(the shards' SHA-256 from their manifests) and the digest of the weights it starts from, so a Base
-trained again to other weights carries nothing downstream. (Not the selection's content hash: it
-names catalogue ids, which differ between machines.) The shard digests are of the Parquet files, so
-a machine whose writer encodes the same content otherwise carries nothing and trains again: the safe
-side of the mistake.
+(every scenario's fields, not the Parquet files, which another writer may encode otherwise) and the
+digest of the weights it starts from, so a Base trained again to other weights carries nothing
+downstream. (Not the selection's content hash: it names catalogue ids, which differ between machines.)
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import shutil
@@ -35,12 +34,12 @@ from curator.experiment.seed_records import portable_fingerprint
 from curator.experiment.training import copy_training, scratch_identity
 from curator.steps import StepLog
 from model.checkpoint import read_checkpoint
-from storage.shards import MANIFEST_NAME
+from storage.shards import corpus_digest
 from storage.uri import atomic_write_json
 
 PARTIAL_SUFFIX = ".partial"
 SCRATCH_SUFFIX = ".scratch"  # a Full-from-scratch model kept for the other scenario's run
-CARRY_VERSION = 1
+CARRY_VERSION = 2  # 2: the data by scenario content (1: by shard file)
 
 
 def carry_dir(records: Path, seed: int) -> Path:
@@ -57,13 +56,14 @@ def weights_digest(checkpoint: Path) -> str:
 
 
 def data_digest(corpora: list[str | Path]) -> str:
-    """SHA-256 of the corpora's shards by content (the SHA-256 each manifest keeps of each shard)."""
-    h = hashlib.sha256()
-    for corpus in corpora:
-        manifest = json.loads((Path(corpus) / MANIFEST_NAME).read_text())
-        for shard in manifest["shards"]:
-            h.update(f"{shard['name']}:{shard['sha256']};".encode())
-    return h.hexdigest()
+    """SHA-256 of the corpora by scenario content (:func:`storage.shards.corpus_digest`, computed once
+    per corpus and process: reading a driving pool takes seconds)."""
+    return hashlib.sha256(";".join(_corpus_digest(str(Path(c).resolve())) for c in corpora).encode()).hexdigest()
+
+
+@functools.lru_cache(maxsize=16)
+def _corpus_digest(corpus: str) -> str:
+    return corpus_digest(corpus)
 
 
 def training_identity(task: dict, val_ids: list[str]) -> str:
@@ -195,11 +195,18 @@ class Carrier:
         return True
 
     def backfill(self, step: str, task: dict, sp: dict) -> None:
-        """A training finished before carrying was on (a run resumed with a records directory) is
-        carried now."""
+        """A training finished before carrying was on (a run resumed with a records directory), or
+        carried by an older version of this module, is carried (again) now."""
         if self.on(task["seed"]) and self.state.done(step) and not self.state.result(step).get("carried_from") \
-                and not (carry_dir(self.records, task["seed"]) / f"{task['name']}.json").exists():
+                and _version(carry_dir(self.records, task["seed"]) / f"{task['name']}.json") != CARRY_VERSION:
             self.keep(step, task, sp)
+
+
+def _version(entry: Path) -> int | None:
+    try:
+        return json.loads(entry.read_text()).get("version")
+    except (OSError, ValueError):
+        return None
 
 
 __all__ = ["Carrier", "carried_scratch", "carry_dir", "data_digest", "drop_carried", "keep", "keep_scratch", "scratch_dir",

@@ -15,6 +15,7 @@ Modules: :mod:`~storage.shards.format` (names, schemas), :mod:`~storage.shards.c
 from storage.shards.convert import scenario_to_tables
 from storage.shards.corpus import (
     CorpusManifest,
+    corpus_digest,
     iter_corpus,
     read_scenario,
     shard_name,
@@ -39,6 +40,6 @@ from storage.uri import atomic_write_bytes, atomic_write_json, sha256_file  # th
 __all__ = [
     "COMPRESSION", "INDEX_KEY", "MANIFEST_NAME", "MAP_SCHEMA", "MAP_SUFFIX", "ROW_GROUP_ROWS", "SCHEMA_VERSION",
     "TRACKS_SUFFIX", "TRACK_SCHEMA", "CorpusManifest", "ShardInfo", "ShardReader", "atomic_write_bytes",
-    "atomic_write_json", "iter_corpus", "read_scenario", "scenario_to_tables", "shard_name", "shard_paths",
-    "sha256_file", "write_corpus", "write_shard",
+    "atomic_write_json", "corpus_digest", "iter_corpus", "read_scenario", "scenario_to_tables", "shard_name",
+    "shard_paths", "sha256_file", "write_corpus", "write_shard",
 ]

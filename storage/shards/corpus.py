@@ -3,6 +3,7 @@ bytes, schema version, source), replaced atomically; streaming a corpus in and o
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
@@ -10,7 +11,7 @@ from pathlib import Path
 
 from storage import uri as _uri
 from storage.errors import CorruptFileError, EmptyInputError, NotFoundError, SchemaError
-from storage.scenario import Scenario
+from storage.scenario import Scenario, update_content_digest
 from storage.shards.format import MANIFEST_NAME, SCHEMA_VERSION, TRACKS_SUFFIX
 from storage.shards.reader import ShardReader
 from storage.shards.writer import ShardInfo, write_shard
@@ -154,6 +155,15 @@ def iter_corpus(path: Path | str) -> Iterator[Scenario]:
     """Stream every scenario of a corpus directory (or one shard) in stored order."""
     for p in shard_paths(path):
         yield from ShardReader(p)
+
+
+def corpus_digest(path: Path | str) -> str:
+    """SHA-256 of a corpus's scenarios by content, in stored order (not of its files: the same
+    scenarios written by another Parquet writer give the same digest)."""
+    h = hashlib.sha256()
+    for scenario in iter_corpus(path):
+        update_content_digest(h, scenario)
+    return h.hexdigest()
 
 
 def read_scenario(path: Path | str, scenario_id: str) -> Scenario:

@@ -279,13 +279,14 @@ def test_a_seed_in_progress_carries_over_to_a_fresh_machine(corpus, finished, tm
     for other_task in (task(_cfg(corpus), other, ids), task(_cfg(corpus, lr=2e-3), base, ids), task(_cfg(corpus), base, ids[:1])):
         assert training_identity(other_task, val) != mine
     assert training_identity(task(_cfg(corpus), base, ids), ["w"]) != mine
-    other_bytes = tmp_path / "other-corpus"  # the same ids, one shard's content different
-    shutil.copytree(corpus, other_bytes)
-    manifest = json.loads((other_bytes / "manifest.json").read_text())
-    manifest["shards"][0]["sha256"] = "0" * 64
-    (other_bytes / "manifest.json").write_text(json.dumps(manifest))
-    assert training_identity(task(_cfg(other_bytes), base, ids), val) != mine
-    assert training_identity(task(_cfg(shutil.copytree(corpus, tmp_path / "moved")), base, ids), val) == mine
+    from storage.shards import iter_corpus, write_corpus
+
+    scenes = list(iter_corpus(corpus))
+    write_corpus(tmp_path / "rewritten", scenes, "synthetic", shard_size=7)  # same content, other files
+    assert training_identity(task(_cfg(tmp_path / "rewritten"), base, ids), val) == mine
+    scenes[3].positions = scenes[3].positions + 1e-9  # the same ids, one scenario's content different
+    write_corpus(tmp_path / "nudged", scenes, "synthetic", shard_size=12)
+    assert training_identity(task(_cfg(tmp_path / "nudged"), base, ids), val) != mine
 
 
 def test_trainings_finished_before_carrying_was_on_are_carried_when_it_is(corpus, tmp_path):

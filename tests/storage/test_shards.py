@@ -10,6 +10,7 @@ from storage.shards import (
     MANIFEST_NAME,
     CorpusManifest,
     ShardReader,
+    corpus_digest,
     iter_corpus,
     read_scenario,
     write_corpus,
@@ -78,6 +79,21 @@ def test_corpus_manifest_and_streaming(tmp_path):
     assert CorpusManifest.load(tmp_path / "c").scenarios == 11
     ids = [s.scenario_id for s in iter_corpus(tmp_path / "c")]
     assert ids == [s.scenario_id for s in scns]
+
+
+def test_corpus_digest_is_of_the_scenarios_not_the_files(tmp_path):
+    scns = [make_scenario(i) for i in range(9)]
+    write_corpus(tmp_path / "a", scns, source="test", shard_size=4)
+    write_corpus(tmp_path / "b", scns, source="test", shard_size=9)  # other files, the same scenarios
+    assert corpus_digest(tmp_path / "a") == corpus_digest(tmp_path / "b")
+    assert [p.name for p in (tmp_path / "a").glob("*.parquet")] != [p.name for p in (tmp_path / "b").glob("*.parquet")]
+    scns[5].positions = scns[5].positions.copy()
+    a, t = np.argwhere(scns[5].valid)[0]  # (invalid steps are not stored)
+    scns[5].positions[a, t, 0] = np.nextafter(scns[5].positions[a, t, 0], np.inf)  # one ulp of one value
+    write_corpus(tmp_path / "c", scns, source="test", shard_size=4)
+    assert corpus_digest(tmp_path / "c") != corpus_digest(tmp_path / "a")
+    write_corpus(tmp_path / "d", scns[::-1], source="test", shard_size=4)  # order is part of it
+    assert corpus_digest(tmp_path / "d") != corpus_digest(tmp_path / "c")
 
 
 def test_failed_write_leaves_nothing(tmp_path):
