@@ -159,8 +159,9 @@ class Carrier:
         return self.records is not None and not (self.cfg.eval_plots and seed == self.cfg.first_seed)
 
     @staticmethod
-    def eval_step(task: dict) -> str:
-        return f"seed{task['seed']}/eval/{task['name']}"
+    def eval_step(seed: int, name: str) -> str:
+        """The state step of a row's test evaluation done when it finished."""
+        return f"seed{seed}/eval/{name}"
 
     def keep(self, step: str, task: dict, sp: dict | None) -> None:
         """The finished training ``step`` into the partial seed; a row but the Base is evaluated on the
@@ -169,7 +170,7 @@ class Carrier:
             return
         result, evaluation = self.state.result(step), None
         if task["name"] != "base":
-            estep = self.eval_step(task)
+            estep = self.eval_step(task["seed"], task["name"])
             if not self.state.done(estep):
                 out = Path(task["out"]).parent.parent / "eval" / task["name"]
                 self.state.finish(estep, evaluate_models(single_test_corpus(sp), {task["name"]: result["model"]},
@@ -190,7 +191,7 @@ class Carrier:
         model = str(Path(task["out"]) / "model.pt") if task["name"] == "base" else None
         self.state.finish(step, {**entry["result"], "model": model, "carried_from": entry["path"]})
         if entry["evaluation"] is not None:
-            self.state.finish(self.eval_step(task), entry["evaluation"])
+            self.state.finish(self.eval_step(task["seed"], task["name"]), entry["evaluation"])
         progress.advance(0, f"seed {task['seed']}: {task['name']} carried from {entry['path']}")
         return True
 

@@ -339,12 +339,12 @@ class _Runner:
 
     def _evaluate(self, s: _Seed, sp: dict, names: list[str]) -> dict:
         """Every model of the seed on the held-out test set (shared out to the worker processes)."""
-        cfg = self.cfg
         step = s.step("eval")
         if not self.state.done(step):
             # rows evaluated when they finished (a carried seed) are not evaluated again
-            early = [self.state.result(f"seed{s.seed}/eval/{n}") for n in names if self.state.done(f"seed{s.seed}/eval/{n}")]
-            rest = [n for n in names if not self.state.done(f"seed{s.seed}/eval/{n}")]
+            early_steps = [self.carry.eval_step(s.seed, n) for n in names]
+            early = [self.state.result(e) for e in early_steps if self.state.done(e)]
+            rest = [n for n, e in zip(names, early_steps) if not self.state.done(e)]
             self.state.finish(step, merge_shares(early + self._evaluate_now(s, sp, rest), names))
         self.progress.advance(2, f"seed {s.seed}: evaluated")
         return self.state.result(step)

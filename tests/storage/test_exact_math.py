@@ -3,7 +3,6 @@ corpus that is the same bytes with NumPy's AVX-512 loops switched on or off."""
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 import subprocess
