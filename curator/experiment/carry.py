@@ -21,7 +21,6 @@ downstream. (Not the selection's content hash: it names catalogue ids, which dif
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import shutil
@@ -30,11 +29,10 @@ from pathlib import Path
 from curator.experiment.config import ExperimentConfig
 from curator.experiment.evaluation import evaluate_models, single_test_corpus
 from curator.experiment.progress import Progress
-from curator.experiment.seed_records import portable_fingerprint
+from curator.experiment.seed_records import data_digest, portable_fingerprint
 from curator.experiment.training import copy_training, scratch_identity
 from curator.steps import StepLog
 from model.checkpoint import read_checkpoint
-from storage.shards import corpus_digest
 from storage.uri import atomic_write_json
 
 PARTIAL_SUFFIX = ".partial"
@@ -53,17 +51,6 @@ def weights_digest(checkpoint: Path) -> str:
         h.update(f"{name}:{tuple(t.shape)}:{t.dtype}".encode())
         h.update(t.detach().contiguous().cpu().numpy().tobytes())
     return h.hexdigest()
-
-
-def data_digest(corpora: list[str | Path]) -> str:
-    """SHA-256 of the corpora by scenario content (:func:`storage.shards.corpus_digest`, computed once
-    per corpus and process: reading a driving pool takes seconds)."""
-    return hashlib.sha256(";".join(_corpus_digest(str(Path(c).resolve())) for c in corpora).encode()).hexdigest()
-
-
-@functools.lru_cache(maxsize=16)
-def _corpus_digest(corpus: str) -> str:
-    return corpus_digest(corpus)
 
 
 def training_identity(task: dict, val_ids: list[str]) -> str:
@@ -210,5 +197,5 @@ def _version(entry: Path) -> int | None:
         return None
 
 
-__all__ = ["Carrier", "carried_scratch", "carry_dir", "data_digest", "drop_carried", "keep", "keep_scratch", "scratch_dir",
+__all__ = ["Carrier", "carried_scratch", "carry_dir", "drop_carried", "keep", "keep_scratch", "scratch_dir",
            "take", "training_identity", "weights_digest"]

@@ -3,10 +3,12 @@ selections, training histories, the investigation), without models, shards or sc
 
 A protocol-v2 run takes many hours; a record written when a seed finishes can be committed and copied
 into a fresh ``--out`` on another machine, where the runner uses it instead of training the seed again.
-A record is used only for the configuration and splits it was made with (checked on load)."""
+A record is used only for the configuration, splits and data (by scenario content) it was made with
+(checked on load)."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from pathlib import Path
@@ -14,6 +16,7 @@ from pathlib import Path
 from curator.experiment.config import ExperimentConfig
 from curator.steps import git_commit
 from storage.errors import DataError
+from storage.shards import MANIFEST_NAME, corpus_digest
 from storage.uri import atomic_write_json, json_safe
 
 RECORD_VERSION = 1
@@ -39,11 +42,33 @@ def splits_digest(sp: dict) -> str:
     return hashlib.sha256(json.dumps(ids, sort_keys=True).encode()).hexdigest()
 
 
+def data_digest(corpora: list[str | Path]) -> str:
+    """SHA-256 of the corpora by scenario content (:func:`storage.shards.corpus_digest`, computed once
+    per corpus and process: reading a driving pool takes seconds)."""
+    return hashlib.sha256(";".join(_corpus_digest(str(Path(c).resolve()), _mtime(c)) for c in corpora)
+                          .encode()).hexdigest()
+
+
+def _mtime(corpus: str | Path) -> int:
+    return (Path(corpus) / MANIFEST_NAME).stat().st_mtime_ns  # a corpus written again is read again
+
+
+@functools.lru_cache(maxsize=16)
+def _corpus_digest(corpus: str, manifest_mtime_ns: int) -> str:
+    return corpus_digest(corpus)
+
+
+def run_data(cfg: ExperimentConfig, sp: dict) -> list[str]:
+    """The corpora a run reads: its pool, validation and test sets."""
+    return list(dict.fromkeys([*cfg.data, *sp.get("val_paths", []), *sp.get("test_paths", [])]))
+
+
 def write_record(paths: list[Path], cfg: ExperimentConfig, sp: dict, record: dict) -> dict:
-    """Stamp ``record`` with its version, configuration and splits digest; write it to every path."""
+    """Stamp ``record`` with its version, configuration, splits and data digests; write it to every path."""
     # the commit the record was written at (a seed's trainings may have resumed across several)
     full = json_safe({**record, "record_version": RECORD_VERSION, "fingerprint": portable_fingerprint(cfg),
-                      "splits_sha256": splits_digest(sp), "written_at_commit": git_commit()})
+                      "splits_sha256": splits_digest(sp), "data_sha256": data_digest(run_data(cfg, sp)),
+                      "written_at_commit": git_commit()})
     for p in paths:
         p.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(p, full)
@@ -71,6 +96,9 @@ def read_record(path: Path, cfg: ExperimentConfig, sp: dict, seed: int, seed_ids
         raise DataError(path, "seed record of other splits (pool / validation / test ids differ)", "splits_sha256")
     if rec.get("seed") != seed or rec.get("seed_ids") != seed_ids:
         raise DataError(path, f"seed record does not hold seed {seed}'s seed split", "seed_ids")
+    # records written before the data digest existed (2026-12-24) have none to check
+    if "data_sha256" in rec and rec["data_sha256"] != data_digest(run_data(cfg, sp)):
+        raise DataError(path, "seed record of other data (the same scenario ids, other content)", "data_sha256")
     return rec
 
 
@@ -83,4 +111,4 @@ def train_ids(rec: dict, name: str) -> list[str]:
     return rec["seed_ids"] + rec["manifests"][name]["scenario_ids"]
 
 
-__all__ = ["portable_fingerprint", "read_record", "record_name", "splits_digest", "train_ids", "write_record"]
+__all__ = ["data_digest", "portable_fingerprint", "read_record", "record_name", "splits_digest", "train_ids", "write_record"]

@@ -231,6 +231,18 @@ def test_a_run_carries_over_to_a_fresh_out_through_its_seed_records(corpus, fini
     with pytest.raises(DataError, match="seed split") as e:
         run_importance_sampling(_cfg(corpus), tmp_path / "tampered", records=records)
     assert "seed-1.json" in str(e.value)
+    # ... and data: the same ids with other content is refused; a record from before the digest is not
+    rec = json.loads((out / "seed-0" / "record.json").read_text())
+    assert len(rec["data_sha256"]) == 64
+    one = tmp_path / "one-record"
+    one.mkdir()
+    (one / "seed-0.json").write_text(json.dumps({**rec, "data_sha256": "0" * 64}))
+    with pytest.raises(DataError, match="other data") as e:
+        run_importance_sampling(_cfg(corpus), tmp_path / "other-data", records=one, report_only=True)
+    assert e.value.field == "data_sha256"
+    (one / "seed-0.json").write_text(json.dumps({k: v for k, v in rec.items() if k != "data_sha256"}))
+    assert run_importance_sampling(_cfg(corpus), tmp_path / "old-record", records=one,
+                                   report_only=True)["per_seed"]["0"] == ref["per_seed"]["0"]
 
 
 def test_a_seed_in_progress_carries_over_to_a_fresh_machine(corpus, finished, tmp_path):
