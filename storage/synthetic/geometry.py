@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from storage.exact_math import cube
+from storage.exact_math import cube, solve_2x2
 
 GEOMETRY_STEP = 0.5  # m between the points of every internal lane polyline
 
@@ -58,10 +58,9 @@ def bezier_connector(p0: np.ndarray, d0: np.ndarray, p3: np.ndarray, d3: np.ndar
     h0 = h3 = dist / 3.0
     if turn:
         m = np.array([[d0[0], d3[0]], [d0[1], d3[1]]])
-        if abs(np.linalg.det(m)) > 1e-6:
-            a, b = np.linalg.solve(m, p3 - p0)
-            if a > 0.5 and b > 0.5:
-                h0, h3 = 0.5523 * a, 0.5523 * b
+        (a, b), det = solve_2x2(m, p3 - p0)
+        if abs(det) > 1e-6 and a > 0.5 and b > 0.5:
+            h0, h3 = 0.5523 * a, 0.5523 * b
     p1, p2 = p0 + h0 * d0, p3 - h3 * d3
     t = np.linspace(0.0, 1.0, max(24, int(dist / 0.6)))[:, None]
     c = cube(1 - t) * p0 + 3 * ((1 - t) ** 2) * t * p1 + 3 * (1 - t) * t * t * p2 + cube(t) * p3
