@@ -25,7 +25,8 @@ from torch import nn
 from model.augment import mirror_draw, mirror_scenes
 from model.checkpoint import attach_novelty, load_model, read_checkpoint, save_checkpoint, set_mode_temperature
 from model.decoder import HEADS
-from model.device import autocast, encode_decode, float32, flushed_denormals, model_device, resolve_device
+from model.device import (autocast, cpu_has_native_bf16, encode_decode, float32, flushed_denormals, model_device,
+                          resolve_device)
 from model.features import Batch, FeatureConfig, SceneFeatures, collate
 from model.hivt import HiVT, ModelConfig
 from model.losses import LossConfig, TrajectoryLoss
@@ -69,7 +70,7 @@ class TrainConfig:
     # (docs/results/u-quality.md), so the proper scoring rule stays the default
     mode_calibration: str = "nll"
     device: str = "cpu"  # cpu, cuda, cuda:N or auto (model.device.resolve_device)
-    mixed_precision: bool = False  # bf16 autocast of the forward on CUDA (losses stay float32)
+    mixed_precision: bool = False  # bf16 autocast of the forward, CUDA or CPU (losses stay float32)
     mirror: float = 0.0  # probability that a training scene is seen as its mirror image (model.augment)
 
     def to_dict(self) -> dict:
@@ -443,6 +444,9 @@ def train(
         raise DataError(None, f"unknown mode-calibration rule {cfg.mode_calibration!r}; choose one of "
                         f"{', '.join(MODE_CALIBRATION_RULES)}", "mode_calibration")
     device = resolve_device(cfg.device)  # before any data is read
+    if cfg.mixed_precision and device.type == "cpu" and not cpu_has_native_bf16():
+        print("train: --mixed-precision on a CPU without native bf16 (AVX512-BF16/AMX) is emulated and "
+              "slower than float32", file=sys.stderr)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(out)

@@ -2,9 +2,13 @@
 
 Data stay on the CPU (features, collation, score files); a batch is copied to the device just before
 the forward and the outputs come back just after, so everything around the model is device-blind.
-On CUDA, the backbone's forward may run under bf16 autocast (``mixed_precision``); the losses, the
-uncertainty formulas and the hand-written edge-embedding node stay in float32, where the evidential
-terms (digamma, log-gamma, small variances) need the range.
+The training forward may run under bf16 autocast (``mixed_precision``), on CUDA or on a CPU; the
+losses and the uncertainty formulas stay in float32, where the evidential terms (digamma,
+log-gamma, small variances) need the precision. On CUDA the hand-written edge-embedding node runs in
+float32; on a CPU it gives way to the plain layers under autocast (bf16 there was the faster of the
+two, ``model.embedding._train_path``). A CPU pays only with native bf16 (AVX512-BF16 or AMX:
+1.3-1.4x per training step measured on a Zen 4, docs/results/training-speed.md); on an AVX2 CPU
+bf16 is emulated and slower than float32.
 """
 
 from __future__ import annotations
@@ -83,11 +87,16 @@ def model_device(model: torch.nn.Module) -> torch.device:
 
 
 def autocast(device: torch.device, mixed_precision: bool) -> contextlib.AbstractContextManager:
-    """bf16 autocast for a CUDA forward when asked for; a no-op elsewhere (the CPU here has no
-    fast bf16, and fp32 is the reference)."""
-    if mixed_precision and device.type == "cuda":
-        return torch.autocast("cuda", dtype=torch.bfloat16)
+    """bf16 autocast of a forward on ``device`` (CUDA or CPU) when asked for; float32 otherwise."""
+    if mixed_precision and device.type in ("cuda", "cpu"):
+        return torch.autocast(device.type, dtype=torch.bfloat16)
     return contextlib.nullcontext()
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bf16 in hardware (oneDNN's check: AVX512-BF16 or AMX), i.e. whether
+    ``mixed_precision`` can pay on it."""
+    return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def _map_tensors(obj, fn):

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import TYPE_CHECKING, Any
 
+import torch
 from torch import Tensor, nn
 
 from model.features import Batch
@@ -135,8 +136,11 @@ class HiVT(nn.Module):
         return self.decode(batch, local_embed, global_embed)
 
     def decode(self, batch: Batch, local_embed: Tensor, global_embed: Tensor) -> DecoderOutput:
-        """Decoder output for given latents (+ the constant-velocity prior when configured)."""
-        out = self.decoder(local_embed, global_embed)
+        """Decoder output for given latents (+ the constant-velocity prior when configured), in
+        float32 under any autocast: the heads' softplus evidence and the cumulative offsets over
+        60 steps need more than bf16's 8 bits."""
+        with torch.autocast(local_embed.device.type, enabled=False):
+            out = self.decoder(local_embed.float(), global_embed.float())
         if self.cfg.cumulative:
             out.loc = out.loc.cumsum(dim=-2)
         if self.cfg.cv_prior:

@@ -41,7 +41,7 @@ def train(
     shard_ids: Optional[list[int]] = typer.Option(None, "--shards", help="--server: shard ids (default: all)."),
     wait: bool = typer.Option(True, "--wait/--no-wait", help="--server: wait for the job to finish."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda, cuda:N or auto."),
-    mixed_precision: bool = typer.Option(False, "--mixed-precision", help="bf16 autocast of the forward (CUDA)."),
+    mixed_precision: bool = typer.Option(False, "--mixed-precision", help="bf16 autocast of the forward (CUDA, or a CPU with native bf16: AVX512-BF16/AMX)."),
     mode_calibration: str = typer.Option("nll", "--mode-calibration", help="Evidential head: fit the mode-"
                                          "probability temperature on validation data by 'nll' (best-mode "
                                          "likelihood) or 'ece' (top-mode calibration, as evaluate reports it)."),

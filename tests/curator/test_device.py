@@ -64,14 +64,43 @@ def test_encode_decode_equals_the_plain_forward(tiny) -> None:
     assert local.shape[0] == b.num_agents and glob.shape[1] == b.num_agents
 
 
+def test_the_decoder_runs_in_float32_under_autocast(tiny) -> None:
+    corpus, model_path = tiny
+    lm = load_model(model_path, device="cpu")
+    b = collate([build_features(s, lm.feature_config) for s in list(iter_corpus(corpus))[:4]])
+    with torch.no_grad():
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            local, glob = lm.model.encode(b)
+            out = lm.model(b)
+        ref = lm.model.decode(b, local.float(), glob.float())
+        local32, _ = lm.model.encode(b)
+    assert not torch.equal(local, local32)  # the backbone did run in bf16
+    assert out.loc.dtype == out.pi.dtype == torch.float32
+    torch.testing.assert_close(out.loc, ref.loc, rtol=0, atol=0)
+    torch.testing.assert_close(out.pi, ref.pi, rtol=0, atol=0)
+
+
 def test_training_with_explicit_cpu_device_is_the_default_run(tiny, tmp_path: Path) -> None:
     corpus, _ = tiny
     cfg = dict(epochs=1, batch_size=8, threads=1, novelty=False)
     a = train(corpus, tmp_path / "a", progress=False, config=TrainConfig(**cfg), model_overrides={"embed_dim": 16})
-    b = train(corpus, tmp_path / "b", progress=False, config=TrainConfig(**cfg, device="cpu", mixed_precision=True),
+    b = train(corpus, tmp_path / "b", progress=False, config=TrainConfig(**cfg, device="cpu"),
               model_overrides={"embed_dim": 16})
-    assert a.history[0]["train_loss"] == b.history[0]["train_loss"]  # autocast is CUDA-only: same arithmetic
+    assert a.history[0]["train_loss"] == b.history[0]["train_loss"]
     assert json.loads((tmp_path / "b" / "config.json").read_text())["train_config"]["device"] == "cpu"
+
+
+def test_mixed_precision_on_cpu_trains_in_bf16_and_keeps_float32_weights(tiny, tmp_path: Path) -> None:
+    corpus, _ = tiny
+    cfg = dict(epochs=1, batch_size=8, threads=1, novelty=False)
+    a = train(corpus, tmp_path / "a", progress=False, config=TrainConfig(**cfg), model_overrides={"embed_dim": 16})
+    b = train(corpus, tmp_path / "b", progress=False, config=TrainConfig(**cfg, mixed_precision=True),
+              model_overrides={"embed_dim": 16})
+    la, lb = a.history[0]["train_loss"], b.history[0]["train_loss"]
+    assert la != lb and lb == pytest.approx(la, rel=0.05)  # other rounding, the same training
+    weights = load_model(tmp_path / "b" / "model.pt", device="cpu").model.state_dict().values()
+    assert all(w.dtype == torch.float32 for w in weights if w.is_floating_point())
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["train_config"]["mixed_precision"] is True
 
 
 @pytest.mark.skipif(not NO_CUDA, reason="checks the message shown when no GPU is visible")
