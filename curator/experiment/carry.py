@@ -8,6 +8,11 @@ depend on the others', :mod:`.evaluation`), so no other weights travel. A fresh 
 records directory takes each carried training whose identity matches the task it would run instead of
 training it again; the directory goes when the seed's record is written.
 
+A training still in flight keeps its latest epoch there too, ``<row>.inflight/`` (its ``last.pt`` and
+the best ``model.pt`` so far, written as each epoch ends): a fresh ``--out`` resumes it from that epoch
+when its identity matches, instead of from the first (``train`` itself checks the data and settings
+of the ``last.pt`` it resumes from once more).
+
 A Full-from-scratch model also keeps its weights in ``seed-<s>.scratch/``, after the seed's record
 too: the i.i.d. and shift runs of a data set train the same one (:func:`.training.shared_scratch`), so
 the other run takes it from there (``--share-scratch-from`` the records directory) on any machine.
@@ -22,20 +27,24 @@ downstream. (Not the selection's content hash: it names catalogue ids, which dif
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import shutil
 from pathlib import Path
+
+import torch
 
 from curator.experiment.config import ExperimentConfig
 from curator.experiment.evaluation import evaluate_models, single_test_corpus
 from curator.experiment.progress import Progress
 from curator.experiment.seed_records import data_digest, portable_fingerprint
-from curator.experiment.training import copy_training, scratch_identity
+from curator.experiment.training import copy_training, history_len, scratch_identity
 from curator.steps import StepLog
 from model.checkpoint import read_checkpoint
-from storage.uri import atomic_write_json
+from storage.uri import atomic_write_bytes, atomic_write_json
 
 PARTIAL_SUFFIX = ".partial"
+INFLIGHT_SUFFIX = ".inflight"  # the latest epoch of a training in flight
 SCRATCH_SUFFIX = ".scratch"  # a Full-from-scratch model kept for the other scenario's run
 CARRY_VERSION = 2  # 2: the data by scenario content (1: by shard file)
 
@@ -99,6 +108,57 @@ def take(records: Path, task: dict, val_ids: list[str]) -> dict | None:
     return {**entry, "path": str(path)}
 
 
+def inflight_dir(records: Path, task: dict) -> Path:
+    return carry_dir(records, task["seed"]) / f"{task['name']}{INFLIGHT_SUFFIX}"
+
+
+def _history_of(checkpoint: bytes, key: str) -> list:
+    payload = torch.load(io.BytesIO(checkpoint), map_location="cpu", weights_only=False)
+    return (payload["training_state"] if key == "training_state" else payload["meta"])["history"]
+
+
+def snapshot(records: Path, task: dict, identity: str) -> bool:
+    """The latest finished epoch of ``task``'s training in flight into ``<row>.inflight/``; False when
+    there is none to take now (no epoch yet, the run between two writes, or already finishing)."""
+    out = Path(task["out"])
+    try:
+        if json.loads((out / "history.json").read_text()).get("stopped_by"):
+            return False  # it ends now and is carried whole (keep)
+        last, best = (out / "last.pt").read_bytes(), (out / "model.pt").read_bytes()
+        epochs = len(_history_of(last, "training_state"))
+        if len(_history_of(best, "meta")) > epochs:  # the next epoch's model.pt already: take it next time
+            return False
+    except (OSError, ValueError, KeyError, RuntimeError, EOFError):
+        return False
+    d = inflight_dir(records, task)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "identity.json").unlink(missing_ok=True)  # written last: a half-written snapshot is never taken
+    atomic_write_bytes(d / "model.pt", best)
+    atomic_write_bytes(d / "last.pt", last)
+    atomic_write_json(d / "identity.json", {"version": CARRY_VERSION, "identity": identity, "epochs": epochs})
+    return True
+
+
+def resume_inflight(records: Path, task: dict, identity: str) -> int:
+    """Epochs of ``task`` restored into its ``out`` from a snapshot with its identity (0: none, or this
+    machine's own run is as far)."""
+    d = inflight_dir(records, task)
+    try:
+        kept = json.loads((d / "identity.json").read_text())
+        last = (d / "last.pt").read_bytes()
+    except (OSError, ValueError):
+        return 0
+    out = Path(task["out"])
+    if kept.get("version") != CARRY_VERSION or kept.get("identity") != identity or history_len(out) >= kept["epochs"]:
+        return 0
+    state = torch.load(io.BytesIO(last), map_location="cpu", weights_only=False)["training_state"]
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out / "model.pt", (d / "model.pt").read_bytes())
+    atomic_write_bytes(out / "last.pt", last)
+    atomic_write_json(out / "history.json", {"history": state["history"], "best": state["best"], "stopped_by": None})
+    return kept["epochs"]
+
+
 def scratch_dir(records: Path, seed: int) -> Path:
     return Path(records) / f"seed-{seed}{SCRATCH_SUFFIX}"
 
@@ -140,6 +200,17 @@ class Carrier:
 
     def __init__(self, records: Path | None, cfg: ExperimentConfig, state: StepLog):
         self.records, self.cfg, self.state = records, cfg, state
+        self._identities: dict[str, str] = {}
+
+    def _identity(self, step: str, task: dict, sp: dict) -> str:
+        if step not in self._identities:
+            self._identities[step] = training_identity(task, sp["val"])
+        return self._identities[step]
+
+    def snapshot(self, step: str, task: dict, sp: dict) -> None:
+        """A training in flight finished an epoch: keep it in the partial seed (``<row>.inflight/``)."""
+        if self.on(task["seed"]) and not self.state.done(step):
+            snapshot(self.records, task, self._identity(step, task, sp))
 
     def on(self, seed: int) -> bool:
         # the first seed's evaluation plots compare all its models in one call: it is not carried
@@ -165,6 +236,7 @@ class Carrier:
                                                          False, task["seed"]))
             evaluation = self.state.result(estep)
         keep(self.records, task, sp["val"], result, evaluation)
+        shutil.rmtree(inflight_dir(self.records, task), ignore_errors=True)
         if task["name"] == "full-scratch" and not result.get("shared_from"):  # a taken one is kept where it was
             keep_scratch(self.records, task, sp["val"])
 
@@ -174,6 +246,10 @@ class Carrier:
             return False
         entry = take(self.records, task, sp["val"])
         if entry is None:
+            epochs = resume_inflight(self.records, task, self._identity(step, task, sp))
+            if epochs:
+                progress.advance(0, f"seed {task['seed']}: {task['name']} resumes after epoch {epochs}, "
+                                    f"carried from {inflight_dir(self.records, task)}")
             return False
         model = str(Path(task["out"]) / "model.pt") if task["name"] == "base" else None
         self.state.finish(step, {**entry["result"], "model": model, "carried_from": entry["path"]})
@@ -197,5 +273,5 @@ def _version(entry: Path) -> int | None:
         return None
 
 
-__all__ = ["Carrier", "carried_scratch", "carry_dir", "drop_carried", "keep", "keep_scratch", "scratch_dir",
-           "take", "training_identity", "weights_digest"]
+__all__ = ["Carrier", "carried_scratch", "carry_dir", "drop_carried", "inflight_dir", "keep", "keep_scratch",
+           "resume_inflight", "scratch_dir", "snapshot", "take", "training_identity", "weights_digest"]

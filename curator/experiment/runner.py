@@ -194,6 +194,7 @@ class _Runner:
         def on_epoch(row: dict) -> None:
             progress.advance(1, f"seed {task['seed']}: {task['name']} epoch {row['epoch'] + 1}/{epochs} "
                                 f"(val minFDE {row.get('val_minFDE', float('nan')):.3f})")
+            self.carry.snapshot(step, task, sp)
             progress.check_cancel(f"after epoch {row['epoch'] + 1} of {task['name']} (seed {task['seed']})")
 
         progress.advance(min(done_before, epochs), f"seed {task['seed']}: {task['name']} resumed")
@@ -207,7 +208,8 @@ class _Runner:
 
     def train_parallel(self, jobs: list[tuple[str, dict]], sp: dict, started: list | None = None) -> None:
         """Run independent trainings in the worker pool (and wait for the ``started`` ones too)."""
-        self._pool.run(jobs, self._features_from(sp), self.cfg, self.progress, self._finish_training, started)
+        self._pool.run(jobs, self._features_from(sp), self.cfg, self.progress, self._finish_training, started,
+                       on_epoch=lambda step, task: self.carry.snapshot(step, task, sp))
 
     # -- the steps of one seed ------------------------------------------------------------------------
     def _write_seed_split(self, s: _Seed) -> None:
@@ -227,13 +229,13 @@ class _Runner:
                 raise DataError(self.cfg.data[0], f"the seed split of seed {s.seed} ({len(s.seed_ids)} scenarios) "
                                                   f"has no scored agent with a full future: nothing to train the "
                                                   f"Base on", "seed_split")
-            scratch = s.step("train/full-scratch")
-            if "scratch" in self.cfg.full:
-                self._take_shared_scratch(scratch, self._full_task(s, "scratch", None), sp)
+            scratch, scratch_task = s.step("train/full-scratch"), self._full_task(s, "scratch", None)
+            if "scratch" in self.cfg.full and not self._take_shared_scratch(scratch, scratch_task, sp):
+                self.carry.take(scratch, scratch_task, sp, self.progress)  # finished, or resumed in flight
             if self.cfg.workers > 1 and "scratch" in self.cfg.full and not self.state.done(scratch):
                 # Full from scratch does not need the Base: it starts beside it and runs on while the
                 # Base's scores select the pool; _train_rows waits for it with the other rows
-                s.started = self._pool.start([(scratch, self._full_task(s, "scratch", None))], self._features_from(sp))
+                s.started = self._pool.start([(scratch, scratch_task)], self._features_from(sp))
                 self.train_parallel([(step, base)], sp)
             else:
                 self.train_inprocess(step, base, sp)

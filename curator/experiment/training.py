@@ -199,10 +199,12 @@ class TrainingPool:
         return [(self._submit(task, features_from), step, task) for step, task in jobs]
 
     def run(self, jobs: list[tuple[str, dict]], features_from: dict, cfg: ExperimentConfig, progress: Progress,
-            finished: Callable[[str, dict], None], started: list | None = None) -> None:
+            finished: Callable[[str, dict], None], started: list | None = None,
+            on_epoch: Callable[[str, dict], None] | None = None) -> None:
         """Train every ``(step, task)`` of ``jobs`` and wait for them and the ``started`` ones; progress is
-        polled from their history files and ``finished(step, task)`` is called as each ends. Cancelled
-        or failed: the others are stopped (their ``last.pt`` lets them resume)."""
+        polled from their history files, ``on_epoch(step, task)`` is called when one has finished
+        another epoch and ``finished(step, task)`` as each ends. Cancelled or failed: the others are
+        stopped (their ``last.pt`` lets them resume)."""
         running = list(started or []) + self.start(jobs, features_from)
         seen: dict[str, int] = {}
         try:
@@ -210,7 +212,8 @@ class TrainingPool:
                 time.sleep(0.5)
                 for item in list(running):
                     res, step, task = item
-                    self._report_epochs(step, task, seen, progress)
+                    if self._report_epochs(step, task, seen, progress) and on_epoch is not None:
+                        on_epoch(step, task)
                     if not res.ready():
                         continue
                     running.remove(item)
@@ -255,11 +258,14 @@ class TrainingPool:
             raise
 
     @staticmethod
-    def _report_epochs(step: str, task: dict, seen: dict[str, int], progress: Progress) -> None:
+    def _report_epochs(step: str, task: dict, seen: dict[str, int], progress: Progress) -> bool:
+        """Whether the training has finished another epoch since the last look."""
         n = history_len(Path(task["out"]))
         if n > seen.get(step, 0):
             progress.advance(n - seen.get(step, 0), f"seed {task['seed']}: {task['name']} epoch {n}")
             seen[step] = n
+            return True
+        return False
 
     def close(self, terminate: bool = False) -> None:
         if self._pool is not None:

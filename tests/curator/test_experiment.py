@@ -264,16 +264,23 @@ def test_a_seed_in_progress_carries_over_to_a_fresh_machine(corpus, finished, tm
                                 should_cancel=lambda: stop["hit"])
     partial = carry_dir(records, 1)
     assert (records / "seed-0.json").exists() and not carry_dir(records, 0).exists()  # seed 0 finished
-    assert sorted(p.name for p in partial.iterdir()) == ["base", "base.json", "error.json", "random.json"]
-    assert [p.name for p in partial.rglob("*.pt")] == ["model.pt"]  # only the Base's weights travel
+    assert sorted(p.name for p in partial.iterdir()) == ["base", "base.json", "error.json", "random.json",
+                                                         "uncertainty.inflight"]
+    # the finished rows travel without weights; the Base with its own, the one in flight with its latest epoch
+    assert sorted(str(p.relative_to(partial)) for p in partial.rglob("*.pt")) == [
+        "base/model.pt", "uncertainty.inflight/last.pt", "uncertainty.inflight/model.pt"]
+    assert json.loads((partial / "uncertainty.inflight/identity.json").read_text())["epochs"] == 1
     assert json.loads((partial / "random.json").read_text())["evaluation"]["metrics"]["random"]["minADE"] > 0
+    first_epoch = json.loads((tmp_path / "machine-a/seed-1/models/uncertainty/history.json").read_text())["history"][0]
 
-    fresh = tmp_path / "machine-b"
-    res = run_importance_sampling(_cfg(corpus), fresh, records=records)
+    fresh, said = tmp_path / "machine-b", []
+    res = run_importance_sampling(_cfg(corpus), fresh, records=records, on_progress=lambda f, m: said.append(m))
     steps = json.loads((fresh / "state.json").read_text())["steps"]
     assert {n for n in ("base", "random", "error", "uncertainty", "full-base")
             if steps[f"seed1/train/{n}"].get("carried_from")} == {"base", "random", "error"}
     assert not (fresh / "seed-1/models/random/model.pt").exists()  # taken, not trained
+    assert any("seed 1: uncertainty resumes after epoch 1" in m for m in said)  # not trained from epoch 0
+    assert json.loads((fresh / "seed-1/models/uncertainty/history.json").read_text())["history"][0] == first_epoch
     assert not partial.exists() and (records / "seed-1.json").exists()  # the record replaces it
     for label in ref["row_order"]:
         for m, ms in ref["rows"][label]["metrics"].items():
@@ -317,7 +324,7 @@ def test_trainings_finished_before_carrying_was_on_are_carried_when_it_is(corpus
             run_importance_sampling(_cfg(corpus), out, records=recs, on_progress=on_progress,
                                     should_cancel=lambda stop=stop: stop["hit"])
     assert sorted(p.name for p in carry_dir(records, 1).iterdir()) == [
-        "base", "base.json", "error.json", "random.json", "uncertainty.json"]
+        "base", "base.json", "error.json", "random.json", "uncertainty-diverse.inflight", "uncertainty.json"]
     steps = json.loads((out / "state.json").read_text())["steps"]
     assert {"seed1/eval/random", "seed1/eval/error", "seed1/eval/uncertainty"} <= set(steps)
 
