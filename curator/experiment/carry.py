@@ -30,6 +30,7 @@ import hashlib
 import io
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import torch
@@ -210,7 +211,11 @@ class Carrier:
     def snapshot(self, step: str, task: dict, sp: dict) -> None:
         """A training in flight finished an epoch: keep it in the partial seed (``<row>.inflight/``)."""
         if self.on(task["seed"]) and not self.state.done(step):
-            snapshot(self.records, task, self._identity(step, task, sp))
+            try:
+                snapshot(self.records, task, self._identity(step, task, sp))
+            except OSError as e:  # a snapshot is insurance: the training itself goes on
+                print(f"experiment: could not keep {task['name']} (seed {task['seed']}) in flight in "
+                      f"{inflight_dir(self.records, task)}: {e}", file=sys.stderr)
 
     def on(self, seed: int) -> bool:
         # the first seed's evaluation plots compare all its models in one call: it is not carried
