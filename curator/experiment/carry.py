@@ -113,9 +113,9 @@ def inflight_dir(records: Path, task: dict) -> Path:
     return carry_dir(records, task["seed"]) / f"{task['name']}{INFLIGHT_SUFFIX}"
 
 
-def _history_of(checkpoint: bytes, key: str) -> list:
-    payload = torch.load(io.BytesIO(checkpoint), map_location="cpu", weights_only=False)
-    return (payload["training_state"] if key == "training_state" else payload["meta"])["history"]
+def _epochs_in(checkpoint: bytes, section: str) -> int:
+    """Epochs in a checkpoint's history: ``training_state`` of a last.pt, ``meta`` of a model.pt."""
+    return len(torch.load(io.BytesIO(checkpoint), map_location="cpu", weights_only=False)[section]["history"])
 
 
 def snapshot(records: Path, task: dict, identity: str) -> bool:
@@ -126,8 +126,8 @@ def snapshot(records: Path, task: dict, identity: str) -> bool:
         if json.loads((out / "history.json").read_text()).get("stopped_by"):
             return False  # it ends now and is carried whole (keep)
         last, best = (out / "last.pt").read_bytes(), (out / "model.pt").read_bytes()
-        epochs = len(_history_of(last, "training_state"))
-        if len(_history_of(best, "meta")) > epochs:  # the next epoch's model.pt already: take it next time
+        epochs = _epochs_in(last, "training_state")
+        if _epochs_in(best, "meta") > epochs:  # the next epoch's model.pt already: take it next time
             return False
     except (OSError, ValueError, KeyError, RuntimeError, EOFError):
         return False
