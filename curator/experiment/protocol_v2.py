@@ -12,7 +12,7 @@ exactly what the protocol wrote down.
 
 Both: seed split 30 % of the pool; budgets +10 / +25 / +50 %; 5 seeds; every strategy; Full from
 scratch and from the Base; the reference recipes' plateau schedule and early stopping with the same
-epoch cap for every row.
+epoch cap for every row (driving: with longer plateau and early-stopping patience, protocol change 8).
 """
 
 from __future__ import annotations
@@ -37,7 +37,11 @@ RECIPES = {
                    "features": {}, "batch_size": 32},
     "driving": {"model": {"embed_dim": 32, "num_modes": 6, "num_temporal_layers": 2, "num_global_layers": 1,
                           "cv_prior": True, "cumulative": True},
-                "features": {"lane_radius": 30.0, "max_lane_vectors": 256}, "batch_size": 16},
+                "features": {"lane_radius": 30.0, "max_lane_vectors": 256}, "batch_size": 16,
+                # protocol change 8: with the reference schedule (halve after 2 flat epochs, stop after
+                # 6) trainings of 450-825 scenes stopped on the plateau before the driving model's
+                # knee (validation minFDE ~4.5 -> ~3 m); rerun with these they cross it
+                "train": {"plateau_patience": 8, "patience": 20}},
 }
 
 
@@ -109,7 +113,7 @@ def v2_config(dataset: str, scenario: str, data: dict[str, Path], seeds: int = 5
     return {"data": [str(data["pool"])], "val_data": [str(data["val"])], "test_data": [str(data["test"])],
             "seeds": seeds, "seed_fraction": 0.3, "budgets": [0.1, 0.25, 0.5], "scenario": scenario,
             "seed_locations": SHIFT_LOCATIONS[dataset] if scenario == "shift" else None,
-            "strategies": list(STRATEGIES), "full": ["scratch", "base"], **_RECIPE_TRAIN,
+            "strategies": list(STRATEGIES), "full": ["scratch", "base"], **_RECIPE_TRAIN, **recipe.get("train", {}),
             "batch_size": recipe["batch_size"], "model": dict(recipe["model"]), "features": dict(recipe["features"]),
             "shard_size": 1000, "workers": workers, "progress": True}
 

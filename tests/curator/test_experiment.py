@@ -474,6 +474,18 @@ def test_v2_config_errors_name_the_field(corpus):
     assert e.value.field == "seed_locations"
 
 
+def test_v2_driving_trains_with_the_longer_patience_of_protocol_change_8(tmp_path):
+    from curator.experiment.protocol_v2 import v2_config
+
+    data = {k: tmp_path / k for k in ("pool", "val", "test")}
+    driving = ExperimentConfig.from_dict(v2_config("driving", "shift", data))
+    pedestrian = ExperimentConfig.from_dict(v2_config("pedestrian", "shift", data))
+    # the pedestrian runs (done, records committed) keep the reference schedule they ran with
+    assert (pedestrian.plateau_patience, pedestrian.patience, pedestrian.min_delta) == (2, 6, 5e-3)
+    assert (driving.plateau_patience, driving.patience, driving.min_delta) == (8, 20, 5e-3)
+    assert (driving.schedule, driving.lr, driving.epochs) == (pedestrian.schedule, pedestrian.lr, pedestrian.epochs)
+
+
 def test_reach_fraction_interpolates_the_learning_curve():
     from curator.experiment.efficiency import label_efficiency, reach_fraction
 
