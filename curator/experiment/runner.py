@@ -206,10 +206,12 @@ class _Runner:
         paths = list(dict.fromkeys(list(self.cfg.data) + list(sp["val_paths"])))
         return {"paths": paths, "pool_ids": sp["pool"], "val_ids": sp["val"]}
 
-    def train_parallel(self, jobs: list[tuple[str, dict]], sp: dict, started: list | None = None) -> None:
-        """Run independent trainings in the worker pool (and wait for the ``started`` ones too)."""
+    def train_parallel(self, jobs: list[tuple[str, dict]], sp: dict, started: list | None = None,
+                       beside: list | None = None) -> None:
+        """Run independent trainings in the worker pool (and wait for the ``started`` ones too); the
+        ``beside`` ones run on after it, but their epochs are kept in flight meanwhile as well."""
         self._pool.run(jobs, self._features_from(sp), self.cfg, self.progress, self._finish_training, started,
-                       on_epoch=lambda step, task: self.carry.snapshot(step, task, sp))
+                       on_epoch=lambda step, task: self.carry.snapshot(step, task, sp), beside=beside)
 
     # -- the steps of one seed ------------------------------------------------------------------------
     def _write_seed_split(self, s: _Seed) -> None:
@@ -236,7 +238,7 @@ class _Runner:
                 # Full from scratch does not need the Base: it starts beside it and runs on while the
                 # Base's scores select the pool; _train_rows waits for it with the other rows
                 s.started = self._pool.start([(scratch, scratch_task)], self._features_from(sp))
-                self.train_parallel([(step, base)], sp)
+                self.train_parallel([(step, base)], sp, beside=s.started)
             else:
                 self.train_inprocess(step, base, sp)
         else:

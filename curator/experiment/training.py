@@ -200,16 +200,20 @@ class TrainingPool:
 
     def run(self, jobs: list[tuple[str, dict]], features_from: dict, cfg: ExperimentConfig, progress: Progress,
             finished: Callable[[str, dict], None], started: list | None = None,
-            on_epoch: Callable[[str, dict], None] | None = None) -> None:
+            on_epoch: Callable[[str, dict], None] | None = None, beside: list | None = None) -> None:
         """Train every ``(step, task)`` of ``jobs`` and wait for them and the ``started`` ones; progress is
         polled from their history files, ``on_epoch(step, task)`` is called when one has finished
-        another epoch and ``finished(step, task)`` as each ends. Cancelled or failed: the others are
+        another epoch and ``finished(step, task)`` as each ends. ``beside``: trainings started earlier
+        that this call does not wait for; it only calls ``on_epoch`` for their epochs too (their progress
+        is counted by the later call that waits for them). Cancelled or failed: the others are
         stopped (their ``last.pt`` lets them resume)."""
         running = list(started or []) + self.start(jobs, features_from)
         seen: dict[str, int] = {}
+        watched = {step: history_len(Path(task["out"])) for _, step, task in beside or []}
         try:
             while running:
                 time.sleep(0.5)
+                self._watch(beside or [], watched, on_epoch)
                 for item in list(running):
                     res, step, task = item
                     if self._report_epochs(step, task, seen, progress) and on_epoch is not None:
@@ -256,6 +260,15 @@ class TrainingPool:
         except BaseException:
             self.close(terminate=True)
             raise
+
+    @staticmethod
+    def _watch(beside: list, watched: dict[str, int], on_epoch: Callable[[str, dict], None] | None) -> None:
+        for _, step, task in beside:
+            n = history_len(Path(task["out"]))
+            if n > watched[step]:
+                watched[step] = n
+                if on_epoch is not None:
+                    on_epoch(step, task)
 
     @staticmethod
     def _report_epochs(step: str, task: dict, seen: dict[str, int], progress: Progress) -> bool:
