@@ -15,9 +15,11 @@ import argparse
 import json
 from pathlib import Path
 
-from curator.train import TrainConfig, train
-from model.features import FeatureConfig
-from model.losses import LossConfig
+from dataclasses import replace
+
+from curator.experiment import ExperimentConfig
+from curator.experiment.training import train_config
+from curator.train import train
 
 
 def main() -> None:
@@ -30,21 +32,19 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     seed_dir = args.run_dir / f"seed-{args.seed}"
-    base_cfg = json.loads((seed_dir / "models" / "base" / "config.json").read_text())
-    exp = json.loads((args.run_dir / "config.json").read_text())
+    cfg = ExperimentConfig.from_dict(json.loads((args.run_dir / "config.json").read_text()))
     ids = json.loads((seed_dir / "split.json").read_text())["seed_split"]
     init = None
     if args.row != "base":
         ids = ids + json.loads((seed_dir / "selections" / f"{args.row}.json").read_text())["scenario_ids"]
         init = seed_dir / "models" / "base" / "model.pt"
-    tc = {**base_cfg["train_config"], "plateau_patience": args.plateau_patience, "patience": args.patience,
-          "novelty": False}  # the density is fitted after training: it changes no curve
-    model = {k: v for k, v in base_cfg["model"].items() if k not in ("head", "num_observed", "num_future")}
-    res = train([Path(p) for p in base_cfg["data"]], args.out, head=base_cfg["model"]["head"],
-                config=TrainConfig(**tc), model_overrides=None if init else model,
-                loss_config=LossConfig(**base_cfg["loss_config"]), feature_config=FeatureConfig(**base_cfg["features"]),
-                init=init, subset=ids, val=[Path(p) for p in exp["val_data"]], progress=True,
-                resume=(args.out / "last.pt").exists())
+    # the experiment's own training settings, only the two patiences changed (no density: it is fitted
+    # after training and changes no curve)
+    tc = replace(train_config(cfg, args.seed, init is not None, novelty=False),
+                 plateau_patience=args.plateau_patience, patience=args.patience)
+    res = train([Path(p) for p in cfg.data], args.out, head=cfg.head, config=tc, model_overrides=cfg.model or None,
+                feature_config=cfg.feature_config(), init=init, subset=ids, val=[Path(p) for p in cfg.val_data],
+                progress=True, resume=(args.out / "last.pt").exists())
     curve = [round(r["val_minFDE"], 4) for r in res.history]
     print(json.dumps({"row": args.row, "seed": args.seed, "plateau_patience": args.plateau_patience,
                       "patience": args.patience, "epochs": len(curve), "best": res.best,

@@ -49,7 +49,8 @@ def longest_first(jobs: list[tuple[str, dict]]) -> list[tuple[str, dict]]:
     return sorted(jobs, key=lambda job: -len(job[1]["train_ids"]))
 
 
-def _train_config(cfg: ExperimentConfig, seed: int, finetune: bool, novelty: bool) -> TrainConfig:
+def train_config(cfg: ExperimentConfig, seed: int, finetune: bool, novelty: bool) -> TrainConfig:
+    """The TrainConfig of one of the experiment's trainings (``finetune``: it starts from the Base)."""
     return TrainConfig(epochs=cfg.ft_epochs if finetune else cfg.epochs, batch_size=cfg.batch_size,
                        lr=(cfg.finetune_lr or cfg.lr) if finetune else cfg.lr, patience=cfg.patience, seed=seed,
                        threads=cfg.threads, eval_batch_size=cfg.eval_batch_size, schedule=cfg.schedule,
@@ -62,7 +63,7 @@ def run_training(task: dict, train_items, val_items, on_epoch: Callable[[dict], 
     cfg = ExperimentConfig.from_dict(task["config"])
     novelty = task["name"] == "base" and cfg.needs_novelty
     return train([Path(p) for p in cfg.data], Path(task["out"]), head=cfg.head,
-                 config=_train_config(cfg, task["seed"], task["init"] is not None, novelty),
+                 config=train_config(cfg, task["seed"], task["init"] is not None, novelty),
                  model_overrides=cfg.model or None, feature_config=cfg.feature_config(),
                  init=Path(task["init"]) if task["init"] else None, resume=True, progress=cfg.progress,
                  on_epoch=on_epoch, train_items=train_items, val_items=val_items, parent=task.get("parent"))
@@ -213,7 +214,9 @@ class TrainingPool:
         try:
             while running:
                 time.sleep(0.5)
-                self._watch(beside or [], watched, on_epoch)
+                for _, step, task in beside or []:
+                    if self._new_epochs(step, task, watched) and on_epoch is not None:
+                        on_epoch(step, task)
                 for item in list(running):
                     res, step, task = item
                     if self._report_epochs(step, task, seen, progress) and on_epoch is not None:
@@ -262,23 +265,22 @@ class TrainingPool:
             raise
 
     @staticmethod
-    def _watch(beside: list, watched: dict[str, int], on_epoch: Callable[[str, dict], None] | None) -> None:
-        for _, step, task in beside:
-            n = history_len(Path(task["out"]))
-            if n > watched[step]:
-                watched[step] = n
-                if on_epoch is not None:
-                    on_epoch(step, task)
-
-    @staticmethod
-    def _report_epochs(step: str, task: dict, seen: dict[str, int], progress: Progress) -> bool:
-        """Whether the training has finished another epoch since the last look."""
+    def _new_epochs(step: str, task: dict, seen: dict[str, int]) -> int:
+        """Epochs the training has finished since the last look (``seen`` is updated)."""
         n = history_len(Path(task["out"]))
-        if n > seen.get(step, 0):
-            progress.advance(n - seen.get(step, 0), f"seed {task['seed']}: {task['name']} epoch {n}")
-            seen[step] = n
-            return True
-        return False
+        new = n - seen.get(step, 0)
+        if new <= 0:
+            return 0
+        seen[step] = n
+        return new
+
+    @classmethod
+    def _report_epochs(cls, step: str, task: dict, seen: dict[str, int], progress: Progress) -> bool:
+        """Whether the training has finished another epoch since the last look (progress advanced)."""
+        new = cls._new_epochs(step, task, seen)
+        if new:
+            progress.advance(new, f"seed {task['seed']}: {task['name']} epoch {seen[step]}")
+        return bool(new)
 
     def close(self, terminate: bool = False) -> None:
         if self._pool is not None:
