@@ -11,7 +11,8 @@ import numpy as np
 
 from curator.experiment.config import METRIC_LABELS, STRATEGY_NAMES, TABLE_METRICS, ExperimentConfig
 from curator.experiment.report_sections import (efficiency_lines, fmt_ci, group_lines, group_paired_lines,
-                                                location_mix_lines, summary_markdown, temperature_lines)
+                                                location_mix_lines, summary_markdown, temperature_lines,
+                                                validation_per_seed_lines)
 from curator.experiment.results import row_specs
 from curator.experiment.statistics import paired_ci
 from curator.plots import pyplot
@@ -398,7 +399,8 @@ def write_report(out: Path, results: dict) -> dict:
     atomic_write_json(out / "results.json", results)
     table = table_markdown(results)
     atomic_write_bytes(out / "table.md", table.encode())
-    lines = (_header_lines(results, table) + efficiency_lines(results) + temperature_lines(results)
+    lines = (_header_lines(results, table) + validation_per_seed_lines(results) + efficiency_lines(results)
+             + temperature_lines(results)
              + group_lines(results) + group_paired_lines(results) + location_mix_lines(results)
              + _behaviour_lines(results) + _investigation_lines(results))
     atomic_write_bytes(out / "report.md", "\n".join(lines).encode())

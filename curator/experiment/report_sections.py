@@ -44,13 +44,14 @@ def _stops(tr: dict) -> str:
 
 def summary_markdown(results: dict) -> str:
     """Every row: test minADE / minFDE, minADE minus Random's [95 % t interval], whether it differs
-    from Random with 95 % confidence, epochs run and whether the epoch cap ended any seed."""
+    from Random with 95 % confidence, epochs run, whether the epoch cap ended any seed, and the
+    validation minFDE of the kept epochs."""
     vr = results["paired"].get("vs Random", {})
-    lines = ["| row | minADE | minFDE | minADE − Random [95 % CI] | differs from Random? | epochs (stop) |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| row | minADE | minFDE | minADE − Random [95 % CI] | differs from Random? | epochs (stop) "
+             "| validation minFDE (kept epoch) |", "|---|---|---|---|---|---|---|"]
     for label in results["row_order"]:
         r = results["rows"][label]
-        c = vr.get(label, {}).get("minADE")
+        tr, c = r.get("training", {}), vr.get(label, {}).get("minADE")
         if c is None:
             ci, verdict = "(reference)", "—"
         else:
@@ -59,8 +60,21 @@ def summary_markdown(results: dict) -> str:
             if vr[label].get("against") and r.get("strategy") is None:
                 ci += f" (vs {vr[label]['against']})"
         lines.append(f"| {label} | {_ms(r['metrics']['minADE'])} | {_ms(r['metrics']['minFDE'])} | {ci} | "
-                     f"{verdict} | {_stops(r.get('training', {}))} |")
+                     f"{verdict} | {_stops(tr)} | {_ms(tr.get('best_val_minFDE'))} |")
     return "\n".join(lines) + "\n"
+
+
+def validation_per_seed_lines(results: dict) -> list[str]:
+    """Each training's kept validation minFDE, seed by seed: a row whose seeds stopped in different
+    regimes (e.g. some before the driving model's knee, docs/results/importance-sampling-v2.md) shows
+    it here, where a mean +- std would blur it."""
+    seeds = results["seeds"]
+    lines = ["## Validation minFDE at the kept epoch, per seed", "",
+             "| row | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---|" + "---:|" * len(seeds)]
+    for label in results["row_order"]:
+        best = results["rows"][label].get("training", {}).get("best_val_minFDE_per_seed") or [None] * len(seeds)
+        lines.append(f"| {label} | " + " | ".join("n/a" if v is None else f"{v:.3f}" for v in best) + " |")
+    return lines + [""]
 
 
 def efficiency_lines(results: dict) -> list[str]:

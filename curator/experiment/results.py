@@ -95,11 +95,20 @@ def _group_paired(cfg: ExperimentConfig, specs: list[dict], per_seed: list[dict]
     return out
 
 
+def _best_val_minFDE(history: list[dict] | None) -> float | None:
+    """The lowest validation minFDE of a training: the kept epoch's (the recipes monitor minFDE)."""
+    vals = [e["val_minFDE"] for e in history or [] if e.get("val_minFDE") is not None]
+    return min(vals) if vals else None
+
+
 def _training_summary(name: str, per_seed: list[dict]) -> dict:
-    """Epochs run and what stopped the row's training in every seed (capped rows are counted)."""
+    """Epochs run, what stopped the row's training and its kept validation minFDE in every seed (capped
+    rows are counted; the per-seed minFDE shows trainings that stopped in another regime than the rest)."""
     ts = [r.get("trainings", {}).get(name, {}) for r in per_seed]
     stops = [t.get("stopped_by") for t in ts]
+    best = [_best_val_minFDE(r.get("histories", {}).get(name)) for r in per_seed]
     return {"epochs_run": [t.get("epochs_run") for t in ts], "stopped_by": stops,
+            "best_val_minFDE": mean_std(best), "best_val_minFDE_per_seed": best,
             "capped": sum(1 for x in stops if x == "epoch cap"),
             "shared": sum(1 for t in ts if t.get("shared_from")),  # taken from the other scenario's run
             "mode_temperature": mean_std(t.get("mode_temperature") for t in ts)}

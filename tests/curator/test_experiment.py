@@ -599,6 +599,12 @@ def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus
         assert epb[label]["labelled_agents"] == pytest.approx(
             np.mean([sum(scored[i] for i in r["seed_ids"] + r["manifests"][name]["scenario_ids"]) for r in recs]))
     assert epb["Base (30%)"]["agents_per_added_scenario"] is None
+    # each row's kept validation minFDE, seed by seed, is the lowest of that seed's recorded curve
+    for label in ("Base (30%)", "Uncertainty 55%", "Full 100% (from Base)"):
+        name = res["rows"][label]["model"]
+        want = [min(e["val_minFDE"] for e in r["histories"][name]) for r in recs]
+        assert res["rows"][label]["training"]["best_val_minFDE_per_seed"] == pytest.approx(want, rel=1e-12)
+        assert res["rows"][label]["training"]["best_val_minFDE"]["mean"] == pytest.approx(np.mean(want))
     eq = res["at_equal_agents"]
     assert set(eq) == {"Uncertainty 40%", "Novelty 40%", "Uncertainty 55%", "Novelty 55%"}
     assert eq["Uncertainty 55%"]["labelled_agents"] == pytest.approx(epb["Uncertainty 55%"]["labelled_agents"])
@@ -614,7 +620,8 @@ def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus
     assert (c["ci_low"], c["ci_high"]) == pytest.approx((ci.low, ci.high), rel=1e-9, abs=1e-12)
     assert "Random 40%" not in res["paired_groups"]["location"] and "Base (30%)" not in res["paired_groups"]["location"]
     report = (out / "report.md").read_text()
-    for head in ("differs from Random?", "Label efficiency", "Error per stored byte", "scored agents per added scenario",
+    for head in ("differs from Random?", "validation minFDE (kept epoch)",
+                 "Validation minFDE at the kept epoch, per seed", "Label efficiency", "Error per stored byte", "scored agents per added scenario",
                  "At equal labelled agents (exploratory)",
                  "Test minADE per location",
                  "Test minADE per behaviour", "Location mix", "against Random per location (exploratory)",
@@ -710,6 +717,18 @@ def test_cancel_while_full_scratch_runs_beside_the_base_then_resume(corpus, fini
     for label in ref["row_order"]:
         assert res["rows"][label]["metrics"]["minADE"]["values"] == pytest.approx(
             ref["rows"][label]["metrics"]["minADE"]["values"], rel=1e-6), label
+
+
+def test_the_training_summary_keeps_each_seeds_lowest_validation_minFDE_in_seed_order() -> None:
+    from curator.experiment.results import _training_summary
+
+    curve = lambda *v: [{"epoch": i, "val_minFDE": x} for i, x in enumerate(v)]  # noqa: E731
+    per_seed = [{"histories": {"random+10": curve(4.6, 4.5, 3.1, 3.2)}},  # crossed a knee, then rose
+                {"histories": {}},  # a seed without the row
+                {"histories": {"random+10": curve(4.7, 4.55, 4.58)}}]
+    t = _training_summary("random+10", per_seed)
+    assert t["best_val_minFDE_per_seed"] == [3.1, None, 4.55]
+    assert t["best_val_minFDE"]["mean"] == pytest.approx((3.1 + 4.55) / 2) and t["best_val_minFDE"]["n"] == 2
 
 
 def test_the_largest_trainings_are_handed_out_first() -> None:
