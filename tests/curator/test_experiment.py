@@ -782,7 +782,7 @@ def test_full_from_scratch_is_shared_with_the_other_scenario_only_when_it_is_the
     from curator.experiment import summary_markdown
 
     row = [line for line in summary_markdown(shared).splitlines() if line.startswith(f"| {label} |")]
-    assert row and row[0].endswith("; 1 shared with the other scenario's run) |")
+    assert row and row[0].split(" | ")[-2].endswith("; 1 shared with the other scenario's run)")  # epochs (stop)
     assert "shared with" not in summary_markdown(own) and "shared with" in (tmp_path / "shared" / "report.md").read_text()
     # what the training reads differs (learning rate, seed, training ids): nothing is shared
     sp = json.loads((donor / "splits.json").read_text())
