@@ -75,7 +75,9 @@ RECIPES: dict[str, Recipe] = {
         # throughput of HiVT-64 at 50 + 60 steps, what lets it converge on one CPU core
         model={"embed_dim": 32, "num_modes": 6, "num_temporal_layers": 2, "num_global_layers": 1,
                "cv_prior": True, "cumulative": True},
-        train={**_TRAIN, "batch_size": 16},
+        # the reference schedule stopped it on a plateau (validation minFDE 2.53 after 53 epochs); with
+        # protocol v2 change 8's patience the same 1,500 scenes reach ~1.5 (docs/protocol-v2.md)
+        train={**_TRAIN, "batch_size": 16, "plateau_patience": 8, "patience": 20},
         features={"lane_radius": 30.0, "max_lane_vectors": 256},
         description="synthetic long-tail driving corpus at Argoverse 2 horizons (50 + 60 steps, 10 Hz)",
     ),

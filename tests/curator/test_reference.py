@@ -192,3 +192,14 @@ def test_reference_list_shows_each_shipped_models_seed_and_test_figures():
         assert rows[name]["test"]["agents"] == card["test"]["agents"]
         assert rows[name]["test"]["data"] == Path(card["test_data"]).name
     assert rows["pedestrian"]["train_stride"] == ref.RECIPES["pedestrian"].train_stride
+
+
+def test_the_driving_recipe_trains_with_the_patience_protocol_v2_found_it_needs(tmp_path):
+    """Protocol change 8 found driving trainings ending on a plateau under the reference schedule; the
+    driving reference recipe trains with the same schedule as the experiment's driving trainings."""
+    from curator.experiment.protocol_v2 import v2_config
+
+    v2 = v2_config("driving", "shift", {k: tmp_path / k for k in ("pool", "val", "test")})
+    for k in ("plateau_patience", "patience", "min_delta", "lr", "batch_size", "schedule"):
+        assert ref.RECIPES["driving"].train[k] == v2[k], k
+    assert ref.RECIPES["driving"].train["patience"] > ref.RECIPES["pedestrian"].train["patience"]
