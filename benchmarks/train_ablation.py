@@ -38,6 +38,8 @@ VARIANTS: dict[str, tuple[dict, dict, dict]] = {
     "nig-kl-0.01": ({"lambda2": 0.01}, {}, {}),
     "absolute-decoding": ({}, {"cumulative": False}, {}),
     "mirror-0.5": ({}, {}, {"mirror": 0.5}),  # each training scene seen as its mirror image half the time
+    # the driving recipe's schedule (protocol v2 change 8): do pedestrian trainings also stop too early?
+    "patience-8-20": ({}, {}, {"plateau_patience": 8, "patience": 20}),
 }
 U_TOP = "U_cls x top-mode total mean_t"
 U_PAPER = "u_agent (paper: U_cls-weighted mean)"
