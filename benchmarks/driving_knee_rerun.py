@@ -13,9 +13,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
-
 from dataclasses import replace
+from pathlib import Path
 
 from curator.experiment import ExperimentConfig
 from curator.experiment.training import train_config
@@ -42,9 +41,9 @@ def main() -> None:
     # after training and changes no curve)
     tc = replace(train_config(cfg, args.seed, init is not None, novelty=False),
                  plateau_patience=args.plateau_patience, patience=args.patience)
-    res = train([Path(p) for p in cfg.data], args.out, head=cfg.head, config=tc, model_overrides=cfg.model or None,
-                feature_config=cfg.feature_config(), init=init, subset=ids, val=[Path(p) for p in cfg.val_data],
-                progress=True, resume=(args.out / "last.pt").exists())
+    res = train([Path(p) for p in cfg.data], args.out, head=cfg.head, config=tc,
+                model_overrides=cfg.model or None, feature_config=cfg.feature_config(), init=init, subset=ids,
+                val=[Path(p) for p in cfg.val_data], progress=True, resume=(args.out / "last.pt").exists())
     curve = [round(r["val_minFDE"], 4) for r in res.history]
     print(json.dumps({"row": args.row, "seed": args.seed, "plateau_patience": args.plateau_patience,
                       "patience": args.patience, "epochs": len(curve), "best": res.best,

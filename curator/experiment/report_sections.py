@@ -72,7 +72,8 @@ def validation_per_seed_lines(results: dict) -> list[str]:
     lines = ["## Validation minFDE at the kept epoch, per seed", "",
              "| row | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|---|" + "---:|" * len(seeds)]
     for label in results["row_order"]:
-        best = results["rows"][label].get("training", {}).get("best_val_minFDE_per_seed") or [None] * len(seeds)
+        tr = results["rows"][label].get("training", {})
+        best = tr.get("best_val_minFDE_per_seed") or [None] * len(seeds)
         lines.append(f"| {label} | " + " | ".join("n/a" if v is None else f"{v:.3f}" for v in best) + " |")
     return lines + [""]
 

@@ -621,7 +621,8 @@ def test_v2_reports_groups_efficiency_and_the_learning_curve(v2_finished, corpus
     assert "Random 40%" not in res["paired_groups"]["location"] and "Base (30%)" not in res["paired_groups"]["location"]
     report = (out / "report.md").read_text()
     for head in ("differs from Random?", "validation minFDE (kept epoch)",
-                 "Validation minFDE at the kept epoch, per seed", "Label efficiency", "Error per stored byte", "scored agents per added scenario",
+                 "Validation minFDE at the kept epoch, per seed", "Label efficiency", "Error per stored byte",
+                 "scored agents per added scenario",
                  "At equal labelled agents (exploratory)",
                  "Test minADE per location",
                  "Test minADE per behaviour", "Location mix", "against Random per location (exploratory)",
@@ -782,7 +783,8 @@ def test_full_from_scratch_is_shared_with_the_other_scenario_only_when_it_is_the
     from curator.experiment import summary_markdown
 
     row = [line for line in summary_markdown(shared).splitlines() if line.startswith(f"| {label} |")]
-    assert row and row[0].split(" | ")[-2].endswith("; 1 shared with the other scenario's run)")  # epochs (stop)
+    stops_cell = row[0].split(" | ")[-2] if row else ""  # the "epochs (stop)" column
+    assert stops_cell.endswith("; 1 shared with the other scenario's run)")
     assert "shared with" not in summary_markdown(own) and "shared with" in (tmp_path / "shared" / "report.md").read_text()
     # what the training reads differs (learning rate, seed, training ids): nothing is shared
     sp = json.loads((donor / "splits.json").read_text())
