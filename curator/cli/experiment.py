@@ -107,6 +107,25 @@ def experiment_run(
     typer.echo(f"report: {Path(out) / 'report.md'} ({time.perf_counter() - t0:.0f} s)")
 
 
+@experiment_app.command("status")
+def experiment_status(
+    out: Path = typer.Option(..., "--out", help="The run's experiment directory (its --out)."),
+    records: Optional[Path] = typer.Option(None, "--records", help="The run's --records directory (trainings carried from another machine)."),
+    seeds: int = typer.Option(5, "--seeds", help="Seeds the run is for (the protocol: 5)."),
+    as_json: bool = typer.Option(False, "--json", help="JSON instead of tables."),
+) -> None:
+    """Where a run stands, without touching it: per seed and row done / in flight / waiting, epochs,
+    kept epoch and validation minFDE (test figures only in the report)."""
+    from curator.cli.output import print_json
+    from curator.experiment.status import run_status, status_markdown
+
+    status = run_status(out, seeds=seeds, records=records)
+    if as_json:
+        print_json(status)
+    else:
+        typer.echo(status_markdown(status))
+
+
 @app.command()
 def demo(
     out: Path = typer.Option(Path("demo_out"), "--out", help="Where the demo writes its corpus, catalogue and report."),

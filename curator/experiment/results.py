@@ -95,10 +95,16 @@ def _group_paired(cfg: ExperimentConfig, specs: list[dict], per_seed: list[dict]
     return out
 
 
+def kept_epoch(history: list[dict] | None) -> dict | None:
+    """The epoch row of a training's history with the lowest validation minFDE: the kept epoch (the
+    recipes monitor minFDE); None without validation figures."""
+    rows = [e for e in history or [] if e.get("val_minFDE") is not None]
+    return min(rows, key=lambda e: e["val_minFDE"]) if rows else None
+
+
 def _best_val_minFDE(history: list[dict] | None) -> float | None:
-    """The lowest validation minFDE of a training: the kept epoch's (the recipes monitor minFDE)."""
-    vals = [e["val_minFDE"] for e in history or [] if e.get("val_minFDE") is not None]
-    return min(vals) if vals else None
+    kept = kept_epoch(history)
+    return None if kept is None else kept["val_minFDE"]
 
 
 def _training_summary(name: str, per_seed: list[dict]) -> dict:

@@ -272,6 +272,7 @@ def test_a_seed_in_progress_carries_over_to_a_fresh_machine(corpus, finished, tm
     assert json.loads((partial / "uncertainty.inflight/identity.json").read_text())["epochs"] == 1
     assert json.loads((partial / "random.json").read_text())["evaluation"]["metrics"]["random"]["minADE"] > 0
     first_epoch = json.loads((tmp_path / "machine-a/seed-1/models/uncertainty/history.json").read_text())["history"][0]
+    _check_status_of_the_cancelled_run(tmp_path / "machine-a", records)
 
     fresh, said = tmp_path / "machine-b", []
     res = run_importance_sampling(_cfg(corpus), fresh, records=records, on_progress=lambda f, m: said.append(m))
@@ -306,6 +307,40 @@ def test_a_seed_in_progress_carries_over_to_a_fresh_machine(corpus, finished, tm
     scenes[3].positions = scenes[3].positions + 1e-9  # the same ids, one scenario's content different
     write_corpus(tmp_path / "nudged", scenes, "synthetic", shard_size=12)
     assert training_identity(task(_cfg(tmp_path / "nudged"), base, ids), val) != mine
+
+
+def _check_status_of_the_cancelled_run(out: Path, records: Path) -> None:
+    """``curator experiment status`` of a run cancelled in seed 1's Uncertainty: seed 0 from its record,
+    seed 1's finished rows with their kept epoch, the one in flight with its epoch, the rest waiting."""
+    from curator.experiment.status import run_status
+
+    status = run_status(out, seeds=2, records=records)
+    s0, s1 = ({r["row"]: r for r in p["rows"]} for p in status["seeds"])
+    assert all(r["state"] == "done" and r["from"] == "record" for r in s0.values())
+    assert {n for n, r in s1.items() if r["state"] == "done"} == {"base", "random", "error"}
+    assert s1["uncertainty"]["state"] == "in flight" and s1["uncertainty"]["epochs"] == 1
+    assert {r["state"] for n, r in s1.items() if n not in ("base", "random", "error", "uncertainty")} == {"waiting"}
+    history = json.loads((out / "seed-1/models/random/history.json").read_text())["history"]
+    kept = min(history, key=lambda e: e["val_minFDE"])
+    assert (s1["random"]["kept_epoch"], s1["random"]["val_minFDE"]) == (kept["epoch"], kept["val_minFDE"])
+    assert status["trainings"]["in flight"] == 1 and not status["report"]
+
+
+def test_experiment_status_of_a_finished_run_and_of_a_directory_that_is_none(corpus, finished, tmp_path):
+    out, _ = finished
+    run = [sys.executable, "-m", "curator.cli", "experiment", "status", "--out"]
+    p = subprocess.run([*run, str(out), "--seeds", "2", "--json"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    status = json.loads(p.stdout)
+    assert status["report"] and status["trainings"] == {"done": 2 * status["rows_per_seed"], "in flight": 0,
+                                                        "waiting": 0}
+    from curator.experiment.runner import model_names
+
+    assert [r["row"] for r in status["seeds"][0]["rows"]] == model_names(_cfg(corpus))
+    table = subprocess.run([*run, str(out), "--seeds", "2"], capture_output=True, text=True, timeout=120).stdout
+    assert "seed 1: " in table and "| base | done |" in table
+    p = subprocess.run([*run, str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "state.json" in p.stderr and p.stderr.strip().count("\n") == 0
 
 
 def test_trainings_finished_before_carrying_was_on_are_carried_when_it_is(corpus, tmp_path):

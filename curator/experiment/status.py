@@ -1,0 +1,144 @@
+"""Where a long experiment run stands, read from its directory without changing anything: for each
+seed and row, done / in flight / waiting, with the epochs run, the kept epoch and its validation
+minFDE. Test figures are left out on purpose: they belong to the report, after the last seed (the
+protocol's "no table before 5 seeds")."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import fields
+from pathlib import Path
+
+from curator.experiment.carry import INFLIGHT_SUFFIX, carry_dir
+from curator.experiment.config import ExperimentConfig
+from curator.experiment.results import kept_epoch
+from curator.experiment.runner import STATE_NAME, model_names
+from curator.experiment.seed_records import record_name
+from storage.errors import DataError
+
+DONE, IN_FLIGHT, WAITING = "done", "in flight", "waiting"
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as e:
+        raise DataError(path, f"not readable JSON: {e}") from e
+
+
+def _config(out: Path) -> tuple[ExperimentConfig, dict]:
+    state = _read_json(out / STATE_NAME)
+    if state is None:
+        raise DataError(out / STATE_NAME, "no experiment state here: is this an experiment's --out?")
+    known = {f.name for f in fields(ExperimentConfig)}
+    return ExperimentConfig(**{k: v for k, v in (state.get("config") or {}).items() if k in known}), state
+
+
+def _best(history: dict) -> dict:
+    best = history.get("best") or {}
+    return {"kept_epoch": best.get("epoch"), "val_minFDE": best.get("val_minFDE", best.get("minFDE"))}
+
+
+def _from_history(history: dict) -> dict:
+    rows = history.get("history") or []
+    last = rows[-1] if rows else {}
+    return {"epochs": len(rows), **_best(history), "stopped_by": history.get("stopped_by"),
+            "lr": last.get("lr"), "epochs_since_gain": last.get("epochs_since_gain")}
+
+
+def _done_row(state: dict, seed: int, row: str) -> dict | None:
+    step = (state.get("steps") or {}).get(f"seed{seed}/train/{row}")
+    if step is None:
+        return None
+    return {"state": DONE, "epochs": step.get("epochs_run"), **_best(step), "stopped_by": step.get("stopped_by"),
+            "evaluated": f"seed{seed}/eval/{row}" in state["steps"] or row == "base"}
+
+
+def _carried_row(records: Path, seed: int, row: str) -> dict | None:
+    d = carry_dir(records, seed)
+    entry = _read_json(d / f"{row}.json")
+    if entry is not None:
+        return {"state": DONE, **_from_history(entry.get("history") or {}), "evaluated": row == "base"
+                or entry.get("evaluation") is not None, "from": "records"}
+    snap = _read_json(d / f"{row}{INFLIGHT_SUFFIX}" / "identity.json")
+    if snap is not None:
+        return {"state": IN_FLIGHT, "epochs": snap.get("epochs"), "from": "records"}
+    return None
+
+
+def _local_row(out: Path, seed: int, row: str, now: float) -> dict | None:
+    path = out / f"seed-{seed}" / "models" / row / "history.json"
+    history = _read_json(path)
+    if history is None:
+        return None
+    return {"state": IN_FLIGHT, **_from_history(history), "idle_s": round(now - path.stat().st_mtime)}
+
+
+def _seed_from_record(rec: dict, names: list[str]) -> list[dict]:
+    rows = []
+    for n in names:
+        t, h = (rec.get("trainings") or {}).get(n, {}), (rec.get("histories") or {}).get(n) or []
+        best = kept_epoch(h) or {}
+        rows.append({"row": n, "state": DONE, "epochs": t.get("epochs_run", len(h)), "kept_epoch": best.get("epoch"),
+                     "val_minFDE": best.get("val_minFDE"), "stopped_by": t.get("stopped_by"), "evaluated": True,
+                     "from": "record"})
+    return rows
+
+
+def _seed_rows(out: Path, state: dict, records: Path | None, seed: int, names: list[str], now: float) -> list[dict]:
+    for rec_path in [out / f"seed-{seed}" / "record.json"] + ([records / record_name(seed)] if records else []):
+        rec = _read_json(rec_path)
+        if rec is not None:
+            return _seed_from_record(rec, names)
+    rows = []
+    for n in names:
+        found = (_done_row(state, seed, n) or (_carried_row(records, seed, n) if records else None)
+                 or _local_row(out, seed, n, now) or {"state": WAITING})
+        if found["state"] == IN_FLIGHT and records:  # this machine's run may be ahead of the snapshot
+            local = _local_row(out, seed, n, now)
+            found = local if local and (local["epochs"] or 0) >= (found.get("epochs") or 0) else found
+        rows.append({"row": n, **found})
+    return rows
+
+
+def run_status(out: Path, seeds: int = 5, records: Path | None = None) -> dict:
+    """The state of the run in ``out`` (and its ``records`` directory) over ``seeds`` seeds."""
+    out = Path(out)
+    cfg, state = _config(out)
+    names, now = model_names(cfg), time.time()
+    per_seed = [{"seed": s, "rows": _seed_rows(out, state, records, s, names, now)}
+                for s in range(cfg.first_seed, cfg.first_seed + seeds)]
+    counts = {k: sum(r["state"] == k for p in per_seed for r in p["rows"]) for k in (DONE, IN_FLIGHT, WAITING)}
+    return {"out": str(out), "scenario": cfg.scenario, "rows_per_seed": len(names), "seeds": per_seed,
+            "trainings": counts, "report": "report" in (state.get("steps") or {})}
+
+
+def _fmt(v, spec: str = "") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def status_markdown(status: dict) -> str:
+    """One table per seed with rows not waiting, plus the counts."""
+    c = status["trainings"]
+    lines = [f"run {status['out']} ({status['scenario']}): {c[DONE]} trainings done, {c[IN_FLIGHT]} in flight, "
+             f"{c[WAITING]} waiting ({status['rows_per_seed']} per seed)"]
+    for p in status["seeds"]:
+        started = [r for r in p["rows"] if r["state"] != WAITING]
+        if not started:
+            lines.append(f"\nseed {p['seed']}: waiting")
+            continue
+        lines += [f"\nseed {p['seed']}: {sum(r['state'] == DONE for r in p['rows'])} of {len(p['rows'])} done",
+                  "| row | state | epochs | kept epoch | val minFDE | stopped by / lr | last epoch |",
+                  "|---|---|---:|---:|---:|---|---:|"]
+        for r in started:
+            how = r.get("stopped_by") if r["state"] == DONE else _fmt(r.get("lr"), "g")
+            idle = f"{r['idle_s'] // 60} min ago" if r["state"] == IN_FLIGHT and "idle_s" in r else "-"
+            lines.append(f"| {r['row']} | {r['state']} | {_fmt(r.get('epochs'))} | {_fmt(r.get('kept_epoch'))} | "
+                         f"{_fmt(r.get('val_minFDE'), '.3f')} | {how or '-'} | {idle} |")
+        waiting = [r["row"] for r in p["rows"] if r["state"] == WAITING]
+        if waiting:
+            lines.append(f"waiting: {', '.join(waiting)}")
+    return "\n".join(lines)
