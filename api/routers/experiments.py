@@ -1,15 +1,16 @@
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, Body, Response
 
-from api.deps import IdempotencyKey, State, Writer
+from api.deps import IdempotencyKey, Reader, State, Writer
 from api.problems import Problem
-from api.routers.common import WRITE, accepted, data_roots, job_out, submit
+from api.routers.common import WRITE, PathId, accepted, data_roots, job_out, problems, submit
 from api.schemas import ExperimentAccepted
 from jobs.payloads import ImportanceSamplingPayload, check_data_path, parse
-from storage.errors import DataError
+from storage.errors import DataError, InvalidStateError
 
 router = APIRouter(prefix="/v1/experiments", tags=["experiments"])
 
@@ -37,3 +38,22 @@ def create_experiment(st: State, who: Writer, response: Response,
     rec = submit(st, who, "importance-sampling", payload, idempotency_key)
     accepted(response, rec)
     return ExperimentAccepted(job=job_out(rec))
+
+
+@router.get("/{job_id}/status", responses=problems(401, 403, 404, 409, 422),
+            summary="Where an importance-sampling job's run stands: per seed and row done / in flight / waiting")
+def experiment_status(job_id: PathId, st: State, who: Reader) -> dict[str, Any]:
+    """What ``curator experiment status`` prints, as JSON, for the run of job ``job_id`` (epochs, kept
+    epoch and validation minFDE per row; test figures only in the job's report). 409 when the job is of
+    another kind or its run has not started yet."""
+    from curator.experiment.runner import STATE_NAME
+    from curator.experiment.status import run_status
+
+    rec = st.queue.get(job_id)  # NotFoundError -> 404
+    if rec.kind != "importance-sampling":
+        raise InvalidStateError(f"job {job_id}", f"is a {rec.kind} job, not an importance-sampling one", "job_id")
+    out = Path(st.runs_root) / "jobs" / f"job-{int(job_id)}" / "experiment"
+    if not (out / STATE_NAME).is_file():
+        raise InvalidStateError(f"job {job_id}", f"its run has not started yet (status {rec.status})", "status")
+    status = run_status(out, seeds=parse(ImportanceSamplingPayload, rec.payload).config().seeds)
+    return {"job_id": job_id, **{k: v for k, v in status.items() if k != "out"}}  # server paths stay there

@@ -322,6 +322,13 @@ def test_the_importance_sampling_report_shows_its_table_and_plots(page, ui_serve
     assert job["status"] == "succeeded", (job["error"], job["log_tail"])
     names = {a["name"] for a in api.get(f"/v1/jobs/{job['id']}/artifacts").json()["items"]}
     assert {"report.md", "table.md", "learning_curves.png"} <= names
+    status = api.get(f"/v1/experiments/{job['id']}/status").json()  # every row done, no server path
+    assert status["report"] and "out" not in status and status["trainings"]["waiting"] == 0
+    assert [r["row"] for r in status["seeds"][0]["rows"]] == ["base", "random", "uncertainty", "full-scratch", "full-base"]
+    assert all(r["state"] == "done" and r["epochs"] == 1 for r in status["seeds"][0]["rows"])
+    first = next(j for j in api.get("/v1/jobs").json()["items"] if j["kind"] != "importance-sampling")
+    assert api.get(f"/v1/experiments/{first['id']}/status").status_code == 409  # another kind of job
+    assert api.get("/v1/experiments/987654/status").status_code == 404
     report = _open_report(page, ui_server, job["id"])
     expect(report).to_contain_text("Table II")
     expect(report.locator("table.report-table").first).to_contain_text("Random")
