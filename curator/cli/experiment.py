@@ -113,13 +113,19 @@ def experiment_status(
     records: Optional[Path] = typer.Option(None, "--records", help="The run's --records directory (trainings carried from another machine)."),
     seeds: int = typer.Option(5, "--seeds", help="Seeds the run is for (the protocol: 5)."),
     as_json: bool = typer.Option(False, "--json", help="JSON instead of tables."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Also draw every started row's validation curve into this PNG."),
 ) -> None:
     """Where a run stands, without touching it: per seed and row done / in flight / waiting, epochs,
     kept epoch and validation minFDE (test figures only in the report)."""
     from curator.cli.output import print_json
-    from curator.experiment.status import run_status, status_markdown
+    from curator.experiment.status import plot_status, run_status, status_markdown
 
-    status = run_status(out, seeds=seeds, records=records)
+    status = run_status(out, seeds=seeds, records=records, histories=plot is not None)
+    if plot is not None:
+        typer.echo(f"validation curves: {plot_status(status, plot)}", err=True)
+        for p in status["seeds"]:
+            for r in p["rows"]:
+                r.pop("history", None)
     if as_json:
         print_json(status)
     else:

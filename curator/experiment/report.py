@@ -170,29 +170,39 @@ def findings(results: dict) -> list[str]:
 # ---------------------------------------------------------------------------------------------
 # plots
 # ---------------------------------------------------------------------------------------------
-def _plot_training_curves(results: dict, path: Path) -> Path:
-    """Validation minFDE per epoch of every training (continuations start after the Base)."""
+FROM_NOTHING = ("base", "full-scratch")  # the trainings that do not continue from the Base
+
+
+def plot_validation_curves(curves: list[tuple[str, str, dict[str, list[dict]]]], path: Path, title: str) -> Path:
+    """Validation minFDE per epoch: ``curves`` is ``[(label, model name, {seed: history rows})]`` in
+    legend order; a row continued from the Base is drawn after that seed's Base epochs."""
     plt = pyplot()
-    hist = results["_histories"]
-    order = [(results["rows"][lb]["model"], lb) for lb in results["row_order"]]
     colours = plt.get_cmap("tab20")
     fig, ax = plt.subplots(figsize=(9, 4.6))
-    for k, (name, label) in enumerate(order):
-        for j, (seed, h) in enumerate(sorted(hist.items())):
-            rows = h[name]
-            offset = 0 if name in ("base", "full-scratch") else len(h["base"])
+    base = {seed: len(rows) for _, name, per_seed in curves if name == "base" for seed, rows in per_seed.items()}
+    for k, (label, name, per_seed) in enumerate(curves):
+        for j, (seed, rows) in enumerate(sorted(per_seed.items())):
+            offset = 0 if name in FROM_NOTHING else base.get(seed, 0)
             ax.plot([offset + r["epoch"] + 1 for r in rows], [r.get("val_minFDE", np.nan) for r in rows],
                     color=colours(k % 20), alpha=0.8, lw=1.6 if j == 0 else 0.8, marker="o",
                     ms=3 if j == 0 else 2, label=label if j == 0 else None)
     ax.set_xlabel("epoch (continuations start after the Base)")
     ax.set_ylabel("validation minFDE (m)")
-    ax.set_title("Training curves (every seed; thick: first seed)")
+    ax.set_title(title)
     ax.legend(fontsize=7, ncol=2)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _plot_training_curves(results: dict, path: Path) -> Path:
+    """Validation minFDE per epoch of every training of every seed."""
+    hist = results["_histories"]
+    names = [(lb, results["rows"][lb]["model"]) for lb in results["row_order"]]
+    curves = [(lb, name, {seed: h[name] for seed, h in hist.items()}) for lb, name in names]
+    return plot_validation_curves(curves, path, "Training curves (every seed; thick: first seed)")
 
 
 def _plot_learning_curves(results: dict, path: Path) -> Path:

@@ -46,7 +46,7 @@ def _from_history(history: dict) -> dict:
     rows = history.get("history") or []
     last = rows[-1] if rows else {}
     return {"epochs": len(rows), **_best(history), "stopped_by": history.get("stopped_by"),
-            "lr": last.get("lr"), "epochs_since_gain": last.get("epochs_since_gain")}
+            "lr": last.get("lr"), "epochs_since_gain": last.get("epochs_since_gain"), "history": rows}
 
 
 def _done_row(state: dict, seed: int, row: str) -> dict | None:
@@ -55,6 +55,10 @@ def _done_row(state: dict, seed: int, row: str) -> dict | None:
         return None
     return {"state": DONE, "epochs": step.get("epochs_run"), **_best(step), "stopped_by": step.get("stopped_by"),
             "evaluated": f"seed{seed}/eval/{row}" in state["steps"] or row == "base"}
+
+
+def _done_history(out: Path, seed: int, row: str) -> list[dict]:
+    return (_read_json(out / f"seed-{seed}" / "models" / row / "history.json") or {}).get("history") or []
 
 
 def _carried_row(records: Path, seed: int, row: str) -> dict | None:
@@ -84,7 +88,7 @@ def _seed_from_record(rec: dict, names: list[str]) -> list[dict]:
         best = kept_epoch(h) or {}
         rows.append({"row": n, "state": DONE, "epochs": t.get("epochs_run", len(h)), "kept_epoch": best.get("epoch"),
                      "val_minFDE": best.get("val_minFDE"), "stopped_by": t.get("stopped_by"), "evaluated": True,
-                     "from": "record"})
+                     "from": "record", "history": h})
     return rows
 
 
@@ -95,7 +99,10 @@ def _seed_rows(out: Path, state: dict, records: Path | None, seed: int, names: l
             return _seed_from_record(rec, names)
     rows = []
     for n in names:
-        found = (_done_row(state, seed, n) or (_carried_row(records, seed, n) if records else None)
+        found = _done_row(state, seed, n)
+        if found is not None:
+            found["history"] = _done_history(out, seed, n)
+        found = (found or (_carried_row(records, seed, n) if records else None)
                  or _local_row(out, seed, n, now) or {"state": WAITING})
         if found["state"] == IN_FLIGHT and records:  # this machine's run may be ahead of the snapshot
             local = _local_row(out, seed, n, now)
@@ -104,13 +111,18 @@ def _seed_rows(out: Path, state: dict, records: Path | None, seed: int, names: l
     return rows
 
 
-def run_status(out: Path, seeds: int = 5, records: Path | None = None) -> dict:
-    """The state of the run in ``out`` (and its ``records`` directory) over ``seeds`` seeds."""
+def run_status(out: Path, seeds: int = 5, records: Path | None = None, histories: bool = False) -> dict:
+    """The state of the run in ``out`` (and its ``records`` directory) over ``seeds`` seeds; with
+    ``histories`` every started row keeps its epochs' rows (``history``) for :func:`plot_status`."""
     out = Path(out)
     cfg, state = _config(out)
     names, now = model_names(cfg), time.time()
     per_seed = [{"seed": s, "rows": _seed_rows(out, state, records, s, names, now)}
                 for s in range(cfg.first_seed, cfg.first_seed + seeds)]
+    if not histories:
+        for p in per_seed:
+            for r in p["rows"]:
+                r.pop("history", None)
     counts = {k: sum(r["state"] == k for p in per_seed for r in p["rows"]) for k in (DONE, IN_FLIGHT, WAITING)}
     return {"out": str(out), "scenario": cfg.scenario, "rows_per_seed": len(names), "seeds": per_seed,
             "trainings": counts, "report": "report" in (state.get("steps") or {})}
@@ -142,3 +154,20 @@ def status_markdown(status: dict) -> str:
         if waiting:
             lines.append(f"waiting: {', '.join(waiting)}")
     return "\n".join(lines)
+
+
+def plot_status(status: dict, path: Path) -> Path:
+    """Validation minFDE per epoch of every started row (all seeds; thick: the first), from a
+    :func:`run_status` with ``histories``: which rows are past a knee, which still gain."""
+    from curator.experiment.report import plot_validation_curves
+
+    curves: dict[str, dict[str, list[dict]]] = {}
+    for p in status["seeds"]:
+        for r in p["rows"]:
+            if r.get("history"):
+                curves.setdefault(r["row"], {})[str(p["seed"])] = r["history"]
+    if not curves:
+        raise DataError(Path(status["out"]), "no training has finished an epoch yet: nothing to plot")
+    return plot_validation_curves([(name, name, per_seed) for name, per_seed in curves.items()], Path(path),
+                                  f"Validation curves so far ({status['trainings'][DONE]} trainings done, "
+                                  f"{status['trainings'][IN_FLIGHT]} in flight)")

@@ -324,6 +324,15 @@ def _check_status_of_the_cancelled_run(out: Path, records: Path) -> None:
     kept = min(history, key=lambda e: e["val_minFDE"])
     assert (s1["random"]["kept_epoch"], s1["random"]["val_minFDE"]) == (kept["epoch"], kept["val_minFDE"])
     assert status["trainings"]["in flight"] == 1 and not status["report"]
+    assert not any("history" in r for p in status["seeds"] for r in p["rows"])  # only when asked for
+
+    from curator.experiment.status import plot_status
+
+    with_curves = run_status(out, seeds=2, records=records, histories=True)
+    rows = {r["row"]: r for r in with_curves["seeds"][1]["rows"]}
+    assert rows["random"]["history"] == history and len(rows["uncertainty"]["history"]) == 1
+    png = plot_status(with_curves, out / "curves.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_experiment_status_of_a_finished_run_and_of_a_directory_that_is_none(corpus, finished, tmp_path):
