@@ -97,18 +97,20 @@ def _seed_rows(out: Path, state: dict, records: Path | None, seed: int, names: l
         rec = _read_json(rec_path)
         if rec is not None:
             return _seed_from_record(rec, names)
-    rows = []
-    for n in names:
-        found = _done_row(state, seed, n)
-        if found is not None:
-            found["history"] = _done_history(out, seed, n)
-        found = (found or (_carried_row(records, seed, n) if records else None)
-                 or _local_row(out, seed, n, now) or {"state": WAITING})
-        if found["state"] == IN_FLIGHT and records:  # this machine's run may be ahead of the snapshot
-            local = _local_row(out, seed, n, now)
-            found = local if local and (local["epochs"] or 0) >= (found.get("epochs") or 0) else found
-        rows.append({"row": n, **found})
-    return rows
+    return [{"row": n, **_row(out, state, records, seed, n, now)} for n in names]
+
+
+def _row(out: Path, state: dict, records: Path | None, seed: int, row: str, now: float) -> dict:
+    done = _done_row(state, seed, row)
+    if done is not None:
+        return {**done, "history": _done_history(out, seed, row)}
+    carried = _carried_row(records, seed, row) if records else None
+    if carried is not None and carried["state"] == DONE:
+        return carried
+    local = _local_row(out, seed, row, now)  # this machine's run may be ahead of the carried snapshot
+    if local is not None and (carried is None or local["epochs"] >= (carried.get("epochs") or 0)):
+        return local
+    return carried or {"state": WAITING}
 
 
 def run_status(out: Path, seeds: int = 5, records: Path | None = None, histories: bool = False) -> dict:
