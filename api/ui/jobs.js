@@ -99,12 +99,50 @@ async function showJobDetail(j) {
   $("#job-result").textContent = j.result ? JSON.stringify(j.result, null, 2)
     : { failed: "No result: the job failed (the reason is above).", cancelled: "No result: the job was cancelled.",
         succeeded: "The job returned no result." }[j.status] || "(none yet)";
+  await showRunStatus(j);
   if (j.result && j.result.report_dir && state.reportFor !== j.id) {
     state.reportFor = j.id;
     await showReport(j.id);
   } else if (!(j.result && j.result.report_dir)) {
     $("#job-report").hidden = true;
   }
+}
+
+/** An experiment job's run, seed by seed: each row done (epochs, kept validation minFDE), in flight or
+ * waiting (GET /v1/experiments/{id}/status; 409 before the run has started: nothing to show yet). */
+const RUN_STATUS_MS = 10000;
+
+async function showRunStatus(j) {
+  const section = $("#job-run");
+  if (j.kind !== "importance-sampling") { section.hidden = true; return; }
+  // the run changes once an epoch: read it every RUN_STATUS_MS, and at once for another job or a new status
+  const key = `${j.id}:${j.status}`;
+  if (state.runStatusKey === key && Date.now() - state.runStatusAt < RUN_STATUS_MS) return;
+  state.runStatusKey = key;
+  state.runStatusAt = Date.now();
+  let st;
+  try {
+    st = await api(`/v1/experiments/${j.id}/status`);
+  } catch (e) {
+    if (e instanceof ApiError && e.status === 409) { section.hidden = true; return; }
+    throw e;
+  }
+  section.hidden = false;
+  const t = st.trainings;
+  $("#job-run-summary").textContent = `${t.done} trainings done, ${t["in flight"]} in flight, ${t.waiting} waiting ` +
+    "(cells: epochs · kept validation minFDE; test figures are in the report)";
+  const cell = (r) => {
+    const text = r.state === "waiting" ? "–"
+      : `${r.state === "in flight" ? "▶ " : ""}${r.epochs ?? "?"} ep` + (r.val_minFDE == null ? "" : ` · ${fmtNum(r.val_minFDE)}`);
+    return el("td", { class: "num", dataset: { state: r.state }, title: r.state, text });
+  };
+  const table = el("table", { class: "report-table", id: "job-run-table" },
+    el("thead", {}, el("tr", {}, el("th", { scope: "col", text: "row" }),
+                       st.seeds.map((p) => el("th", { scope: "col", text: `seed ${p.seed}` })))),
+    el("tbody", {}, st.seeds[0].rows.map((r, i) => el("tr", { dataset: { row: r.row } },
+      el("th", { scope: "row", text: r.row }), st.seeds.map((p) => cell(p.rows[i]))))));
+  clear($("#job-run-body")).append(el("div", { class: "table-wrap", tabindex: "0", role: "region",
+                                               "aria-label": "Run status" }, table));
 }
 
 async function reportFigure(jobId, name, caption) {

@@ -296,6 +296,7 @@ def test_a_markdown_report_renders_headings_tables_lists_and_its_images(page, ui
     try:
         report = _open_report(page, ui_server, evaluated["id"])
         expect(report.get_by_role("heading", name="Importance-sampling experiment")).to_be_visible()
+        expect(page.locator("#job-run")).to_be_hidden()  # an evaluate job has no run to show
         expect(report.get_by_role("heading", name=re.compile("Table II"))).to_be_visible()
         table = report.locator("table.report-table").first
         expect(table.locator("tbody tr")).to_have_count(2)
@@ -332,6 +333,11 @@ def test_the_importance_sampling_report_shows_its_table_and_plots(page, ui_serve
     report = _open_report(page, ui_server, job["id"])
     expect(report).to_contain_text("Table II")
     expect(report.locator("table.report-table").first).to_contain_text("Random")
+    run = page.locator("#job-run-table")  # the run seed by seed, from /v1/experiments/{id}/status
+    expect(run.locator("tbody tr")).to_have_count(5)
+    expect(run.locator("td[data-state='done']")).to_have_count(5)
+    expect(run.locator("tr[data-row='full-base'] td")).to_contain_text("1 ep")
+    expect(page.locator("#job-run-summary")).to_contain_text("5 trainings done, 0 in flight, 0 waiting")
     expect(report.get_by_role("img", name="learning_curves.png").or_(
         report.locator("img[alt*='learning']"))).to_have_count(1)
     shot(page, "job-report-importance-sampling")
