@@ -121,13 +121,16 @@ def run_status(out: Path, seeds: int = 5, records: Path | None = None, histories
     names, now = model_names(cfg), time.time()
     per_seed = [{"seed": s, "rows": _seed_rows(out, state, records, s, names, now)}
                 for s in range(cfg.first_seed, cfg.first_seed + seeds)]
-    if not histories:
-        for p in per_seed:
-            for r in p["rows"]:
+    for p in per_seed:
+        for r in p["rows"]:
+            if r.get("history"):  # training time spent so far, for planning a run that outlives sessions
+                r["train_hours"] = round(sum(e.get("seconds") or 0.0 for e in r["history"]) / 3600, 2)
+            if not histories:
                 r.pop("history", None)
     counts = {k: sum(r["state"] == k for p in per_seed for r in p["rows"]) for k in (DONE, IN_FLIGHT, WAITING)}
+    hours = round(sum(r.get("train_hours") or 0.0 for p in per_seed for r in p["rows"]), 1)
     return {"out": str(out), "scenario": cfg.scenario, "rows_per_seed": len(names), "seeds": per_seed,
-            "trainings": counts, "report": "report" in (state.get("steps") or {})}
+            "trainings": counts, "train_hours": hours, "report": "report" in (state.get("steps") or {})}
 
 
 def _fmt(v, spec: str = "") -> str:
@@ -138,20 +141,21 @@ def status_markdown(status: dict) -> str:
     """One table per seed with rows not waiting, plus the counts."""
     c = status["trainings"]
     lines = [f"run {status['out']} ({status['scenario']}): {c[DONE]} trainings done, {c[IN_FLIGHT]} in flight, "
-             f"{c[WAITING]} waiting ({status['rows_per_seed']} per seed)"]
+             f"{c[WAITING]} waiting ({status['rows_per_seed']} per seed); {status['train_hours']} training-hours "
+             "so far (one process each)"]
     for p in status["seeds"]:
         started = [r for r in p["rows"] if r["state"] != WAITING]
         if not started:
             lines.append(f"\nseed {p['seed']}: waiting")
             continue
         lines += [f"\nseed {p['seed']}: {sum(r['state'] == DONE for r in p['rows'])} of {len(p['rows'])} done",
-                  "| row | state | epochs | kept epoch | val minFDE | stopped by / lr | last epoch |",
-                  "|---|---|---:|---:|---:|---|---:|"]
+                  "| row | state | epochs | kept epoch | val minFDE | stopped by / lr | hours | last epoch |",
+                  "|---|---|---:|---:|---:|---|---:|---:|"]
         for r in started:
             how = r.get("stopped_by") if r["state"] == DONE else _fmt(r.get("lr"), "g")
             idle = f"{r['idle_s'] // 60} min ago" if r["state"] == IN_FLIGHT and "idle_s" in r else "-"
             lines.append(f"| {r['row']} | {r['state']} | {_fmt(r.get('epochs'))} | {_fmt(r.get('kept_epoch'))} | "
-                         f"{_fmt(r.get('val_minFDE'), '.3f')} | {how or '-'} | {idle} |")
+                         f"{_fmt(r.get('val_minFDE'), '.3f')} | {how or '-'} | {_fmt(r.get('train_hours'))} | {idle} |")
         waiting = [r["row"] for r in p["rows"] if r["state"] == WAITING]
         if waiting:
             lines.append(f"waiting: {', '.join(waiting)}")

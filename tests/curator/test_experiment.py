@@ -323,6 +323,7 @@ def _check_status_of_the_cancelled_run(out: Path, records: Path) -> None:
     history = json.loads((out / "seed-1/models/random/history.json").read_text())["history"]
     kept = min(history, key=lambda e: e["val_minFDE"])
     assert (s1["random"]["kept_epoch"], s1["random"]["val_minFDE"]) == (kept["epoch"], kept["val_minFDE"])
+    assert s1["random"]["train_hours"] == round(sum(e["seconds"] for e in history) / 3600, 2)
     assert status["trainings"]["in flight"] == 1 and not status["report"]
     assert not any("history" in r for p in status["seeds"] for r in p["rows"])  # only when asked for
 
