@@ -40,6 +40,8 @@ VARIANTS: dict[str, tuple[dict, dict, dict]] = {
     "mirror-0.5": ({}, {}, {"mirror": 0.5}),  # each training scene seen as its mirror image half the time
     # the driving recipe's schedule (protocol v2 change 8): do pedestrian trainings also stop too early?
     "patience-8-20": ({}, {}, {"plateau_patience": 8, "patience": 20}),
+    # bf16 autocast of the forward (a CPU with native bf16): does a converged training end where float32 does?
+    "bf16": ({}, {}, {"mixed_precision": True}),
 }
 U_TOP = "U_cls x top-mode total mean_t"
 U_PAPER = "u_agent (paper: U_cls-weighted mean)"
@@ -123,7 +125,7 @@ def evaluate_variant(name: str, run_dir: Path, val: Path, seed: int = 0, checkpo
 
 def markdown(results: list[dict], args) -> str:
     lines = ["# Training-side ablation of the evidential losses (validation data only)", "",
-             f"Pedestrian reference recipe at HiVT-{args.embed_dim}, K = 20, trained on "
+             f"The {args.recipe} reference recipe at HiVT-{args.embed_dim}, trained on "
              f"`{', '.join(p.name for p in args.data)}`, early-stopped and evaluated on `{args.val.name}`; "
              "`benchmarks/train_ablation.py`.", "",
              "| variant | epochs (stopped by) | checkpoint (epoch) | val minADE / minFDE | u_top Spearman / gap | paper u_agent Spearman / gap "
@@ -160,7 +162,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--variants", nargs="*", default=list(VARIANTS))
     ap.add_argument("--embed-dim", type=int, default=32)
-    ap.add_argument("--recipe", default="pedestrian", choices=["pedestrian", "pedestrian-laplace"],
+    ap.add_argument("--recipe", default="pedestrian", choices=["pedestrian", "pedestrian-laplace", "driving"],
                     help="the reference recipe the variants change (pedestrian-laplace: HiVT's Laplace head)")
     ap.add_argument("--max-epochs", type=int, default=60)
     ap.add_argument("--seeds", type=int, nargs="*", default=[0])
