@@ -41,7 +41,7 @@ def create_experiment(st: State, who: Writer, response: Response,
 
 
 @router.get("/{job_id}/status", responses=problems(401, 403, 404, 409, 422),
-            summary="Where an importance-sampling job's run stands: per seed and row done / in flight / waiting")
+            summary="Where an importance-sampling job's run stands: per seed and row, done or not")
 def experiment_status(job_id: PathId, st: State, who: Reader) -> dict[str, Any]:
     """What ``curator experiment status`` prints, as JSON, for the run of job ``job_id`` (epochs, kept
     epoch and validation minFDE per row; test figures only in the job's report). 409 when the job is of
@@ -51,9 +51,11 @@ def experiment_status(job_id: PathId, st: State, who: Reader) -> dict[str, Any]:
 
     rec = st.queue.get(job_id)  # NotFoundError -> 404
     if rec.kind != "importance-sampling":
-        raise InvalidStateError(f"job {job_id}", f"is a {rec.kind} job, not an importance-sampling one", "job_id")
+        raise InvalidStateError(f"job {job_id}", f"is a {rec.kind} job, not an importance-sampling one",
+                                "job_id")
     out = Path(st.runs_root) / "jobs" / f"job-{int(job_id)}" / "experiment"
     if not (out / STATE_NAME).is_file():
-        raise InvalidStateError(f"job {job_id}", f"its run has not started yet (status {rec.status})", "status")
+        raise InvalidStateError(f"job {job_id}", f"its run has not started yet (status {rec.status})",
+                                "status")
     status = run_status(out, seeds=parse(ImportanceSamplingPayload, rec.payload).config().seeds)
     return {"job_id": job_id, **{k: v for k, v in status.items() if k != "out"}}  # server paths stay there

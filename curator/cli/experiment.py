@@ -110,10 +110,13 @@ def experiment_run(
 @experiment_app.command("status")
 def experiment_status(
     out: Path = typer.Option(..., "--out", help="The run's experiment directory (its --out)."),
-    records: Optional[Path] = typer.Option(None, "--records", help="The run's --records directory (trainings carried from another machine)."),
+    records: Optional[Path] = typer.Option(None, "--records",
+                                           help="The run's --records directory (trainings carried from "
+                                                "another machine)."),
     seeds: int = typer.Option(5, "--seeds", help="Seeds the run is for (the protocol: 5)."),
     as_json: bool = typer.Option(False, "--json", help="JSON instead of tables."),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Also draw every started row's validation curve into this PNG."),
+    plot: Optional[Path] = typer.Option(None, "--plot",
+                                        help="Also draw every started row's validation curve into this PNG."),
 ) -> None:
     """Where a run stands, without touching it: per seed and row done / in flight / waiting, epochs,
     kept epoch and validation minFDE (test figures only in the report)."""

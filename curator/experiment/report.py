@@ -173,13 +173,15 @@ def findings(results: dict) -> list[str]:
 FROM_NOTHING = ("base", "full-scratch")  # the trainings that do not continue from the Base
 
 
-def plot_validation_curves(curves: list[tuple[str, str, dict[str, list[dict]]]], path: Path, title: str) -> Path:
+def plot_validation_curves(curves: list[tuple[str, str, dict[str, list[dict]]]], path: Path,
+                           title: str) -> Path:
     """Validation minFDE per epoch: ``curves`` is ``[(label, model name, {seed: history rows})]`` in
     legend order; a row continued from the Base is drawn after that seed's Base epochs."""
     plt = pyplot()
     colours = plt.get_cmap("tab20")
     fig, ax = plt.subplots(figsize=(9, 4.6))
-    base = {seed: len(rows) for _, name, per_seed in curves if name == "base" for seed, rows in per_seed.items()}
+    base = {seed: len(rows) for _, name, per_seed in curves if name == "base"
+            for seed, rows in per_seed.items()}
     for k, (label, name, per_seed) in enumerate(curves):
         for j, (seed, rows) in enumerate(sorted(per_seed.items())):
             offset = 0 if name in FROM_NOTHING else base.get(seed, 0)

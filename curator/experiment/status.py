@@ -53,7 +53,8 @@ def _done_row(state: dict, seed: int, row: str) -> dict | None:
     step = (state.get("steps") or {}).get(f"seed{seed}/train/{row}")
     if step is None:
         return None
-    return {"state": DONE, "epochs": step.get("epochs_run"), **_best(step), "stopped_by": step.get("stopped_by"),
+    return {"state": DONE, "epochs": step.get("epochs_run"), **_best(step),
+            "stopped_by": step.get("stopped_by"),
             "evaluated": f"seed{seed}/eval/{row}" in state["steps"] or row == "base"}
 
 
@@ -86,14 +87,16 @@ def _seed_from_record(rec: dict, names: list[str]) -> list[dict]:
     for n in names:
         t, h = (rec.get("trainings") or {}).get(n, {}), (rec.get("histories") or {}).get(n) or []
         best = kept_epoch(h) or {}
-        rows.append({"row": n, "state": DONE, "epochs": t.get("epochs_run", len(h)), "kept_epoch": best.get("epoch"),
-                     "val_minFDE": best.get("val_minFDE"), "stopped_by": t.get("stopped_by"), "evaluated": True,
-                     "from": "record", "history": h})
+        rows.append({"row": n, "state": DONE, "epochs": t.get("epochs_run", len(h)),
+                     "kept_epoch": best.get("epoch"), "val_minFDE": best.get("val_minFDE"),
+                     "stopped_by": t.get("stopped_by"), "evaluated": True, "from": "record", "history": h})
     return rows
 
 
-def _seed_rows(out: Path, state: dict, records: Path | None, seed: int, names: list[str], now: float) -> list[dict]:
-    for rec_path in [out / f"seed-{seed}" / "record.json"] + ([records / record_name(seed)] if records else []):
+def _seed_rows(out: Path, state: dict, records: Path | None, seed: int, names: list[str],
+               now: float) -> list[dict]:
+    paths = [out / f"seed-{seed}" / "record.json"] + ([records / record_name(seed)] if records else [])
+    for rec_path in paths:
         rec = _read_json(rec_path)
         if rec is not None:
             return _seed_from_record(rec, names)
@@ -127,7 +130,8 @@ def run_status(out: Path, seeds: int = 5, records: Path | None = None, histories
                 r["train_hours"] = round(sum(e.get("seconds") or 0.0 for e in r["history"]) / 3600, 2)
             if not histories:
                 r.pop("history", None)
-    counts = {k: sum(r["state"] == k for p in per_seed for r in p["rows"]) for k in (DONE, IN_FLIGHT, WAITING)}
+    counts = {k: sum(r["state"] == k for p in per_seed for r in p["rows"])
+              for k in (DONE, IN_FLIGHT, WAITING)}
     hours = round(sum(r.get("train_hours") or 0.0 for p in per_seed for r in p["rows"]), 1)
     return {"out": str(out), "scenario": cfg.scenario, "rows_per_seed": len(names), "seeds": per_seed,
             "trainings": counts, "train_hours": hours, "report": "report" in (state.get("steps") or {})}
@@ -140,22 +144,24 @@ def _fmt(v, spec: str = "") -> str:
 def status_markdown(status: dict) -> str:
     """One table per seed with rows not waiting, plus the counts."""
     c = status["trainings"]
-    lines = [f"run {status['out']} ({status['scenario']}): {c[DONE]} trainings done, {c[IN_FLIGHT]} in flight, "
-             f"{c[WAITING]} waiting ({status['rows_per_seed']} per seed); {status['train_hours']} training-hours "
-             "so far (one process each)"]
+    lines = [f"run {status['out']} ({status['scenario']}): {c[DONE]} trainings done, "
+             f"{c[IN_FLIGHT]} in flight, {c[WAITING]} waiting ({status['rows_per_seed']} per seed); "
+             f"{status['train_hours']} training-hours so far (one process each)"]
     for p in status["seeds"]:
         started = [r for r in p["rows"] if r["state"] != WAITING]
         if not started:
             lines.append(f"\nseed {p['seed']}: waiting")
             continue
-        lines += [f"\nseed {p['seed']}: {sum(r['state'] == DONE for r in p['rows'])} of {len(p['rows'])} done",
+        done = sum(r["state"] == DONE for r in p["rows"])
+        lines += [f"\nseed {p['seed']}: {done} of {len(p['rows'])} done",
                   "| row | state | epochs | kept epoch | val minFDE | stopped by / lr | hours | last epoch |",
                   "|---|---|---:|---:|---:|---|---:|---:|"]
         for r in started:
             how = r.get("stopped_by") if r["state"] == DONE else _fmt(r.get("lr"), "g")
             idle = f"{r['idle_s'] // 60} min ago" if r["state"] == IN_FLIGHT and "idle_s" in r else "-"
-            lines.append(f"| {r['row']} | {r['state']} | {_fmt(r.get('epochs'))} | {_fmt(r.get('kept_epoch'))} | "
-                         f"{_fmt(r.get('val_minFDE'), '.3f')} | {how or '-'} | {_fmt(r.get('train_hours'))} | {idle} |")
+            lines.append(f"| {r['row']} | {r['state']} | {_fmt(r.get('epochs'))} | "
+                         f"{_fmt(r.get('kept_epoch'))} | {_fmt(r.get('val_minFDE'), '.3f')} | {how or '-'} | "
+                         f"{_fmt(r.get('train_hours'))} | {idle} |")
         waiting = [r["row"] for r in p["rows"] if r["state"] == WAITING]
         if waiting:
             lines.append(f"waiting: {', '.join(waiting)}")

@@ -319,7 +319,8 @@ def _check_status_of_the_cancelled_run(out: Path, records: Path) -> None:
     assert all(r["state"] == "done" and r["from"] == "record" for r in s0.values())
     assert {n for n, r in s1.items() if r["state"] == "done"} == {"base", "random", "error"}
     assert s1["uncertainty"]["state"] == "in flight" and s1["uncertainty"]["epochs"] == 1
-    assert {r["state"] for n, r in s1.items() if n not in ("base", "random", "error", "uncertainty")} == {"waiting"}
+    rest = [r for n, r in s1.items() if n not in ("base", "random", "error", "uncertainty")]
+    assert {r["state"] for r in rest} == {"waiting"}
     history = json.loads((out / "seed-1/models/random/history.json").read_text())["history"]
     kept = min(history, key=lambda e: e["val_minFDE"])
     assert (s1["random"]["kept_epoch"], s1["random"]["val_minFDE"]) == (kept["epoch"], kept["val_minFDE"])
@@ -339,7 +340,8 @@ def _check_status_of_the_cancelled_run(out: Path, records: Path) -> None:
 def test_experiment_status_of_a_finished_run_and_of_a_directory_that_is_none(corpus, finished, tmp_path):
     out, _ = finished
     run = [sys.executable, "-m", "curator.cli", "experiment", "status", "--out"]
-    p = subprocess.run([*run, str(out), "--seeds", "2", "--json"], capture_output=True, text=True, timeout=120)
+    p = subprocess.run([*run, str(out), "--seeds", "2", "--json"], capture_output=True, text=True,
+                       timeout=120)
     assert p.returncode == 0, p.stderr
     status = json.loads(p.stdout)
     assert status["report"] and status["trainings"] == {"done": 2 * status["rows_per_seed"], "in flight": 0,
@@ -347,7 +349,8 @@ def test_experiment_status_of_a_finished_run_and_of_a_directory_that_is_none(cor
     from curator.experiment.runner import model_names
 
     assert [r["row"] for r in status["seeds"][0]["rows"]] == model_names(_cfg(corpus))
-    table = subprocess.run([*run, str(out), "--seeds", "2"], capture_output=True, text=True, timeout=120).stdout
+    table = subprocess.run([*run, str(out), "--seeds", "2"], capture_output=True, text=True,
+                           timeout=120).stdout
     assert "seed 1: " in table and "| base | done |" in table
     p = subprocess.run([*run, str(tmp_path)], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "state.json" in p.stderr and p.stderr.strip().count("\n") == 0
@@ -450,8 +453,12 @@ def test_two_training_processes_give_the_same_numbers(corpus, finished, tmp_path
         a, b = leaves(res["per_seed"][seed]["groups"]), leaves(ref["per_seed"][seed]["groups"])
         assert a and a.keys() == b.keys() and a == pytest.approx(b, rel=1e-6)
     assert sorted(p.name for p in (out / "seed-0" / "eval").iterdir() if p.is_dir()) == ["share-0", "share-1"]
-    models = out / "seed-0" / "models"  # Full from scratch started (config.json) before the Base ended
-    assert (models / "full-scratch" / "config.json").stat().st_mtime_ns < (models / "base" / "history.json").stat().st_mtime_ns
+    # Full from scratch was started with the Base, not with the rows that continue from it: its training
+    # began (config.json) before Full from Base's. (Not "before the Base ended": on a loaded box the
+    # spawned worker can take as long to start as the tiny Base takes to train; seen once in CI.)
+    models = out / "seed-0" / "models"
+    started = {n: (models / n / "config.json").stat().st_mtime_ns for n in ("full-scratch", "full-base")}
+    assert started["full-scratch"] < started["full-base"]
 
 
 @pytest.mark.slow

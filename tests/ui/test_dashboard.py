@@ -325,7 +325,8 @@ def test_the_importance_sampling_report_shows_its_table_and_plots(page, ui_serve
     assert {"report.md", "table.md", "learning_curves.png"} <= names
     status = api.get(f"/v1/experiments/{job['id']}/status").json()  # every row done, no server path
     assert status["report"] and "out" not in status and status["trainings"]["waiting"] == 0
-    assert [r["row"] for r in status["seeds"][0]["rows"]] == ["base", "random", "uncertainty", "full-scratch", "full-base"]
+    rows = ["base", "random", "uncertainty", "full-scratch", "full-base"]
+    assert [r["row"] for r in status["seeds"][0]["rows"]] == rows
     assert all(r["state"] == "done" and r["epochs"] == 1 for r in status["seeds"][0]["rows"])
     first = next(j for j in api.get("/v1/jobs").json()["items"] if j["kind"] != "importance-sampling")
     assert api.get(f"/v1/experiments/{first['id']}/status").status_code == 409  # another kind of job
