@@ -108,10 +108,10 @@ async function showJobDetail(j) {
   }
 }
 
-/** An experiment job's run, seed by seed: each row done (epochs, kept validation minFDE), in flight or
- * waiting (GET /v1/experiments/{id}/status; 409 before the run has started: nothing to show yet). */
 const RUN_STATUS_MS = 10000;
 
+/** An experiment job's run, seed by seed: each row done (epochs, kept validation minFDE), in flight or
+ * waiting (GET /v1/experiments/{id}/status; 409 before the run has started: nothing to show yet). */
 async function showRunStatus(j) {
   const section = $("#job-run");
   if (j.kind !== "importance-sampling") { section.hidden = true; return; }

@@ -121,14 +121,12 @@ def experiment_status(
     """Where a run stands, without touching it: per seed and row done / in flight / waiting, epochs,
     kept epoch and validation minFDE (test figures only in the report)."""
     from curator.cli.output import print_json
-    from curator.experiment.status import plot_status, run_status, status_markdown
+    from curator.experiment.status import drop_histories, plot_status, run_status, status_markdown
 
     status = run_status(out, seeds=seeds, records=records, histories=plot is not None)
     if plot is not None:
         typer.echo(f"validation curves: {plot_status(status, plot)}", err=True)
-        for p in status["seeds"]:
-            for r in p["rows"]:
-                r.pop("history", None)
+        drop_histories(status["seeds"])
     if as_json:
         print_json(status)
     else:

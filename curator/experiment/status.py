@@ -58,8 +58,12 @@ def _done_row(state: dict, seed: int, row: str) -> dict | None:
             "evaluated": f"seed{seed}/eval/{row}" in state["steps"] or row == "base"}
 
 
+def _history_path(out: Path, seed: int, row: str) -> Path:
+    return out / f"seed-{seed}" / "models" / row / "history.json"
+
+
 def _done_history(out: Path, seed: int, row: str) -> list[dict]:
-    return (_read_json(out / f"seed-{seed}" / "models" / row / "history.json") or {}).get("history") or []
+    return (_read_json(_history_path(out, seed, row)) or {}).get("history") or []
 
 
 def _carried_row(records: Path, seed: int, row: str) -> dict | None:
@@ -75,7 +79,7 @@ def _carried_row(records: Path, seed: int, row: str) -> dict | None:
 
 
 def _local_row(out: Path, seed: int, row: str, now: float) -> dict | None:
-    path = out / f"seed-{seed}" / "models" / row / "history.json"
+    path = _history_path(out, seed, row)
     history = _read_json(path)
     if history is None:
         return None
@@ -128,13 +132,20 @@ def run_status(out: Path, seeds: int = 5, records: Path | None = None, histories
         for r in p["rows"]:
             if r.get("history"):  # training time spent so far, for planning a run that outlives sessions
                 r["train_hours"] = round(sum(e.get("seconds") or 0.0 for e in r["history"]) / 3600, 2)
-            if not histories:
-                r.pop("history", None)
+    if not histories:
+        drop_histories(per_seed)
     counts = {k: sum(r["state"] == k for p in per_seed for r in p["rows"])
               for k in (DONE, IN_FLIGHT, WAITING)}
     hours = round(sum(r.get("train_hours") or 0.0 for p in per_seed for r in p["rows"]), 1)
     return {"out": str(out), "scenario": cfg.scenario, "rows_per_seed": len(names), "seeds": per_seed,
             "trainings": counts, "train_hours": hours, "report": "report" in (state.get("steps") or {})}
+
+
+def drop_histories(per_seed: list[dict]) -> None:
+    """Remove the epochs' rows kept for :func:`plot_status` (``status["seeds"]``), in place."""
+    for p in per_seed:
+        for r in p["rows"]:
+            r.pop("history", None)
 
 
 def _fmt(v, spec: str = "") -> str:
