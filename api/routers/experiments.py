@@ -57,5 +57,6 @@ def experiment_status(job_id: PathId, st: State, who: Reader) -> dict[str, Any]:
     if not (out / STATE_NAME).is_file():
         raise InvalidStateError(f"job {job_id}", f"its run has not started yet (status {rec.status})",
                                 "status")
-    status = run_status(out, seeds=parse(ImportanceSamplingPayload, rec.payload).config().seeds)
+    cfg = parse(ImportanceSamplingPayload, rec.payload).config()
+    status = run_status(out, seeds=cfg.seeds, workers=cfg.workers)
     return {"job_id": job_id, **{k: v for k, v in status.items() if k != "out"}}  # server paths stay there

@@ -129,8 +129,10 @@ async function showRunStatus(j) {
   }
   section.hidden = false;
   const t = st.trainings;
-  $("#job-run-summary").textContent = `${t.done} trainings done, ${t["in flight"]} in flight, ${t.waiting} waiting ` +
-    "(cells: epochs · kept validation minFDE; test figures are in the report)";
+  const left = st.left && t["in flight"] + t.waiting > 0
+    ? `; about ${fmtNum(st.left.wall_hours, 1)} h to go (rough: each row as its finished peers took)` : "";
+  $("#job-run-summary").textContent = `${t.done} trainings done, ${t["in flight"]} in flight, ${t.waiting} waiting` +
+    `${left} (cells: epochs · kept validation minFDE; test figures are in the report)`;
   const cell = (r) => {
     const text = r.state === "waiting" ? "–"
       : `${r.state === "in flight" ? "▶ " : ""}${r.epochs ?? "?"} ep` + (r.val_minFDE == null ? "" : ` · ${fmtNum(r.val_minFDE)}`);

@@ -114,6 +114,8 @@ def experiment_status(
                                            help="The run's --records directory (trainings carried from "
                                                 "another machine)."),
     seeds: int = typer.Option(5, "--seeds", help="Seeds the run is for (the protocol: 5)."),
+    workers: int = typer.Option(1, "--workers", min=1,
+                                help="The run's --workers, to turn the training-hours left into wall hours."),
     as_json: bool = typer.Option(False, "--json", help="JSON instead of tables."),
     plot: Optional[Path] = typer.Option(None, "--plot",
                                         help="Also draw every started row's validation curve into this PNG."),
@@ -123,7 +125,7 @@ def experiment_status(
     from curator.cli.output import print_json
     from curator.experiment.status import drop_histories, plot_status, run_status, status_markdown
 
-    status = run_status(out, seeds=seeds, records=records, histories=plot is not None)
+    status = run_status(out, seeds=seeds, records=records, histories=plot is not None, workers=workers)
     if plot is not None:
         typer.echo(f"validation curves: {plot_status(status, plot)}", err=True)
         drop_histories(status["seeds"])

@@ -6,6 +6,7 @@ protocol's "no table before 5 seeds")."""
 from __future__ import annotations
 
 import json
+import statistics
 import time
 from dataclasses import fields
 from pathlib import Path
@@ -120,9 +121,11 @@ def _row(out: Path, state: dict, records: Path | None, seed: int, row: str, now:
     return carried or {"state": WAITING}
 
 
-def run_status(out: Path, seeds: int = 5, records: Path | None = None, histories: bool = False) -> dict:
+def run_status(out: Path, seeds: int = 5, records: Path | None = None, histories: bool = False,
+               workers: int = 1) -> dict:
     """The state of the run in ``out`` (and its ``records`` directory) over ``seeds`` seeds; with
-    ``histories`` every started row keeps its epochs' rows (``history``) for :func:`plot_status`."""
+    ``histories`` every started row keeps its epochs' rows (``history``) for :func:`plot_status`;
+    ``workers`` (the run's, not kept in its state) turns the training-hours left into wall hours."""
     out = Path(out)
     cfg, state = _config(out)
     names, now = model_names(cfg), time.time()
@@ -138,7 +141,32 @@ def run_status(out: Path, seeds: int = 5, records: Path | None = None, histories
               for k in (DONE, IN_FLIGHT, WAITING)}
     hours = round(sum(r.get("train_hours") or 0.0 for p in per_seed for r in p["rows"]), 1)
     return {"out": str(out), "scenario": cfg.scenario, "rows_per_seed": len(names), "seeds": per_seed,
-            "trainings": counts, "train_hours": hours, "report": "report" in (state.get("steps") or {})}
+            "trainings": counts, "train_hours": hours, "left": hours_left(per_seed, workers),
+            "report": "report" in (state.get("steps") or {})}
+
+
+def _budget(row: str) -> str:
+    return row.rsplit("+", 1)[1] if "+" in row else row
+
+
+def hours_left(per_seed: list[dict], workers: int = 1) -> dict | None:
+    """A rough estimate of the training time still to come: each row not done is taken to need what
+    the finished rows of its name needed (median over seeds), else those of its budget (``+25``),
+    else all finished rows; a row in flight, that less what it has spent. None before a row is done."""
+    done = [(r["row"], r["train_hours"]) for p in per_seed for r in p["rows"]
+            if r["state"] == DONE and r.get("train_hours") is not None]
+    if not done:
+        return None
+    by_row, by_budget = {}, {}
+    for row, h in done:
+        by_row.setdefault(row, []).append(h)
+        by_budget.setdefault(_budget(row), []).append(h)
+    overall = statistics.median(h for _, h in done)
+    left = 0.0
+    for r in (r for p in per_seed for r in p["rows"] if r["state"] != DONE):
+        need = by_row.get(r["row"]) or by_budget.get(_budget(r["row"]))
+        left += max((statistics.median(need) if need else overall) - (r.get("train_hours") or 0.0), 0.0)
+    return {"train_hours": round(left, 1), "wall_hours": round(left / max(workers, 1), 1), "workers": workers}
 
 
 def drop_histories(per_seed: list[dict]) -> None:
@@ -158,6 +186,10 @@ def status_markdown(status: dict) -> str:
     lines = [f"run {status['out']} ({status['scenario']}): {c[DONE]} trainings done, "
              f"{c[IN_FLIGHT]} in flight, {c[WAITING]} waiting ({status['rows_per_seed']} per seed); "
              f"{status['train_hours']} training-hours so far (one process each)"]
+    if status.get("left") and status["trainings"][DONE] < sum(c.values()):
+        left = status["left"]
+        lines.append(f"left (rough: each row as its finished peers took): ~{left['train_hours']} "
+                     f"training-hours, ~{left['wall_hours']} h at --workers {left['workers']} with a core each")
     for p in status["seeds"]:
         started = [r for r in p["rows"] if r["state"] != WAITING]
         if not started:

@@ -327,6 +327,11 @@ def _check_status_of_the_cancelled_run(out: Path, records: Path) -> None:
     assert s1["random"]["train_hours"] == round(sum(e["seconds"] for e in history) / 3600, 2)
     assert status["trainings"]["in flight"] == 1 and not status["report"]
     assert not any("history" in r for p in status["seeds"] for r in p["rows"])  # only when asked for
+    # what is left: each row of seed 1 not done as seed 0's row of its name took, less what it spent
+    left = sum(max(s0[n]["train_hours"] - (r.get("train_hours") or 0.0), 0.0)
+               for n, r in s1.items() if r["state"] != "done")
+    assert status["left"] == {"train_hours": round(left, 1), "wall_hours": round(left, 1), "workers": 1}
+    assert run_status(out, seeds=2, records=records, workers=2)["left"]["wall_hours"] == round(left / 2, 1)
 
     from curator.experiment.status import plot_status
 
@@ -335,6 +340,24 @@ def _check_status_of_the_cancelled_run(out: Path, records: Path) -> None:
     assert rows["random"]["history"] == history and len(rows["uncertainty"]["history"]) == 1
     png = plot_status(with_curves, out / "curves.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_hours_left_takes_each_row_from_its_peers_then_its_budget_then_all():
+    from curator.experiment.status import hours_left
+
+    def seed(*rows):
+        return {"rows": [{"row": n, "state": st, **({"train_hours": h} if h is not None else {})}
+                         for n, st, h in rows]}
+
+    assert hours_left([seed(("base", "in flight", 0.5), ("random+10", "waiting", None))]) is None
+    per_seed = [seed(("base", "done", 1.0), ("random+10", "done", 2.0), ("error+10", "done", 4.0)),
+                seed(("base", "done", 3.0), ("random+10", "in flight", 0.5), ("error+10", "waiting", None)),
+                seed(("base", "in flight", 2.5), ("uncertainty+10", "waiting", None),
+                     ("full-base", "waiting", None))]
+    # random+10: its peer 2.0 - 0.5; error+10: its peer 4.0; base: median(1, 3) - 2.5 -> 0 (not below);
+    # uncertainty+10: its budget's median(2, 4) = 3; full-base: no peer, no budget -> median of all, 2.5
+    assert hours_left(per_seed, workers=2) == {"train_hours": 1.5 + 4.0 + 0.0 + 3.0 + 2.5,
+                                               "wall_hours": round(11.0 / 2, 1), "workers": 2}
 
 
 def test_experiment_status_of_a_finished_run_and_of_a_directory_that_is_none(corpus, finished, tmp_path):

@@ -325,6 +325,7 @@ def test_the_importance_sampling_report_shows_its_table_and_plots(page, ui_serve
     assert {"report.md", "table.md", "learning_curves.png"} <= names
     status = api.get(f"/v1/experiments/{job['id']}/status").json()  # every row done, no server path
     assert status["report"] and "out" not in status and status["trainings"]["waiting"] == 0
+    assert status["left"]["train_hours"] == 0.0  # nothing to come
     rows = ["base", "random", "uncertainty", "full-scratch", "full-base"]
     assert [r["row"] for r in status["seeds"][0]["rows"]] == rows
     assert all(r["state"] == "done" and r["epochs"] == 1 for r in status["seeds"][0]["rows"])
