@@ -74,8 +74,11 @@ def validation_per_seed_lines(results: dict) -> list[str]:
     for label in results["row_order"]:
         tr = results["rows"][label].get("training", {})
         best = tr.get("best_val_minFDE_per_seed") or [None] * len(seeds)
-        lines.append(f"| {label} | " + " | ".join("n/a" if v is None else f"{v:.3f}" for v in best) + " |")
-    return lines + [""]
+        halved = tr.get("lr_halved_epoch_per_seed") or [None] * len(seeds)
+        cells = ("n/a" if v is None else f"{v:.3f} ({'—' if h is None else h})" for v, h in zip(best, halved))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines + ["", "In brackets: the first epoch at half the starting learning rate or less (—: never). "
+                    "A row that stopped at a much higher minFDE than its peers often halved early.", ""]
 
 
 def efficiency_lines(results: dict) -> list[str]:

@@ -107,6 +107,14 @@ def _best_val_minFDE(history: list[dict] | None) -> float | None:
     return None if kept is None else kept["val_minFDE"]
 
 
+def lr_halved_epoch(history: list[dict] | None) -> int | None:
+    """The first epoch trained at half the first epoch's learning rate or less (None: never). On the
+    driving data a row whose plateau schedule halves early tends to stop before the second drop of its
+    validation curve, so the report shows it beside the kept figure."""
+    rows = [e for e in history or [] if e.get("lr") is not None]
+    return next((e["epoch"] for e in rows if e["lr"] <= rows[0]["lr"] / 2), None) if rows else None
+
+
 def _training_summary(name: str, per_seed: list[dict]) -> dict:
     """Epochs run, what stopped the row's training and its kept validation minFDE in every seed (capped
     rows are counted; the per-seed minFDE shows trainings that stopped in another regime than the rest)."""
@@ -115,6 +123,7 @@ def _training_summary(name: str, per_seed: list[dict]) -> dict:
     best = [_best_val_minFDE(r.get("histories", {}).get(name)) for r in per_seed]
     return {"epochs_run": [t.get("epochs_run") for t in ts], "stopped_by": stops,
             "best_val_minFDE": mean_std(best), "best_val_minFDE_per_seed": best,
+            "lr_halved_epoch_per_seed": [lr_halved_epoch(r.get("histories", {}).get(name)) for r in per_seed],
             "capped": sum(1 for x in stops if x == "epoch cap"),
             "shared": sum(1 for t in ts if t.get("shared_from")),  # taken from the other scenario's run
             "mode_temperature": mean_std(t.get("mode_temperature") for t in ts)}

@@ -4,11 +4,12 @@ from pathlib import Path
 
 import pytest
 
-from curator.experiment.report_sections import temperature_lines
-from curator.experiment.results import _training_summary
+from curator.experiment.report_sections import temperature_lines, validation_per_seed_lines
+from curator.experiment.results import _training_summary, lr_halved_epoch
 from curator.experiment.statistics import mean_std
 
 RECORDS = Path(__file__).resolve().parents[2] / "docs/results/importance-sampling-v2/pedestrian-iid"
+DRIVING = RECORDS.parent / "driving-shift/seed-0.partial"
 
 
 def _results(records: list[dict], rows: dict[str, str]) -> dict:
@@ -78,3 +79,25 @@ def test_group_metrics_partition_the_evaluations_agents_when_futures_are_partial
         mean = sum(v["agents"] * v["minADE"] for v in g.values()) / agents
         assert mean == pytest.approx(head["minADE"], rel=1e-5)
     assert np.isfinite([v["minFDE"] for v in groups["behaviour"].values()]).all()
+
+
+def test_the_per_seed_validation_table_says_when_each_rows_learning_rate_was_first_halved():
+    def epoch(e, lr):
+        return {"epoch": e, "lr": lr, "val_minFDE": 3.0 - 0.01 * e}
+
+    assert lr_halved_epoch([epoch(0, 1e-3), epoch(1, 6e-4), epoch(2, 5e-4), epoch(3, 2.5e-4)]) == 2
+    assert lr_halved_epoch([epoch(0, 1e-3), epoch(1, 1e-3)]) is None and lr_halved_epoch([]) is None
+    if not (DRIVING / "random+50.json").is_file():
+        pytest.skip("the driving run's partial seed 0 is not committed")
+    rows = {n: json.loads((DRIVING / f"{n}.json").read_text())["history"]["history"]
+            for n in ("random+50", "error+50")}
+    # the record of a seed, as the report reads it: its histories and trainings
+    record = {"seed": 0, "histories": rows, "trainings": {n: {} for n in rows},
+              "metrics": {n: {"wADE": 1.0, "wFDE": 2.0} for n in rows}}
+    lines = validation_per_seed_lines(_results([record], {"Random 65%": "random+50", "Error 65%": "error+50"}))
+    for label, name in (("Random 65%", "random+50"), ("Error 65%", "error+50")):
+        h = rows[name]
+        first = next(e["epoch"] for e in h if e["lr"] <= h[0]["lr"] / 2)  # counted here again
+        best = min(e["val_minFDE"] for e in h)
+        assert f"| {label} | {best:.3f} ({first}) |" in lines
+    assert any(line.startswith("In brackets: the first epoch at half") for line in lines)
