@@ -13,7 +13,7 @@ from curator.experiment.config import METRIC_LABELS, STRATEGY_NAMES, TABLE_METRI
 from curator.experiment.report_sections import (efficiency_lines, fmt_ci, group_lines, group_paired_lines,
                                                 location_mix_lines, summary_markdown, temperature_lines,
                                                 validation_per_seed_lines)
-from curator.experiment.results import row_specs
+from curator.experiment.results import lr_halved_epoch, row_specs
 from curator.experiment.statistics import paired_ci
 from curator.plots import pyplot
 from curator.select import CANDIDATE_FACTOR
@@ -188,6 +188,12 @@ def plot_validation_curves(curves: list[tuple[str, str, dict[str, list[dict]]]],
             ax.plot([offset + r["epoch"] + 1 for r in rows], [r.get("val_minFDE", np.nan) for r in rows],
                     color=colours(k % 20), alpha=0.8, lw=1.6 if j == 0 else 0.8, marker="o",
                     ms=3 if j == 0 else 2, label=label if j == 0 else None)
+            halved = lr_halved_epoch(rows)  # where the plateau schedule first halved the rate
+            if halved is not None:
+                at = next(r for r in rows if r["epoch"] == halved)
+                ax.plot([offset + halved + 1], [at.get("val_minFDE", np.nan)], marker="v", ms=9, mfc="none",
+                        mec=colours(k % 20), mew=1.5, ls="none")
+    ax.plot([], [], marker="v", ms=9, mfc="none", mec="0.3", ls="none", label="first epoch at half the rate")
     ax.set_xlabel("epoch (continuations start after the Base)")
     ax.set_ylabel("validation minFDE (m)")
     ax.set_title(title)
