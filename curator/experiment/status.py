@@ -141,7 +141,7 @@ def run_status(out: Path, seeds: int = 5, records: Path | None = None, histories
               for k in (DONE, IN_FLIGHT, WAITING)}
     hours = round(sum(r.get("train_hours") or 0.0 for p in per_seed for r in p["rows"]), 1)
     return {"out": str(out), "scenario": cfg.scenario, "rows_per_seed": len(names), "seeds": per_seed,
-            "trainings": counts, "train_hours": hours, "left": hours_left(per_seed, workers),
+            "trainings": counts, "train_hours": hours, "left": hours_left(per_seed, workers, row_sizes(cfg)),
             "report": "report" in (state.get("steps") or {})}
 
 
@@ -149,10 +149,21 @@ def _budget(row: str) -> str:
     return row.rsplit("+", 1)[1] if "+" in row else row
 
 
-def hours_left(per_seed: list[dict], workers: int = 1) -> dict | None:
+def row_sizes(cfg: ExperimentConfig) -> dict[str, float]:
+    """Each row's training set as a fraction of the pool: the seed split, plus the budget for a
+    strategy's row, the whole pool for the Full rows (an epoch's cost grows with it)."""
+    sizes = {"base": cfg.seed_fraction, **{f"full-{m}": 1.0 for m in cfg.full}}
+    for b in cfg.budget_fractions:
+        sizes.update({cfg.row_name(s, b): cfg.seed_fraction + b for s in cfg.strategies})
+    return sizes
+
+
+def hours_left(per_seed: list[dict], workers: int = 1, sizes: dict[str, float] | None = None) -> dict | None:
     """A rough estimate of the training time still to come: each row not done is taken to need what
     the finished rows of its name needed (median over seeds), else those of its budget (``+25``),
-    else all finished rows; a row in flight, that less what it has spent. None before a row is done."""
+    else all finished rows, per unit of training set when ``sizes`` (:func:`row_sizes`) are given
+    (a +10 % row is not priced as a +50 % one); a row in flight, that less what it has spent. None
+    before a row is done."""
     done = [(r["row"], r["train_hours"]) for p in per_seed for r in p["rows"]
             if r["state"] == DONE and r.get("train_hours") is not None]
     if not done:
@@ -161,11 +172,19 @@ def hours_left(per_seed: list[dict], workers: int = 1) -> dict | None:
     for row, h in done:
         by_row.setdefault(row, []).append(h)
         by_budget.setdefault(_budget(row), []).append(h)
+    sizes = sizes or {}
+    per_size = [h / sizes[row] for row, h in done if sizes.get(row)]
     overall = statistics.median(h for _, h in done)
     left = 0.0
     for r in (r for p in per_seed for r in p["rows"] if r["state"] != DONE):
         need = by_row.get(r["row"]) or by_budget.get(_budget(r["row"]))
-        left += max((statistics.median(need) if need else overall) - (r.get("train_hours") or 0.0), 0.0)
+        if need:
+            need_h = statistics.median(need)
+        elif per_size and sizes.get(r["row"]):
+            need_h = statistics.median(per_size) * sizes[r["row"]]
+        else:
+            need_h = overall
+        left += max(need_h - (r.get("train_hours") or 0.0), 0.0)
     return {"train_hours": round(left, 1), "wall_hours": round(left / max(workers, 1), 1), "workers": workers}
 
 

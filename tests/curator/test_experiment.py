@@ -342,8 +342,8 @@ def _check_status_of_the_cancelled_run(out: Path, records: Path) -> None:
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_hours_left_takes_each_row_from_its_peers_then_its_budget_then_all():
-    from curator.experiment.status import hours_left
+def test_hours_left_takes_each_row_from_its_peers_then_its_budget_then_all_by_training_set_size():
+    from curator.experiment.status import hours_left, row_sizes
 
     def seed(*rows):
         return {"rows": [{"row": n, "state": st, **({"train_hours": h} if h is not None else {})}
@@ -358,6 +358,14 @@ def test_hours_left_takes_each_row_from_its_peers_then_its_budget_then_all():
     # uncertainty+10: its budget's median(2, 4) = 3; full-base: no peer, no budget -> median of all, 2.5
     assert hours_left(per_seed, workers=2) == {"train_hours": 1.5 + 4.0 + 0.0 + 3.0 + 2.5,
                                                "wall_hours": round(11.0 / 2, 1), "workers": 2}
+    # with training-set sizes (fractions of the pool) a row without peers is priced per unit of data:
+    # median(1/0.3, 2/0.4, 4/0.4, 3/0.3) = 7.5 per pool, times full-base's 1.0
+    sizes = {"base": 0.3, "random+10": 0.4, "error+10": 0.4, "uncertainty+10": 0.4, "full-base": 1.0}
+    assert hours_left(per_seed, workers=1, sizes=sizes)["train_hours"] == 1.5 + 4.0 + 0.0 + 3.0 + 7.5
+    # the sizes a run's configuration gives: the seed split, plus each budget, the whole pool for Full
+    cfg = ExperimentConfig(data=["d"], seed_fraction=0.3, budgets=[0.1, 0.5], strategies=["random", "error"]).validate()
+    assert row_sizes(cfg) == pytest.approx({"base": 0.3, "random+10": 0.4, "error+10": 0.4, "random+50": 0.8,
+                                            "error+50": 0.8, "full-scratch": 1.0, "full-base": 1.0})
 
 
 def test_experiment_status_of_a_finished_run_and_of_a_directory_that_is_none(corpus, finished, tmp_path):
