@@ -13,7 +13,7 @@ from pathlib import Path
 
 from curator.experiment.carry import INFLIGHT_SUFFIX, carry_dir
 from curator.experiment.config import ExperimentConfig
-from curator.experiment.results import kept_epoch
+from curator.experiment.results import kept_epoch, row_specs
 from curator.experiment.runner import STATE_NAME, model_names
 from curator.experiment.seed_records import record_name
 from storage.errors import DataError
@@ -152,10 +152,7 @@ def _budget(row: str) -> str:
 def row_sizes(cfg: ExperimentConfig) -> dict[str, float]:
     """Each row's training set as a fraction of the pool: the seed split, plus the budget for a
     strategy's row, the whole pool for the Full rows (an epoch's cost grows with it)."""
-    sizes = {"base": cfg.seed_fraction, **{f"full-{m}": 1.0 for m in cfg.full}}
-    for b in cfg.budget_fractions:
-        sizes.update({cfg.row_name(s, b): cfg.seed_fraction + b for s in cfg.strategies})
-    return sizes
+    return {r["model"]: cfg.seed_fraction + r["budget"] for r in row_specs(cfg)}
 
 
 def hours_left(per_seed: list[dict], workers: int = 1, sizes: dict[str, float] | None = None) -> dict | None:
