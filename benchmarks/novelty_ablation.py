@@ -27,7 +27,7 @@ sys.path.insert(0, str(REPO))
 
 from model.checkpoint import load_model  # noqa: E402
 from model.features import build_features  # noqa: E402
-from model.novelty import fit_density, latent_of_scenes  # noqa: E402
+from model.novelty import fit_density, kth_neighbour_distance, latent_of_scenes, unit_rows  # noqa: E402
 from model.signal_quality import auroc  # noqa: E402
 from storage.shards import iter_corpus  # noqa: E402
 
@@ -51,24 +51,11 @@ def knn_scores(train: np.ndarray, query: np.ndarray, k: int, dims: int) -> np.nd
     return nn.kneighbors(pca.transform((query - c) / s))[0][:, -1]
 
 
-def unit_rows(x: np.ndarray, part: int | None) -> np.ndarray:
-    """Rows scaled to unit L2 norm (each ``part``-wide block on its own when ``part`` is given)."""
-    if part:
-        return np.concatenate([unit_rows(x[:, i:i + part], None) for i in range(0, x.shape[1], part)], axis=1)
-    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
-
-
 def knn_normalised_scores(train: np.ndarray, query: np.ndarray, k: int, part: int | None) -> np.ndarray:
     """Distance to the k-th nearest training agent after L2-normalising the features (Sun et al.,
-    ICML 2022, "Out-of-distribution detection with deep nearest neighbors"); brute force in chunks."""
-    t = unit_rows(np.asarray(train, np.float32), part)
-    t_sq = (t * t).sum(1)
-    out = []
-    for i in range(0, len(query), 2048):
-        q = unit_rows(np.asarray(query[i:i + 2048], np.float32), part)
-        d2 = (q * q).sum(1)[:, None] + t_sq[None, :] - 2.0 * (q @ t.T)
-        out.append(np.sqrt(np.maximum(np.partition(d2, k - 1, axis=1)[:, k - 1], 0.0)))
-    return np.concatenate(out)
+    ICML 2022, "Out-of-distribution detection with deep nearest neighbors"): the model's
+    ``knn-l2-global`` estimator is this on the global parts with k = 1."""
+    return kth_neighbour_distance(unit_rows(train, part), unit_rows(query, part), k)
 
 
 def estimators(train: np.ndarray, components=(1, 4, 8, 16), dims_grid=(8, 16, 32), knn=True,

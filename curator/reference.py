@@ -77,6 +77,9 @@ RECIPES: dict[str, Recipe] = {
                "cv_prior": True, "cumulative": True},
         # the reference schedule stopped it on a plateau (validation minFDE 2.53 after 53 epochs); with
         # protocol v2 change 8's patience the same 1,500 scenes reach ~1.5 (docs/protocol-v2.md)
+        # novelty stays the mixture: k-NN on unit global features won the driving validation pair (unseen
+        # map layouts) but missed the real AV2 scene, a shift the local features carry
+        # (docs/results/novelty-ablation.md, 2026-12-25)
         train={**_TRAIN, "batch_size": 16, "plateau_patience": 8, "patience": 20},
         features={"lane_radius": 30.0, "max_lane_vectors": 256},
         description="synthetic long-tail driving corpus at Argoverse 2 horizons (50 + 60 steps, 10 Hz)",
@@ -293,7 +296,8 @@ def _evaluate_run(name: str, run: Path, data: dict[str, list[Path]], out: Path, 
         rule = TrainConfig(**RECIPES[name].train).mode_calibration
         calibrate_modes_into(run / "model.pt", load_scene_features(data["val"], lm.feature_config), rule)
     if lm.novelty is None or uncalibrated or refit_novelty:  # (re)fit on the same data: the latent pools with pi
-        fit_novelty_into(run / "model.pt", load_scene_features(data["train"], lm.feature_config), seed=0)
+        fit_novelty_into(run / "model.pt", load_scene_features(data["train"], lm.feature_config), seed=0,
+                         estimator=TrainConfig(**RECIPES[name].train).novelty_estimator)
     return evaluate(data["test"][0], [run / "model.pt"], None, None, out / run.name.replace("run", "eval", 1),
                     batch_size=32, ood_data=data["ood"][0] if data.get("ood") else None, plots=False,
                     progress=True)
@@ -309,7 +313,7 @@ SEED_FIGURES = (("minADE", ("minADE",)), ("minFDE", ("minFDE",)), ("ECE", ("ECE"
                 ("new-source AUROC novelty", ("new_source", "auroc", "novelty")))
 
 
-def _lookup(row: dict, keys: tuple[str, ...]) -> float | None:
+def lookup_figure(row: dict, keys: tuple[str, ...]) -> float | None:
     for k in keys:
         row = row.get(k) if isinstance(row, dict) else None
     return float(row) if isinstance(row, (int, float)) else None
@@ -324,7 +328,7 @@ def seed_summary(runs: list[SeedRun], reports: dict[int, dict], chosen: int, pic
         row = reports[r.seed]["rows"][0]
         per_seed.append({"seed": r.seed, "epochs": len(r.history["history"]), "best_epoch": r.history["best"]["epoch"],
                          "val_minFDE": r.val_minFDE,
-                         "test": {label: _lookup(row, keys) for label, keys in SEED_FIGURES}})
+                         "test": {label: lookup_figure(row, keys) for label, keys in SEED_FIGURES}})
     spread = {}
     for label, _ in SEED_FIGURES:
         vals = np.array([s["test"][label] for s in per_seed if s["test"][label] is not None], float)

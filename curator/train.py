@@ -33,7 +33,7 @@ from model.losses import LossConfig, TrajectoryLoss
 from model.metrics import agent_metrics
 from model.mode_calibration import RULES as MODE_CALIBRATION_RULES
 from model.mode_calibration import fit_model_temperature
-from model.novelty import fit_model_novelty
+from model.novelty import ESTIMATORS as NOVELTY_ESTIMATORS, fit_model_novelty
 from storage.errors import DataError
 from storage.shards import atomic_write_json
 
@@ -65,6 +65,7 @@ class TrainConfig:
     threads: int | None = None  # torch intra-op threads; None leaves torch's setting
     eval_batch_size: int = 64
     novelty: bool = True  # fit the latent density (model.novelty) on the training set into model.pt
+    novelty_estimator: str = "gmm"  # model.novelty.ESTIMATORS (docs/results/novelty-ablation.md)
     calibrate_modes: bool = True  # evidential: fit the mode-probability temperature on validation data
     # its rule (model.mode_calibration.RULES): "nll", or "ece"; on held-out validation recordings the two tie
     # (docs/results/u-quality.md), so the proper scoring rule stays the default
@@ -72,6 +73,10 @@ class TrainConfig:
     device: str = "cpu"  # cpu, cuda, cuda:N or auto (model.device.resolve_device)
     mixed_precision: bool = False  # bf16 autocast of the forward, CUDA or CPU (losses stay float32)
     mirror: float = 0.0  # probability that a training scene is seen as its mirror image (model.augment)
+
+    def __post_init__(self) -> None:  # before hours of training, not at the fit after them
+        if self.novelty_estimator not in NOVELTY_ESTIMATORS:
+            raise ValueError(f"novelty_estimator {self.novelty_estimator!r}: known {', '.join(NOVELTY_ESTIMATORS)}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -419,7 +424,7 @@ class _TrainingRun:
         if self.writer and self.cfg.calibrate_modes and self.head == "evidential" and self.val_items:
             calibrate_modes_into(self.model_path, self.val_items, self.cfg.mode_calibration)
         if self.writer and self.cfg.novelty:  # after the temperature: the latent pools with pi
-            fit_novelty_into(self.model_path, self.train_items, self.cfg.seed)
+            fit_novelty_into(self.model_path, self.train_items, self.cfg.seed, self.cfg.novelty_estimator)
 
 
 def train(
@@ -500,10 +505,10 @@ def calibrate_modes_into(model_path: Path, val_items: list[SceneFeatures], rule:
     return temperature
 
 
-def fit_novelty_into(model_path: Path, items: list[SceneFeatures], seed: int = 0) -> None:
-    """Fit the best checkpoint's training-set latent density and store it in that checkpoint."""
+def fit_novelty_into(model_path: Path, items: list[SceneFeatures], seed: int = 0, estimator: str = "gmm") -> None:
+    """Fit the best checkpoint's training-set novelty ``estimator`` and store it in that checkpoint."""
     lm = load_model(model_path)
-    attach_novelty(model_path, fit_model_novelty(lm.model, items, seed=seed))
+    attach_novelty(model_path, fit_model_novelty(lm.model, items, seed=seed, estimator=estimator))
 
 
 __all__ = ["TrainConfig", "TrainResult", "train", "train_distributed", "train_ensemble", "load_model",

@@ -16,7 +16,7 @@ import torch
 from model.device import resolve_device
 from model.features import FeatureConfig
 from model.hivt import HiVT, ModelConfig
-from model.novelty import NoveltyDensity
+from model.novelty import Novelty, novelty_from_dict
 from storage.errors import CorruptFileError, NotFoundError
 
 FORMAT = "curator-checkpoint-v1"
@@ -52,7 +52,7 @@ class LoadedModel:
     feature_config: FeatureConfig
     meta: dict = field(default_factory=dict)  # history, train config, data hash, parent, ...
     path: str = ""
-    novelty: NoveltyDensity | None = None  # the training set's latent density (None: not fitted)
+    novelty: Novelty | None = None  # the training set's latent density / k-NN (None: not fitted)
 
     @property
     def head(self) -> str:
@@ -61,7 +61,7 @@ class LoadedModel:
 
 def save_checkpoint(path: Path, model: HiVT, model_config: ModelConfig, feature_config: FeatureConfig,
                     meta: dict | None = None, training_state: dict | None = None,
-                    novelty: NoveltyDensity | None = None) -> Path:
+                    novelty: Novelty | None = None) -> Path:
     """Atomically write a checkpoint (temp file + rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -123,7 +123,7 @@ def load_model(path: Path, dropout_at_inference: bool = False, device: str | tor
         for m in model.modules():
             if isinstance(m, torch.nn.Dropout):
                 m.train()
-    novelty = NoveltyDensity.from_dict(payload["novelty"]) if payload.get("novelty") else None
+    novelty = novelty_from_dict(payload["novelty"]) if payload.get("novelty") else None
     return LoadedModel(model=model, model_config=mcfg, feature_config=fcfg, meta=payload.get("meta", {}),
                        path=payload["_path"], novelty=novelty)
 
@@ -139,7 +139,7 @@ def set_mode_temperature(path: Path, temperature: float | None, rule: str | None
     return _atomic_save(payload, target)
 
 
-def attach_novelty(path: Path, novelty: NoveltyDensity) -> Path:
+def attach_novelty(path: Path, novelty: Novelty) -> Path:
     """Rewrite a checkpoint file with ``novelty`` stored in it (weights and metadata unchanged)."""
     payload = read_checkpoint(path)
     target = Path(payload.pop("_path"))

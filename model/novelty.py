@@ -8,8 +8,14 @@ agent's projected features: high for agents unlike anything trained on. It is a 
 data as the model sees it, not of the model's prediction, which is why it flags new sources that
 the NIG uncertainty (largely aleatoric, Meinert et al. 2023) misses.
 
-The density is stored inside the checkpoint as plain arrays (``payload["novelty"]``) and scored in
-numpy, so loading a checkpoint needs no scikit-learn pickle.
+A second estimator, ``knn-l2-global``: the distance to the nearest training agent after scaling the
+global parts of the features to unit length (Sun et al., ICML 2022, "Out-of-distribution detection
+with deep nearest neighbors"). It tells unseen map layouts from seen ones better than the mixture on
+a driving validation pair but misses the real driving scene, whose shift lives in the local part
+(docs/results/novelty-ablation.md): no recipe uses it; ``TrainConfig.novelty_estimator`` picks it.
+
+Either estimator is stored inside the checkpoint as plain arrays (``payload["novelty"]``) and scored
+in numpy, so loading a checkpoint needs no scikit-learn pickle.
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ from model.error_regression import pool_latent
 from model.features import SceneFeatures, collate
 
 NOVELTY_FORMAT = "curator-novelty-gmm-v1"
+KNN_FORMAT = "curator-novelty-knn-l2-v1"
+ESTIMATORS = ("gmm", "knn-l2-global")  # fit_novelty's names
 
 
 @dataclass
@@ -100,6 +108,80 @@ def fit_density(features: np.ndarray, components: int = 32, dims: int = 64, seed
                           precisions_cholesky=gmm.precisions_cholesky_.copy(), fitted_on=int(x.shape[0]))
 
 
+def unit_rows(x: np.ndarray, part: int | None = None) -> np.ndarray:
+    """Rows scaled to unit L2 norm (each ``part``-wide block on its own when ``part`` is given)."""
+    x = np.asarray(x, np.float32)
+    if part:
+        return np.concatenate([unit_rows(x[:, i:i + part]) for i in range(0, x.shape[1], part)], axis=1)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def kth_neighbour_distance(reference: np.ndarray, query: np.ndarray, k: int = 1, chunk: int = 2048) -> np.ndarray:
+    """Euclidean distance from each query row to its ``k``-th nearest ``reference`` row (brute force,
+    in chunks of queries: a few thousand reference rows need no index)."""
+    ref = np.asarray(reference, np.float32)
+    ref_sq = (ref * ref).sum(1)
+    out = []
+    for i in range(0, len(query), chunk):
+        q = np.asarray(query[i:i + chunk], np.float32)
+        d2 = (q * q).sum(1)[:, None] + ref_sq[None, :] - 2.0 * (q @ ref.T)
+        out.append(np.sqrt(np.maximum(np.partition(d2, k - 1, axis=1)[:, k - 1], 0.0)))
+    return np.concatenate(out) if out else np.zeros(0, np.float32)
+
+
+@dataclass
+class NoveltyKNN:
+    """Distance to the ``k``-th nearest training agent, features ``columns`` scaled to unit length."""
+
+    reference: np.ndarray  # [M, P] unit rows of the training agents' chosen features
+    start: int  # the feature columns used: [start, stop)
+    stop: int
+    k: int = 1
+    fitted_on: int = 0  # agents
+
+    def novelty(self, features: np.ndarray) -> np.ndarray:
+        q = unit_rows(np.asarray(features)[:, self.start:self.stop])
+        return kth_neighbour_distance(self.reference, q, self.k).astype(np.float64)
+
+    def to_dict(self) -> dict:
+        # float16 halves the checkpoint's share (unit vectors: ~1e-3 rounding, far below neighbour gaps)
+        return {"format": KNN_FORMAT, "fitted_on": self.fitted_on, "start": self.start, "stop": self.stop,
+                "k": self.k, "reference": torch.from_numpy(self.reference.astype(np.float16))}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> NoveltyKNN:
+        if d.get("format") != KNN_FORMAT:
+            raise ValueError(f"not a {KNN_FORMAT} estimator")
+        return cls(reference=np.asarray(d["reference"], np.float32), start=int(d["start"]), stop=int(d["stop"]),
+                   k=int(d["k"]), fitted_on=int(d.get("fitted_on", 0)))
+
+
+Novelty = NoveltyDensity | NoveltyKNN
+
+
+def novelty_from_dict(d: dict) -> Novelty:
+    """The estimator a checkpoint stores, by its ``format``."""
+    kinds = {NOVELTY_FORMAT: NoveltyDensity, KNN_FORMAT: NoveltyKNN}
+    if d.get("format") not in kinds:
+        raise ValueError(f"unknown novelty format {d.get('format')!r} (known: {', '.join(kinds)})")
+    return kinds[d["format"]].from_dict(d)
+
+
+def fit_novelty(features: np.ndarray, estimator: str = "gmm", seed: int = 0) -> Novelty:
+    """Fit ``estimator`` (one of ``ESTIMATORS``) on ``[N, 3D]`` pooled latent features (``pool_latent``:
+    local, mean global, probability-weighted global)."""
+    x = np.asarray(features)
+    if estimator == "gmm":
+        return fit_density(x, seed=seed)
+    if estimator == "knn-l2-global":
+        if x.ndim != 2 or x.shape[0] < 1 or x.shape[1] % 3:
+            raise ValueError(f"need [N >= 1, 3D] pooled latent features, got {x.shape}")
+        start = x.shape[1] // 3  # the two global parts
+        return NoveltyKNN(reference=unit_rows(x[:, start:]), start=start, stop=x.shape[1], k=1,
+                          fitted_on=int(x.shape[0]))
+    raise ValueError(f"unknown novelty estimator {estimator!r} (known: {', '.join(ESTIMATORS)})")
+
+
 @torch.no_grad()
 def latent_of_scenes(model: torch.nn.Module, items: list[SceneFeatures], batch_size: int = 64) -> np.ndarray:
     """Pooled latent features ``[N, 3D]`` of the agents present at the last observed step."""
@@ -118,8 +200,8 @@ def latent_of_scenes(model: torch.nn.Module, items: list[SceneFeatures], batch_s
 
 
 def fit_model_novelty(model: torch.nn.Module, items: list[SceneFeatures], max_agents: int = 20000,
-                      seed: int = 0, batch_size: int = 64) -> NoveltyDensity:
-    """The density of a trained model's training agents: scenes in a seeded order until about
+                      seed: int = 0, batch_size: int = 64, estimator: str = "gmm") -> Novelty:
+    """``estimator`` fitted on a trained model's training agents: scenes in a seeded order until about
     ``max_agents`` agents are collected (the fit costs a fraction of one epoch)."""
     order = np.random.default_rng(seed).permutation(len(items))
     picked, agents = [], 0
@@ -128,7 +210,9 @@ def fit_model_novelty(model: torch.nn.Module, items: list[SceneFeatures], max_ag
         agents += items[i].num_agents
         if agents >= max_agents:
             break
-    return fit_density(latent_of_scenes(model, picked, batch_size), seed=seed)
+    return fit_novelty(latent_of_scenes(model, picked, batch_size), estimator, seed)
 
 
-__all__ = ["NOVELTY_FORMAT", "NoveltyDensity", "fit_density", "fit_model_novelty", "latent_of_scenes"]
+__all__ = ["ESTIMATORS", "KNN_FORMAT", "NOVELTY_FORMAT", "Novelty", "NoveltyDensity", "NoveltyKNN", "fit_density",
+           "fit_model_novelty", "fit_novelty", "kth_neighbour_distance", "latent_of_scenes", "novelty_from_dict",
+           "unit_rows"]

@@ -7,7 +7,7 @@ call the pipeline, print. One module per command group:
 :mod:`~curator.cli.app`        the root Typer app; the global options become one ``Settings``
 :mod:`~curator.cli.data`       ``generate``, ``ingest``, ``inspect``
 :mod:`~curator.cli.modelling`  ``train``, ``predict``, ``evaluate``
-:mod:`~curator.cli.reference`  ``reference list|train|ship``: the shipped reference models
+:mod:`~curator.cli.reference`  ``reference list|train|ship|refit-novelty``: the shipped reference models
 :mod:`~curator.cli.catalogue`  ``shards add|list``, ``score``, ``select``, ``report``
 :mod:`~curator.cli.experiment` ``experiment importance-sampling``, ``demo``
 :mod:`~curator.cli.service`    ``serve``, ``worker``, ``scheduler``, ``jobs list|show|cancel``

@@ -1,4 +1,4 @@
-"""``curator reference list|train|ship``: the shipped reference models (:mod:`curator.reference`)."""
+"""``curator reference list|train|ship|refit-novelty``: the shipped reference models (:mod:`curator.reference`)."""
 
 from __future__ import annotations
 
@@ -63,3 +63,16 @@ def reference_ship(
     print_json({"shipped": str(ship_reference(name, out, shared=shared if shared.exists() else None, commit=commit,
                                                       refit_novelty=refit_novelty, recalibrate=recalibrate,
                                                       seed=seed))})
+
+
+@reference_app.command("refit-novelty")
+def reference_refit_novelty(
+    name: str = typer.Argument(..., help="A shipped recipe: pedestrian, pedestrian-laplace or driving."),
+    work: Path = typer.Option(..., "--work", help="A directory for the recipe's data and the staged checkpoint."),
+    shared: Path = typer.Option(Path("../shared/data"), "--shared", help="The real data (new-source sets)."),
+) -> None:
+    """Fit the shipped model's novelty estimator again by its recipe (after the estimator changed), without
+    its training run; re-evaluate and rewrite its card's novelty figures. The weights stay as shipped."""
+    from curator.reference_refit import refit_shipped_novelty
+
+    print_json(refit_shipped_novelty(name, work, shared if shared.exists() else None, commit=git_commit() or ""))

@@ -203,3 +203,64 @@ def test_the_driving_recipe_trains_with_the_patience_protocol_v2_found_it_needs(
     for k in ("plateau_patience", "patience", "min_delta", "lr", "batch_size", "schedule"):
         assert ref.RECIPES["driving"].train[k] == v2[k], k
     assert ref.RECIPES["driving"].train["patience"] > ref.RECIPES["pedestrian"].train["patience"]
+
+
+def test_every_recipe_keeps_the_mixture_novelty_and_unknown_estimators_are_refused_before_training():
+    """docs/results/novelty-ablation.md, driving pair (2026-12-25): k-NN on unit global features beat the
+    mixture on unseen map layouts but scored the real AV2 scene 0.37 against the mixture's 0.79, so no
+    recipe changed estimator."""
+    for name, recipe in ref.RECIPES.items():
+        assert TrainConfig(**recipe.train).novelty_estimator == "gmm", name
+    with pytest.raises(ValueError, match="novelty_estimator 'lof'"):
+        TrainConfig(novelty_estimator="lof")  # refused before a training, not at its end
+
+
+def test_refit_novelty_of_a_shipped_model_without_its_run(tmp_path, monkeypatch):
+    import curator.reference_refit as refit
+    from model.novelty import NoveltyDensity, NoveltyKNN
+    from storage.errors import DataError
+
+    torch.set_num_threads(1)
+    cfg = SyntheticConfig(num_observed=20, num_future=30, max_agents=10)
+    generate_corpus(tmp_path / "data", 10, 1, seed=3, config=cfg, workers=1)
+    generate_corpus(tmp_path / "other", 6, 1, seed=9, config=cfg, workers=1)
+    work = tmp_path / "work"
+    train(tmp_path / "data", work / "run", head="evidential", model_overrides=TINY, progress=False,
+          config=TrainConfig(epochs=1, batch_size=8, threads=1))  # its density: the default mixture
+    data = {"train": [tmp_path / "data"], "test": [tmp_path / "data"], "ood": [tmp_path / "other"]}
+    (work / "recipe.json").write_text(json.dumps({"recipe": {}, "data": {k: [str(p) for p in v] for k, v in data.items()}}))
+    for module in (ref, ckpt):
+        monkeypatch.setattr(module, "REFERENCE_DIR", tmp_path / "shipped")
+    monkeypatch.setattr(refit, "REFERENCE_DIR", tmp_path / "shipped")
+    target = ref.ship_reference("driving", work, commit="abc1234")  # the run has a density: kept as trained
+    monkeypatch.setitem(ref.RECIPES["driving"].train, "novelty_estimator", "knn-l2-global")  # the estimator changes
+    assert isinstance(load_model("reference:driving").novelty, NoveltyDensity)
+    before = {n: (target / n).read_bytes() for n in ("model.pt", "metrics.json", "card.md")}
+    shutil.rmtree(work / "run")  # the run is gone, as on a replaced machine
+
+    monkeypatch.setattr(refit, "prepare_data", lambda *a, **k: {**data, "train": [tmp_path / "other"]})
+    with pytest.raises(DataError, match="training data hash"):  # another data set: refused, nothing written
+        refit.refit_shipped_novelty("driving", work, None, commit="def5678")
+    assert {n: (target / n).read_bytes() for n in before} == before
+
+    monkeypatch.setattr(refit, "prepare_data", lambda *a, **k: data)
+    res = refit.refit_shipped_novelty("driving", work, None, commit="def5678")
+    assert res["estimator"] == "knn-l2-global"
+    lm = load_model("reference:driving")
+    assert isinstance(lm.novelty, NoveltyKNN) and lm.novelty.fitted_on > 0
+    old_metrics = json.loads(before["metrics.json"])
+    metrics = json.loads((target / "metrics.json").read_text())
+    assert metrics["novelty_estimator"] == {"name": "knn-l2-global", "refitted_at": "def5678"}
+    assert metrics["test"] == old_metrics["test"] and metrics["epochs_run"] == old_metrics["epochs_run"]
+    assert metrics["new_source"]["auroc"]["novelty"] == res["new_source_auroc"]["novelty"]
+    assert metrics["u_quality"]["u_top"] == old_metrics["u_quality"]["u_top"]  # the same weights
+    card = (target / "card.md").read_text()
+    old_card = before["card.md"].decode()
+    def head_without_note(c: str) -> str:
+        return "\n".join(ln for ln in c.split("\n## U quality")[0].split("\n") if not ln.startswith("- novelty: `"))
+
+    assert head_without_note(card) == head_without_note(old_card)  # the card's head unchanged but for the note
+    assert "(the recipe's estimator), refitted on the training data at def5678" in card.split("![validation")[0]
+    assert card.count("- novelty: `knn-l2-global`") == 1 and "## New-source detection" in card
+    refit.refit_shipped_novelty("driving", work, None, commit="def5678")  # again: one note, not two
+    assert (target / "card.md").read_text().count("- novelty: `") == 1
