@@ -5,7 +5,9 @@ more than one kind.
 Each pair is a model, its training corpus (the estimators are fitted on its agents' latent features),
 a known corpus and a new one. ``--motion-pairs WORK`` generates the three motion-kind new corpora
 of the driving generator (tracker noise, slow traffic, rare behaviours) and pairs each with
-``reference:driving`` and its ``syn-train`` / ``syn-val`` corpora under ``--driving-data``:
+``reference:driving`` and its ``syn-train`` / ``syn-val`` corpora under ``--driving-data``. AUROC over
+all agents (``auroc``, what the rule reads) and over the focal agents only (``auroc_focal``: the
+rare-behaviours shift changes only the focal agent):
 
     .venv/bin/python benchmarks/novelty_pairs.py --motion-pairs /work/ref/novelty-pairs \
         --driving-data /work/ref/refit-driving/data \
@@ -63,8 +65,11 @@ def motion_corpora(work: Path) -> dict[str, Path]:
     return out
 
 
-def latent(lm, corpus: Path) -> np.ndarray:
-    return latent_of_scenes(lm.model, [build_features(s, lm.feature_config) for s in iter_corpus(corpus)])
+def latent(lm, corpus: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Pooled latent features of the agents present at the last observed step, and which are focal."""
+    items = [build_features(s, lm.feature_config) for s in iter_corpus(corpus)]
+    focal = np.concatenate([np.asarray(it.focal)[np.asarray(it.obs_valid)[:, -1]] for it in items])
+    return latent_of_scenes(lm.model, items), focal
 
 
 def candidates(train: np.ndarray, d: int):
@@ -87,14 +92,17 @@ def candidates(train: np.ndarray, d: int):
 
 def evaluate_pair(name: str, model: Path, train: Path, known: Path, new: Path) -> dict:
     lm = load_model(model)
-    tr, kn, nw = latent(lm, train), latent(lm, known), latent(lm, new)
+    (tr, _), (kn, kf), (nw, nf) = latent(lm, train), latent(lm, known), latent(lm, new)
     q = np.concatenate([kn, nw])
-    table = {}
+    table, focal = {}, {}
     for cname, score in candidates(tr, lm.model_config.embed_dim):
         s = score(q)
         table[cname] = auroc(s[:len(kn)], s[len(kn):])
+        # the focal agents only: a shift of the focal behaviour leaves the context agents as they were
+        focal[cname] = auroc(s[:len(kn)][kf], s[len(kn):][nf])
     return {"pair": name, "model": str(model), "train_agents": len(tr), "known_agents": len(kn),
-            "new_agents": len(nw), "auroc": table}
+            "new_agents": len(nw), "auroc": table, "focal_known": int(kf.sum()), "focal_new": int(nf.sum()),
+            "auroc_focal": focal}
 
 
 def summary(pairs: list[dict]) -> dict:
