@@ -1,0 +1,33 @@
+"""The novelty benchmarks' own logic: the shift run's validation pair of sources, and the three
+levels at which signal_by_shift reads an AUROC (hand examples)."""
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+
+from benchmarks.shift_novelty_pair import pair_ids
+from benchmarks.signal_by_shift import levels
+
+
+def test_pair_is_the_seed_split_the_rest_of_its_locations_and_every_other_location():
+    split = {"pool": ["a", "b", "c", "d", "e", "f"],
+             "locations": {"a": "straight", "b": "straight", "c": "three_way", "d": "curve", "e": "four_way",
+                           "f": "three_way"}}
+    ids = pair_ids(split, ["a", "c"], ["straight", "three_way"])
+    assert ids == {"train": ["a", "c"], "known": ["b", "f"], "new": ["d", "e"]}
+
+
+def test_levels_read_all_agents_focal_agents_and_each_scenes_max():
+    # known: two scenes; new: two scenes. Only the focal agents differ (high in new), the context
+    # agents are identical, as in a shift of the focal behaviour.
+    known = pd.DataFrame({"scenario_id": ["k1", "k1", "k2", "k2"], "scored": [True, True, True, False],
+                          "focal": [True, False, True, False], "s": [0.1, 0.5, 0.2, 0.9]})
+    new = pd.DataFrame({"scenario_id": ["n1", "n1", "n2", "n2"], "scored": [True, True, True, False],
+                        "focal": [True, False, True, False], "s": [0.8, 0.5, 0.7, 0.9]})
+    out = levels(known, new, "s")
+    assert out["focal agents"] == 1.0  # 0.8, 0.7 above 0.1, 0.2
+    # scene max over scored agents: known 0.5, 0.2; new 0.8, 0.7 -> every new scene above every known
+    assert out["scenes (max over scored)"] == 1.0
+    # all agents, 16 (new, known) pairs: known below each new value 0.8 / 0.5 / 0.7 / 0.9 = 3 / 2 / 3 / 3,
+    # plus the two ties (0.5, 0.9) at a half each: 12 / 16
+    assert out["all agents"] == pytest.approx(12 / 16)
