@@ -131,7 +131,7 @@ def kth_neighbour_distance(reference: np.ndarray, query: np.ndarray, k: int = 1,
 
 @dataclass
 class NoveltyKNN:
-    """Distance to the ``k``-th nearest training agent, features ``columns`` scaled to unit length."""
+    """Distance to the ``k``-th nearest training agent, feature columns ``[start, stop)`` at unit length."""
 
     reference: np.ndarray  # [M, P] unit rows of the training agents' chosen features
     start: int  # the feature columns used: [start, stop)

@@ -47,6 +47,9 @@ def train(
                                          "likelihood) or 'ece' (top-mode calibration, as evaluate reports it)."),
     mirror: float = typer.Option(0.0, "--mirror", min=0.0, max=1.0,
                                  help="Probability that a training scene is seen mirrored (0 = off)."),
+    novelty_estimator: str = typer.Option("gmm", "--novelty-estimator", help="The novelty score fitted after "
+                                          "training: 'gmm' (latent density, the default) or 'knn-l2-global' "
+                                          "(nearest training agent, unit global features: unseen map layouts)."),
     register: Optional[bool] = typer.Option(None, "--register/--no-register", help="Add the model to the catalogue's "
                                             "registry with its lineage (default: when --catalogue or "
                                             "CURATOR_CATALOGUE names a catalogue)."),
@@ -65,13 +68,18 @@ def train(
         return
     if not data or out is None:
         raise typer.BadParameter("--data and --out are required (unless --server is given)")
+    from model.novelty import ESTIMATORS
+
+    if novelty_estimator not in ESTIMATORS:
+        raise typer.BadParameter(f"{novelty_estimator!r}: one of {', '.join(ESTIMATORS)}", param_hint="--novelty-estimator")
     from curator.select import read_subset_ids
     from curator.train import LossConfig, TrainConfig
 
     loss_kw = {k: v for k, v in (("lambda1", lambda1), ("lambda3", lambda3)) if v is not None}
     epochs = _epoch_cap(epochs, init)
     cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, patience=patience, device=device,
-                      mixed_precision=mixed_precision, mode_calibration=mode_calibration, mirror=mirror)
+                      mixed_precision=mixed_precision, mode_calibration=mode_calibration, mirror=mirror,
+                      novelty_estimator=novelty_estimator)
     kw = dict(head=head, config=cfg, model_overrides=model, loss_config=LossConfig(**loss_kw), init=init,
               subset=read_subset_ids(subset) if subset else None, val=val or None)
     res = _train_locally(data[0] if len(data) == 1 else data, out, ensemble, nproc, resume, kw)

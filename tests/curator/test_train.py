@@ -224,8 +224,10 @@ def test_warm_start_and_subset(tmp_path, small_corpus):
 def test_train_and_predict_cli(tmp_path, small_corpus):
     cli = [sys.executable, "-m", "curator.cli"]
     p = subprocess.run([*cli, "train", "--data", small_corpus, "--head", "evidential", "--out", tmp_path / "r",
-                        "--epochs", "1", "--embed-dim", "32", "--batch-size", "8"], capture_output=True, text=True)
+                        "--epochs", "1", "--embed-dim", "32", "--batch-size", "8", "--novelty-estimator", "knn-l2-global"],
+                       capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
+    assert load_model(tmp_path / "r/model.pt").novelty.to_dict()["format"] == "curator-novelty-knn-l2-v1"
     summary = json.loads(p.stdout)
     assert summary["parameters"] > 0 and "parameters:" in p.stderr
     p = subprocess.run([*cli, "predict", "--model", tmp_path / "r/model.pt", "--data", small_corpus, "--out",
@@ -235,9 +237,13 @@ def test_train_and_predict_cli(tmp_path, small_corpus):
 
     t = pq.read_table(tmp_path / "pred.parquet")
     assert t.num_rows == 24 * 5
-    for col in ("u_agent", "u_agent_prob", "aleatoric", "epistemic", "u_cls", "mode_probs", "minADE", "modes_world"):
+    for col in ("u_agent", "u_agent_prob", "aleatoric", "epistemic", "u_cls", "mode_probs", "minADE", "modes_world",
+                "novelty"):
         assert col in t.column_names
-    assert np.isfinite(t.column("u_agent").to_numpy()).all()
+    assert np.isfinite(t.column("u_agent").to_numpy()).all() and np.isfinite(t.column("novelty").to_numpy()).all()
+    p = subprocess.run([*cli, "train", "--data", small_corpus, "--out", tmp_path / "bad", "--epochs", "1",
+                        "--novelty-estimator", "lof"], capture_output=True, text=True)
+    assert p.returncode == 2 and "--novelty-estimator" in p.stderr and not (tmp_path / "bad").exists()
     p = subprocess.run([*cli, "predict", "--model", tmp_path / "nope.pt", "--data", small_corpus, "--out",
                         tmp_path / "x.parquet"], capture_output=True, text=True)
     assert p.returncode == 2 and "nope.pt" in p.stderr
