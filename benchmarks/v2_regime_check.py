@@ -19,8 +19,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from curator.experiment.config import ExperimentConfig  # noqa: E402
-from curator.experiment.training import train_config  # noqa: E402
-from curator.train import load_scene_features, train  # noqa: E402
+from curator.experiment.training import run_training, training_task  # noqa: E402
+from curator.train import load_scene_features  # noqa: E402
 
 
 def row_train_ids(out: Path, seed: int, row: str) -> list[str]:
@@ -51,15 +51,13 @@ def main() -> None:
     val = sorted(load_scene_features([Path(p) for p in splits["val_paths"]], fcfg, set(splits["val"])),
                  key=lambda it: it.scenario_id)
     base = args.out / f"seed-{args.seed}" / "models" / "base" / "model.pt"
-    init = None if args.row == "full-scratch" else base
     run = args.work / f"seed-{args.seed}-{args.row}-train-seed-{args.train_seed}"
-    tcfg = train_config(cfg, args.train_seed, init is not None, novelty=False)
     if args.epochs:
-        tcfg.epochs = args.epochs
+        cfg = ExperimentConfig.from_dict({**cfg.to_dict(), "epochs": args.epochs, "finetune_epochs": None})
         run = run.with_name(run.name + f"-{args.epochs}-epochs")
-    res = train([Path(p) for p in cfg.data], run, head=cfg.head, config=tcfg, model_overrides=cfg.model or None,
-                feature_config=fcfg, init=init, resume=True, progress=cfg.progress,
-                train_items=[pool[i] for i in ids], val_items=val)
+    # the experiment's own training of the row, with the training seed in the experiment seed's place
+    task = training_task(cfg, run, args.train_seed, args.row, ids, None if args.row == "full-scratch" else base, None)
+    res = run_training(task, [pool[i] for i in ids], val)
     print(json.dumps({"row": args.row, "seed": args.seed, "train_seed": args.train_seed, "scenes": len(ids),
                       "epochs": len(res.history), "best": res.best}, indent=1, default=str))
 
