@@ -1,12 +1,15 @@
-"""The novelty benchmarks' own logic: the shift run's validation pair of sources, and the three
-levels at which signal_by_shift reads an AUROC (hand examples)."""
+"""The benchmarks' own logic on hand examples: the shift run's validation pair of sources, the three
+levels at which signal_by_shift reads an AUROC, and which scenes the regime check retrains on."""
 from __future__ import annotations
+
+import json
 
 import pandas as pd
 import pytest
 
 from benchmarks.shift_novelty_pair import pair_ids
 from benchmarks.signal_by_shift import levels
+from benchmarks.v2_regime_check import row_train_ids
 
 
 def test_pair_is_the_seed_split_the_rest_of_its_locations_and_every_other_location():
@@ -31,3 +34,12 @@ def test_levels_read_all_agents_focal_agents_and_each_scenes_max():
     # all agents, 16 (new, known) pairs: known below each new value 0.8 / 0.5 / 0.7 / 0.9 = 3 / 2 / 3 / 3,
     # plus the two ties (0.5, 0.9) at a half each: 12 / 16
     assert out["all agents"] == pytest.approx(12 / 16)
+
+
+def test_regime_check_retrains_a_row_on_its_seed_split_plus_its_selection(tmp_path):
+    (tmp_path / "seed-0" / "selections").mkdir(parents=True)
+    (tmp_path / "splits.json").write_text(json.dumps({"pool": ["d", "a", "b", "c", "e"]}))
+    (tmp_path / "seed-0" / "split.json").write_text(json.dumps({"seed_split": ["b", "a"]}))
+    (tmp_path / "seed-0" / "selections" / "random+50.json").write_text(json.dumps({"scenario_ids": ["e", "c"]}))
+    assert row_train_ids(tmp_path, 0, "random+50") == ["a", "b", "c", "e"]
+    assert row_train_ids(tmp_path, 0, "full-scratch") == ["a", "b", "c", "d", "e"]
