@@ -6,6 +6,9 @@ trainings are not rows and change no record.
 
     .venv/bin/python benchmarks/v2_regime_check.py --out /work/v2/driving-shift-c8 --seed 0 \
         --row random+50 --train-seed 1 --work /work/ref/regime-check
+    # then (or while it trains) the two curves side by side:
+    .venv/bin/python benchmarks/v2_regime_check.py ... --plot regime-check.png \
+        --record docs/results/importance-sampling-v2/driving-shift/seed-0.partial/random+50.json
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from curator.experiment.config import ExperimentConfig  # noqa: E402
+from curator.experiment.results import lr_halved_epoch  # noqa: E402
 from curator.experiment.training import run_training, training_task  # noqa: E402
 from curator.train import load_scene_features  # noqa: E402
 
@@ -33,6 +37,35 @@ def row_train_ids(out: Path, seed: int, row: str) -> list[str]:
     return sorted(set(seed_ids) | set(sel["scenario_ids"]))
 
 
+def plot_curves(record: Path, run: Path, png: Path, label: str) -> dict:
+    """Validation minFDE and learning rate per epoch: the recorded row against its retraining."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = {"recorded row (training seed as the experiment's)": json.loads(record.read_text())["history"]["history"],
+              f"retrained ({label})": json.loads((run / "history.json").read_text())["history"]}
+    fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    out = {}
+    for name, hist in curves.items():
+        ep = [r["epoch"] + 1 for r in hist]
+        ax[0].plot(ep, [r["val_minFDE"] for r in hist], label=name)
+        ax[1].plot(ep, [r["lr"] for r in hist], label=name)
+        out[name] = {"epochs": len(hist), "best_val_minFDE": min(r["val_minFDE"] for r in hist),
+                     "first_halving_epoch": lr_halved_epoch(hist)}  # as the report counts it
+    ax[0].set_ylabel("validation minFDE (m)")
+    ax[0].set_ylim(top=4.0)
+    ax[0].legend()
+    ax[1].set_yscale("log")
+    ax[1].set_ylabel("learning rate")
+    ax[1].set_xlabel("epoch")
+    fig.tight_layout()
+    fig.savefig(png, dpi=80)
+    plt.close(fig)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, required=True, help="the protocol-v2 run's --out")
@@ -42,7 +75,15 @@ def main() -> None:
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--epochs", type=int, help="stop after this many (a check of the harness: --train-seed equal "
                                                "to --seed must repeat the row's recorded curve)")
+    ap.add_argument("--plot", type=Path, help="do not train: plot the retraining so far against --record")
+    ap.add_argument("--record", type=Path, help="the row's record (seed-N.partial/ROW.json) for --plot")
     args = ap.parse_args()
+    run = args.work / f"seed-{args.seed}-{args.row}-train-seed-{args.train_seed}"
+    if args.plot:
+        if args.record is None:
+            raise SystemExit("--plot needs --record (the row's seed-N.partial/ROW.json)")
+        print(json.dumps(plot_curves(args.record, run, args.plot, f"training seed {args.train_seed}"), indent=1))
+        return
     cfg = ExperimentConfig.from_dict(json.loads((args.out / "config.json").read_text()))
     splits = json.loads((args.out / "splits.json").read_text())
     ids = row_train_ids(args.out, args.seed, args.row)
@@ -51,7 +92,6 @@ def main() -> None:
     val = sorted(load_scene_features([Path(p) for p in splits["val_paths"]], fcfg, set(splits["val"])),
                  key=lambda it: it.scenario_id)
     base = args.out / f"seed-{args.seed}" / "models" / "base" / "model.pt"
-    run = args.work / f"seed-{args.seed}-{args.row}-train-seed-{args.train_seed}"
     if args.epochs:
         cfg = ExperimentConfig.from_dict({**cfg.to_dict(), "epochs": args.epochs, "finetune_epochs": None})
         run = run.with_name(run.name + f"-{args.epochs}-epochs")
