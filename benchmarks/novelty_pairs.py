@@ -77,8 +77,8 @@ def candidates(train: np.ndarray, d: int):
     local, glob = slice(0, d), slice(d, 3 * d)
     parts = {"local": (local, fit_density(train[:, local], components=32, dims=32)),
              "global": (glob, fit_density(train[:, glob], components=32, dims=64))}
-    stats = {k: (sl, dens, dens.novelty(train[:, sl]).mean(), dens.novelty(train[:, sl]).std())
-             for k, (sl, dens) in parts.items()}
+    trained = {k: dens.novelty(train[:, sl]) for k, (sl, dens) in parts.items()}  # the training agents' own
+    stats = {k: (sl, dens, trained[k].mean(), trained[k].std()) for k, (sl, dens) in parts.items()}
     knn = fit_novelty(train, "knn-l2-global")
     default = fit_density(train)
     yield "default (all parts)", default.novelty

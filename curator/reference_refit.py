@@ -105,8 +105,7 @@ def refit_shipped_novelty(name: str, work: Path, shared: Path | None, commit: st
     note = (f"{NOTE_PREFIX[2:]}{estimator}` (the recipe's estimator), refitted on the training data at "
             f"{commit or 'n/a'} by `curator reference refit-novelty {name}`; the weights are the shipped ones")
     card = card_with_quality((target / "card.md").read_text(), row, note)
-    shutil.copyfile(staged, target / "model.pt.tmp")  # every check passed: now replace the three files
-    (target / "model.pt.tmp").replace(target / "model.pt")
+    atomic_write_bytes(target / "model.pt", staged.read_bytes())  # every check passed: replace the three files
     atomic_write_json(metrics_path, json_safe(_updated_metrics(metrics, row, estimator, commit)))
     atomic_write_bytes(target / "card.md", card.encode())
     return {"model": str(target / "model.pt"), "estimator": estimator,

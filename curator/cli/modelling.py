@@ -68,18 +68,17 @@ def train(
         return
     if not data or out is None:
         raise typer.BadParameter("--data and --out are required (unless --server is given)")
-    from model.novelty import ESTIMATORS
-
-    if novelty_estimator not in ESTIMATORS:
-        raise typer.BadParameter(f"{novelty_estimator!r}: one of {', '.join(ESTIMATORS)}", param_hint="--novelty-estimator")
     from curator.select import read_subset_ids
     from curator.train import LossConfig, TrainConfig
 
     loss_kw = {k: v for k, v in (("lambda1", lambda1), ("lambda3", lambda3)) if v is not None}
     epochs = _epoch_cap(epochs, init)
-    cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, patience=patience, device=device,
-                      mixed_precision=mixed_precision, mode_calibration=mode_calibration, mirror=mirror,
-                      novelty_estimator=novelty_estimator)
+    try:  # TrainConfig refuses an unknown novelty estimator (its only check), before any training
+        cfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, patience=patience, device=device,
+                          mixed_precision=mixed_precision, mode_calibration=mode_calibration, mirror=mirror,
+                          novelty_estimator=novelty_estimator)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--novelty-estimator") from None
     kw = dict(head=head, config=cfg, model_overrides=model, loss_config=LossConfig(**loss_kw), init=init,
               subset=read_subset_ids(subset) if subset else None, val=val or None)
     res = _train_locally(data[0] if len(data) == 1 else data, out, ensemble, nproc, resume, kw)
