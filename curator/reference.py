@@ -40,6 +40,12 @@ class Recipe:
     # real-data recipes: the stride of the training windows (evaluation sets keep the protocol's 1)
     train_stride: int = 1
 
+    def train_config(self, **overrides):
+        """The recipe's :class:`curator.train.TrainConfig` (checked), with ``overrides`` applied."""
+        from curator.train import TrainConfig
+
+        return TrainConfig(**{**self.train, **overrides})
+
 
 # Early stopping ends these runs: the rate halves after 2 epochs without a 5 mm gain in validation
 # minFDE and training stops after 6 such epochs; the epoch cap is a safety net only.
@@ -169,7 +175,7 @@ def train_reference(name: str, out: Path, shared: Path | None = None,
                     seed: int | None = None):
     """Prepare the recipe's data under ``out/data`` and train (resuming) seed ``seed`` (default: the
     recipe's) into :func:`run_dir`."""
-    from curator.train import TrainConfig, train
+    from curator.train import train
     from model.features import FeatureConfig
     from model.losses import LossConfig
 
@@ -178,8 +184,8 @@ def train_reference(name: str, out: Path, shared: Path | None = None,
     recipe = RECIPES[name]
     out = Path(out)
     data = prepare_data(name, out, shared)
-    train_cfg = TrainConfig(**{**recipe.train, **({"epochs": epochs} if epochs else {}),
-                               **({"seed": seed} if seed is not None else {})})
+    train_cfg = recipe.train_config(**({"epochs": epochs} if epochs else {}),
+                                    **({"seed": seed} if seed is not None else {}))
     atomic_write_json(out / "recipe.json", json_safe({"recipe": recipe.__dict__, "data": data}))
     return train(data["train"], run_dir(out, seed), head=recipe.head, config=train_cfg, model_overrides=recipe.model,
                  loss_config=LossConfig(**recipe.loss), feature_config=FeatureConfig(**recipe.features),
@@ -287,17 +293,18 @@ def _evaluate_run(name: str, run: Path, data: dict[str, list[Path]], out: Path, 
                   refit_novelty: bool) -> dict:
     """Calibrate / fit the novelty density where the run lacks them, then evaluate it on the test set."""
     from curator.evaluate import evaluate
-    from curator.train import TrainConfig, calibrate_modes_into, fit_novelty_into, load_scene_features
+    from curator.train import calibrate_modes_into, fit_novelty_into, load_scene_features
+    from curator.training_data import training_items
 
     lm = load_model(run / "model.pt")
     uncalibrated = (lm.head == "evidential" and (recalibrate or lm.model_config.mode_temperature is None)
                     and bool(data.get("val")))
     if uncalibrated:  # trained before (this rule of) mode calibration existed: fit it on its validation data
-        rule = TrainConfig(**RECIPES[name].train).mode_calibration
+        rule = RECIPES[name].train_config().mode_calibration
         calibrate_modes_into(run / "model.pt", load_scene_features(data["val"], lm.feature_config), rule)
-    if lm.novelty is None or uncalibrated or refit_novelty:  # (re)fit on the same data: the latent pools with pi
-        fit_novelty_into(run / "model.pt", load_scene_features(data["train"], lm.feature_config), seed=0,
-                         estimator=TrainConfig(**RECIPES[name].train).novelty_estimator)
+    if lm.novelty is None or uncalibrated or refit_novelty:  # (re)fit on the scenes it trained on, as training does
+        items = training_items(load_scene_features(data["train"], lm.feature_config), lm.meta)
+        fit_novelty_into(run / "model.pt", items, seed=0, estimator=RECIPES[name].train_config().novelty_estimator)
     return evaluate(data["test"][0], [run / "model.pt"], None, None, out / run.name.replace("run", "eval", 1),
                     batch_size=32, ood_data=data["ood"][0] if data.get("ood") else None, plots=False,
                     progress=True)

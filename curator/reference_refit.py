@@ -25,13 +25,6 @@ NOTE_PREFIX = "- novelty: `"  # the card line a refit writes (and a later refit 
 ACCURACY_TOLERANCE = 1e-5  # the same weights on the same data: float rounding only
 
 
-def training_items(items: list, checkpoint_meta: dict) -> list:
-    """The scenes a model trained on: less a validation split held out of the same data (``val_ids``)
-    and scenes without a supervised future, as ``curator.training_data`` leaves them out."""
-    held_out = set(checkpoint_meta.get("val_ids") or ())
-    return [it for it in items if it.scenario_id not in held_out and it.y_valid.any()]
-
-
 def _check_same_training_data(items: list, checkpoint_meta: dict, corpus: Path) -> None:
     from curator.training_data import data_hash
 
@@ -79,7 +72,8 @@ def refit_shipped_novelty(name: str, work: Path, shared: Path | None, commit: st
     """Fit ``reference:<name>``'s novelty estimator again by its recipe on the recipe's training data,
     re-evaluate on its test and new-source sets and rewrite the checkpoint, metrics.json and card."""
     from curator.evaluate import evaluate
-    from curator.train import TrainConfig, fit_novelty_into, load_scene_features
+    from curator.train import fit_novelty_into, load_scene_features
+    from curator.training_data import training_items
     from model.checkpoint import load_model
 
     if name not in RECIPES:
@@ -87,7 +81,7 @@ def refit_shipped_novelty(name: str, work: Path, shared: Path | None, commit: st
     target = REFERENCE_DIR / name
     if not (target / "model.pt").exists():
         raise NotFoundError(target, f"reference:{name} is not shipped")
-    estimator = TrainConfig(**RECIPES[name].train).novelty_estimator
+    estimator = RECIPES[name].train_config().novelty_estimator
     data = prepare_data(name, Path(work), shared, keep_training_sets=True)
     staged = Path(work) / "refit" / "run" / "model.pt"  # "run": the card's rows are named after it
     staged.parent.mkdir(parents=True, exist_ok=True)

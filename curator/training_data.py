@@ -64,6 +64,13 @@ def data_hash(items: list[SceneFeatures]) -> str:
     return h.hexdigest()
 
 
+def training_items(items: list, checkpoint_meta: dict) -> list:
+    """The scenes a model trained on: less a validation split held out of the same data (``val_ids``)
+    and scenes without a supervised future, as ``_split_items`` leaves them out."""
+    held_out = set(checkpoint_meta.get("val_ids") or ())
+    return [it for it in items if it.scenario_id not in held_out and it.y_valid.any()]
+
+
 def batches(items: list, batch_size: int, generator: torch.Generator | None = None,
             bucket_batches: int = 32, max_pairs: int = 65536) -> Iterable[list]:
     """Batches of ``items``; shuffled when a ``generator`` is given.

@@ -61,7 +61,7 @@ def test_ship_a_finished_run_with_card(tmp_path, monkeypatch):
     ckpt.set_mode_temperature(work / "run" / "model.pt", 50.0, "stale")
     ref.ship_reference("driving", work, commit="abc1234", recalibrate=True)
     lm = load_model("reference:driving")
-    assert lm.meta["mode_calibration"] == TrainConfig(**ref.RECIPES["driving"].train).mode_calibration
+    assert lm.meta["mode_calibration"] == ref.RECIPES["driving"].train_config().mode_calibration
     assert lm.model_config.mode_temperature != 50.0
     assert f"T = {lm.model_config.mode_temperature:.3f} fitted" in (target / "card.md").read_text()
 
@@ -210,7 +210,7 @@ def test_every_recipe_keeps_the_mixture_novelty_and_unknown_estimators_are_refus
     mixture on unseen map layouts but scored the real AV2 scene 0.37 against the mixture's 0.79, so no
     recipe changed estimator."""
     for name, recipe in ref.RECIPES.items():
-        assert TrainConfig(**recipe.train).novelty_estimator == "gmm", name
+        assert recipe.train_config().novelty_estimator == "gmm", name
     with pytest.raises(ValueError, match="novelty_estimator 'lof'"):
         TrainConfig(novelty_estimator="lof")  # refused before a training, not at its end
 

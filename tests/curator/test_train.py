@@ -11,6 +11,7 @@ import torch
 
 from curator.select import read_subset_ids
 from curator.train import TrainConfig, evaluate_features, load_scene_features, make_optimizer, param_groups, stopped_by, train
+from curator.training_data import data_hash, training_items
 from model.checkpoint import load_model
 from model.features import FeatureConfig, build_features, collate
 from model.losses import LossConfig
@@ -121,6 +122,10 @@ def test_model_pt_is_the_best_epoch_while_patience_counts_min_delta_gains(tmp_pa
     val_ids = set(lm.meta["val_ids"])
     again = evaluate_features(lm.model, [it for it in items if it.scenario_id in val_ids], cfg.eval_batch_size)
     assert again["minFDE"] == pytest.approx(fde[best], rel=1e-6)
+    # the scenes a shipped model trained on are found again from its checkpoint alone (novelty refits use it)
+    trained_on = training_items(items, lm.meta)
+    assert len(trained_on) == res.num_train and not val_ids & {it.scenario_id for it in trained_on}
+    assert data_hash(trained_on) == lm.meta["data_hash"]
 
 
 def test_what_ended_a_training_is_read_from_its_history_rows():
