@@ -37,6 +37,21 @@ def row_train_ids(out: Path, seed: int, row: str) -> list[str]:
     return sorted(set(seed_ids) | set(sel["scenario_ids"]))
 
 
+def parse_overrides(pairs: list[str]) -> dict:
+    """``["schedule=\"cosine\"", "epochs=128"]`` -> ``{"schedule": "cosine", "epochs": 128}`` (a bare word
+    that is not JSON is taken as a string)."""
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set {pair!r}: expected KEY=VALUE")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
 def plot_curves(record: Path, run: Path, png: Path, label: str) -> dict:
     """Validation minFDE and learning rate per epoch: the recorded row against its retraining."""
     import matplotlib
@@ -75,10 +90,15 @@ def main() -> None:
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--epochs", type=int, help="stop after this many (a check of the harness: --train-seed equal "
                                                "to --seed must repeat the row's recorded curve)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override the run's experiment configuration (JSON values), e.g. schedule='\"cosine\"' "
+                         "epochs=128: a candidate schedule under the same data; the run directory names them")
     ap.add_argument("--plot", type=Path, help="do not train: plot the retraining so far against --record")
     ap.add_argument("--record", type=Path, help="the row's record (seed-N.partial/ROW.json) for --plot")
     args = ap.parse_args()
-    run = args.work / f"seed-{args.seed}-{args.row}-train-seed-{args.train_seed}"
+    overrides = parse_overrides(args.set)
+    run = args.work / (f"seed-{args.seed}-{args.row}-train-seed-{args.train_seed}"
+                       + "".join(f"-{k}-{v}" for k, v in sorted(overrides.items())))
     if args.plot:
         if args.record is None:
             raise SystemExit("--plot needs --record (the row's seed-N.partial/ROW.json)")
@@ -92,6 +112,8 @@ def main() -> None:
     val = sorted(load_scene_features([Path(p) for p in splits["val_paths"]], fcfg, set(splits["val"])),
                  key=lambda it: it.scenario_id)
     base = args.out / f"seed-{args.seed}" / "models" / "base" / "model.pt"
+    if overrides:
+        cfg = ExperimentConfig.from_dict({**cfg.to_dict(), **overrides})
     if args.epochs:
         cfg = ExperimentConfig.from_dict({**cfg.to_dict(), "epochs": args.epochs, "finetune_epochs": None})
         run = run.with_name(run.name + f"-{args.epochs}-epochs")
