@@ -52,26 +52,29 @@ def parse_overrides(pairs: list[str]) -> dict:
     return out
 
 
-def plot_curves(record: Path, run: Path, png: Path, label: str) -> dict:
-    """Validation minFDE and learning rate per epoch: the recorded row against its retraining."""
+def plot_curves(record: Path, runs: dict[str, Path], png: Path) -> dict:
+    """Validation minFDE and learning rate per epoch: the recorded row against its retrainings
+    (``runs``: label -> run directory)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    curves = {"recorded row (training seed as the experiment's)": json.loads(record.read_text())["history"]["history"],
-              f"retrained ({label})": json.loads((run / "history.json").read_text())["history"]}
+    curves = {"recorded row (training seed as the experiment's)": json.loads(record.read_text())["history"]["history"]}
+    curves.update({f"retrained ({label})": json.loads((run / "history.json").read_text())["history"]
+                   for label, run in runs.items()})
     fig, ax = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     out = {}
     for name, hist in curves.items():
         ep = [r["epoch"] + 1 for r in hist]
-        ax[0].plot(ep, [r["val_minFDE"] for r in hist], label=name)
-        ax[1].plot(ep, [r["lr"] for r in hist], label=name)
-        out[name] = {"epochs": len(hist), "best_val_minFDE": min(r["val_minFDE"] for r in hist),
+        ax[0].plot(ep, [r["val_minFDE"] for r in hist], label=name, lw=1)
+        ax[1].plot(ep, [r["lr"] for r in hist], label=name, lw=1)
+        best = min(range(len(hist)), key=lambda i: hist[i]["val_minFDE"])
+        out[name] = {"epochs": len(hist), "best_val_minFDE": hist[best]["val_minFDE"], "best_epoch": best,
                      "first_halving_epoch": lr_halved_epoch(hist)}  # as the report counts it
     ax[0].set_ylabel("validation minFDE (m)")
     ax[0].set_ylim(top=4.0)
-    ax[0].legend()
+    ax[0].legend(fontsize=7)
     ax[1].set_yscale("log")
     ax[1].set_ylabel("learning rate")
     ax[1].set_xlabel("epoch")
@@ -95,6 +98,8 @@ def main() -> None:
                          "epochs=128: a candidate schedule under the same data; the run directory names them")
     ap.add_argument("--plot", type=Path, help="do not train: plot the retraining so far against --record")
     ap.add_argument("--record", type=Path, help="the row's record (seed-N.partial/ROW.json) for --plot")
+    ap.add_argument("--also", nargs="*", default=[], metavar="DIR",
+                    help="with --plot: further run directories under --work to draw beside this one")
     args = ap.parse_args()
     overrides = parse_overrides(args.set)
     run = args.work / (f"seed-{args.seed}-{args.row}-train-seed-{args.train_seed}"
@@ -102,7 +107,9 @@ def main() -> None:
     if args.plot:
         if args.record is None:
             raise SystemExit("--plot needs --record (the row's seed-N.partial/ROW.json)")
-        print(json.dumps(plot_curves(args.record, run, args.plot, f"training seed {args.train_seed}"), indent=1))
+        runs = {run.name.removeprefix(f"seed-{args.seed}-{args.row}-"): run}
+        runs.update({d.removeprefix(f"seed-{args.seed}-{args.row}-"): args.work / d for d in args.also})
+        print(json.dumps(plot_curves(args.record, runs, args.plot), indent=1))
         return
     cfg = ExperimentConfig.from_dict(json.loads((args.out / "config.json").read_text()))
     splits = json.loads((args.out / "splits.json").read_text())

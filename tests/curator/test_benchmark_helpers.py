@@ -1,5 +1,6 @@
 """The benchmarks' own logic on hand examples: the shift run's validation pair of sources, the three
-levels at which signal_by_shift reads an AUROC, and which scenes the regime check retrains on."""
+levels at which signal_by_shift reads an AUROC, and which scenes (and configuration) the regime check
+retrains with."""
 from __future__ import annotations
 
 import json
@@ -9,7 +10,7 @@ import pytest
 
 from benchmarks.shift_novelty_pair import pair_ids
 from benchmarks.signal_by_shift import levels
-from benchmarks.v2_regime_check import row_train_ids
+from benchmarks.v2_regime_check import parse_overrides, row_train_ids
 
 
 def test_pair_is_the_seed_split_the_rest_of_its_locations_and_every_other_location():
@@ -43,3 +44,10 @@ def test_regime_check_retrains_a_row_on_its_seed_split_plus_its_selection(tmp_pa
     (tmp_path / "seed-0" / "selections" / "random+50.json").write_text(json.dumps({"scenario_ids": ["e", "c"]}))
     assert row_train_ids(tmp_path, 0, "random+50") == ["a", "b", "c", "e"]
     assert row_train_ids(tmp_path, 0, "full-scratch") == ["a", "b", "c", "d", "e"]
+
+
+def test_regime_check_overrides_are_json_values_and_bare_words_are_strings():
+    assert parse_overrides(["schedule=cosine", "epochs=128", "lr=5e-4", 'model={"embed_dim": 16}']) == {
+        "schedule": "cosine", "epochs": 128, "lr": 5e-4, "model": {"embed_dim": 16}}
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        parse_overrides(["epochs"])
