@@ -35,11 +35,17 @@ def differs(c: dict | None) -> str:
 
 
 def _stops(tr: dict) -> str:
+    """Epochs run over the seeds and what ended the trainings, e.g. ``97-128 (3 early-stopped, 2 ran the
+    whole schedule)``; the wording of a row whose every training early-stopped is ``(early-stopped)``."""
     ep = [e for e in tr.get("epochs_run", []) if e is not None]
     span = f"{min(ep)}-{max(ep)}" if ep and min(ep) != max(ep) else (str(ep[0]) if ep else "?")
-    capped, shared = tr.get("capped", 0), tr.get("shared", 0)
-    note = f"; {shared} shared with the other scenario's run" if shared else ""
-    return f"{span} ({capped} capped{note})" if capped else f"{span} (early-stopped{note})"
+    capped, ended, shared = tr.get("capped", 0), tr.get("schedule_end", 0), tr.get("shared", 0)
+    early = sum(1 for x in tr.get("stopped_by", []) if x == "early stopping")
+    how = ([f"{early} early-stopped"] if early and (capped or ended) else []) + \
+          ([f"{capped} capped"] if capped else []) + ([f"{ended} ran the whole schedule"] if ended else [])
+    how = how or ["early-stopped"]
+    how += [f"{shared} shared with the other scenario's run"] if shared else []
+    return f"{span} ({'; '.join(how)})"
 
 
 def summary_markdown(results: dict) -> str:

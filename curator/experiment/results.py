@@ -125,6 +125,7 @@ def _training_summary(name: str, per_seed: list[dict]) -> dict:
             "best_val_minFDE": mean_std(best), "best_val_minFDE_per_seed": best,
             "lr_halved_epoch_per_seed": [lr_halved_epoch(r.get("histories", {}).get(name)) for r in per_seed],
             "capped": sum(1 for x in stops if x == "epoch cap"),
+            "schedule_end": sum(1 for x in stops if x == "schedule end"),  # a cosine schedule ran to its end
             "shared": sum(1 for t in ts if t.get("shared_from")),  # taken from the other scenario's run
             "mode_temperature": mean_std(t.get("mode_temperature") for t in ts)}
 

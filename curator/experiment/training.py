@@ -69,15 +69,24 @@ def run_training(task: dict, train_items, val_items, on_epoch: Callable[[dict], 
                  on_epoch=on_epoch, train_items=train_items, val_items=val_items, parent=task.get("parent"))
 
 
+SCHEDULE_END = "schedule end"
+
+
+def stop_reason(history: list[dict], task: dict) -> str:
+    """What ended a finished training: early stopping, the epoch cap, or (cosine schedule) the
+    schedule's end, where the rate has annealed to 0: the budget was spent, nothing cut it short."""
+    cfg = ExperimentConfig.from_dict(task["config"])
+    # when neither rule says so (an old history), patience ended it
+    stop = stopped_by(history, task_epochs(cfg, task), cfg.patience) or "early stopping"
+    return SCHEDULE_END if stop == "epoch cap" and cfg.schedule == "cosine" else stop
+
+
 def training_result(task: dict) -> dict:
     """What the experiment's state records of a finished training, with what stopped it."""
     run = Path(task["out"])
     hist = json.loads((run / "history.json").read_text())
-    cfg = ExperimentConfig.from_dict(task["config"])
     return {"model": str(run / "model.pt"), "epochs_run": len(hist["history"]), "best": hist["best"],
-            "num_train": len(task["train_ids"]),
-            # a finished training: when neither rule says so (an old history), patience ended it
-            "stopped_by": stopped_by(hist["history"], task_epochs(cfg, task), cfg.patience) or "early stopping",
+            "num_train": len(task["train_ids"]), "stopped_by": stop_reason(hist["history"], task),
             # fitted on validation after training; wADE / wFDE weight the modes by softmax(logit / T)
             "mode_temperature": read_checkpoint(run / "model.pt")["model_config"].get("mode_temperature")}
 

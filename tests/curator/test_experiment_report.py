@@ -101,3 +101,24 @@ def test_the_per_seed_validation_table_says_when_each_rows_learning_rate_was_fir
         best = min(e["val_minFDE"] for e in h)
         assert f"| {label} | {best:.3f} ({first}) |" in lines
     assert any(line.startswith("In brackets: the first epoch at half") for line in lines)
+
+
+def test_a_cosine_training_that_ran_its_whole_schedule_is_not_reported_as_capped():
+    from curator.experiment.report_sections import _stops
+    from curator.experiment.training import SCHEDULE_END, stop_reason
+
+    def rows(n: int, since_gain: int) -> list[dict]:
+        return [{"epoch": e, "best_epoch": e - min(e, since_gain), "epochs_since_gain": min(e, since_gain)}
+                for e in range(n)]
+
+    def task(schedule: str) -> dict:
+        return {"config": {"data": ["x"], "epochs": 8, "patience": 3, "schedule": schedule}, "init": None}
+
+    assert stop_reason(rows(8, 1), task("cosine")) == SCHEDULE_END  # all 8 epochs, the rate annealed to 0
+    assert stop_reason(rows(8, 1), task("plateau")) == "epoch cap"  # the same epochs cut by the cap
+    assert stop_reason(rows(6, 3), task("cosine")) == "early stopping"  # 3 epochs without a gain first
+    stops = ["early stopping", "early stopping", "early stopping", SCHEDULE_END, SCHEDULE_END]
+    tr = {"epochs_run": [97, 110, 120, 128, 128], "stopped_by": stops, "capped": 0, "schedule_end": 2}
+    assert _stops(tr) == "97-128 (3 early-stopped; 2 ran the whole schedule)"
+    assert _stops({"epochs_run": [50, 60], "stopped_by": ["early stopping"] * 2}) == "50-60 (early-stopped)"
+    assert _stops({"epochs_run": [8, 8], "stopped_by": ["epoch cap"] * 2, "capped": 2}) == "8 (2 capped)"
