@@ -35,7 +35,7 @@ def differs(c: dict | None) -> str:
 
 
 def _stops(tr: dict) -> str:
-    """Epochs run over the seeds and what ended the trainings, e.g. ``97-128 (3 early-stopped, 2 ran the
+    """Epochs run over the seeds and what ended the trainings, e.g. ``97-128 (3 early-stopped; 2 ran the
     whole schedule)``; the wording of a row whose every training early-stopped is ``(early-stopped)``."""
     ep = [e for e in tr.get("epochs_run", []) if e is not None]
     span = f"{min(ep)}-{max(ep)}" if ep and min(ep) != max(ep) else (str(ep[0]) if ep else "?")
